@@ -1,0 +1,176 @@
+"""Export a RAPTR model to raptr's weight files: `model.safetensors` and `model.onnx`.
+
+    python weights/export.py --preset mmvr --checkpoint ckpt.pth -o out/          # your model
+    python weights/export.py --preset hiber --random-init --seed 0 -o out/         # random weights
+    python weights/export.py --config my.json --checkpoint ckpt.pth --rename module.= -o out/
+
+The safetensors file holds every tensor of the reference `state_dict` (minus BatchNorm's
+`num_batches_tracked`) and the config JSON in the header metadata under `raptr_config`. The ONNX
+file is the whole forward pass (inputs `hor`, `ver`: preprocessed heatmaps; outputs `joints`:
+normalised `[B, N, K, 3]`, `scores`: `[B, N]`), with the config in `metadata_props`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import torch
+from safetensors.torch import save_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from raptr_ref import Raptr, RaptrConfig, preset  # noqa: E402
+
+DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
+
+
+def random_init(model: Raptr, seed: int) -> None:
+    """Seeded weights that exercise every path of the model.
+
+    No layer is left at zero: sampling offsets reach several pixels (many points fall outside the
+    maps), attention logits are spread, BatchNorm has random running statistics, and the view-mask
+    logits take both signs so that every mask pattern occurs.
+    """
+    g = torch.Generator().manual_seed(seed)
+
+    def normal(t, std, mean=0.0):
+        t.copy_(torch.randn(t.shape, generator=g, dtype=torch.float64) * std + mean)
+
+    def uniform(t, lo, hi):
+        t.copy_(torch.rand(t.shape, generator=g, dtype=torch.float64) * (hi - lo) + lo)
+
+    with torch.no_grad():
+        for name, module in model.named_modules():
+            if isinstance(module, (torch.nn.Conv2d, torch.nn.Linear)):
+                fan_in = module.weight[0].numel()
+                gain = 2.0 if isinstance(module, torch.nn.Conv2d) else 1.0
+                normal(module.weight, math.sqrt(gain / fan_in))
+                if module.bias is not None:
+                    normal(module.bias, 0.1)
+            elif isinstance(module, (torch.nn.BatchNorm2d, torch.nn.GroupNorm, torch.nn.LayerNorm)):
+                uniform(module.weight, 0.5, 1.5)
+                normal(module.bias, 0.1)
+                if isinstance(module, torch.nn.BatchNorm2d):
+                    normal(module.running_mean, 0.1)
+                    uniform(module.running_var, 0.5, 1.5)
+            elif isinstance(module, torch.nn.MultiheadAttention):
+                normal(module.in_proj_weight, math.sqrt(1.0 / module.embed_dim))
+                normal(module.in_proj_bias, 0.1)
+            elif isinstance(module, torch.nn.Embedding):
+                normal(module.weight, 1.0)
+        normal(model.level_embed, 0.5)
+        for name, module in model.named_modules():
+            if hasattr(module, "sampling_offsets"):
+                d = module.sampling_offsets.in_features
+                normal(module.sampling_offsets.weight, 1.5 / math.sqrt(d))
+                normal(module.sampling_offsets.bias, 1.5)
+                normal(module.attention_weights.bias, 1.0)
+            if getattr(module, "view_mask", None) is not None:
+                normal(module.view_mask.layers[1].bias, 1.0)
+
+
+def rename_state_dict(sd: dict, rules: list[tuple[str, str]]) -> dict:
+    """Apply prefix rewrites `old=new` in order (the first matching rule wins)."""
+    out = {}
+    for k, v in sd.items():
+        for old, new in rules:
+            if k.startswith(old):
+                k = new + k[len(old):]
+                break
+        out[k] = v
+    return out
+
+
+def load_checkpoint(model: Raptr, path: str, rules: list[tuple[str, str]],
+                    mapping: dict | None) -> None:
+    """Load a user's checkpoint into the reference, listing every unmatched or missing name."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("state_dict", "model"):
+        if isinstance(ckpt, dict) and key in ckpt and isinstance(ckpt[key], dict):
+            ckpt = ckpt[key]
+    if mapping:
+        ckpt = {mapping.get(k, k): v for k, v in ckpt.items()}
+    ckpt = rename_state_dict(ckpt, rules)
+    ckpt = {k: v for k, v in ckpt.items() if not k.endswith("num_batches_tracked")}
+    own = {k: v for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+    missing = sorted(set(own) - set(ckpt))
+    unexpected = sorted(set(ckpt) - set(own))
+    misshaped = sorted(f"{k}: checkpoint {tuple(ckpt[k].shape)}, model {tuple(own[k].shape)}"
+                       for k in set(own) & set(ckpt) if ckpt[k].shape != own[k].shape)
+    if missing or unexpected or misshaped:
+        lines = [f"checkpoint {path} does not match the config:"]
+        lines += [f"  missing: {k}" for k in missing]
+        lines += [f"  unexpected: {k}" for k in unexpected]
+        lines += [f"  wrong shape: {k}" for k in misshaped]
+        raise SystemExit("\n".join(lines))
+    model.load_state_dict(ckpt, strict=False)
+
+
+def save_safetensors(model: Raptr, path: Path, dtype: str = "f32") -> None:
+    tensors = {k: v.detach().to(DTYPES[dtype]).contiguous()
+               for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+    meta = {"raptr_config": json.dumps(model.cfg.to_json_dict()), "format": "raptr"}
+    save_file(tensors, str(path), metadata=meta)
+
+
+def save_onnx(model: Raptr, path: Path, batch: int = 1) -> None:
+    """The whole forward pass as ONNX (opset 17, GridSample), parameter names preserved."""
+    import onnx
+
+    cfg = model.cfg
+    model = model.float().eval()
+    hor = torch.zeros(batch, cfg.num_frames, *cfg.hor_shape)
+    ver = torch.zeros(batch, cfg.num_frames, *cfg.ver_shape)
+    torch.onnx.export(model, (hor, ver), str(path), opset_version=17, dynamo=False,
+                      input_names=["hor", "ver"], output_names=["joints", "scores"],
+                      dynamic_axes={"hor": {0: "batch"}, "ver": {0: "batch"},
+                                    "joints": {0: "batch"}, "scores": {0: "batch"}},
+                      do_constant_folding=False, keep_initializers_as_inputs=False)
+    proto = onnx.load(str(path))
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = "raptr_config", json.dumps(cfg.to_json_dict())
+    onnx.save(proto, str(path))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="a PyTorch state_dict (or {'state_dict'|'model': ...})")
+    src.add_argument("--random-init", action="store_true", help="seeded random weights")
+    cfg = p.add_mutually_exclusive_group(required=True)
+    cfg.add_argument("--preset", help="tiny, mmvr-small, mmvr or hiber")
+    cfg.add_argument("--config", help="a config JSON file (contract section 1)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rename", action="append", default=[], metavar="OLD=NEW",
+                   help="prefix rewrite applied to checkpoint names (repeatable)")
+    p.add_argument("--mapping", help="JSON file {checkpoint name: contract name}")
+    p.add_argument("--dtype", choices=sorted(DTYPES), default="f32")
+    p.add_argument("--no-onnx", action="store_true", help="write only model.safetensors")
+    p.add_argument("-o", "--out", required=True, help="output folder")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    cfg = preset(args.preset) if args.preset else RaptrConfig.from_json_dict(
+        json.loads(Path(args.config).read_text()))
+    model = Raptr(cfg).eval()
+    if args.random_init:
+        random_init(model, args.seed)
+    else:
+        rules = [tuple(r.split("=", 1)) for r in args.rename]
+        mapping = json.loads(Path(args.mapping).read_text()) if args.mapping else None
+        load_checkpoint(model, args.checkpoint, rules, mapping)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_safetensors(model, out / "model.safetensors", args.dtype)
+    if not args.no_onnx:
+        save_onnx(model, out / "model.onnx")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
