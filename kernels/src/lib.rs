@@ -1,0 +1,44 @@
+//! Deformable attention kernels for raptr, as candle custom ops.
+//!
+//! Two ops serve both attentions of RAPTR (contract sections 4 to 6):
+//!
+//! - [`DeformSampling`]: bilinear sampling of a multi-view, multi-level value at 2D or 3D
+//!   locations, weighted and summed over views, levels and points. With one view and 2D
+//!   locations it is Deformable DETR's multi-scale deformable attention core (the cross-view
+//!   encoder); with two views and 3D locations projected onto each view's (col, row) axes it is
+//!   the pseudo-3D deformable attention core (both decoders). Any number of views V >= 1 works.
+//! - [`apply_view_mask`]: the hard view-selection mask and its redistribution rule.
+//!
+//! Each op has a naive scalar twin ([`naive`]) written straight from the contract's formulas; the
+//! tests hold one against the other. CPU kernels run in parallel over batch, queries and heads
+//! (rayon) with f32 accumulation; f16 and bf16 inputs are accepted and converted at the boundary.
+//! GPU kernels belong behind the `cuda` feature (none is written yet: on a CUDA tensor the ops
+//! return candle's "no cuda implementation" error).
+
+mod mask;
+pub mod naive;
+mod sampling;
+
+pub use mask::apply_view_mask;
+pub use sampling::{DeformSampling, ViewLayout};
+
+/// Borrows the f32 data of a contiguous CPU storage, or says why it cannot.
+fn f32_slice<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let data = match storage {
+        candle_core::CpuStorage::F32(data) => data.as_slice(),
+        _ => candle_core::bail!("{what}: expected f32 storage"),
+    };
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+/// Converts a tensor to contiguous f32 (a no-op when it already is).
+fn as_f32(t: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
+    t.to_dtype(candle_core::DType::F32)?.contiguous()
+}

@@ -1,0 +1,163 @@
+//! Naive scalar twins of the kernels, written straight from the contract's formulas in f64.
+//!
+//! They are slow on purpose: one location, one corner, one channel at a time, with the
+//! `grid_sample` conversion spelled out (`g = 2u - 1`, `x = ((g + 1) * n - 1) / 2`).
+//! Tests hold the fast kernels against them.
+
+use crate::ViewLayout;
+
+/// Shapes of a naive sampling call (see [`crate::DeformSampling`] for their meaning).
+#[derive(Clone, Copy, Debug)]
+pub struct SamplingShape {
+    /// Value batch `B`.
+    pub batch: usize,
+    /// Query batch `Bq` (a multiple of `B`).
+    pub query_batch: usize,
+    /// Queries per batch `Q`.
+    pub queries: usize,
+    /// Heads `M`.
+    pub heads: usize,
+    /// Channels per head `Dh`.
+    pub head_dim: usize,
+    /// Points per head and level `P`.
+    pub points: usize,
+    /// Location dimension `C`.
+    pub loc_dim: usize,
+}
+
+/// `grid_sample` of one channel at one normalised location; zero outside the map.
+pub fn bilinear(
+    img: impl Fn(usize, usize) -> f64,
+    rows: usize,
+    cols: usize,
+    x: f64,
+    y: f64,
+) -> f64 {
+    let gx = 2.0 * x - 1.0;
+    let gy = 2.0 * y - 1.0;
+    let px = ((gx + 1.0) * cols as f64 - 1.0) / 2.0;
+    let py = ((gy + 1.0) * rows as f64 - 1.0) / 2.0;
+    if !px.is_finite() || !py.is_finite() {
+        return 0.0;
+    }
+    let x0 = px.floor();
+    let y0 = py.floor();
+    let mut total = 0.0;
+    for (cx, cy) in [
+        (x0, y0),
+        (x0 + 1.0, y0),
+        (x0, y0 + 1.0),
+        (x0 + 1.0, y0 + 1.0),
+    ] {
+        let weight = (1.0 - (px - cx).abs()) * (1.0 - (py - cy).abs());
+        let inside = cx >= 0.0 && cy >= 0.0 && cx <= (cols - 1) as f64 && cy <= (rows - 1) as f64;
+        if inside {
+            total += weight * img(cy as usize, cx as usize);
+        }
+    }
+    total
+}
+
+/// Weighted multi-view, multi-level sampling; returns `[Bq, Q, M * Dh]` row-major.
+pub fn deform_sampling(
+    views: &[ViewLayout],
+    shape: SamplingShape,
+    value: &[f32],
+    loc: &[f32],
+    weights: &[f32],
+) -> Vec<f32> {
+    let SamplingShape {
+        batch,
+        query_batch,
+        queries,
+        heads,
+        head_dim,
+        points,
+        loc_dim,
+    } = shape;
+    let levels = views[0].levels.len();
+    let tokens: usize = views
+        .iter()
+        .flat_map(|v| &v.levels)
+        .map(|(r, c)| r * c)
+        .sum();
+    let nviews = views.len();
+    let mut out = vec![0f32; query_batch * queries * heads * head_dim];
+    for bq in 0..query_batch {
+        let b = bq / (query_batch / batch);
+        for q in 0..queries {
+            for m in 0..heads {
+                for c in 0..head_dim {
+                    let mut total = 0f64;
+                    let mut start = 0;
+                    for (v, view) in views.iter().enumerate() {
+                        for (s, &(rows, cols)) in view.levels.iter().enumerate() {
+                            let img = |r: usize, col: usize| {
+                                let token = start + r * cols + col;
+                                value[((b * tokens + token) * heads + m) * head_dim + c] as f64
+                            };
+                            for p in 0..points {
+                                let point =
+                                    (((bq * queries + q) * heads + m) * levels + s) * points + p;
+                                let x = loc[point * loc_dim + view.col_axis] as f64;
+                                let y = loc[point * loc_dim + view.row_axis] as f64;
+                                let w = weights[point * nviews + v] as f64;
+                                total += w * bilinear(img, rows, cols, x, y);
+                            }
+                            start += rows * cols;
+                        }
+                    }
+                    out[((bq * queries + q) * heads + m) * head_dim + c] = total as f32;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The view-selection rule entry by entry: `weights` `[R, M, S, P, V]`, `logits` `[R, P, V]`.
+pub fn view_mask(
+    weights: &[f32],
+    logits: &[f32],
+    heads: usize,
+    levels: usize,
+    points: usize,
+    views: usize,
+) -> Vec<f32> {
+    let per_row = heads * levels * points * views;
+    let mut out = vec![0f32; weights.len()];
+    for r in 0..weights.len() / per_row {
+        let keep = |p: usize, v: usize| logits[(r * points + p) * views + v] > 0.0;
+        let kept_views = |p: usize| (0..views).filter(|&v| keep(p, v)).count();
+        let kept_entries: usize = levels * (0..points).map(kept_views).sum::<usize>();
+        for m in 0..heads {
+            let at = |s: usize, p: usize, v: usize| {
+                r * per_row + ((m * levels + s) * points + p) * views + v
+            };
+            let mut pool = 0f64;
+            for s in 0..levels {
+                for p in 0..points {
+                    if kept_views(p) == 0 {
+                        pool += (0..views).map(|v| weights[at(s, p, v)] as f64).sum::<f64>();
+                    }
+                }
+            }
+            for s in 0..levels {
+                for p in 0..points {
+                    let dropped: f64 = (0..views)
+                        .filter(|&v| !keep(p, v))
+                        .map(|v| weights[at(s, p, v)] as f64)
+                        .sum();
+                    for v in 0..views {
+                        if keep(p, v) {
+                            let moved = dropped / kept_views(p) as f64;
+                            let share = pool / kept_entries as f64;
+                            out[at(s, p, v)] = (weights[at(s, p, v)] as f64 + moved + share) as f32;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
