@@ -1,0 +1,20 @@
+//! raptr: an inference engine for RAPTR, radar-based 3D human pose estimation.
+//!
+//! The modules follow the paper top-down: [`config`], the backbone, positions, encoder and
+//! decoders (internal), [`model`] (the forward pass), [`coords`] (normalised, metric, world,
+//! camera and image coordinates), then weight loading ([`weights`]).
+
+mod backbone;
+pub mod config;
+pub mod coords;
+mod decoder;
+mod encoder;
+pub mod error;
+pub mod model;
+mod nn;
+pub mod position;
+pub mod weights;
+
+pub use config::{Config, Preprocess};
+pub use error::{Error, Result};
+pub use model::{Model, ModelOutput, Stages};

@@ -1,0 +1,193 @@
+//! The whole RAPTR forward pass: heatmaps in, normalised joints and scores out.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Tensor};
+use candle_nn::ops::sigmoid;
+
+use crate::backbone::Backbone;
+use crate::config::Config;
+use crate::decoder::{DecoderGeometry, JointDecoder, LayerOutput, PoseDecoder};
+use crate::encoder::Encoder;
+use crate::error::{Error, Result};
+use crate::nn::InputProj;
+use crate::position::ViewGeometry;
+use crate::weights::{Store, WeightFile};
+
+/// What the model computes for a batch, in normalised radar coordinates.
+#[derive(Clone, Debug)]
+pub struct ModelOutput {
+    /// Final joints after the joint decoder, `[B, N, K, 3]` in `[0, 1]` (u_x, u_y, u_z).
+    pub joints: Tensor,
+    /// The pose decoder's joints, before the joint decoder, `[B, N, K, 3]`.
+    pub initial_joints: Tensor,
+    /// Pose confidence `σ(score)`, `[B, N]`.
+    pub scores: Tensor,
+}
+
+/// Every intermediate result by the names of the golden fixtures (`backbone.hor.0`, `enc.1.ver`,
+/// `pose.0.ref`, `joint.1.joints`, ...).
+pub type Stages = BTreeMap<String, Tensor>;
+
+/// A loaded RAPTR model. Immutable after loading: `Send + Sync`, shareable across threads.
+#[derive(Clone, Debug)]
+pub struct Model {
+    config: Config,
+    backbone: Backbone,
+    input_proj: Vec<InputProj>,
+    hor: ViewGeometry,
+    ver: ViewGeometry,
+    encoder: Encoder,
+    decoder_geometry: DecoderGeometry,
+    pose_decoder: PoseDecoder,
+    joint_decoder: JointDecoder,
+}
+
+impl Model {
+    /// Builds the model from a weight file, checking every tensor against the config: missing,
+    /// unexpected and mis-shaped tensors are reported together.
+    pub fn from_weights(weights: WeightFile) -> Result<Self> {
+        let WeightFile {
+            path,
+            config: cfg,
+            tensors,
+            ..
+        } = weights;
+        let store = Store::new(tensors);
+        let root = store.root();
+        let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
+        let backbone = Backbone::load(&root.pp("backbone"), &cfg)?;
+        let input_proj = [2 * w, 4 * w, 8 * w]
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| InputProj::load(&root.pp("input_proj").pp(i), c, d))
+            .collect::<Result<Vec<_>>>()?;
+        let level_embed: Vec<Vec<f32>> = root.get(&[s, d], "level_embed").to_vec2()?;
+        let hor = ViewGeometry::new(Config::level_shapes(cfg.hor_shape), &level_embed, d)?;
+        let ver = ViewGeometry::new(Config::level_shapes(cfg.ver_shape), &level_embed, d)?;
+        let encoder = Encoder::load(&root.pp("encoder"), &cfg, &hor, &ver)?;
+        let decoder_geometry = DecoderGeometry::new(&hor, &ver)?;
+        let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), &cfg)?;
+        let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), &cfg)?;
+        store.finish(&path)?;
+        Ok(Self {
+            config: cfg,
+            backbone,
+            input_proj,
+            hor,
+            ver,
+            encoder,
+            decoder_geometry,
+            pose_decoder,
+            joint_decoder,
+        })
+    }
+
+    /// Reads a safetensors weight file and builds the model.
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        Self::from_weights(WeightFile::read_safetensors(path)?)
+    }
+
+    /// The model's config.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// Runs the model on preprocessed heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]`.
+    pub fn forward(&self, hor: &Tensor, ver: &Tensor) -> Result<ModelOutput> {
+        self.run(hor, ver, &mut None)
+    }
+
+    /// Like [`Model::forward`], also returning every intermediate result.
+    pub fn forward_with_stages(&self, hor: &Tensor, ver: &Tensor) -> Result<(ModelOutput, Stages)> {
+        let mut stages = Some(Stages::new());
+        let out = self.run(hor, ver, &mut stages)?;
+        Ok((out, stages.unwrap_or_default()))
+    }
+
+    fn check_input(&self, name: &str, x: &Tensor, shape: [usize; 2]) -> Result<Tensor> {
+        let t = self.config.num_frames;
+        match x.dims() {
+            &[b, tt, rows, cols] if b > 0 && tt == t && [rows, cols] == shape => {
+                Ok(x.to_dtype(DType::F32)?)
+            }
+            dims => Err(Error::Input(format!(
+                "`{name}` has shape {dims:?}, expected [B, {t}, {}, {}]",
+                shape[0], shape[1]
+            ))),
+        }
+    }
+
+    fn run(&self, hor: &Tensor, ver: &Tensor, stages: &mut Option<Stages>) -> Result<ModelOutput> {
+        let hor = self.check_input("hor", hor, self.config.hor_shape)?;
+        let ver = self.check_input("ver", ver, self.config.ver_shape)?;
+        if hor.dim(0)? != ver.dim(0)? {
+            return Err(Error::Input(format!(
+                "batch sizes differ: hor {}, ver {}",
+                hor.dim(0)?,
+                ver.dim(0)?
+            )));
+        }
+        let mut put = |name: String, t: &Tensor| {
+            if let Some(st) = stages.as_mut() {
+                st.insert(name, t.clone());
+            }
+        };
+        let mut tokens = Vec::with_capacity(2);
+        for (view, x, geom) in [("hor", &hor, &self.hor), ("ver", &ver, &self.ver)] {
+            let levels = self.backbone.forward(x)?;
+            let mut flat = Vec::with_capacity(levels.len());
+            for (s, (c, proj)) in levels.iter().zip(&self.input_proj).enumerate() {
+                put(format!("backbone.{view}.{s}"), c);
+                let p = proj.forward(c)?;
+                put(format!("proj.{view}.{s}"), &p);
+                flat.push(p.flatten_from(2)?.transpose(1, 2)?);
+            }
+            put(format!("pos.{view}"), &geom.pos);
+            tokens.push(Tensor::cat(&flat, 1)?);
+        }
+        let (x_hor, x_ver) = self.encoder.forward(
+            tokens[0].clone(),
+            tokens[1].clone(),
+            &self.hor,
+            &self.ver,
+            |i, h, v| {
+                put(format!("enc.{i}.hor"), h);
+                put(format!("enc.{i}.ver"), v);
+            },
+        )?;
+        let memory = Tensor::cat(&[&x_hor, &x_ver], 1)?;
+        let poses =
+            self.pose_decoder
+                .forward(&memory, &self.decoder_geometry, |o: LayerOutput| {
+                    put(format!("pose.{}.ref", o.layer), o.reference);
+                    if let Some(s) = o.score {
+                        put(format!("pose.{}.score", o.layer), s);
+                    }
+                    if let Some(m) = o.mask_logits {
+                        put(format!("pose.{}.mask_logits", o.layer), m);
+                    }
+                })?;
+        put("pose.ref0".into(), &poses.reference0);
+        let joints = self.joint_decoder.forward(
+            &poses.joints,
+            &memory,
+            &self.decoder_geometry,
+            |o: LayerOutput| {
+                put(format!("joint.{}.joints", o.layer), o.reference);
+                if let Some(m) = o.mask_logits {
+                    put(format!("joint.{}.mask_logits", o.layer), m);
+                }
+            },
+        )?;
+        let scores = sigmoid(&poses.score_logits)?;
+        put("scores".into(), &scores);
+        put("joints".into(), &joints);
+        put("initial_joints".into(), &poses.joints);
+        Ok(ModelOutput {
+            joints,
+            initial_joints: poses.joints,
+            scores,
+        })
+    }
+}

@@ -1,0 +1,75 @@
+//! Token geometry of each view (contract sections 3 and 4): sine positions with level
+//! embeddings, reference points, and the level shapes the samplers need.
+
+use candle_core::{Device, Tensor};
+
+use crate::error::Result;
+
+/// DETR's `PositionEmbeddingSine(d/2, 10000, normalize=True, scale=2π)` with Deformable DETR's
+/// `-0.5` offset and eps 1e-6, for a `rows x cols` map: `[rows*cols * d]` row-major, channels
+/// `cat(pos_y, pos_x)`.
+pub fn sine_position(rows: usize, cols: usize, d: usize) -> Vec<f32> {
+    let npf = d / 2;
+    let (eps, scale) = (1e-6, 2.0 * std::f64::consts::PI);
+    let dim_t: Vec<f64> = (0..npf)
+        .map(|i| 10000f64.powf(2.0 * (i / 2) as f64 / npf as f64))
+        .collect();
+    let embed = |v: f64, i: usize| {
+        if i.is_multiple_of(2) {
+            (v / dim_t[i]).sin()
+        } else {
+            (v / dim_t[i]).cos()
+        }
+    };
+    let mut out = Vec::with_capacity(rows * cols * d);
+    for r in 0..rows {
+        let y = (r as f64 + 0.5) / (rows as f64 + eps) * scale;
+        for c in 0..cols {
+            let x = (c as f64 + 0.5) / (cols as f64 + eps) * scale;
+            out.extend((0..npf).map(|i| embed(y, i) as f32));
+            out.extend((0..npf).map(|i| embed(x, i) as f32));
+        }
+    }
+    out
+}
+
+/// The precomputed geometry of one view's tokens.
+#[derive(Clone, Debug)]
+pub(crate) struct ViewGeometry {
+    /// `(rows, cols)` per level.
+    pub levels: Vec<(usize, usize)>,
+    /// Position of each token, level embedding included: `[n, d]`.
+    pub pos: Tensor,
+    /// Each token's own normalised pixel centre (x=col, y=row): `[n, 2]`.
+    pub reference: Tensor,
+}
+
+impl ViewGeometry {
+    pub(crate) fn new(
+        levels: Vec<(usize, usize)>,
+        level_embed: &[Vec<f32>],
+        d: usize,
+    ) -> Result<Self> {
+        let mut pos = Vec::new();
+        let mut reference = Vec::new();
+        for (&(rows, cols), embed) in levels.iter().zip(level_embed) {
+            let sine = sine_position(rows, cols, d);
+            pos.extend(
+                sine.chunks(d)
+                    .flat_map(|token| token.iter().zip(embed).map(|(a, b)| a + b)),
+            );
+            for r in 0..rows {
+                for c in 0..cols {
+                    reference.push((c as f32 + 0.5) / cols as f32);
+                    reference.push((r as f32 + 0.5) / rows as f32);
+                }
+            }
+        }
+        let n = pos.len() / d;
+        Ok(Self {
+            levels,
+            pos: Tensor::from_vec(pos, (n, d), &Device::Cpu)?,
+            reference: Tensor::from_vec(reference, (n, 2), &Device::Cpu)?,
+        })
+    }
+}

@@ -1,0 +1,199 @@
+//! Weight files: reading safetensors through memmap2, and a store that checks every tensor.
+
+use std::cell::RefCell;
+use std::collections::{BTreeSet, HashMap};
+use std::fmt::Display;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use safetensors::{Dtype, SafeTensors};
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+
+/// The header metadata key that holds the config JSON.
+pub const CONFIG_KEY: &str = "raptr_config";
+
+/// The tensors and config of a weight file, before the model takes them.
+#[derive(Debug)]
+pub struct WeightFile {
+    /// Where the weights came from.
+    pub path: PathBuf,
+    /// The validated config.
+    pub config: Config,
+    /// Every tensor by contract name, converted to f32.
+    pub tensors: HashMap<String, Tensor>,
+    /// The storage dtype of the file's tensors (f32, f16 or bf16).
+    pub dtype: DType,
+}
+
+impl WeightFile {
+    /// Reads a safetensors file with the config in its header metadata.
+    pub fn read_safetensors(path: &Path) -> Result<Self> {
+        let fail = |problem: String| Error::Weights {
+            path: path.to_path_buf(),
+            problems: vec![problem],
+        };
+        let file = File::open(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        // SAFETY: the map is read-only and lives only while this function copies out of it; a
+        // file truncated under us may fault, which is the usual caveat of memory-mapped reading.
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let (_, meta) = SafeTensors::read_metadata(&mmap)
+            .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
+        let json = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(CONFIG_KEY))
+            .ok_or_else(|| fail(format!("the header metadata has no `{CONFIG_KEY}`")))?;
+        let config = Config::from_json(json)?;
+        let st = SafeTensors::deserialize(&mmap)
+            .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
+        let mut tensors = HashMap::new();
+        let mut dtypes = BTreeSet::new();
+        let mut problems = Vec::new();
+        for (name, view) in st.tensors() {
+            let dtype = match view.dtype() {
+                Dtype::F32 => DType::F32,
+                Dtype::F16 => DType::F16,
+                Dtype::BF16 => DType::BF16,
+                other => {
+                    problems.push(format!(
+                        "{name}: dtype {other:?} (expected F32, F16 or BF16)"
+                    ));
+                    continue;
+                }
+            };
+            dtypes.insert(dtype.as_str());
+            let tensor = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)
+                .and_then(|t| t.to_dtype(DType::F32))
+                .map_err(|e| fail(format!("{name}: {e}")))?;
+            tensors.insert(name, tensor);
+        }
+        if dtypes.len() > 1 {
+            problems.push(format!("mixed dtypes {dtypes:?}"));
+        }
+        if !problems.is_empty() {
+            return Err(Error::Weights {
+                path: path.to_path_buf(),
+                problems,
+            });
+        }
+        let dtype = match dtypes.first().copied() {
+            Some("f16") => DType::F16,
+            Some("bf16") => DType::BF16,
+            _ => DType::F32,
+        };
+        Ok(Self {
+            path: path.to_path_buf(),
+            config,
+            tensors,
+            dtype,
+        })
+    }
+}
+
+/// Hands tensors to the model's constructors and keeps account: a tensor asked for that is
+/// missing or mis-shaped, and a tensor never asked for, are all reported together by
+/// [`Store::finish`]. While building, a defective tensor is stood in for by zeros of the expected
+/// shape so that the build goes on and finds every other defect; `finish` then fails.
+pub(crate) struct Store {
+    tensors: HashMap<String, Tensor>,
+    used: RefCell<BTreeSet<String>>,
+    problems: RefCell<Vec<String>>,
+}
+
+impl Store {
+    pub(crate) fn new(tensors: HashMap<String, Tensor>) -> Self {
+        Self {
+            tensors,
+            used: RefCell::default(),
+            problems: RefCell::default(),
+        }
+    }
+
+    pub(crate) fn root(&self) -> Scope<'_> {
+        Scope {
+            store: self,
+            prefix: String::new(),
+        }
+    }
+
+    /// All problems found, unexpected tensors included; `Ok` when there are none.
+    pub(crate) fn finish(self, path: &Path) -> Result<()> {
+        let used = self.used.into_inner();
+        let mut problems = self.problems.into_inner();
+        let mut unexpected: Vec<&String> =
+            self.tensors.keys().filter(|k| !used.contains(*k)).collect();
+        unexpected.sort();
+        problems.extend(
+            unexpected
+                .into_iter()
+                .map(|k| format!("unexpected tensor {k}")),
+        );
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::Weights {
+                path: path.to_path_buf(),
+                problems,
+            })
+        }
+    }
+}
+
+/// A name prefix inside a [`Store`]: the module tree is the weight-name tree.
+#[derive(Clone)]
+pub(crate) struct Scope<'a> {
+    store: &'a Store,
+    prefix: String,
+}
+
+impl<'a> Scope<'a> {
+    /// The child scope `prefix.name`.
+    pub(crate) fn pp(&self, name: impl Display) -> Scope<'a> {
+        let prefix = if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        };
+        Scope {
+            store: self.store,
+            prefix,
+        }
+    }
+
+    /// The tensor `prefix.name`, which must have `shape`.
+    pub(crate) fn get(&self, shape: &[usize], name: &str) -> Tensor {
+        let full = self.pp(name).prefix;
+        let found = self.store.tensors.get(&full);
+        self.store.used.borrow_mut().insert(full.clone());
+        match found {
+            Some(t) if t.dims() == shape => t.clone(),
+            Some(t) => {
+                self.store
+                    .problems
+                    .borrow_mut()
+                    .push(format!("{full}: shape {:?}, expected {shape:?}", t.dims()));
+                zeros(shape)
+            }
+            None => {
+                self.store
+                    .problems
+                    .borrow_mut()
+                    .push(format!("missing tensor {full} {shape:?}"));
+                zeros(shape)
+            }
+        }
+    }
+}
+
+fn zeros(shape: &[usize]) -> Tensor {
+    Tensor::zeros(shape, DType::F32, &Device::Cpu).expect("zeros on the CPU cannot fail")
+}
