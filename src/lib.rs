@@ -10,11 +10,14 @@ pub mod coords;
 mod decoder;
 mod encoder;
 pub mod error;
+pub mod estimator;
 pub mod model;
 mod nn;
 pub mod position;
 pub mod weights;
 
 pub use config::{Config, Preprocess};
+pub use coords::Calibration;
 pub use error::{Error, Result};
+pub use estimator::{Estimator, InferOptions, Joint, Pose};
 pub use model::{Model, ModelOutput, Stages};

@@ -74,3 +74,87 @@ fn every_stage_matches_reference() {
         assert!(checked >= 20, "{name}: only {checked} stages compared");
     }
 }
+
+/// World joints through the estimator (threshold 0: every query) against the reference:
+/// the largest world error in metres, and the largest pixel error relative to max(|pixel|, 100).
+fn world_error(name: &str, model: Model) -> (f64, f64) {
+    let g = golden(name);
+    let calib = raptr::Calibration::load(&fixture_dir("calib.json")).unwrap();
+    let est = raptr::Estimator::new(model, calib);
+    let out = est
+        .model()
+        .forward(&tensor(&g["pre.hor"]), &tensor(&g["pre.ver"]))
+        .unwrap();
+    let opts = raptr::InferOptions {
+        threshold: 0.0,
+        max_people: None,
+        initial_poses: true,
+    };
+    let want = &g["world_joints"];
+    let want_px = &g["image_joints"];
+    let (mut err, mut px_err): (f64, f64) = (0.0, 0.0);
+    for (b, poses) in est.poses(&out, &opts).unwrap().iter().enumerate() {
+        assert_eq!(
+            poses.len(),
+            want.shape()[1],
+            "every query is reported at threshold 0"
+        );
+        for pose in poses {
+            for (k, joint) in pose.joints.iter().enumerate() {
+                for c in 0..3 {
+                    err = err.max((joint.world[c] - want[[b, pose.query, k, c]]).abs());
+                }
+                let px = joint.pixel.expect("the fixture camera sees every joint");
+                for c in 0..2 {
+                    let w = want_px[[b, pose.query, k, c]];
+                    px_err = px_err.max((px[c] - w).abs() / w.abs().max(100.0));
+                }
+            }
+        }
+    }
+    (err, px_err)
+}
+
+#[test]
+fn world_joints_match_reference_in_f32() {
+    for name in FIXTURES {
+        let model = Model::load(&fixture_dir(name).join("model.safetensors")).unwrap();
+        let (err, px_err) = world_error(name, model);
+        assert!(err <= 1e-4, "{name}: world joints off by {err:.2e} m");
+        assert!(
+            px_err <= 1e-4,
+            "{name}: image joints off by {px_err:.2e} (relative)"
+        );
+    }
+}
+
+/// f16 and bf16 files of the same model: the rounding of the weights moves the world joints by
+/// at most these many metres. Measured on the random-init fixtures (tiny, mmvr-small): f16 2.6 mm
+/// and 5.5 mm, bf16 3.5 cm and 6.9 cm; bf16 keeps 8 mantissa bits, and random weights amplify
+/// the rounding more than trained ones typically do. The bounds leave ~50% headroom.
+const F16_WORLD_TOL: f64 = 8e-3;
+const BF16_WORLD_TOL: f64 = 0.1;
+
+#[test]
+fn half_precision_files_stay_close_to_reference() {
+    let dir = std::env::temp_dir().join(format!("raptr-half-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for name in FIXTURES {
+        let (tensors, config) = common::fixture_tensors(name);
+        for (dtype, tol) in [
+            (candle_core::DType::F16, F16_WORLD_TOL),
+            (candle_core::DType::BF16, BF16_WORLD_TOL),
+        ] {
+            let path = dir.join(format!("{name}-{dtype:?}.safetensors"));
+            common::write_safetensors(&path, &tensors, dtype, Some(&config.to_json()));
+            let wf = raptr::weights::WeightFile::read_safetensors(&path).unwrap();
+            assert_eq!(wf.dtype, dtype);
+            let (err, _) = world_error(name, Model::from_weights(wf).unwrap());
+            assert!(
+                err <= tol,
+                "{name} {dtype:?}: world joints off by {err:.4} m > {tol} m"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -61,3 +61,85 @@ pub fn values(t: &candle_core::Tensor) -> Vec<f64> {
         .to_vec1()
         .unwrap()
 }
+
+/// Writes `tensors` (converted to `dtype`) as a safetensors file with `config` in the header.
+pub fn write_safetensors(
+    path: &std::path::Path,
+    tensors: &[(String, candle_core::Tensor)],
+    dtype: candle_core::DType,
+    config: Option<&str>,
+) {
+    use safetensors::tensor::TensorView;
+    let st_dtype = match dtype {
+        candle_core::DType::F32 => safetensors::Dtype::F32,
+        candle_core::DType::F16 => safetensors::Dtype::F16,
+        candle_core::DType::BF16 => safetensors::Dtype::BF16,
+        candle_core::DType::F64 => safetensors::Dtype::F64,
+        other => panic!("unsupported {other:?}"),
+    };
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(name, t)| {
+            let t = t.to_dtype(dtype).unwrap().flatten_all().unwrap();
+            let raw = match dtype {
+                candle_core::DType::F32 => t
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                candle_core::DType::F64 => t
+                    .to_vec1::<f64>()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                candle_core::DType::F16 => t
+                    .to_vec1::<half::f16>()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                _ => t
+                    .to_vec1::<half::bf16>()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            };
+            (name.clone(), tensor_dims(tensors, name), raw)
+        })
+        .collect();
+    let views: Vec<(String, TensorView)> = bytes
+        .iter()
+        .map(|(n, shape, raw)| {
+            (
+                n.clone(),
+                TensorView::new(st_dtype, shape.clone(), raw).unwrap(),
+            )
+        })
+        .collect();
+    let meta = config
+        .map(|c| std::collections::HashMap::from([("raptr_config".to_string(), c.to_string())]));
+    safetensors::tensor::serialize_to_file(views, meta, path).unwrap();
+}
+
+fn tensor_dims(tensors: &[(String, candle_core::Tensor)], name: &str) -> Vec<usize> {
+    tensors
+        .iter()
+        .find(|(n, _)| n == name)
+        .unwrap()
+        .1
+        .dims()
+        .to_vec()
+}
+
+/// The tensors and config of a fixture's f32 weight file, sorted by name.
+pub fn fixture_tensors(name: &str) -> (Vec<(String, candle_core::Tensor)>, raptr::Config) {
+    let wf =
+        raptr::weights::WeightFile::read_safetensors(&fixture_dir(name).join("model.safetensors"))
+            .unwrap();
+    let mut tensors: Vec<_> = wf.tensors.into_iter().collect();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    (tensors, wf.config)
+}

@@ -1,0 +1,208 @@
+//! Weight files that do not match their config, broken files, bad inputs, and thread safety.
+
+mod common;
+
+use std::path::PathBuf;
+
+use candle_core::{DType, Device, Tensor};
+use common::{fixture_dir, fixture_tensors, golden, tensor, write_safetensors};
+use raptr::weights::WeightFile;
+use raptr::{Error, Model};
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("raptr-loading-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn load_err(path: &std::path::Path) -> String {
+    match WeightFile::read_safetensors(path).and_then(Model::from_weights) {
+        Ok(_) => panic!("{} loaded", path.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn config_with(change: impl FnOnce(&mut serde_json::Value)) -> String {
+    let (_, cfg) = fixture_tensors("tiny");
+    let mut json: serde_json::Value = serde_json::from_str(&cfg.to_json()).unwrap();
+    change(&mut json);
+    json.to_string()
+}
+
+#[test]
+fn every_offending_tensor_is_named() {
+    let (mut tensors, cfg) = fixture_tensors("tiny");
+    tensors.retain(|(n, _)| n != "encoder.layers.0.norm1.weight");
+    tensors.push((
+        "decoder.extra.weight".into(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    ));
+    let i = tensors
+        .iter()
+        .position(|(n, _)| n == "pose_decoder.class_head.weight")
+        .unwrap();
+    tensors[i].1 = Tensor::zeros((2, 32), DType::F32, &Device::Cpu).unwrap();
+    let path = temp("offending.safetensors");
+    write_safetensors(&path, &tensors, DType::F32, Some(&cfg.to_json()));
+    let err = load_err(&path);
+    assert!(
+        err.contains("missing tensor encoder.layers.0.norm1.weight"),
+        "{err}"
+    );
+    assert!(
+        err.contains("unexpected tensor decoder.extra.weight"),
+        "{err}"
+    );
+    assert!(
+        err.contains("pose_decoder.class_head.weight: shape [2, 32], expected [1, 32]"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_config_that_does_not_fit_the_tensors_is_refused() {
+    let (tensors, _) = fixture_tensors("tiny");
+    let json = config_with(|c| {
+        c["num_joints"] = 6.into();
+        c["joint_names"].as_array_mut().unwrap().push("tail".into());
+    });
+    let path = temp("mismatch.safetensors");
+    write_safetensors(&path, &tensors, DType::F32, Some(&json));
+    let err = load_err(&path);
+    assert!(
+        err.contains("pose_decoder.ref_pose_head.weight: shape [15, 32], expected [18, 32]"),
+        "{err}"
+    );
+}
+
+#[test]
+fn config_errors_name_the_key() {
+    let (tensors, _) = fixture_tensors("tiny");
+    let cases: Vec<(String, &str)> = vec![
+        (
+            config_with(|c| drop(c.as_object_mut().unwrap().remove("d_model"))),
+            "missing key `d_model`",
+        ),
+        (
+            config_with(|c| c["ver_shape"] = serde_json::json!([30, 40])),
+            "differ in depth rows",
+        ),
+        (
+            config_with(|c| c["num_heads"] = 3.into()),
+            "`d_model` 32 is not a multiple of `num_heads` 3",
+        ),
+        (
+            config_with(|c| c["num_levels"] = 4.into()),
+            "`num_levels` is 4",
+        ),
+        (
+            config_with(|c| c["enc_points"] = 0.into()),
+            "`enc_points` must be positive",
+        ),
+        (
+            config_with(|c| c["joint_names"] = serde_json::json!(["a"])),
+            "`joint_names` has 1 names",
+        ),
+        (
+            config_with(|c| c["colour"] = "red".into()),
+            "unknown field `colour`",
+        ),
+        (
+            config_with(|c| c["d_model"] = "wide".into()),
+            "invalid JSON",
+        ),
+    ];
+    for (i, (json, want)) in cases.into_iter().enumerate() {
+        let path = temp(&format!("config-{i}.safetensors"));
+        write_safetensors(&path, &tensors, DType::F32, Some(&json));
+        let err = load_err(&path);
+        assert!(err.contains(want), "case {i}: {err}");
+    }
+}
+
+#[test]
+fn broken_files_are_errors() {
+    let (tensors, _) = fixture_tensors("tiny");
+    let no_meta = temp("no-meta.safetensors");
+    write_safetensors(&no_meta, &tensors, DType::F32, None);
+    assert!(load_err(&no_meta).contains("no `raptr_config`"));
+
+    let good = std::fs::read(fixture_dir("tiny").join("model.safetensors")).unwrap();
+    let truncated = temp("truncated.safetensors");
+    std::fs::write(&truncated, &good[..good.len() / 2]).unwrap();
+    assert!(
+        load_err(&truncated).contains("not a safetensors file"),
+        "{}",
+        load_err(&truncated)
+    );
+
+    let garbage = temp("garbage.safetensors");
+    std::fs::write(&garbage, b"PK\x03\x04 this is not a weight file").unwrap();
+    assert!(load_err(&garbage).contains("not a safetensors file"));
+
+    let missing = temp("does-not-exist.safetensors");
+    assert!(load_err(&missing).contains("does-not-exist.safetensors"));
+
+    let f64_file = temp("f64.safetensors");
+    let cfg = config_with(|_| {});
+    write_safetensors(&f64_file, &tensors, DType::F64, Some(&cfg));
+    assert!(
+        load_err(&f64_file).contains("dtype F64"),
+        "{}",
+        load_err(&f64_file)
+    );
+}
+
+#[test]
+fn wrong_input_shapes_are_errors() {
+    let model = Model::load(&fixture_dir("tiny").join("model.safetensors")).unwrap();
+    let good = Tensor::zeros((1, 4, 32, 48), DType::F32, &Device::Cpu).unwrap();
+    let ver = Tensor::zeros((1, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
+    let bad = Tensor::zeros((1, 3, 32, 48), DType::F32, &Device::Cpu).unwrap();
+    match model.forward(&bad, &ver) {
+        Err(Error::Input(msg)) => assert!(
+            msg.contains("`hor` has shape [1, 3, 32, 48], expected [B, 4, 32, 48]"),
+            "{msg}"
+        ),
+        other => panic!("{other:?}"),
+    }
+    let ver2 = Tensor::zeros((2, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
+    assert!(matches!(model.forward(&good, &ver2), Err(Error::Input(_))));
+}
+
+#[test]
+fn one_model_serves_many_threads() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Model>();
+    assert_send_sync::<raptr::Estimator>();
+    let model = Model::load(&fixture_dir("mmvr-small").join("model.safetensors")).unwrap();
+    let g = golden("mmvr-small");
+    let (hor, ver) = (tensor(&g["pre.hor"]), tensor(&g["pre.ver"]));
+    let want: Vec<f32> = model
+        .forward(&hor, &ver)
+        .unwrap()
+        .joints
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4)
+            .map(|_| {
+                s.spawn(|| {
+                    model
+                        .forward(&hor, &ver)
+                        .unwrap()
+                        .joints
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+            })
+            .collect();
+        for h in handles {
+            assert_eq!(h.join().unwrap(), want);
+        }
+    });
+}
