@@ -30,6 +30,21 @@ impl Preprocess {
         }
     }
 
+    /// Checks that the values are usable; `view` names the view in the error.
+    pub fn check(&self, view: &str) -> Result<()> {
+        if self.std.is_finite()
+            && self.std != 0.0
+            && self.mean.is_finite()
+            && self.nan_fill.is_finite()
+        {
+            Ok(())
+        } else {
+            Err(Error::Config(format!(
+                "`preprocess.{view}` needs finite values and a non-zero std"
+            )))
+        }
+    }
+
     /// Applies the preprocessing in place.
     pub fn apply(&self, data: &mut [f32]) {
         let scale = 1.0 / self.std;
@@ -54,6 +69,14 @@ pub struct ViewPreprocess {
     pub hor: Preprocess,
     /// Vertical view.
     pub ver: Preprocess,
+}
+
+impl ViewPreprocess {
+    /// Checks both views.
+    pub fn check(&self) -> Result<()> {
+        self.hor.check("hor")?;
+        self.ver.check("ver")
+    }
 }
 
 /// The config as stored in a weight file (`raptr_config`): every key optional, so that a missing

@@ -143,10 +143,8 @@ impl Calibration {
 
     /// Reads a calibration file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| Error::Calibration(format!("{}: cannot read: {e}", path.display())))?;
         Self::from_json(&text).map_err(|e| Error::Calibration(format!("{}: {e}", path.display())))
     }
 

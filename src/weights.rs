@@ -29,23 +29,28 @@ pub struct WeightFile {
 }
 
 impl WeightFile {
-    /// Reads a safetensors file with the config in its header metadata.
+    /// Reads a safetensors file (memory-mapped) with the config in its header metadata.
     pub fn read_safetensors(path: &Path) -> Result<Self> {
-        let fail = |problem: String| Error::Weights {
-            path: path.to_path_buf(),
-            problems: vec![problem],
-        };
         let file = File::open(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        // SAFETY: the map is read-only and lives only while this function copies out of it; a
+        // SAFETY: the map is read-only and lives only while `from_bytes` copies out of it; a
         // file truncated under us may fault, which is the usual caveat of memory-mapped reading.
         let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        let (_, meta) = SafeTensors::read_metadata(&mmap)
+        Self::from_bytes(&mmap, path)
+    }
+
+    /// Parses the bytes of a safetensors file; `path` names it in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self> {
+        let fail = |problem: String| Error::Weights {
+            path: path.to_path_buf(),
+            problems: vec![problem],
+        };
+        let (_, meta) = SafeTensors::read_metadata(bytes)
             .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
         let json = meta
             .metadata()
@@ -53,7 +58,7 @@ impl WeightFile {
             .and_then(|m| m.get(CONFIG_KEY))
             .ok_or_else(|| fail(format!("the header metadata has no `{CONFIG_KEY}`")))?;
         let config = Config::from_json(json)?;
-        let st = SafeTensors::deserialize(&mmap)
+        let st = SafeTensors::deserialize(bytes)
             .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
         let mut tensors = HashMap::new();
         let mut dtypes = BTreeSet::new();

@@ -85,6 +85,12 @@ def preset(name: str) -> RaptrConfig:
                "ver": {"log": True, "nan_fill": 16.1620, "mean": 16.2571, "std": 0.3502}}
         return RaptrConfig(hor_shape=[256, 128], ver_shape=[256, 128], num_joints=17,
                            joint_names=COCO17, preprocess=pre, **common)
+    if name == "mmvr-demo":
+        # The bundled demo model: MMVR's maps, joints and preprocessing, tiny widths.
+        pre = preset("mmvr").preprocess
+        return RaptrConfig(hor_shape=[256, 128], ver_shape=[256, 128], num_joints=17,
+                           joint_names=COCO17, enc_layers=1, pose_layers=2, joint_layers=2,
+                           preprocess=pre, **{**small, "num_queries": 10})
     if name == "tiny":
         return RaptrConfig(hor_shape=[32, 48], ver_shape=[32, 40], num_joints=5,
                            joint_names=["head", "left_hand", "right_hand", "left_foot", "right_foot"],
@@ -95,7 +101,7 @@ def preset(name: str) -> RaptrConfig:
         return RaptrConfig(hor_shape=[64, 32], ver_shape=[64, 32], num_joints=17,
                            joint_names=COCO17, enc_layers=2, pose_layers=2, joint_layers=2,
                            preprocess=pre, **{**small, "backbone_width": 4})
-    raise ValueError(f"unknown preset {name!r}; known: tiny, mmvr-small, mmvr, hiber")
+    raise ValueError(f"unknown preset {name!r}; known: tiny, mmvr-small, mmvr-demo, mmvr, hiber")
 
 
 def inverse_sigmoid(x: torch.Tensor) -> torch.Tensor:

@@ -2,11 +2,9 @@
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::path::PathBuf;
 
 use ndarray::ArrayD;
-use ndarray_npy::NpzReader;
 
 /// `weights/fixtures/<name>`.
 pub fn fixture_dir(name: &str) -> PathBuf {
@@ -18,18 +16,29 @@ pub fn fixture_dir(name: &str) -> PathBuf {
 /// Every array of a fixture's `golden.npz`, as f64.
 pub fn golden(name: &str) -> BTreeMap<String, ArrayD<f64>> {
     let path = fixture_dir(name).join("golden.npz");
-    let mut npz = NpzReader::new(File::open(&path).expect("golden.npz")).expect("a readable npz");
+    let mut npz = npyz::npz::NpzArchive::open(&path).expect("golden.npz");
+    let names: Vec<String> = npz.array_names().map(str::to_string).collect();
     let mut out = BTreeMap::new();
-    for key in npz.names().expect("npz names") {
-        let key = key.trim_end_matches(".npy").to_string();
-        let arr: ArrayD<f64> = match npz.by_name::<ndarray::OwnedRepr<f64>, ndarray::IxDyn>(&key) {
-            Ok(a) => a,
-            Err(_) => npz
-                .by_name::<ndarray::OwnedRepr<f32>, ndarray::IxDyn>(&key)
-                .expect("f32 or f64 array")
-                .mapv(f64::from),
+    for key in names {
+        let npy = npz.by_name(&key).unwrap().unwrap();
+        let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+        let data: Vec<f64> = match npy.dtype().descr().trim_matches('\'') {
+            "<f8" => npy.into_vec::<f64>().unwrap(),
+            "<f4" => npy
+                .into_vec::<f32>()
+                .unwrap()
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+            "|b1" => npy
+                .into_vec::<bool>()
+                .unwrap()
+                .into_iter()
+                .map(|b| b as u8 as f64)
+                .collect(),
+            other => panic!("{key}: unexpected dtype {other}"),
         };
-        out.insert(key, arr);
+        out.insert(key, ArrayD::from_shape_vec(shape, data).unwrap());
     }
     out
 }

@@ -1,0 +1,40 @@
+//! Embedding raptr: load a model once, estimate poses for a heatmap file, print them.
+//!
+//! ```text
+//! cargo run --release --example estimate -- [WEIGHTS.safetensors CALIB.json INPUT.npz]
+//! ```
+//!
+//! Without arguments it uses the bundled demo model (random weights: the poses mean nothing),
+//! the bundled calibration and the bundled MMVR sample.
+
+use std::path::PathBuf;
+
+use raptr::{Estimator, InferOptions};
+
+fn main() -> anyhow::Result<()> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let args: Vec<PathBuf> = std::env::args_os().skip(1).map(PathBuf::from).collect();
+    let (weights, calib, input) = match args.as_slice() {
+        [w, c, i] => (w.clone(), c.clone(), i.clone()),
+        [] => (
+            root.join("weights/bundled/model.safetensors"),
+            root.join("weights/fixtures/calib.json"),
+            root.join("weights/bundled/sample-mmvr-00383.npz"),
+        ),
+        _ => anyhow::bail!("usage: estimate [WEIGHTS CALIB INPUT]"),
+    };
+    let estimator = Estimator::load(&weights, &calib)?;
+    let maps = raptr::input::read_npz(&input, estimator.model().config())?;
+    let poses = estimator.infer(&maps.hor, &maps.ver, &InferOptions::default())?;
+    for (sample, poses) in poses.iter().enumerate() {
+        println!("sample {sample}: {} people", poses.len());
+        for pose in poses {
+            let head = &pose.joints[0];
+            println!(
+                "  score {:.3}: {} at world ({:.2}, {:.2}, {:.2}) m",
+                pose.score, head.name, head.world[0], head.world[1], head.world[2]
+            );
+        }
+    }
+    Ok(())
+}

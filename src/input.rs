@@ -1,0 +1,156 @@
+//! Heatmap input files: `.npz` archives (stored or deflate) with the two views.
+//!
+//! Accepted keys: `hor` and `ver`, or MMVR's `hm_hori` and `hm_vert`. Each array is `[T, D, L]`
+//! (one sample) or `[B, T, D, L]`, f32, f64 or f16, C order. Values are raw: the preprocessing of
+//! the config (log, NaN fill, mean/std) is applied later, by the [`crate::Estimator`].
+
+use std::io::{Read, Seek};
+use std::path::Path;
+
+use ndarray::Array4;
+use npyz::npz::NpzArchive;
+use npyz::{DType, NpyFile, TypeChar};
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+
+/// Raw heatmaps of one input file: `hor` `[B, T, D, W]`, `ver` `[B, T, D, H]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Heatmaps {
+    /// Horizontal view.
+    pub hor: Array4<f32>,
+    /// Vertical view.
+    pub ver: Array4<f32>,
+}
+
+impl Heatmaps {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.hor.shape()[0]
+    }
+
+    /// Whether there are no samples.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The key pairs an input file may use, in order of preference.
+pub const VIEW_KEYS: [(&str, &str); 2] = [("hor", "ver"), ("hm_hori", "hm_vert")];
+
+/// Refuse arrays larger than this (a hostile header could claim any size).
+const MAX_ARRAY_BYTES: u64 = 2 << 30;
+
+/// Reads an `.npz` input file and checks both views against the model's config.
+pub fn read_npz(path: &Path, cfg: &Config) -> Result<Heatmaps> {
+    let fail = |msg: String| Error::Input(format!("{}: {msg}", path.display()));
+    if !path.is_file() {
+        let source = std::fs::metadata(path)
+            .err()
+            .unwrap_or_else(|| std::io::Error::other("not a regular file"));
+        return Err(Error::Io {
+            path: path.to_path_buf(),
+            source,
+        });
+    }
+    let mut npz =
+        NpzArchive::open(path).map_err(|e| fail(format!("not a readable .npz (zip) file: {e}")))?;
+    let names: Vec<String> = npz.array_names().map(str::to_string).collect();
+    let Some((hk, vk)) = VIEW_KEYS
+        .iter()
+        .find(|(h, v)| names.iter().any(|n| n == h) && names.iter().any(|n| n == v))
+    else {
+        return Err(fail(format!(
+            "no heatmap keys: expected `hor` and `ver`, or `hm_hori` and `hm_vert`; found {names:?}"
+        )));
+    };
+    let hor = read_view(&mut npz, hk, cfg.num_frames, cfg.hor_shape).map_err(&fail)?;
+    let ver = read_view(&mut npz, vk, cfg.num_frames, cfg.ver_shape).map_err(&fail)?;
+    if hor.shape()[0] != ver.shape()[0] {
+        return Err(fail(format!(
+            "`{hk}` has {} samples, `{vk}` has {}",
+            hor.shape()[0],
+            ver.shape()[0]
+        )));
+    }
+    Ok(Heatmaps { hor, ver })
+}
+
+/// One view as `[B, T, D, L]` f32; the error text names the key and what was expected.
+fn read_view<R: Read + Seek>(
+    npz: &mut NpzArchive<R>,
+    key: &str,
+    frames: usize,
+    map: [usize; 2],
+) -> std::result::Result<Array4<f32>, String> {
+    let expected = format!(
+        "[{frames}, {}, {}] or [B, {frames}, {}, {}]",
+        map[0], map[1], map[0], map[1]
+    );
+    let stored_size = npz
+        .zip_archive()
+        .by_name(&npyz::npz::file_name_from_array_name(key))
+        .map(|f| f.size())
+        .map_err(|e| format!("key `{key}`: {e}"))?;
+    let npy = npz
+        .by_name(key)
+        .map_err(|e| format!("key `{key}`: not a readable array: {e}"))?
+        .ok_or_else(|| format!("key `{key}` is missing"))?;
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let batch = match *shape.as_slice() {
+        [t, d, l] if t == frames && [d, l] == map => 1,
+        [b, t, d, l] if t == frames && [d, l] == map && b > 0 => b,
+        _ => {
+            return Err(format!(
+                "key `{key}` has shape {shape:?}, expected {expected}"
+            ))
+        }
+    };
+    if npy.order() != npyz::Order::C {
+        return Err(format!(
+            "key `{key}` is in Fortran order; save it in C order"
+        ));
+    }
+    let item = match npy.dtype() {
+        DType::Plain(ts)
+            if ts.type_char() == TypeChar::Float && [2, 4, 8].contains(&ts.size_field()) =>
+        {
+            ts.size_field()
+        }
+        other => {
+            return Err(format!(
+                "key `{key}` has dtype {}, expected f32, f64 or f16",
+                other.descr()
+            ))
+        }
+    };
+    let bytes = shape
+        .iter()
+        .try_fold(item, |acc, &d| acc.checked_mul(d as u64))
+        .unwrap_or(u64::MAX);
+    if bytes > MAX_ARRAY_BYTES || bytes > stored_size {
+        return Err(format!(
+            "key `{key}` claims {bytes} bytes of data but the archive holds {stored_size}"
+        ));
+    }
+    let data = read_floats(npy, item)
+        .map_err(|e| format!("key `{key}`: truncated or corrupt data: {e}"))?;
+    Array4::from_shape_vec((batch, frames, map[0], map[1]), data)
+        .map_err(|e| format!("key `{key}`: {e}"))
+}
+
+fn read_floats<R: Read>(npy: NpyFile<R>, item: u64) -> std::io::Result<Vec<f32>> {
+    Ok(match item {
+        2 => npy
+            .into_vec::<half::f16>()?
+            .into_iter()
+            .map(f32::from)
+            .collect(),
+        4 => npy.into_vec::<f32>()?,
+        _ => npy
+            .into_vec::<f64>()?
+            .into_iter()
+            .map(|x| x as f32)
+            .collect(),
+    })
+}

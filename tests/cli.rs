@@ -1,0 +1,505 @@
+//! The `raptr-infer` binary: the bundled sample, every bad input, formats and the schema.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use npyz::WriterBuilder;
+
+const BIN: &str = env!("CARGO_BIN_EXE_raptr-infer");
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn tiny_weights() -> String {
+    repo("weights/fixtures/tiny/model.safetensors")
+        .display()
+        .to_string()
+}
+
+/// A fresh folder per test.
+fn scratch(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("raptr-cli-{}-{test}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Array contents of a test input.
+enum Data {
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+    F16(Vec<half::f16>),
+    I32(Vec<i32>),
+}
+
+fn write_npz(path: &Path, arrays: &[(&str, &[u64], Data)], compressed: bool) {
+    let method = if compressed {
+        zip::CompressionMethod::Deflated
+    } else {
+        zip::CompressionMethod::Stored
+    };
+    let mut npz = npyz::npz::NpzWriter::create(path).unwrap();
+    for (name, shape, data) in arrays {
+        match data {
+            Data::F32(v) => put(&mut npz, name, shape, v, method),
+            Data::F64(v) => put(&mut npz, name, shape, v, method),
+            Data::F16(v) => put(&mut npz, name, shape, v, method),
+            Data::I32(v) => put(&mut npz, name, shape, v, method),
+        }
+    }
+}
+
+fn put<T: npyz::AutoSerialize + Copy>(
+    npz: &mut npyz::npz::NpzWriter<std::io::BufWriter<std::fs::File>>,
+    name: &str,
+    shape: &[u64],
+    data: &[T],
+    method: zip::CompressionMethod,
+) {
+    let opts = zip::write::FileOptions::default().compression_method(method);
+    let mut w = npz
+        .array::<T>(name, opts)
+        .unwrap()
+        .default_dtype()
+        .shape(shape)
+        .begin_nd()
+        .unwrap();
+    w.extend(data.iter().copied()).unwrap();
+    w.finish().unwrap();
+}
+
+/// Deterministic values in [-2, 2) for `n` elements.
+fn values(n: usize, seed: u32) -> Vec<f32> {
+    (0..n)
+        .map(|i| {
+            (((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) % 4000) as f32 / 1000.0
+                - 2.0
+        })
+        .collect()
+}
+
+/// A valid input for the tiny model: `batch` samples ([T, D, L] when `batch` is None).
+fn tiny_input(path: &Path, batch: Option<u64>) {
+    let (hor, ver): (Vec<u64>, Vec<u64>) = match batch {
+        Some(b) => (vec![b, 4, 32, 48], vec![b, 4, 32, 40]),
+        None => (vec![4, 32, 48], vec![4, 32, 40]),
+    };
+    let n = |s: &[u64]| s.iter().product::<u64>() as usize;
+    write_npz(
+        path,
+        &[
+            ("hor", &hor, Data::F32(values(n(&hor), 1))),
+            ("ver", &ver, Data::F32(values(n(&ver), 2))),
+        ],
+        true,
+    );
+}
+
+/// Runs the tiny model on `input` at threshold 0 and returns the JSON report it prints.
+fn every_query_to_stdout(input: &Path) -> String {
+    let w = tiny_weights();
+    let o = run(&[
+        input.to_str().unwrap(),
+        "--weights",
+        &w,
+        "--threshold",
+        "0",
+        "-o",
+        "-",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    String::from_utf8(o.stdout).unwrap()
+}
+
+fn validate_schema(json: &serde_json::Value) {
+    let schema: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo("schema/poses.schema.json")).unwrap())
+            .unwrap();
+    let validator = jsonschema::validator_for(&schema).expect("a valid schema");
+    let errors: Vec<String> = validator
+        .iter_errors(json)
+        .map(|e| format!("{e} at {}", e.instance_path))
+        .collect();
+    assert!(errors.is_empty(), "schema violations: {errors:?}");
+}
+
+fn assert_no_files(dir: &Path) {
+    let left: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert!(
+        left.iter().all(|n| n.to_string_lossy().ends_with(".npz")),
+        "left behind: {left:?}"
+    );
+}
+
+#[test]
+fn bundled_sample_runs_with_defaults() {
+    let dir = scratch("bundled");
+    let out = dir.join("poses.json");
+    let o = run(&[
+        repo("weights/bundled/sample-mmvr-00383.npz")
+            .to_str()
+            .unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    validate_schema(&json);
+    assert_eq!(json["weights"]["path"], "<bundled demo model>");
+    let samples = json["samples"].as_array().unwrap();
+    assert_eq!(samples.len(), 1);
+    // The real MMVR frame holds NaN; none reaches the output.
+    assert!(!std::fs::read_to_string(&out).unwrap().contains("NaN"));
+    for pose in samples[0]["poses"].as_array().unwrap() {
+        assert!(pose["score"].as_f64().unwrap() >= 0.5);
+        assert_eq!(pose["joints"].as_array().unwrap().len(), 17);
+        assert_eq!(pose["joints"][0]["name"], "nose");
+    }
+}
+
+#[test]
+fn dtypes_layouts_and_batches_agree() {
+    let dir = scratch("dtypes");
+    let shapes: [&[u64]; 2] = [&[2, 4, 32, 48], &[2, 4, 32, 40]];
+    let hor = values(2 * 4 * 32 * 48, 1);
+    let ver = values(2 * 4 * 32 * 40, 2);
+    let cases = [
+        (
+            "f32-deflate.npz",
+            Data::F32(hor.clone()),
+            Data::F32(ver.clone()),
+            true,
+        ),
+        (
+            "f64-stored.npz",
+            Data::F64(hor.iter().map(|&x| x as f64).collect()),
+            Data::F64(ver.iter().map(|&x| x as f64).collect()),
+            false,
+        ),
+    ];
+    let mut outputs = Vec::new();
+    for (name, h, v, compressed) in cases {
+        let input = dir.join(name);
+        write_npz(
+            &input,
+            &[("hor", shapes[0], h), ("ver", shapes[1], v)],
+            compressed,
+        );
+        let out = dir.join(format!("{name}.json"));
+        let o = run(&[
+            input.to_str().unwrap(),
+            "--weights",
+            &tiny_weights(),
+            "--threshold",
+            "0",
+            "-o",
+            out.to_str().unwrap(),
+            "--batch-size",
+            "1",
+        ]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        validate_schema(&json);
+        outputs.push(
+            json["samples"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|s| s["poses"].clone())
+                .collect::<Vec<_>>(),
+        );
+    }
+    assert_eq!(
+        outputs[0], outputs[1],
+        "f32 and f64 inputs of the same values differ"
+    );
+    assert_eq!(outputs[0].len(), 2);
+    // f16 input: a rounded copy; it runs and gives every query at threshold 0.
+    let input = dir.join("f16.npz");
+    let h16: Vec<half::f16> = hor.iter().map(|&x| half::f16::from_f32(x)).collect();
+    let v16: Vec<half::f16> = ver.iter().map(|&x| half::f16::from_f32(x)).collect();
+    write_npz(
+        &input,
+        &[
+            ("hm_hori", shapes[0], Data::F16(h16)),
+            ("hm_vert", shapes[1], Data::F16(v16)),
+        ],
+        true,
+    );
+    let json: serde_json::Value = serde_json::from_str(&every_query_to_stdout(&input)).unwrap();
+    assert_eq!(json["samples"][1]["poses"].as_array().unwrap().len(), 4);
+}
+
+#[test]
+fn several_files_formats_and_limits() {
+    let dir = scratch("formats");
+    let a = dir.join("a.npz");
+    let b = dir.join("b.npz");
+    tiny_input(&a, None);
+    tiny_input(&b, Some(3));
+    let common = [
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--weights",
+        &tiny_weights(),
+        "--threshold",
+        "0",
+    ];
+    let o = run(&[
+        &common[..],
+        &[
+            "--max-people",
+            "2",
+            "--initial-poses",
+            "--threads",
+            "1",
+            "-o",
+            "-",
+        ],
+    ]
+    .concat());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    validate_schema(&json);
+    let samples = json["samples"].as_array().unwrap();
+    assert_eq!(samples.len(), 4, "1 sample in a.npz, 3 in b.npz");
+    for s in samples {
+        let poses = s["poses"].as_array().unwrap();
+        assert_eq!(poses.len(), 2);
+        assert!(
+            poses[0]["score"].as_f64() >= poses[1]["score"].as_f64(),
+            "sorted by score"
+        );
+        assert!(poses[0]["initial_joints"].is_array());
+    }
+    let o = run(&[&common[..], &["--format", "jsonl", "-o", "-"]].concat());
+    let text = String::from_utf8(o.stdout).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 5, "a header line and 4 samples");
+    assert!(
+        serde_json::from_str::<serde_json::Value>(lines[0]).unwrap()["header"]["weights"]
+            .is_object()
+    );
+    let o = run(&[&common[..], &["--format", "csv", "-o", "-"]].concat());
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.starts_with("file,index,pose,score,joint,world_x"));
+    assert_eq!(
+        text.lines().count(),
+        1 + 4 * 4 * 5,
+        "header + samples x queries x joints"
+    );
+}
+
+/// Runs a bad input and checks the exit code, the message, and that no output is left.
+fn assert_bad(dir: &Path, input: &Path, code: i32, wants: &[&str]) {
+    let out = dir.join("poses.json");
+    let o = run(&[
+        input.to_str().unwrap(),
+        "--weights",
+        &tiny_weights(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(code), "{err}");
+    for w in wants {
+        assert!(err.contains(w), "expected {w:?} in: {err}");
+    }
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!out.exists(), "a failed run left {}", out.display());
+    assert_no_files(dir);
+}
+
+#[test]
+fn bad_inputs_name_the_file_the_key_and_the_expectation() {
+    let dir = scratch("bad");
+    let missing_key = dir.join("missing-key.npz");
+    write_npz(
+        &missing_key,
+        &[("hor", &[4, 32, 48], Data::F32(values(4 * 32 * 48, 1)))],
+        true,
+    );
+    assert_bad(
+        &dir,
+        &missing_key,
+        2,
+        &[
+            "missing-key.npz",
+            "expected `hor` and `ver`",
+            "found [\"hor\"]",
+        ],
+    );
+
+    let wrong_shape = dir.join("wrong-shape.npz");
+    write_npz(
+        &wrong_shape,
+        &[
+            ("hor", &[4, 32, 47], Data::F32(values(4 * 32 * 47, 1))),
+            ("ver", &[4, 32, 40], Data::F32(values(4 * 32 * 40, 2))),
+        ],
+        true,
+    );
+    assert_bad(
+        &dir,
+        &wrong_shape,
+        2,
+        &[
+            "wrong-shape.npz",
+            "key `hor` has shape [4, 32, 47]",
+            "expected [4, 32, 48] or [B, 4, 32, 48]",
+        ],
+    );
+
+    let wrong_dtype = dir.join("wrong-dtype.npz");
+    write_npz(
+        &wrong_dtype,
+        &[
+            ("hor", &[4, 32, 48], Data::I32(vec![1; 4 * 32 * 48])),
+            ("ver", &[4, 32, 40], Data::F32(values(4 * 32 * 40, 2))),
+        ],
+        true,
+    );
+    assert_bad(
+        &dir,
+        &wrong_dtype,
+        2,
+        &[
+            "wrong-dtype.npz",
+            "key `hor` has dtype",
+            "expected f32, f64 or f16",
+        ],
+    );
+
+    let good = dir.join("good.npz");
+    tiny_input(&good, None);
+    let bytes = std::fs::read(&good).unwrap();
+    let truncated = dir.join("truncated.npz");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    assert_bad(&dir, &truncated, 2, &["truncated.npz"]);
+    std::fs::remove_file(&good).unwrap();
+
+    let not_zip = dir.join("not-zip.npz");
+    std::fs::write(&not_zip, b"hello, this is text").unwrap();
+    assert_bad(&dir, &not_zip, 2, &["not-zip.npz", "not a readable .npz"]);
+
+    let absent = dir.join("absent.npz");
+    assert_bad(&dir, &absent, 2, &["absent.npz", "No such file"]);
+}
+
+#[test]
+fn a_bad_file_among_good_ones_leaves_no_output() {
+    let dir = scratch("partial");
+    let good = dir.join("good.npz");
+    tiny_input(&good, Some(2));
+    let bad = dir.join("bad.npz");
+    std::fs::write(&bad, b"PK\x03\x04garbage").unwrap();
+    let out = dir.join("poses.json");
+    let o = run(&[
+        good.to_str().unwrap(),
+        bad.to_str().unwrap(),
+        "--weights",
+        &tiny_weights(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("bad.npz"));
+    assert!(!out.exists());
+    assert_no_files(&dir);
+}
+
+#[test]
+fn nan_and_inf_never_reach_the_output() {
+    let dir = scratch("nan");
+    let input = dir.join("nan.npz");
+    let mut hor = values(4 * 32 * 48, 1);
+    let mut ver = values(4 * 32 * 40, 2);
+    hor.iter_mut().step_by(3).for_each(|x| *x = f32::NAN);
+    ver.iter_mut().step_by(5).for_each(|x| *x = f32::INFINITY);
+    ver[7] = f32::NEG_INFINITY;
+    write_npz(
+        &input,
+        &[
+            ("hor", &[4, 32, 48], Data::F32(hor)),
+            ("ver", &[4, 32, 40], Data::F32(ver)),
+        ],
+        true,
+    );
+    let text = every_query_to_stdout(&input);
+    let json: serde_json::Value = serde_json::from_str(&text).expect("valid JSON has no NaN");
+    let poses = json["samples"][0]["poses"].as_array().unwrap();
+    assert_eq!(poses.len(), 4);
+    for joint in poses.iter().flat_map(|p| p["joints"].as_array().unwrap()) {
+        assert!(
+            joint["world"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(|v| v.as_f64().is_some_and(f64::is_finite)),
+            "{joint}"
+        );
+    }
+}
+
+#[test]
+fn bad_usage_and_bad_model_files_exit_2() {
+    let dir = scratch("usage");
+    let input = dir.join("in.npz");
+    tiny_input(&input, None);
+    let out = dir.join("o.json");
+    let i = input.to_str().unwrap();
+    let o = out.to_str().unwrap();
+    let w = tiny_weights();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec![i, "-o", o, "--weights", &w, "--threshold", "1.5"],
+            "--threshold 1.5",
+        ),
+        (
+            vec![i, "-o", o, "--weights", &w, "--batch-size", "0"],
+            "--batch-size",
+        ),
+        (vec![i, "-o", o, "--no-such-flag"], "--no-such-flag"),
+        (vec![i, "--weights", &w], "--output"),
+        (
+            vec![i, "-o", o, "--weights", "/nonexistent/model.safetensors"],
+            "/nonexistent/model.safetensors",
+        ),
+        (vec![i, "-o", o, "--weights", i], "not a safetensors file"),
+        (
+            vec![i, "-o", o, "--weights", &w, "--calib", i],
+            "calibration",
+        ),
+        // The bundled model expects 256 x 128 maps: the tiny input does not fit it.
+        (vec![i, "-o", o], "expected [4, 256, 128]"),
+        (
+            vec![i, "-o", "/nonexistent-dir/o.json", "--weights", &w],
+            "/nonexistent-dir",
+        ),
+    ];
+    for (args, want) in cases {
+        let r = run(&args);
+        let err = stderr(&r);
+        assert_eq!(r.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: expected {want:?} in {err}");
+        assert!(!out.exists());
+    }
+    assert!(run(&["--help"]).status.success());
+}

@@ -1,0 +1,41 @@
+"""Regenerate the bundled demo files under `weights/bundled/`.
+
+    python weights/make_bundled.py
+
+- `model.safetensors`: the `mmvr-demo` preset (MMVR's 256 x 128 maps, COCO-17 joints, MMVR day-5
+  preprocessing, tiny widths) with seeded random weights. Random weights give meaningless poses:
+  it exists so that `raptr-infer` runs out of the box.
+- `sample-mmvr-00383.npz`: frame 00383 of MMVR (Rahman et al., ECCV 2024, Zenodo 12611978;
+  credit the dataset and follow its license), keys `hm_hori` and `hm_vert`, each `[4, 256, 128]`
+  float32: the one real frame repeated 4 times (as RETR pads the first frames of a segment).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from export import random_init, save_safetensors  # noqa: E402
+from raptr_ref import Raptr, preset  # noqa: E402
+
+SAMPLE = HERE.parent.parent / "shared" / "data" / "mmvr-sample" / "00383_radar.npz"
+
+
+def main() -> None:
+    out = HERE / "bundled"
+    out.mkdir(exist_ok=True)
+    model = Raptr(preset("mmvr-demo")).eval()
+    random_init(model, 0)
+    save_safetensors(model, out / "model.safetensors")
+    radar = np.load(SAMPLE)
+    frames = {k: np.repeat(radar[k][None].astype(np.float32), 4, axis=0) for k in ("hm_hori", "hm_vert")}
+    np.savez_compressed(out / "sample-mmvr-00383.npz", **frames)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
