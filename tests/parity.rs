@@ -129,8 +129,8 @@ fn world_joints_match_reference_in_f32() {
 }
 
 /// f16 and bf16 files of the same model: the rounding of the weights moves the world joints by
-/// at most these many metres. Measured on the random-init fixtures (tiny, mmvr-small): f16 2.6 mm
-/// and 5.5 mm, bf16 3.5 cm and 6.9 cm; bf16 keeps 8 mantissa bits, and random weights amplify
+/// at most these many metres. Measured on the random-init fixtures (tiny, mmvr-small): f16 1.5 mm
+/// and 5.5 mm, bf16 6.3 cm and 6.9 cm; bf16 keeps 8 mantissa bits, and random weights amplify
 /// the rounding more than trained ones typically do. The bounds leave ~50% headroom.
 const F16_WORLD_TOL: f64 = 8e-3;
 const BF16_WORLD_TOL: f64 = 0.1;

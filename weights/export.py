@@ -116,8 +116,13 @@ def save_safetensors(model: Raptr, path: Path, dtype: str = "f32") -> None:
     save_file(tensors, str(path), metadata=meta)
 
 
-def save_onnx(model: Raptr, path: Path, batch: int = 1) -> None:
-    """The whole forward pass as ONNX (opset 17, GridSample), parameter names preserved."""
+def save_onnx(model: Raptr, path: Path, batch: int = 1, folded: bool = False) -> None:
+    """The whole forward pass as ONNX (opset 17, GridSample).
+
+    By default parameter names are preserved (no constant folding). `folded=True` is torch's
+    eval-mode export with constant folding: BatchNorm folded into the convolutions, linear
+    weights transposed and the attention's in-projection split, under `onnx::*` names.
+    """
     import onnx
 
     cfg = model.cfg
@@ -128,7 +133,8 @@ def save_onnx(model: Raptr, path: Path, batch: int = 1) -> None:
                       input_names=["hor", "ver"], output_names=["joints", "scores"],
                       dynamic_axes={"hor": {0: "batch"}, "ver": {0: "batch"},
                                     "joints": {0: "batch"}, "scores": {0: "batch"}},
-                      do_constant_folding=False, keep_initializers_as_inputs=False)
+                      do_constant_folding=folded, training=torch.onnx.TrainingMode.EVAL,
+                      keep_initializers_as_inputs=False)
     proto = onnx.load(str(path))
     entry = proto.metadata_props.add()
     entry.key, entry.value = "raptr_config", json.dumps(cfg.to_json_dict())
@@ -149,6 +155,8 @@ def parse_args(argv=None):
     p.add_argument("--mapping", help="JSON file {checkpoint name: contract name}")
     p.add_argument("--dtype", choices=sorted(DTYPES), default="f32")
     p.add_argument("--no-onnx", action="store_true", help="write only model.safetensors")
+    p.add_argument("--onnx-folded", action="store_true",
+                   help="constant-folded eval-mode ONNX (BatchNorm folded, renamed initializers)")
     p.add_argument("-o", "--out", required=True, help="output folder")
     return p.parse_args(argv)
 
@@ -168,7 +176,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     save_safetensors(model, out / "model.safetensors", args.dtype)
     if not args.no_onnx:
-        save_onnx(model, out / "model.onnx")
+        save_onnx(model, out / "model.onnx", folded=args.onnx_folded)
     print(f"wrote {out}")
 
 

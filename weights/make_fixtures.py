@@ -7,7 +7,8 @@ like MMVR's, K=17, two layers everywhere, log preprocessing and NaN in the input
 
 - `model.safetensors` (f32): seeded random weights (`export.random_init`) with the config in the
   header (the Rust tests derive the f16 and bf16 files from it);
-- `model.onnx` (tiny only, to keep the fixtures small): the whole forward pass, names preserved;
+- `model.onnx` and `model-folded.onnx` (tiny only, to keep the fixtures small): the whole forward
+  pass, with parameter names preserved, and as torch's constant-folded eval-mode export;
 - `golden.npz`: raw inputs and every stage of the reference forward pass, computed in float64 from
   the f32 weights: backbone levels, projected levels, positions, encoder memory after each layer,
   pose-decoder references, scores and view-mask logits after each layer, joint-decoder joints after
@@ -97,6 +98,7 @@ def main() -> None:
             save_safetensors(model, out / "model.safetensors", "f32")
             if with_onnx:
                 save_onnx(model, out / "model.onnx")
+                save_onnx(model, out / "model-folded.onnx", folded=True)
             hor, ver = make_inputs(cfg, seed)
             model.double()
             hor64 = preprocess(hor.double(), cfg.preprocess["hor"])

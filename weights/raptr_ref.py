@@ -94,7 +94,8 @@ def preset(name: str) -> RaptrConfig:
     if name == "tiny":
         return RaptrConfig(hor_shape=[32, 48], ver_shape=[32, 40], num_joints=5,
                            joint_names=["head", "left_hand", "right_hand", "left_foot", "right_foot"],
-                           enc_layers=1, pose_layers=1, joint_layers=1, **small)
+                           enc_layers=1, pose_layers=1, joint_layers=1,
+                           **{**small, "backbone_width": 6})
     if name == "mmvr-small":
         pre = {"hor": {"log": True, "nan_fill": 1.5, "mean": 0.8, "std": 0.6},
                "ver": {"log": True, "nan_fill": 0.5, "mean": 0.7, "std": 0.5}}
@@ -389,6 +390,13 @@ class Encoder(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.enc_layers))
 
+    def forward(self, x_hor, x_ver, pos, refs, shapes, out):
+        for i, layer in enumerate(self.layers):
+            x_hor, x_ver = layer(x_hor, x_ver, pos["hor"], pos["ver"], refs["hor"], refs["ver"],
+                                 shapes["hor"], shapes["ver"])
+            out[f"enc.{i}.hor"], out[f"enc.{i}.ver"] = x_hor, x_ver
+        return x_hor, x_ver
+
 
 class DecoderLayer(nn.Module):
     """Self-attention, pseudo-3D cross-attention, FFN, each with a residual and LayerNorm."""
@@ -405,9 +413,10 @@ class DecoderLayer(nn.Module):
         self.linear2 = nn.Linear(cfg.ffn_dim, d)
         self.norm3 = nn.LayerNorm(d)
 
-    def forward(self, tgt, pos, ref, values, view_shapes, sample_of_query=None):
+    def forward(self, tgt, pos, ref, memories, view_shapes, sample_of_query=None):
         q = tgt + pos
         tgt = self.norm1(tgt + self.self_attn(q, q, tgt, need_weights=False)[0])
+        values = self.cross_attn.project_values(memories)
         a, mask_logits = self.cross_attn(tgt + pos, ref, values, view_shapes, (HOR_AXES, VER_AXES),
                                   sample_of_query)
         tgt = self.norm2(tgt + a)
@@ -425,6 +434,26 @@ class PoseDecoder(nn.Module):
         self.class_head = nn.Linear(d, 1)
         self.layers = nn.ModuleList(DecoderLayer(cfg, K) for _ in range(cfg.pose_layers))
 
+    def forward(self, memories, view_shapes, out):
+        """-> (joints `[B, N, K, 3]`, score logits `[B, N]`)."""
+        B, d = memories[0].shape[0], self.ref_pose_head.in_features
+        N, K = self.query_embed.num_embeddings, self.ref_pose_head.out_features // 3
+        # Expanding to the batch before slicing keeps torch.onnx's constant folding off the
+        # parameter, so `query_embed.weight` keeps its name in ONNX exports.
+        qe = self.query_embed.weight[None].expand(B, -1, -1)
+        qpos, tgt = qe[..., :d], qe[..., d:]
+        ref = torch.sigmoid(self.ref_pose_head(qpos)).view(B, N, K, 3)
+        out["pose.ref0"] = ref
+        score = None
+        for l, layer in enumerate(self.layers):
+            tgt, mask_logits = layer(tgt, qpos, ref, memories, view_shapes)
+            ref = torch.sigmoid(inverse_sigmoid(ref) + self.pose_head(tgt).view(B, N, K, 3))
+            score = self.class_head(tgt)[..., 0]
+            out[f"pose.{l}.ref"], out[f"pose.{l}.score"] = ref, score
+            if mask_logits is not None:
+                out[f"pose.{l}.mask_logits"] = mask_logits
+        return ref, score
+
 
 class JointDecoder(nn.Module):
     def __init__(self, cfg: RaptrConfig):
@@ -434,6 +463,22 @@ class JointDecoder(nn.Module):
         self.joint_head = MLP(d, d, 3, 3)
         self.layers = nn.ModuleList(DecoderLayer(cfg, cfg.joint_points)
                                     for _ in range(cfg.joint_layers))
+
+    def forward(self, poses, memories, view_shapes, out):
+        """Refines every pose `[B, N, K, 3]` with K joint queries each."""
+        B, N, K, _ = poses.shape
+        d = self.joint_head.layers[0].in_features
+        qe = self.query_embed.weight[None].expand(B * N, -1, -1)
+        jpos, jtgt = qe[..., :d], qe[..., d:]
+        sample_of_query = torch.arange(B, device=poses.device).repeat_interleave(N)
+        jref = poses.reshape(B * N, K, 1, 3)
+        for l, layer in enumerate(self.layers):
+            jtgt, mask_logits = layer(jtgt, jpos, jref, memories, view_shapes, sample_of_query)
+            jref = torch.sigmoid(inverse_sigmoid(jref) + self.joint_head(jtgt)[:, :, None])
+            out[f"joint.{l}.joints"] = jref.view(B, N, K, 3)
+            if mask_logits is not None:
+                out[f"joint.{l}.mask_logits"] = mask_logits.view(B, N, K, -1, 2)
+        return jref.view(B, N, K, 3)
 
 
 class InputProj(nn.Sequential):
@@ -470,6 +515,8 @@ class Raptr(nn.Module):
         cfg, out = self.cfg, {}
         B, d = hor.shape[0], cfg.d_model
         dtype, dev = hor.dtype, hor.device
+        # Expanded to the batch first, so that ONNX constant folding keeps `level_embed` by name.
+        level_embed = self.level_embed[None].expand(B, -1, -1)
         tokens, pos, refs, shapes = {}, {}, {}, {}
         for view, x in (("hor", hor), ("ver", ver)):
             levels = self.backbone(x)
@@ -481,54 +528,17 @@ class Raptr(nn.Module):
                 rows, cols = p.shape[-2:]
                 sh.append((rows, cols))
                 xs.append(p.flatten(2).transpose(1, 2))
-                ps.append(sine_position(rows, cols, d, dtype, dev) + self.level_embed[s])
+                ps.append(sine_position(rows, cols, d, dtype, dev)[None] + level_embed[:, s:s + 1])
                 rs.append(token_reference_points(rows, cols, dtype, dev))
             tokens[view] = torch.cat(xs, 1)
-            pos[view] = torch.cat(ps, 0)[None].expand(B, -1, -1)
+            pos[view] = torch.cat(ps, 1)
             refs[view] = torch.cat(rs, 0)[None].expand(B, -1, -1)
             shapes[view] = sh
             out[f"pos.{view}"] = pos[view][0]
-        x_hor, x_ver = tokens["hor"], tokens["ver"]
-        for i, layer in enumerate(self.encoder.layers):
-            x_hor, x_ver = layer(x_hor, x_ver, pos["hor"], pos["ver"], refs["hor"], refs["ver"],
-                                 shapes["hor"], shapes["ver"])
-            out[f"enc.{i}.hor"], out[f"enc.{i}.ver"] = x_hor, x_ver
-        memories = (x_hor, x_ver)
+        memories = self.encoder(tokens["hor"], tokens["ver"], pos, refs, shapes, out)
         view_shapes = (shapes["hor"], shapes["ver"])
-
-        # Pose decoder.
-        pd, K, N = self.pose_decoder, cfg.num_joints, cfg.num_queries
-        qe = pd.query_embed.weight
-        qpos, tgt = qe[:, :d][None].expand(B, -1, -1), qe[:, d:][None].expand(B, -1, -1)
-        ref = torch.sigmoid(pd.ref_pose_head(qpos)).view(B, N, K, 3)
-        out["pose.ref0"] = ref
-        score = None
-        for l, layer in enumerate(pd.layers):
-            values = layer.cross_attn.project_values(memories)
-            tgt, mask_logits = layer(tgt, qpos, ref, values, view_shapes)
-            ref = torch.sigmoid(inverse_sigmoid(ref) + pd.pose_head(tgt).view(B, N, K, 3))
-            score = pd.class_head(tgt)[..., 0]
-            out[f"pose.{l}.ref"], out[f"pose.{l}.score"] = ref, score
-            if mask_logits is not None:
-                out[f"pose.{l}.mask_logits"] = mask_logits
+        ref, score = self.pose_decoder(memories, view_shapes, out)
         out["initial_joints"] = ref
-        scores = torch.sigmoid(score)
-        out["scores"] = scores
-
-        # Joint decoder: every pose of every sample, K joint queries each.
-        jd = self.joint_decoder
-        qe = jd.query_embed.weight
-        sample_of_query = torch.arange(B, device=dev).repeat_interleave(N)
-        jpos = qe[:, :d][None].expand(B * N, -1, -1)
-        jtgt = qe[:, d:][None].expand(B * N, -1, -1)
-        jref = ref.reshape(B * N, K, 1, 3)
-        for l, layer in enumerate(jd.layers):
-            values = layer.cross_attn.project_values(memories)
-            jtgt, mask_logits = layer(jtgt, jpos, jref, values, view_shapes, sample_of_query)
-            jref = torch.sigmoid(inverse_sigmoid(jref) + jd.joint_head(jtgt)[:, :, None])
-            out[f"joint.{l}.joints"] = jref.view(B, N, K, 3)
-            if mask_logits is not None:
-                out[f"joint.{l}.mask_logits"] = mask_logits.view(B, N, K, -1, 2)
-        out["joints"] = jref.view(B, N, K, 3)
+        out["scores"] = torch.sigmoid(score)
+        out["joints"] = self.joint_decoder(ref, memories, view_shapes, out)
         return out
-
