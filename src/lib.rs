@@ -14,6 +14,8 @@ pub mod estimator;
 pub mod input;
 pub mod model;
 mod nn;
+#[cfg(feature = "onnx")]
+pub mod onnx;
 pub mod position;
 pub mod weights;
 

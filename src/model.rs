@@ -51,6 +51,7 @@ impl Model {
             path,
             config: cfg,
             tensors,
+            unmapped_initializers,
             ..
         } = weights;
         let store = Store::new(tensors);
@@ -69,7 +70,16 @@ impl Model {
         let decoder_geometry = DecoderGeometry::new(&hor, &ver)?;
         let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), &cfg)?;
         let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), &cfg)?;
-        store.finish(&path)?;
+        store.finish(&path).map_err(|e| match e {
+            Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
+                problems.push(format!(
+                    "initializers that map to no tensor: {}",
+                    unmapped_initializers.join(", ")
+                ));
+                Error::Weights { path, problems }
+            }
+            other => other,
+        })?;
         Ok(Self {
             config: cfg,
             backbone,

@@ -26,6 +26,9 @@ pub struct WeightFile {
     pub tensors: HashMap<String, Tensor>,
     /// The storage dtype of the file's tensors (f32, f16 or bf16).
     pub dtype: DType,
+    /// Initializers of an ONNX file that mapped to no contract name (listed when a tensor is
+    /// missing); empty for safetensors.
+    pub unmapped_initializers: Vec<String>,
 }
 
 impl WeightFile {
@@ -100,6 +103,7 @@ impl WeightFile {
             config,
             tensors,
             dtype,
+            unmapped_initializers: Vec::new(),
         })
     }
 }

@@ -503,3 +503,57 @@ fn bad_usage_and_bad_model_files_exit_2() {
     }
     assert!(run(&["--help"]).status.success());
 }
+
+/// Every joint of every query (threshold 0) of one run, in world metres.
+fn world_joints(report: &serde_json::Value) -> Vec<f64> {
+    report["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|s| s["poses"].as_array().unwrap())
+        .flat_map(|p| p["joints"].as_array().unwrap())
+        .flat_map(|j| {
+            j["world"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn onnx_weights_agree_with_safetensors() {
+    let dir = scratch("onnx");
+    let input = dir.join("sample.npz");
+    tiny_input(&input, Some(2));
+    let run_with = |weights: &str| -> serde_json::Value {
+        let out = dir.join("a.json");
+        let w = repo(&format!("weights/fixtures/tiny/{weights}"));
+        let o = run(&[
+            input.to_str().unwrap(),
+            "--weights",
+            w.to_str().unwrap(),
+            "--threshold",
+            "0",
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{weights}: {}", stderr(&o));
+        let json = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        std::fs::remove_file(&out).unwrap();
+        json
+    };
+    let want = world_joints(&run_with("model.safetensors"));
+    assert_eq!(want.len(), 2 * 4 * 5 * 3);
+    for style in ["model.onnx", "model-folded.onnx"] {
+        let got = world_joints(&run_with(style));
+        assert_eq!(got.len(), want.len());
+        let err = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(err <= 1e-5, "{style}: world joints differ by {err:.2e} m");
+    }
+}

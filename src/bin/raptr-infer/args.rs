@@ -47,9 +47,14 @@ pub struct Cli {
     /// Output format.
     #[arg(long, value_enum, default_value_t = Format::Json)]
     pub format: Format,
-    /// Weight file (.safetensors); defaults to the bundled demo model.
+    /// Weight file: .safetensors, or .onnx (a torch.onnx export of the model); defaults to the
+    /// bundled demo model.
     #[arg(long, value_name = "FILE")]
     pub weights: Option<PathBuf>,
+    /// Config JSON for an .onnx weight file without `raptr_config` in its metadata (default: the
+    /// metadata, else a .json next to the .onnx file).
+    #[arg(long, value_name = "FILE", requires = "weights")]
+    pub onnx_config: Option<PathBuf>,
     /// Calibration JSON (axis ranges, radar-to-world, camera); defaults to the bundled one.
     #[arg(long, value_name = "FILE")]
     pub calib: Option<PathBuf>,
@@ -107,6 +112,25 @@ fn usage(msg: String) -> Failure {
     }
 }
 
+#[cfg(feature = "onnx")]
+fn read_onnx_weights(
+    path: &std::path::Path,
+    config: Option<&std::path::Path>,
+) -> Result<WeightFile, Failure> {
+    Ok(raptr::onnx::read_onnx(path, config)?)
+}
+
+#[cfg(not(feature = "onnx"))]
+fn read_onnx_weights(
+    path: &std::path::Path,
+    _: Option<&std::path::Path>,
+) -> Result<WeightFile, Failure> {
+    Err(usage(format!(
+        "{}: this build has no ONNX support (feature `onnx`)",
+        path.display()
+    )))
+}
+
 fn sha256(bytes: &[u8]) -> String {
     Sha256::digest(bytes)
         .iter()
@@ -143,7 +167,14 @@ impl Settings {
                     path: path.clone(),
                     source,
                 })?;
-                let wf = WeightFile::from_bytes(&bytes, path)?;
+                let wf = if path
+                    .extension()
+                    .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
+                {
+                    read_onnx_weights(path, cli.onnx_config.as_deref())?
+                } else {
+                    WeightFile::from_bytes(&bytes, path)?
+                };
                 let dtype = format!("{:?}", wf.dtype).to_lowercase();
                 (
                     wf,
