@@ -1,34 +1,50 @@
 //! ResNet-18 backbone (contract section 3) with BatchNorm folded into the convolutions.
 
-use candle_core::Tensor;
+use candle_core::{Device, Tensor};
+use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
 
 use crate::config::Config;
-use crate::error::Result;
-use crate::nn::{ConvBn, ConvShape};
+use crate::error::{Error, Result};
+use crate::nn::load_conv_bn;
 use crate::weights::Scope;
 
 /// A torchvision `BasicBlock`: two 3x3 convolutions and a residual, optionally downsampled.
 #[derive(Clone, Debug)]
 struct BasicBlock {
-    conv1: ConvBn,
-    conv2: ConvBn,
-    downsample: Option<ConvBn>,
+    conv1: PackedConv,
+    conv2: PackedConv,
+    downsample: Option<PackedConv>,
+}
+
+fn run(
+    conv: &PackedConv,
+    x: &FeatureMap,
+    residual: Option<&FeatureMap>,
+    relu: bool,
+) -> Result<FeatureMap> {
+    conv.forward(x, residual, relu).ok_or_else(|| {
+        Error::Input(format!(
+            "backbone: a {}-channel map does not fit {:?}",
+            x.channels,
+            conv.geometry()
+        ))
+    })
 }
 
 impl BasicBlock {
     fn load(vb: &Scope, cin: usize, cout: usize, stride: usize) -> Result<Self> {
-        let conv = |cin, kernel, stride, padding| ConvShape {
+        let conv = |cin, kernel, stride, padding| ConvGeometry {
             cin,
             cout,
             kernel,
             stride,
             padding,
         };
-        let conv1 = ConvBn::load(&vb.pp("conv1"), &vb.pp("bn1"), conv(cin, 3, stride, 1))?;
-        let conv2 = ConvBn::load(&vb.pp("conv2"), &vb.pp("bn2"), conv(cout, 3, 1, 1))?;
+        let conv1 = load_conv_bn(&vb.pp("conv1"), &vb.pp("bn1"), conv(cin, 3, stride, 1))?;
+        let conv2 = load_conv_bn(&vb.pp("conv2"), &vb.pp("bn2"), conv(cout, 3, 1, 1))?;
         let downsample = if stride != 1 || cin != cout {
             let ds = vb.pp("downsample");
-            Some(ConvBn::load(&ds.pp(0), &ds.pp(1), conv(cin, 1, stride, 0))?)
+            Some(load_conv_bn(&ds.pp(0), &ds.pp(1), conv(cin, 1, stride, 0))?)
         } else {
             None
         };
@@ -39,34 +55,34 @@ impl BasicBlock {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv2.forward(&self.conv1.forward(x)?.relu()?)?;
-        let shortcut = match &self.downsample {
-            Some(ds) => ds.forward(x)?,
-            None => x.clone(),
-        };
-        Ok((y + shortcut)?.relu()?)
+    /// `relu(bn2(conv2(relu(bn1(conv1(x))))) + shortcut(x))`, the residual and ReLU fused.
+    fn forward(&self, x: &FeatureMap) -> Result<FeatureMap> {
+        let y = run(&self.conv1, x, None, true)?;
+        match &self.downsample {
+            Some(ds) => run(&self.conv2, &y, Some(&run(ds, x, None, false)?), true),
+            None => run(&self.conv2, &y, Some(x), true),
+        }
     }
 }
 
 /// ResNet-18 with a T-channel stem; returns the `layer2`, `layer3`, `layer4` features.
 #[derive(Clone, Debug)]
 pub(crate) struct Backbone {
-    stem: ConvBn,
+    stem: PackedConv,
     layers: Vec<Vec<BasicBlock>>,
 }
 
 impl Backbone {
     pub(crate) fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
         let w = cfg.backbone_width;
-        let stem_shape = ConvShape {
+        let stem_shape = ConvGeometry {
             cin: cfg.num_frames,
             cout: w,
             kernel: 7,
             stride: 2,
             padding: 3,
         };
-        let stem = ConvBn::load(&vb.pp("conv1"), &vb.pp("bn1"), stem_shape)?;
+        let stem = load_conv_bn(&vb.pp("conv1"), &vb.pp("bn1"), stem_shape)?;
         let mut layers = Vec::new();
         let mut cin = w;
         for (i, cout) in [w, 2 * w, 4 * w, 8 * w].into_iter().enumerate() {
@@ -82,20 +98,23 @@ impl Backbone {
 
     /// `x` `[B, T, D, L]` -> the three levels `[B, C_s, D_s, L_s]`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
-        let x = self.stem.forward(x)?.relu()?;
-        // MaxPool2d(3, 2, padding 1): after the ReLU every value is >= 0, so zero padding
-        // gives the same maxima as PyTorch's -inf padding.
-        let mut x = x
-            .pad_with_zeros(2, 1, 1)?
-            .pad_with_zeros(3, 1, 1)?
-            .max_pool2d_with_stride(3, 2)?;
+        let (batch, channels, rows, cols) = x.dims4()?;
+        let input = FeatureMap {
+            data: x.flatten_all()?.to_vec1()?,
+            batch,
+            channels,
+            rows,
+            cols,
+        };
+        let mut x = max_pool_3x3_s2(&run(&self.stem, &input, None, true)?);
         let mut levels = Vec::with_capacity(3);
         for (i, layer) in self.layers.iter().enumerate() {
             for block in layer {
                 x = block.forward(&x)?;
             }
             if i >= 1 {
-                levels.push(x.clone());
+                let shape = (x.batch, x.channels, x.rows, x.cols);
+                levels.push(Tensor::from_slice(&x.data, shape, &Device::Cpu)?);
             }
         }
         Ok(levels)

@@ -55,6 +55,26 @@ impl Model {
             ..
         } = weights;
         let store = Store::new(tensors);
+        Self::build(cfg, store, &path, &unmapped_initializers)
+    }
+
+    /// A model of `config` with seeded random weights, for benchmarks and demos: its poses are
+    /// meaningless.
+    pub fn random(config: Config, seed: u64) -> Result<Self> {
+        Self::build(
+            config,
+            Store::random(seed),
+            std::path::Path::new("<random weights>"),
+            &[],
+        )
+    }
+
+    fn build(
+        cfg: Config,
+        store: Store,
+        path: &std::path::Path,
+        unmapped_initializers: &[String],
+    ) -> Result<Self> {
         let root = store.root();
         let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
         let backbone = Backbone::load(&root.pp("backbone"), &cfg)?;
@@ -70,7 +90,7 @@ impl Model {
         let decoder_geometry = DecoderGeometry::new(&hor, &ver)?;
         let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), &cfg)?;
         let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), &cfg)?;
-        store.finish(&path).map_err(|e| match e {
+        store.finish(path).map_err(|e| match e {
             Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
                 problems.push(format!(
                     "initializers that map to no tensor: {}",
@@ -128,6 +148,21 @@ impl Model {
         }
     }
 
+    /// The backbone levels of both views; one pass over both when their maps have one shape.
+    fn backbone_levels(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
+        if hor.dims() != ver.dims() {
+            return Ok([self.backbone.forward(hor)?, self.backbone.forward(ver)?]);
+        }
+        let b = hor.dim(0)?;
+        let both = self.backbone.forward(&Tensor::cat(&[hor, ver], 0)?)?;
+        let split = |start| {
+            both.iter()
+                .map(|l| Ok(l.narrow(0, start, b)?.contiguous()?))
+                .collect::<Result<Vec<_>>>()
+        };
+        Ok([split(0)?, split(b)?])
+    }
+
     fn run(&self, hor: &Tensor, ver: &Tensor, stages: &mut Option<Stages>) -> Result<ModelOutput> {
         let hor = self.check_input("hor", hor, self.config.hor_shape)?;
         let ver = self.check_input("ver", ver, self.config.ver_shape)?;
@@ -144,8 +179,10 @@ impl Model {
             }
         };
         let mut tokens = Vec::with_capacity(2);
-        for (view, x, geom) in [("hor", &hor, &self.hor), ("ver", &ver, &self.ver)] {
-            let levels = self.backbone.forward(x)?;
+        for ((view, geom), levels) in [("hor", &self.hor), ("ver", &self.ver)]
+            .into_iter()
+            .zip(self.backbone_levels(&hor, &ver)?)
+        {
             let mut flat = Vec::with_capacity(levels.len());
             for (s, (c, proj)) in levels.iter().zip(&self.input_proj).enumerate() {
                 put(format!("backbone.{view}.{s}"), c);

@@ -3,6 +3,8 @@
 use candle_core::{Module, Tensor, D};
 use candle_nn::ops::softmax_last_dim;
 
+use raptr_kernels::conv::{ConvGeometry, PackedConv};
+
 use crate::error::Result;
 use crate::weights::Scope;
 
@@ -77,48 +79,19 @@ impl Mlp {
     }
 }
 
-/// A bias-free convolution with its eval-mode BatchNorm folded in at load time.
-#[derive(Clone, Debug)]
-pub(crate) struct ConvBn {
-    weight: Tensor,
-    bias: Tensor,
-    stride: usize,
-    padding: usize,
-}
-
-/// Geometry of a square convolution kernel.
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct ConvShape {
-    pub cin: usize,
-    pub cout: usize,
-    pub kernel: usize,
-    pub stride: usize,
-    pub padding: usize,
-}
-
-impl ConvBn {
-    /// Loads `conv.weight` and the BatchNorm `bn.{weight,bias,running_mean,running_var}`.
-    pub(crate) fn load(conv: &Scope, bn: &Scope, s: ConvShape) -> Result<Self> {
-        let w = conv.get(&[s.cout, s.cin, s.kernel, s.kernel], "weight");
-        let gamma = bn.get(&[s.cout], "weight");
-        let beta = bn.get(&[s.cout], "bias");
-        let mean = bn.get(&[s.cout], "running_mean");
-        let var = bn.get(&[s.cout], "running_var");
-        let scale = (gamma / (var + NORM_EPS)?.sqrt()?)?;
-        let weight = w.broadcast_mul(&scale.reshape((s.cout, 1, 1, 1))?)?;
-        let bias = (beta - (mean * &scale)?)?.reshape((1, s.cout, 1, 1))?;
-        Ok(Self {
-            weight,
-            bias,
-            stride: s.stride,
-            padding: s.padding,
-        })
-    }
-
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
-        Ok(y.broadcast_add(&self.bias)?)
-    }
+/// Loads a bias-free convolution `conv.weight` and folds its eval-mode BatchNorm
+/// `bn.{weight,bias,running_mean,running_var}` into packed weights and a bias.
+pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<PackedConv> {
+    let w = conv.get(&[g.cout, g.cin, g.kernel, g.kernel], "weight");
+    let gamma = bn.get(&[g.cout], "weight");
+    let beta = bn.get(&[g.cout], "bias");
+    let mean = bn.get(&[g.cout], "running_mean");
+    let var = bn.get(&[g.cout], "running_var");
+    let scale = (gamma / (var + NORM_EPS)?.sqrt()?)?;
+    let weight = w.broadcast_mul(&scale.reshape((g.cout, 1, 1, 1))?)?;
+    let bias = (beta - (mean * &scale)?)?;
+    let packed = PackedConv::new(g, weight.flatten_all()?.to_vec1()?, bias.to_vec1()?);
+    Ok(packed.expect("shapes checked by the store"))
 }
 
 /// `nn.Conv2d(cin, d, 1)` then `nn.GroupNorm(32, d)`: the input projection of one level.

@@ -114,6 +114,8 @@ impl WeightFile {
 /// shape so that the build goes on and finds every other defect; `finish` then fails.
 pub(crate) struct Store {
     tensors: HashMap<String, Tensor>,
+    /// When set, every tensor asked for is drawn at random from this generator state instead.
+    random: Option<RefCell<u64>>,
     used: RefCell<BTreeSet<String>>,
     problems: RefCell<Vec<String>>,
 }
@@ -122,8 +124,17 @@ impl Store {
     pub(crate) fn new(tensors: HashMap<String, Tensor>) -> Self {
         Self {
             tensors,
+            random: None,
             used: RefCell::default(),
             problems: RefCell::default(),
+        }
+    }
+
+    /// A store that makes up seeded random weights of whatever shape is asked for.
+    pub(crate) fn random(seed: u64) -> Self {
+        Self {
+            random: Some(RefCell::new(seed | 1)),
+            ..Self::new(HashMap::new())
         }
     }
 
@@ -181,6 +192,9 @@ impl<'a> Scope<'a> {
     /// The tensor `prefix.name`, which must have `shape`.
     pub(crate) fn get(&self, shape: &[usize], name: &str) -> Tensor {
         let full = self.pp(name).prefix;
+        if let Some(state) = &self.store.random {
+            return random_tensor(&full, shape, &mut state.borrow_mut());
+        }
         let found = self.store.tensors.get(&full);
         self.store.used.borrow_mut().insert(full.clone());
         match found {
@@ -201,6 +215,40 @@ impl<'a> Scope<'a> {
             }
         }
     }
+}
+
+/// Plausible random values for the tensor `name`: norm scales and variances in [0.5, 1.5),
+/// biases and means small, embeddings ~N(0, 1), weights ~N(0, 1/fan_in).
+fn random_tensor(name: &str, shape: &[usize], state: &mut u64) -> Tensor {
+    let mut uniform = || {
+        *state ^= *state << 13;
+        *state ^= *state >> 7;
+        *state ^= *state << 17;
+        (*state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let n: usize = shape.iter().product();
+    let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+    let positive = name.ends_with("running_var") || (shape.len() == 1 && name.ends_with("weight"));
+    let small = name.ends_with("bias") || name.ends_with("running_mean");
+    let scale = if name.ends_with("embed") || name.ends_with("embed.weight") {
+        1.0
+    } else if small {
+        0.1
+    } else {
+        (1.0 / fan_in as f32).sqrt()
+    };
+    let data: Vec<f32> = (0..n)
+        .map(|_| {
+            if positive {
+                0.5 + uniform()
+            } else {
+                // Irwin-Hall: the sum of four uniforms, centred and scaled to unit variance.
+                let g = (uniform() + uniform() + uniform() + uniform() - 2.0) * 3f32.sqrt();
+                g * scale
+            }
+        })
+        .collect();
+    Tensor::from_vec(data, shape, &Device::Cpu).expect("a tensor of its own shape")
 }
 
 fn zeros(shape: &[usize]) -> Tensor {

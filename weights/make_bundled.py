@@ -5,6 +5,7 @@
 - `model.safetensors`: the `mmvr-demo` preset (MMVR's 256 x 128 maps, COCO-17 joints, MMVR day-5
   preprocessing, tiny widths) with seeded random weights. Random weights give meaningless poses:
   it exists so that `raptr-infer` runs out of the box.
+- `../presets/<name>.json`: the config of every preset, for the Rust benchmarks.
 - `sample-mmvr-00383.npz`: frame 00383 of MMVR (Rahman et al., ECCV 2024, Zenodo 12611978;
   credit the dataset and follow its license), keys `hm_hori` and `hm_vert`, each `[4, 256, 128]`
   float32: the one real frame repeated 4 times (as RETR pads the first frames of a segment).
@@ -12,6 +13,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -21,6 +23,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from export import random_init, save_safetensors  # noqa: E402
 from raptr_ref import Raptr, preset  # noqa: E402
+
+PRESETS = ["tiny", "mmvr-small", "mmvr-demo", "mmvr", "hiber"]
 
 SAMPLE = HERE.parent.parent / "shared" / "data" / "mmvr-sample" / "00383_radar.npz"
 
@@ -34,7 +38,11 @@ def main() -> None:
     radar = np.load(SAMPLE)
     frames = {k: np.repeat(radar[k][None].astype(np.float32), 4, axis=0) for k in ("hm_hori", "hm_vert")}
     np.savez_compressed(out / "sample-mmvr-00383.npz", **frames)
-    print(f"wrote {out}")
+    presets = HERE / "presets"
+    presets.mkdir(exist_ok=True)
+    for name in PRESETS:
+        (presets / f"{name}.json").write_text(json.dumps(preset(name).to_json_dict(), indent=1) + "\n")
+    print(f"wrote {out} and {presets}")
 
 
 if __name__ == "__main__":

@@ -9,12 +9,16 @@
 //!   the pseudo-3D deformable attention core (both decoders). Any number of views V >= 1 works.
 //! - [`apply_view_mask`]: the hard view-selection mask and its redistribution rule.
 //!
+//! [`conv`] holds the backbone's convolution (packed weights, im2col, multi-threaded sgemm with
+//! fused bias, residual and ReLU) and its max-pool.
+//!
 //! Each op has a naive scalar twin ([`naive`]) written straight from the contract's formulas; the
 //! tests hold one against the other. CPU kernels run in parallel over batch, queries and heads
 //! (rayon) with f32 accumulation; f16 and bf16 inputs are accepted and converted at the boundary.
 //! GPU kernels belong behind the `cuda` feature (none is written yet: on a CUDA tensor the ops
 //! return candle's "no cuda implementation" error).
 
+pub mod conv;
 mod mask;
 pub mod naive;
 mod sampling;

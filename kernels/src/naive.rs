@@ -161,3 +161,46 @@ pub fn view_mask(
     }
     out
 }
+
+/// Direct convolution, one output at a time: `x` `[B, cin, rows, cols]`, `weight`
+/// `[cout, cin, k, k]`; returns `[B, cout, out_rows, out_cols]` with bias added.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d(
+    x: &[f32],
+    batch: usize,
+    (cin, rows, cols): (usize, usize, usize),
+    weight: &[f32],
+    bias: &[f32],
+    (cout, k): (usize, usize),
+    stride: usize,
+    padding: usize,
+) -> Vec<f32> {
+    let out_rows = (rows + 2 * padding - k) / stride + 1;
+    let out_cols = (cols + 2 * padding - k) / stride + 1;
+    let mut out = Vec::with_capacity(batch * cout * out_rows * out_cols);
+    for b in 0..batch {
+        for o in 0..cout {
+            for oy in 0..out_rows {
+                for ox in 0..out_cols {
+                    let mut acc = bias[o] as f64;
+                    for c in 0..cin {
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let iy = (oy * stride + ky) as isize - padding as isize;
+                                let ix = (ox * stride + kx) as isize - padding as isize;
+                                if iy < 0 || ix < 0 || iy as usize >= rows || ix as usize >= cols {
+                                    continue;
+                                }
+                                let xv =
+                                    x[((b * cin + c) * rows + iy as usize) * cols + ix as usize];
+                                acc += weight[((o * cin + c) * k + ky) * k + kx] as f64 * xv as f64;
+                            }
+                        }
+                    }
+                    out.push(acc as f32);
+                }
+            }
+        }
+    }
+    out
+}

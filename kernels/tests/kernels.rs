@@ -350,3 +350,100 @@ fn mask_keeps_everything_when_all_logits_are_positive() {
     let (w, logits, d) = mask_case(vec![1.0; 16], 8);
     assert!(max_diff(&run_mask(&w, &logits, d), &w) <= 1e-7);
 }
+
+mod conv {
+    use super::{max_diff, Rng};
+    use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
+    use raptr_kernels::naive;
+
+    fn map(rng: &mut Rng, batch: usize, channels: usize, rows: usize, cols: usize) -> FeatureMap {
+        FeatureMap {
+            data: rng.uniform(batch * channels * rows * cols, -1.0, 1.0),
+            batch,
+            channels,
+            rows,
+            cols,
+        }
+    }
+
+    #[test]
+    fn packed_conv_matches_direct_convolution() {
+        let mut rng = Rng(11);
+        // The backbone's shapes: the 7x7 stem, 3x3 stride 1 and 2, 1x1 stride 2 and 1, odd sizes.
+        for (cin, cout, kernel, stride, padding, rows, cols) in [
+            (4, 6, 7, 2, 3, 17, 12),
+            (5, 7, 3, 1, 1, 9, 8),
+            (5, 6, 3, 2, 1, 9, 7),
+            (5, 8, 1, 2, 0, 7, 6),
+            (6, 3, 1, 1, 0, 4, 5),
+        ] {
+            let g = ConvGeometry {
+                cin,
+                cout,
+                kernel,
+                stride,
+                padding,
+            };
+            let weight = rng.uniform(cout * cin * kernel * kernel, -0.5, 0.5);
+            let bias = rng.uniform(cout, -0.5, 0.5);
+            let conv = PackedConv::new(g, weight.clone(), bias.clone()).unwrap();
+            let x = map(&mut rng, 2, cin, rows, cols);
+            let want = naive::conv2d(
+                &x.data,
+                2,
+                (cin, rows, cols),
+                &weight,
+                &bias,
+                (cout, kernel),
+                stride,
+                padding,
+            );
+            let plain = conv.forward(&x, None, false).unwrap();
+            assert!(max_diff(&plain.data, &want) < 1e-5, "{g:?}");
+            // Fused residual and ReLU.
+            let residual = map(&mut rng, 2, cout, plain.rows, plain.cols);
+            let fused = conv.forward(&x, Some(&residual), true).unwrap();
+            let expect: Vec<f32> = want
+                .iter()
+                .zip(&residual.data)
+                .map(|(a, r)| (a + r).max(0.0))
+                .collect();
+            assert!(max_diff(&fused.data, &expect) < 1e-5, "{g:?} fused");
+        }
+    }
+
+    #[test]
+    fn conv_refuses_inputs_that_do_not_fit() {
+        let g = ConvGeometry {
+            cin: 2,
+            cout: 3,
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+        };
+        assert!(PackedConv::new(g, vec![0.0; 5], vec![0.0; 3]).is_none());
+        let conv = PackedConv::new(g, vec![0.0; 54], vec![0.0; 3]).unwrap();
+        let x = FeatureMap {
+            data: vec![0.0; 3 * 4 * 4],
+            batch: 1,
+            channels: 3,
+            rows: 4,
+            cols: 4,
+        };
+        assert!(conv.forward(&x, None, false).is_none());
+    }
+
+    #[test]
+    fn max_pool_pads_with_minus_infinity() {
+        let x = FeatureMap {
+            data: vec![-1., -2., -3., -4., -5., -6.],
+            batch: 1,
+            channels: 1,
+            rows: 2,
+            cols: 3,
+        };
+        let y = max_pool_3x3_s2(&x);
+        assert_eq!((y.rows, y.cols), (1, 2));
+        assert_eq!(y.data, vec![-1.0, -2.0]);
+    }
+}
