@@ -1,0 +1,262 @@
+"""raptr against PyTorch eager, ONNX Runtime and OpenVINO on the same weights and input.
+
+    pip install torch torchvision safetensors onnx onnxruntime openvino threadpoolctl
+    python benches/compare.py [--preset hiber] [--threads 2] [--iterations 20]
+
+Exports one random-init model (seed 0) to safetensors and ONNX, builds raptr's timing example
+(release), runs every runtime in its own process on the same input with the same thread count,
+checks that all agree with PyTorch (metric radar joints within 1e-3 m), and prints a table:
+median latency at batch 1, throughput at batch 8, weight load time, peak RSS, and raptr's ratio to
+each peer, with the machine's cores and ISA, the measured sgemm rate and the model's FLOP count.
+Nothing is hard-coded: every figure comes from this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "weights"))
+
+BATCH = 8
+AXES = [(-1.0, 4.0), (-2.0, 3.0), (8.0, 0.0)]  # the bundled calibration's axis ranges
+AGREE_M = 1e-3
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory (VmHWM; ru_maxrss would carry the parent's over exec)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def timed(fn, iterations: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(iterations):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(times)
+
+
+# ---------------------------------------------------------------------------------------------
+# One runtime per process: `compare.py --run NAME WORKDIR THREADS ITERATIONS` prints JSON.
+
+
+def run_torch(work: Path, threads: int, iterations: int) -> dict:
+    import numpy as np
+    import torch
+    from safetensors.torch import load_file
+    from raptr_ref import Raptr, RaptrConfig
+
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    cfg = RaptrConfig.from_json_dict(json.loads((work / "config.json").read_text()))
+    model = Raptr(cfg).eval()
+    result = model.load_state_dict(load_file(str(work / "model.safetensors")), strict=False)
+    assert all(k.endswith("num_batches_tracked") for k in result.missing_keys), result
+    load_ms = (time.perf_counter() - t0) * 1e3
+    data = np.load(work / "input.npz")
+    hor, ver = torch.from_numpy(data["hor"]), torch.from_numpy(data["ver"])
+    with torch.inference_mode():
+        b1 = timed(lambda: model(hor[:1], ver[:1]), iterations)
+        bn = timed(lambda: model(hor, ver), max(3, iterations // 4))
+        joints = model(hor, ver)[0].numpy()
+    np.save(work / "joints-pytorch.npy", joints)
+    return {"load_ms": load_ms, "latency_ms_b1": b1, "latency_ms_batch": bn, "peak_rss_mib": peak_rss_mib()}
+
+
+def run_onnxruntime(work: Path, threads: int, iterations: int) -> dict:
+    import numpy as np
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    t0 = time.perf_counter()
+    sess = ort.InferenceSession(str(work / "model.onnx"), opts, providers=["CPUExecutionProvider"])
+    load_ms = (time.perf_counter() - t0) * 1e3
+    data = np.load(work / "input.npz")
+    hor, ver = data["hor"], data["ver"]
+    run = lambda h, v: sess.run(["joints"], {"hor": h, "ver": v})  # noqa: E731
+    b1 = timed(lambda: run(hor[:1], ver[:1]), iterations)
+    bn = timed(lambda: run(hor, ver), max(3, iterations // 4))
+    np.save(work / "joints-onnxruntime.npy", run(hor, ver)[0])
+    return {"load_ms": load_ms, "latency_ms_b1": b1, "latency_ms_batch": bn, "peak_rss_mib": peak_rss_mib()}
+
+
+def run_openvino(work: Path, threads: int, iterations: int) -> dict:
+    import numpy as np
+    import openvino as ov
+
+    t0 = time.perf_counter()
+    core = ov.Core()
+    model = core.read_model(str(work / "model.onnx"))
+    compiled = core.compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": threads,
+                                                 "INFERENCE_PRECISION_HINT": "f32"})
+    load_ms = (time.perf_counter() - t0) * 1e3
+    data = np.load(work / "input.npz")
+    hor, ver = data["hor"], data["ver"]
+    request = compiled.create_infer_request()
+    run = lambda h, v: request.infer({"hor": h, "ver": v})  # noqa: E731
+    b1 = timed(lambda: run(hor[:1], ver[:1]), iterations)
+    bn = timed(lambda: run(hor, ver), max(3, iterations // 4))
+    joints = run(hor, ver)[compiled.output("joints")]
+    np.save(work / "joints-openvino.npy", np.asarray(joints))
+    return {"load_ms": load_ms, "latency_ms_b1": b1, "latency_ms_batch": bn, "peak_rss_mib": peak_rss_mib()}
+
+
+RUNNERS = {"pytorch": run_torch, "onnxruntime": run_onnxruntime, "openvino": run_openvino}
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver.
+
+
+def machine() -> str:
+    flags = set()
+    model = "unknown CPU"
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("flags") and not flags:
+            flags = set(line.split(":", 1)[1].split())
+        if line.startswith("model name"):
+            model = line.split(":", 1)[1].strip()
+    isa = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
+    return f"{model}, {os.cpu_count()} cores, ISA: {' '.join(isa)}"
+
+
+def sgemm_gflops(threads: int) -> tuple[float, str]:
+    """Best of numpy and torch on 1024^3 (and 2048^3) f32 products with `threads` threads."""
+    import numpy as np
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    best, who = 0.0, ""
+    for n in (1024, 2048):
+        a = np.random.default_rng(0).standard_normal((n, n), dtype=np.float32)
+        with threadpool_limits(threads):
+            t = timed(lambda: a @ a, 5)
+        if 2 * n**3 / t / 1e6 > best:
+            best, who = 2 * n**3 / t / 1e6, f"numpy {n}^3"
+        torch.set_num_threads(threads)
+        ta = torch.from_numpy(a)
+        t = timed(lambda: ta @ ta, 5)
+        if 2 * n**3 / t / 1e6 > best:
+            best, who = 2 * n**3 / t / 1e6, f"torch {n}^3"
+    return best, who
+
+
+def flops(model, hor, ver) -> tuple[float, float]:
+    """(total, backbone) FLOPs of one batch-1 forward pass, by torch's FLOP counter."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model(hor[:1], ver[:1])
+    total = counter.get_total_flops()
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model.backbone(hor[:1])
+        model.backbone(ver[:1])
+    return total, counter.get_total_flops()
+
+
+def metric(joints):
+    import numpy as np
+
+    lo = np.array([a for a, _ in AXES])
+    hi = np.array([b for _, b in AXES])
+    return lo + (hi - lo) * joints
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--preset", default="hiber")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--iterations", type=int, default=20)
+    p.add_argument("--run", nargs=4, metavar=("RUNTIME", "WORKDIR", "THREADS", "ITERATIONS"),
+                   help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.run:
+        name, work, threads, iterations = args.run
+        print(json.dumps(RUNNERS[name](Path(work), int(threads), int(iterations))))
+        return
+
+    import numpy as np
+    import torch
+    from export import random_init, save_onnx, save_safetensors
+    from raptr_ref import Raptr, preset
+
+    work = Path(tempfile.mkdtemp(prefix="raptr-compare-"))
+    cfg = preset(args.preset)
+    model = Raptr(cfg).eval()
+    random_init(model, 0)
+    save_safetensors(model, work / "model.safetensors")
+    save_onnx(model, work / "model.onnx")
+    (work / "config.json").write_text(json.dumps(cfg.to_json_dict()))
+    rng = np.random.default_rng(0)
+    hor = rng.standard_normal((BATCH, cfg.num_frames, *cfg.hor_shape), dtype=np.float32)
+    ver = rng.standard_normal((BATCH, cfg.num_frames, *cfg.ver_shape), dtype=np.float32)
+    np.savez(work / "input.npz", hor=hor, ver=ver)
+    total_flops, backbone_flops = flops(model, torch.from_numpy(hor), torch.from_numpy(ver))
+    del model
+
+    env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads), OMP_NUM_THREADS=str(args.threads))
+    subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "timing"], cwd=ROOT,
+                   check=True)
+    results = {}
+    raptr_out = subprocess.run(
+        [str(ROOT / "target/release/examples/timing"), str(work / "model.safetensors"),
+         str(work / "input.npz"), str(args.iterations), str(work / "joints-raptr.npy")],
+        env=env, check=True, capture_output=True, text=True)
+    results["raptr"] = json.loads(raptr_out.stdout.strip().splitlines()[-1])
+    for name in RUNNERS:
+        try:
+            out = subprocess.run([sys.executable, __file__, "--run", name, str(work),
+                                  str(args.threads), str(args.iterations)],
+                                 env=env, check=True, capture_output=True, text=True)
+            results[name] = json.loads(out.stdout.strip().splitlines()[-1])
+        except (subprocess.CalledProcessError, ValueError) as e:
+            err = getattr(e, "stderr", "") or str(e)
+            print(f"{name}: failed: {err.strip().splitlines()[-1] if err.strip() else e}")
+
+    want = metric(np.load(work / "joints-pytorch.npy"))
+    for name in results:
+        got = metric(np.load(work / f"joints-{name}.npy"))
+        results[name]["max_joint_diff_m"] = float(np.abs(got - want).max())
+    sgemm, sgemm_src = sgemm_gflops(args.threads)
+
+    print(f"\nmachine: {machine()}; threads: {args.threads}")
+    print(f"preset {args.preset}: {total_flops / 1e9:.2f} GFLOP per sample "
+          f"(backbone, both views: {backbone_flops / 1e9:.2f}); best sgemm here: {sgemm:.0f} GFLOP/s "
+          f"({sgemm_src})\n")
+    print("| runtime | latency b1 (ms) | throughput b8 (/s) | load (ms) | peak RSS (MiB) | "
+          "max joint diff vs PyTorch (m) | raptr latency ratio |")
+    print("|---|---|---|---|---|---|---|")
+    ours = results["raptr"]["latency_ms_b1"]
+    for name, r in results.items():
+        thr = BATCH / (r["latency_ms_batch"] / 1e3)
+        ratio = "-" if name == "raptr" else f"{ours / r['latency_ms_b1']:.2f}x"
+        rss = r.get("peak_rss_mib")
+        print(f"| {name} | {r['latency_ms_b1']:.1f} | {thr:.1f} | {r['load_ms']:.0f} | "
+              f"{rss:.0f} | {r['max_joint_diff_m']:.1e} | {ratio} |")
+    gflops = total_flops / 1e9 / (ours / 1e3)
+    print(f"\nraptr at batch 1: {gflops:.0f} GFLOP/s overall, {gflops / sgemm:.0%} of the sgemm rate")
+    agree = all(r["max_joint_diff_m"] <= AGREE_M for r in results.values())
+    print(f"all runtimes agree within {AGREE_M} m: {'yes' if agree else 'NO'}")
+    if not agree:
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
