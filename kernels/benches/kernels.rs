@@ -1,0 +1,70 @@
+//! The kernels alone: the backbone's convolutions at hiber resolution (both views, batch 1) with
+//! their GFLOP/s, and the two deformable samplings at hiber sizes.
+//!
+//! `cargo bench -p raptr-kernels` (threads: `RAYON_NUM_THREADS`).
+
+use std::time::Duration;
+
+use candle_core::{Device, Tensor};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
+use raptr_kernels::{DeformSampling, ViewLayout};
+
+fn values(n: usize, seed: u32) -> Vec<f32> {
+    (0..n).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect()
+}
+
+fn convolutions(c: &mut Criterion) {
+    let mut group = c.benchmark_group("conv");
+    group.measurement_time(Duration::from_secs(3));
+    // (name, cin, cout, kernel, stride, rows, cols): ResNet-18 at 160 x 200, two views.
+    let shapes = [
+        ("stem 7x7 4->64 /2", 4, 64, 7, 2, 160, 200),
+        ("3x3 64->64 40x50", 64, 64, 3, 1, 40, 50),
+        ("3x3 64->128 /2", 64, 128, 3, 2, 40, 50),
+        ("3x3 128->128 20x25", 128, 128, 3, 1, 20, 25),
+        ("3x3 256->256 10x13", 256, 256, 3, 1, 10, 13),
+        ("3x3 512->512 5x7", 512, 512, 3, 1, 5, 7),
+    ];
+    for (name, cin, cout, kernel, stride, rows, cols) in shapes {
+        let g = ConvGeometry { cin, cout, kernel, stride, padding: kernel / 2 };
+        let conv = PackedConv::new(g, values(cout * cin * kernel * kernel, 1), values(cout, 2)).unwrap();
+        let x = FeatureMap { data: values(2 * cin * rows * cols, 3), batch: 2, channels: cin, rows, cols };
+        let (r, cc) = g.output(rows, cols);
+        let flops = 2 * 2 * cout * r * cc * cin * kernel * kernel;
+        group.throughput(Throughput::Elements(flops as u64));
+        group.bench_function(name, |b| b.iter(|| conv.forward(&x, None, true).unwrap()));
+    }
+    group.finish();
+}
+
+fn samplings(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("deform sampling");
+    let hor = vec![(20, 25), (10, 13), (5, 7)];
+    // Encoder: 665 queries of one view sampling the other, 8 heads, 3 levels, 4 points.
+    let enc = DeformSampling::new(vec![ViewLayout { levels: hor.clone(), col_axis: 0, row_axis: 1 }], 2).unwrap();
+    let n = enc.tokens();
+    let value = Tensor::from_vec(values(n * 128, 4), (1, n, 8, 16), &dev).unwrap();
+    let loc = Tensor::from_vec(values(n * 8 * 3 * 4 * 2, 5), (1, n, 8, 3, 4, 2), &dev).unwrap();
+    let w = Tensor::from_vec(values(n * 8 * 3 * 4, 6), (1, n, 8, 3, 4, 1), &dev).unwrap();
+    group.bench_function("encoder (665 queries)", |b| b.iter(|| enc.forward(&value, &(&loc + 0.5).unwrap(), &w).unwrap()));
+    // Joint decoder: 10 poses x 14 joints, two views, 3-D locations.
+    let views = vec![
+        ViewLayout { levels: hor.clone(), col_axis: 0, row_axis: 2 },
+        ViewLayout { levels: hor, col_axis: 1, row_axis: 2 },
+    ];
+    let dec = DeformSampling::new(views, 3).unwrap();
+    let n = dec.tokens();
+    let value = Tensor::from_vec(values(n * 128, 7), (1, n, 8, 16), &dev).unwrap();
+    let q = 140;
+    let loc = Tensor::from_vec(values(10 * 14 * 8 * 3 * 4 * 3, 8), (10, 14, 8, 3, 4, 3), &dev).unwrap();
+    let w = Tensor::from_vec(values(10 * 14 * 8 * 3 * 4 * 2, 9), (10, 14, 8, 3, 4, 2), &dev).unwrap();
+    group.bench_function(format!("joint decoder ({q} queries, 2 views)"), |b| {
+        b.iter(|| dec.forward(&value, &(&loc + 0.5).unwrap(), &w).unwrap())
+    });
+    group.finish();
+}
+
+criterion_group!(benches, convolutions, samplings);
+criterion_main!(benches);
