@@ -148,8 +148,9 @@ impl Model {
         }
     }
 
-    /// The backbone levels of both views; one pass over both when their maps have one shape.
-    fn backbone_levels(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
+    /// Stage 1: the backbone's three levels `[B, C_s, D_s, L_s]` for each view (preprocessed,
+    /// shape-checked inputs; one pass over both views when their maps have one shape).
+    pub fn backbone_levels(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
         if hor.dims() != ver.dims() {
             return Ok([self.backbone.forward(hor)?, self.backbone.forward(ver)?]);
         }
@@ -163,25 +164,35 @@ impl Model {
         Ok([split(0)?, split(b)?])
     }
 
-    fn run(&self, hor: &Tensor, ver: &Tensor, stages: &mut Option<Stages>) -> Result<ModelOutput> {
-        let hor = self.check_input("hor", hor, self.config.hor_shape)?;
-        let ver = self.check_input("ver", ver, self.config.ver_shape)?;
-        if hor.dim(0)? != ver.dim(0)? {
-            return Err(Error::Input(format!(
-                "batch sizes differ: hor {}, ver {}",
-                hor.dim(0)?,
-                ver.dim(0)?
-            )));
-        }
-        let mut put = |name: String, t: &Tensor| {
-            if let Some(st) = stages.as_mut() {
-                st.insert(name, t.clone());
-            }
-        };
+    /// Stage 2: input projection and the cross-view encoder; returns the memory
+    /// `[B, n_hor + n_ver, d]` of both views.
+    pub fn encode(&self, levels: &[Vec<Tensor>; 2]) -> Result<Tensor> {
+        self.encode_recorded(levels, &mut |_, _| {})
+    }
+
+    /// Stage 3: the pose decoder on the memory; returns `(joints [B, N, K, 3], score logits [B, N])`.
+    pub fn decode_poses(&self, memory: &Tensor) -> Result<(Tensor, Tensor)> {
+        let poses = self
+            .pose_decoder
+            .forward(memory, &self.decoder_geometry, |_| {})?;
+        Ok((poses.joints, poses.score_logits))
+    }
+
+    /// Stage 4: the joint decoder refines `poses` `[B, N, K, 3]` against the memory.
+    pub fn refine_joints(&self, poses: &Tensor, memory: &Tensor) -> Result<Tensor> {
+        self.joint_decoder
+            .forward(poses, memory, &self.decoder_geometry, |_| {})
+    }
+
+    fn encode_recorded(
+        &self,
+        levels: &[Vec<Tensor>; 2],
+        put: &mut dyn FnMut(String, &Tensor),
+    ) -> Result<Tensor> {
         let mut tokens = Vec::with_capacity(2);
         for ((view, geom), levels) in [("hor", &self.hor), ("ver", &self.ver)]
             .into_iter()
-            .zip(self.backbone_levels(&hor, &ver)?)
+            .zip(levels)
         {
             let mut flat = Vec::with_capacity(levels.len());
             for (s, (c, proj)) in levels.iter().zip(&self.input_proj).enumerate() {
@@ -203,7 +214,25 @@ impl Model {
                 put(format!("enc.{i}.ver"), v);
             },
         )?;
-        let memory = Tensor::cat(&[&x_hor, &x_ver], 1)?;
+        Ok(Tensor::cat(&[&x_hor, &x_ver], 1)?)
+    }
+
+    fn run(&self, hor: &Tensor, ver: &Tensor, stages: &mut Option<Stages>) -> Result<ModelOutput> {
+        let hor = self.check_input("hor", hor, self.config.hor_shape)?;
+        let ver = self.check_input("ver", ver, self.config.ver_shape)?;
+        if hor.dim(0)? != ver.dim(0)? {
+            return Err(Error::Input(format!(
+                "batch sizes differ: hor {}, ver {}",
+                hor.dim(0)?,
+                ver.dim(0)?
+            )));
+        }
+        let mut put = |name: String, t: &Tensor| {
+            if let Some(st) = stages.as_mut() {
+                st.insert(name, t.clone());
+            }
+        };
+        let memory = self.encode_recorded(&self.backbone_levels(&hor, &ver)?, &mut put)?;
         let poses =
             self.pose_decoder
                 .forward(&memory, &self.decoder_geometry, |o: LayerOutput| {

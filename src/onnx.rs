@@ -504,29 +504,56 @@ mod tests {
     }
 
     fn proto(data_type: i32, dims: Vec<i64>) -> TensorProto {
-        TensorProto { name: "t".into(), data_type, dims, ..Default::default() }
+        TensorProto {
+            name: "t".into(),
+            data_type,
+            dims,
+            ..Default::default()
+        }
     }
 
     #[test]
     fn initializers_decode_from_every_storage() {
         let mut t = proto(FLOAT, vec![2]);
         t.float_data = vec![1.5, -2.0];
-        assert_eq!(decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(), [1.5, -2.0]);
+        assert_eq!(
+            decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(),
+            [1.5, -2.0]
+        );
         let mut t = proto(FLOAT, vec![2]);
-        t.raw_data = [0.25f32, 4.0].iter().flat_map(|v| v.to_le_bytes()).collect();
-        assert_eq!(decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(), [0.25, 4.0]);
+        t.raw_data = [0.25f32, 4.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        assert_eq!(
+            decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(),
+            [0.25, 4.0]
+        );
         let halves = [half::f16::from_f32(0.5), half::f16::from_f32(-3.0)];
         let mut t = proto(FLOAT16, vec![2]);
         t.raw_data = halves.iter().flat_map(|v| v.to_le_bytes()).collect();
-        assert_eq!(decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(), [0.5, -3.0]);
+        assert_eq!(
+            decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(),
+            [0.5, -3.0]
+        );
         let mut t = proto(FLOAT16, vec![2]);
         t.int32_data = halves.iter().map(|v| v.to_bits() as i32).collect();
-        assert_eq!(decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(), [0.5, -3.0]);
-        assert!(decode(&proto(7, vec![3])).unwrap().is_none(), "int64 constants are not weights");
+        assert_eq!(
+            decode(&t).unwrap().unwrap().to_vec1::<f32>().unwrap(),
+            [0.5, -3.0]
+        );
+        assert!(
+            decode(&proto(7, vec![3])).unwrap().is_none(),
+            "int64 constants are not weights"
+        );
         let mut t = proto(FLOAT, vec![3]);
         t.raw_data = vec![0; 8];
-        assert!(decode(&t).unwrap_err().contains("8 bytes of data for shape [3]"));
-        assert!(decode(&proto(FLOAT, vec![-1])).unwrap_err().contains("negative dim"));
+        assert!(decode(&t)
+            .unwrap_err()
+            .contains("8 bytes of data for shape [3]"));
+        assert!(decode(&proto(FLOAT, vec![-1]))
+            .unwrap_err()
+            .contains("negative dim"));
     }
 
     #[test]

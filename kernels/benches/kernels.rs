@@ -11,7 +11,13 @@ use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
 use raptr_kernels::{DeformSampling, ViewLayout};
 
 fn values(n: usize, seed: u32) -> Vec<f32> {
-    (0..n).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect()
+    (0..n)
+        .map(|i| {
+            ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32
+                / (1u32 << 24) as f32
+                - 0.5
+        })
+        .collect()
 }
 
 fn convolutions(c: &mut Criterion) {
@@ -27,9 +33,22 @@ fn convolutions(c: &mut Criterion) {
         ("3x3 512->512 5x7", 512, 512, 3, 1, 5, 7),
     ];
     for (name, cin, cout, kernel, stride, rows, cols) in shapes {
-        let g = ConvGeometry { cin, cout, kernel, stride, padding: kernel / 2 };
-        let conv = PackedConv::new(g, values(cout * cin * kernel * kernel, 1), values(cout, 2)).unwrap();
-        let x = FeatureMap { data: values(2 * cin * rows * cols, 3), batch: 2, channels: cin, rows, cols };
+        let g = ConvGeometry {
+            cin,
+            cout,
+            kernel,
+            stride,
+            padding: kernel / 2,
+        };
+        let conv =
+            PackedConv::new(g, values(cout * cin * kernel * kernel, 1), values(cout, 2)).unwrap();
+        let x = FeatureMap {
+            data: values(2 * cin * rows * cols, 3),
+            batch: 2,
+            channels: cin,
+            rows,
+            cols,
+        };
         let (r, cc) = g.output(rows, cols);
         let flops = 2 * 2 * cout * r * cc * cin * kernel * kernel;
         group.throughput(Throughput::Elements(flops as u64));
@@ -43,23 +62,51 @@ fn samplings(c: &mut Criterion) {
     let mut group = c.benchmark_group("deform sampling");
     let hor = vec![(20, 25), (10, 13), (5, 7)];
     // Encoder: 665 queries of one view sampling the other, 8 heads, 3 levels, 4 points.
-    let enc = DeformSampling::new(vec![ViewLayout { levels: hor.clone(), col_axis: 0, row_axis: 1 }], 2).unwrap();
+    let enc = DeformSampling::new(
+        vec![ViewLayout {
+            levels: hor.clone(),
+            col_axis: 0,
+            row_axis: 1,
+        }],
+        2,
+    )
+    .unwrap();
     let n = enc.tokens();
     let value = Tensor::from_vec(values(n * 128, 4), (1, n, 8, 16), &dev).unwrap();
     let loc = Tensor::from_vec(values(n * 8 * 3 * 4 * 2, 5), (1, n, 8, 3, 4, 2), &dev).unwrap();
     let w = Tensor::from_vec(values(n * 8 * 3 * 4, 6), (1, n, 8, 3, 4, 1), &dev).unwrap();
-    group.bench_function("encoder (665 queries)", |b| b.iter(|| enc.forward(&value, &(&loc + 0.5).unwrap(), &w).unwrap()));
+    group.bench_function("encoder (665 queries)", |b| {
+        b.iter(|| enc.forward(&value, &(&loc + 0.5).unwrap(), &w).unwrap())
+    });
     // Joint decoder: 10 poses x 14 joints, two views, 3-D locations.
     let views = vec![
-        ViewLayout { levels: hor.clone(), col_axis: 0, row_axis: 2 },
-        ViewLayout { levels: hor, col_axis: 1, row_axis: 2 },
+        ViewLayout {
+            levels: hor.clone(),
+            col_axis: 0,
+            row_axis: 2,
+        },
+        ViewLayout {
+            levels: hor,
+            col_axis: 1,
+            row_axis: 2,
+        },
     ];
     let dec = DeformSampling::new(views, 3).unwrap();
     let n = dec.tokens();
     let value = Tensor::from_vec(values(n * 128, 7), (1, n, 8, 16), &dev).unwrap();
     let q = 140;
-    let loc = Tensor::from_vec(values(10 * 14 * 8 * 3 * 4 * 3, 8), (10, 14, 8, 3, 4, 3), &dev).unwrap();
-    let w = Tensor::from_vec(values(10 * 14 * 8 * 3 * 4 * 2, 9), (10, 14, 8, 3, 4, 2), &dev).unwrap();
+    let loc = Tensor::from_vec(
+        values(10 * 14 * 8 * 3 * 4 * 3, 8),
+        (10, 14, 8, 3, 4, 3),
+        &dev,
+    )
+    .unwrap();
+    let w = Tensor::from_vec(
+        values(10 * 14 * 8 * 3 * 4 * 2, 9),
+        (10, 14, 8, 3, 4, 2),
+        &dev,
+    )
+    .unwrap();
     group.bench_function(format!("joint decoder ({q} queries, 2 views)"), |b| {
         b.iter(|| dec.forward(&value, &(&loc + 0.5).unwrap(), &w).unwrap())
     });
