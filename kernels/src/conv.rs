@@ -107,46 +107,33 @@ impl PackedConv {
             }
         }
         let depth = g.cin * g.kernel * g.kernel;
+        // One product for the whole batch: columns [depth, B*plane] (sample b in columns
+        // b*plane..), product [cout, B*plane], then bias, residual and ReLU on the way to NCHW.
+        let n = x.batch * plane;
+        let mut columns = vec![0f32; depth * n];
+        im2col(x, g, rows, cols, &mut columns);
+        let mut product = vec![0f32; g.cout * n];
+        sgemm(g.cout, n, depth, &self.weight, &columns, &mut product);
         let mut out = vec![0f32; x.batch * per_sample];
-        let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;
-        let mut columns = if direct {
-            Vec::new()
-        } else {
-            vec![0f32; depth * plane]
-        };
-        for b in 0..x.batch {
-            let input = &x.data[b * g.cin * x.plane()..][..g.cin * x.plane()];
-            let rhs: &[f32] = if direct {
-                input
-            } else {
-                im2col(input, x.rows, x.cols, g, rows, cols, &mut columns);
-                &columns
-            };
-            let dst = &mut out[b * per_sample..][..per_sample];
-            if let Some(r) = residual {
-                dst.copy_from_slice(&r.data[b * per_sample..][..per_sample]);
-            }
-            sgemm(
-                g.cout,
-                plane,
-                depth,
-                &self.weight,
-                rhs,
-                dst,
-                residual.is_some(),
-            );
-        }
-        out.par_chunks_mut(plane)
-            .enumerate()
-            .for_each(|(i, channel)| {
-                let bias = self.bias[i % g.cout];
-                for v in channel.iter_mut() {
-                    *v += bias;
-                    if relu && *v < 0.0 {
-                        *v = 0.0;
+        out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
+            let (b, c) = (i / g.cout, i % g.cout);
+            let src = &product[c * n + b * plane..][..plane];
+            let bias = self.bias[c];
+            let floor = if relu { 0.0 } else { f32::NEG_INFINITY };
+            match residual {
+                Some(r) => {
+                    let res = &r.data[i * plane..][..plane];
+                    for ((d, &p), &r) in dst.iter_mut().zip(src).zip(res) {
+                        *d = (p + bias + r).max(floor);
                     }
                 }
-            });
+                None => {
+                    for (d, &p) in dst.iter_mut().zip(src) {
+                        *d = (p + bias).max(floor);
+                    }
+                }
+            }
+        });
         Some(FeatureMap {
             data: out,
             batch: x.batch,
@@ -157,16 +144,8 @@ impl PackedConv {
     }
 }
 
-/// `dst [m, n] (+)= lhs [m, k] · rhs [k, n]`, all row-major, on rayon's threads.
-fn sgemm(
-    m: usize,
-    n: usize,
-    k: usize,
-    lhs: &[f32],
-    rhs: &[f32],
-    dst: &mut [f32],
-    accumulate: bool,
-) {
+/// `dst [m, n] = lhs [m, k] · rhs [k, n]`, all row-major, on rayon's threads.
+fn sgemm(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32], dst: &mut [f32]) {
     assert!(lhs.len() >= m * k && rhs.len() >= k * n && dst.len() >= m * n);
     let threads = rayon::current_num_threads();
     let parallelism = if threads > 1 && m * n * k > 32 * 1024 {
@@ -184,7 +163,7 @@ fn sgemm(
             dst.as_mut_ptr(),
             1,
             n as isize,
-            accumulate,
+            false,
             lhs.as_ptr(),
             1,
             k as isize,
@@ -201,41 +180,47 @@ fn sgemm(
     }
 }
 
-/// Unfolds one sample `[cin, rows, cols]` into `[cin*k*k, out_rows*out_cols]` with zero padding.
-fn im2col(
-    input: &[f32],
-    in_rows: usize,
-    in_cols: usize,
-    g: ConvGeometry,
-    out_rows: usize,
-    out_cols: usize,
-    columns: &mut [f32],
-) {
+/// Unfolds `x` `[B, cin, rows, cols]` into `columns` `[cin*k*k, B*out_rows*out_cols]` with zero
+/// padding; sample b fills columns `b*plane..(b+1)*plane`.
+fn im2col(x: &FeatureMap, g: ConvGeometry, out_rows: usize, out_cols: usize, columns: &mut [f32]) {
     let k = g.kernel;
     let plane = out_rows * out_cols;
+    let n = x.batch * plane;
+    let (in_rows, in_cols) = (x.rows, x.cols);
     columns
-        .par_chunks_mut(k * k * plane)
+        .par_chunks_mut(k * k * n)
         .enumerate()
         .for_each(|(c, block)| {
-            let src = &input[c * in_rows * in_cols..][..in_rows * in_cols];
-            for ky in 0..k {
-                for kx in 0..k {
-                    let row_out = &mut block[(ky * k + kx) * plane..][..plane];
-                    for oy in 0..out_rows {
-                        let iy = (oy * g.stride + ky) as isize - g.padding as isize;
-                        let dst = &mut row_out[oy * out_cols..][..out_cols];
-                        if iy < 0 || iy as usize >= in_rows {
-                            dst.fill(0.0);
-                            continue;
-                        }
-                        let src_row = &src[iy as usize * in_cols..][..in_cols];
-                        for (ox, d) in dst.iter_mut().enumerate() {
-                            let ix = (ox * g.stride + kx) as isize - g.padding as isize;
-                            *d = if ix >= 0 && (ix as usize) < in_cols {
-                                src_row[ix as usize]
-                            } else {
-                                0.0
-                            };
+            for b in 0..x.batch {
+                let src = &x.data[(b * g.cin + c) * in_rows * in_cols..][..in_rows * in_cols];
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let row_out = &mut block[(ky * k + kx) * n + b * plane..][..plane];
+                        // Output columns whose input column is inside the map: [lo, hi).
+                        let lo = g
+                            .padding
+                            .saturating_sub(kx)
+                            .div_ceil(g.stride)
+                            .min(out_cols);
+                        let hi = (in_cols + g.padding)
+                            .saturating_sub(kx)
+                            .div_ceil(g.stride)
+                            .clamp(lo, out_cols);
+                        for oy in 0..out_rows {
+                            let iy = (oy * g.stride + ky) as isize - g.padding as isize;
+                            let dst = &mut row_out[oy * out_cols..][..out_cols];
+                            if iy < 0 || iy as usize >= in_rows || lo == hi {
+                                dst.fill(0.0);
+                                continue;
+                            }
+                            let src_row = &src[iy as usize * in_cols..][..in_cols];
+                            dst[..lo].fill(0.0);
+                            dst[hi..].fill(0.0);
+                            let first = lo * g.stride + kx - g.padding;
+                            let inside = src_row[first..].iter().step_by(g.stride);
+                            for (d, v) in dst[lo..hi].iter_mut().zip(inside) {
+                                *d = *v;
+                            }
                         }
                     }
                 }
