@@ -37,3 +37,17 @@ pub enum Error {
 
 /// `Result` with raptr's [`Error`].
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// `Ok` when `path` is a regular file; else the I/O error that names it.
+pub(crate) fn require_file(path: &std::path::Path) -> Result<()> {
+    if path.is_file() {
+        return Ok(());
+    }
+    let source = std::fs::metadata(path)
+        .err()
+        .unwrap_or_else(|| std::io::Error::other("not a regular file"));
+    Err(Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}

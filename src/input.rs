@@ -12,7 +12,7 @@ use npyz::npz::NpzArchive;
 use npyz::{DType, NpyFile, TypeChar};
 
 use crate::config::Config;
-use crate::error::{Error, Result};
+use crate::error::{require_file, Error, Result};
 
 /// Raw heatmaps of one input file: `hor` `[B, T, D, W]`, `ver` `[B, T, D, H]`.
 #[derive(Clone, Debug, PartialEq)]
@@ -44,15 +44,7 @@ const MAX_ARRAY_BYTES: u64 = 2 << 30;
 /// Reads an `.npz` input file and checks both views against the model's config.
 pub fn read_npz(path: &Path, cfg: &Config) -> Result<Heatmaps> {
     let fail = |msg: String| Error::Input(format!("{}: {msg}", path.display()));
-    if !path.is_file() {
-        let source = std::fs::metadata(path)
-            .err()
-            .unwrap_or_else(|| std::io::Error::other("not a regular file"));
-        return Err(Error::Io {
-            path: path.to_path_buf(),
-            source,
-        });
-    }
+    require_file(path)?;
     let mut npz =
         NpzArchive::open(path).map_err(|e| fail(format!("not a readable .npz (zip) file: {e}")))?;
     let names: Vec<String> = npz.array_names().map(str::to_string).collect();

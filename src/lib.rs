@@ -11,6 +11,7 @@ mod decoder;
 mod encoder;
 pub mod error;
 pub mod estimator;
+pub mod eval;
 pub mod input;
 pub mod model;
 mod nn;

@@ -23,7 +23,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{GraphProto, NodeProto, TensorProto};
 
 use crate::config::Config;
-use crate::error::{Error, Result};
+use crate::error::{require_file, Error, Result};
 use crate::weights::{WeightFile, CONFIG_KEY};
 
 /// BatchNorm eps (PyTorch's default), used for the identity BatchNorm of folded convolutions.
@@ -37,15 +37,7 @@ pub fn read_onnx(path: &Path, config: Option<&Path>) -> Result<WeightFile> {
         path: path.to_path_buf(),
         problems: vec![problem],
     };
-    if !path.is_file() {
-        let source = std::fs::metadata(path)
-            .err()
-            .unwrap_or_else(|| std::io::Error::other("not a regular file"));
-        return Err(Error::Io {
-            path: path.to_path_buf(),
-            source,
-        });
-    }
+    require_file(path)?;
     let model = candle_onnx::read_file(path)
         .map_err(|e| fail(format!("not an ONNX (protobuf) model: {e}")))?;
     let graph = model

@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor};
 use safetensors::{Dtype, SafeTensors};
 
 use crate::config::Config;
-use crate::error::{Error, Result};
+use crate::error::{require_file, Error, Result};
 
 /// The header metadata key that holds the config JSON.
 pub const CONFIG_KEY: &str = "raptr_config";
@@ -34,6 +34,7 @@ pub struct WeightFile {
 impl WeightFile {
     /// Reads a safetensors file (memory-mapped) with the config in its header metadata.
     pub fn read_safetensors(path: &Path) -> Result<Self> {
+        require_file(path)?;
         let file = File::open(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,

@@ -61,6 +61,15 @@ fn edited(name: &str, edit: impl FnOnce(&mut candle_onnx::onnx::ModelProto)) -> 
     path
 }
 
+/// The first initializer of `m` that `pick` selects.
+fn initializer(
+    m: &mut candle_onnx::onnx::ModelProto,
+    pick: impl Fn(&candle_onnx::onnx::TensorProto) -> bool,
+) -> &mut candle_onnx::onnx::TensorProto {
+    let graph = m.graph.as_mut().unwrap();
+    graph.initializer.iter_mut().find(|t| pick(t)).unwrap()
+}
+
 fn err(path: &Path) -> String {
     load(path)
         .err()
@@ -101,15 +110,7 @@ fn broken_onnx_files_are_errors() {
     );
 
     let reshaped = edited("reshaped.onnx", |m| {
-        let t = m
-            .graph
-            .as_mut()
-            .unwrap()
-            .initializer
-            .iter_mut()
-            .find(|t| t.name == "pose_decoder.class_head.bias")
-            .unwrap();
-        t.dims = vec![1, 1];
+        initializer(m, |t| t.name == "pose_decoder.class_head.bias").dims = vec![1, 1];
     });
     let e = err(&reshaped);
     assert!(
@@ -118,15 +119,9 @@ fn broken_onnx_files_are_errors() {
     );
 
     let short = edited("short.onnx", |m| {
-        let t = m
-            .graph
-            .as_mut()
-            .unwrap()
-            .initializer
-            .iter_mut()
-            .find(|t| t.name == "level_embed" || t.dims == [1, 3, 32])
-            .unwrap();
-        t.raw_data.truncate(8);
+        initializer(m, |t| t.name == "level_embed" || t.dims == [1, 3, 32])
+            .raw_data
+            .truncate(8);
     });
     assert!(
         err(&short).contains("bytes of data for shape"),

@@ -24,7 +24,7 @@ pub mod naive;
 mod sampling;
 
 pub use mask::apply_view_mask;
-pub use sampling::{DeformSampling, ViewLayout};
+pub use sampling::{DeformSampling, SamplingShape, ViewLayout};
 
 /// Borrows the f32 data of a contiguous CPU storage, or says why it cannot.
 fn f32_slice<'a>(

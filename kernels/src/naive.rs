@@ -4,26 +4,8 @@
 //! `grid_sample` conversion spelled out (`g = 2u - 1`, `x = ((g + 1) * n - 1) / 2`).
 //! Tests hold the fast kernels against them.
 
+pub use crate::sampling::SamplingShape;
 use crate::ViewLayout;
-
-/// Shapes of a naive sampling call (see [`crate::DeformSampling`] for their meaning).
-#[derive(Clone, Copy, Debug)]
-pub struct SamplingShape {
-    /// Value batch `B`.
-    pub batch: usize,
-    /// Query batch `Bq` (a multiple of `B`).
-    pub query_batch: usize,
-    /// Queries per batch `Q`.
-    pub queries: usize,
-    /// Heads `M`.
-    pub heads: usize,
-    /// Channels per head `Dh`.
-    pub head_dim: usize,
-    /// Points per head and level `P`.
-    pub points: usize,
-    /// Location dimension `C`.
-    pub loc_dim: usize,
-}
 
 /// `grid_sample` of one channel at one normalised location; zero outside the map.
 pub fn bilinear(

@@ -41,15 +41,23 @@ pub struct DeformSampling {
     tokens: usize,
 }
 
-/// Sizes of one call, read from the input shapes.
-#[derive(Clone, Copy, Debug)]
-struct Dims {
-    batch: usize,
-    query_batch: usize,
-    queries: usize,
-    heads: usize,
-    head_dim: usize,
-    points: usize,
+/// Sizes of one sampling call (see [`DeformSampling`] for their meaning).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SamplingShape {
+    /// Value batch `B`.
+    pub batch: usize,
+    /// Query batch `Bq` (a multiple of `B`).
+    pub query_batch: usize,
+    /// Queries per batch `Q`.
+    pub queries: usize,
+    /// Heads `M`.
+    pub heads: usize,
+    /// Channels per head `Dh`.
+    pub head_dim: usize,
+    /// Points per head and level `P`.
+    pub points: usize,
+    /// Location dimension `C`.
+    pub loc_dim: usize,
 }
 
 impl DeformSampling {
@@ -125,7 +133,7 @@ impl DeformSampling {
         as_f32(value)?.apply_op3_no_bwd(&as_f32(loc)?, &as_f32(weights)?, self)
     }
 
-    fn dims(&self, value: &[usize], loc: &[usize], weights: &[usize]) -> Result<Dims> {
+    fn dims(&self, value: &[usize], loc: &[usize], weights: &[usize]) -> Result<SamplingShape> {
         let (s, c, v) = (self.levels(), self.loc_dim, self.views.len());
         let &[batch, tokens, heads, head_dim] = value else {
             candle_core::bail!("deform sampling: value must be [B, n, M, Dh], got {value:?}");
@@ -153,27 +161,29 @@ impl DeformSampling {
                 "deform sampling: query batch {query_batch} is not a multiple of value batch {batch}"
             );
         }
-        Ok(Dims {
+        Ok(SamplingShape {
             batch,
             query_batch,
             queries,
             heads,
             head_dim,
             points,
+            loc_dim: c,
         })
     }
 
-    fn run(&self, dims: Dims, value: &[f32], loc: &[f32], weights: &[f32]) -> Vec<f32> {
-        let Dims {
+    fn run(&self, dims: SamplingShape, value: &[f32], loc: &[f32], weights: &[f32]) -> Vec<f32> {
+        let SamplingShape {
             batch,
             query_batch,
             queries,
             heads,
             head_dim,
             points,
+            loc_dim: c,
         } = dims;
         let levels = self.levels();
-        let (c, v) = (self.loc_dim, self.views.len());
+        let v = self.views.len();
         let per_sample = query_batch / batch;
         let batch_stride = self.tokens * heads * head_dim;
         let mut out = vec![0f32; query_batch * queries * heads * head_dim];

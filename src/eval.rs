@@ -1,0 +1,184 @@
+//! Evaluation metrics as pure functions (the paper's Table 1), kept as sums and counts so that
+//! shard reports merge into exactly the report of the whole.
+
+use serde::{Deserialize, Serialize};
+
+/// Optimal assignment of rows to columns minimising the total cost (Hungarian algorithm,
+/// O(n²m)). `cost` is `rows x cols`, any shape; every row gets a column when `rows <= cols`,
+/// otherwise every column gets a row. Returns, per row, its column (or `None`). Non-finite costs
+/// are treated as prohibitively large.
+pub fn assign(cost: &[Vec<f64>]) -> Vec<Option<usize>> {
+    let rows = cost.len();
+    let cols = cost.first().map_or(0, Vec::len);
+    if rows == 0 || cols == 0 {
+        return vec![None; rows];
+    }
+    let big = cost
+        .iter()
+        .flatten()
+        .filter(|c| c.is_finite())
+        .fold(0.0f64, |a, &c| a.max(c.abs()))
+        * 4.0
+        * (rows + cols) as f64
+        + 1.0;
+    let at = |r: usize, c: usize| {
+        let v = cost[r][c];
+        if v.is_finite() {
+            v
+        } else {
+            big
+        }
+    };
+    // Work on n <= m (rows <= cols); transpose otherwise.
+    let transposed = rows > cols;
+    let (n, m) = if transposed {
+        (cols, rows)
+    } else {
+        (rows, cols)
+    };
+    let a = |i: usize, j: usize| if transposed { at(j, i) } else { at(i, j) };
+    // Potentials and matching, 1-based with a virtual column 0 (e-maxx formulation).
+    let (mut u, mut v) = (vec![0.0; n + 1], vec![0.0; m + 1]);
+    let mut matched_row = vec![0usize; m + 1];
+    let mut way = vec![0usize; m + 1];
+    for i in 1..=n {
+        matched_row[0] = i;
+        let mut j0 = 0;
+        let mut min_v = vec![f64::INFINITY; m + 1];
+        let mut used = vec![false; m + 1];
+        loop {
+            used[j0] = true;
+            let i0 = matched_row[j0];
+            let (mut delta, mut j1) = (f64::INFINITY, 0);
+            for j in 1..=m {
+                if !used[j] {
+                    let cur = a(i0 - 1, j - 1) - u[i0] - v[j];
+                    if cur < min_v[j] {
+                        min_v[j] = cur;
+                        way[j] = j0;
+                    }
+                    if min_v[j] < delta {
+                        delta = min_v[j];
+                        j1 = j;
+                    }
+                }
+            }
+            for j in 0..=m {
+                if used[j] {
+                    u[matched_row[j]] += delta;
+                    v[j] -= delta;
+                } else {
+                    min_v[j] -= delta;
+                }
+            }
+            j0 = j1;
+            if matched_row[j0] == 0 {
+                break;
+            }
+        }
+        loop {
+            let j1 = way[j0];
+            matched_row[j0] = matched_row[j1];
+            j0 = j1;
+            if j0 == 0 {
+                break;
+            }
+        }
+    }
+    let mut result = vec![None; rows];
+    for (j, &row) in matched_row.iter().enumerate().skip(1) {
+        if row != 0 {
+            let (i, jj) = (row - 1, j - 1);
+            if transposed {
+                result[jj] = Some(i);
+            } else {
+                result[i] = Some(jj);
+            }
+        }
+    }
+    result
+}
+
+/// Mean of the joint-wise Euclidean distances between two poses of the same joints.
+pub fn mean_joint_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    let d: f64 = a.iter().zip(b).map(|(p, q)| distance(p, q)).sum();
+    d / a.len().max(1) as f64
+}
+
+fn distance(p: &[f64; 3], q: &[f64; 3]) -> f64 {
+    ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+}
+
+/// COCO's per-keypoint OKS constants (sigmas) for COCO-17.
+pub const COCO17_SIGMAS: [f64; 17] = [
+    0.026, 0.025, 0.025, 0.035, 0.035, 0.079, 0.079, 0.072, 0.072, 0.062, 0.062, 0.107, 0.107,
+    0.087, 0.087, 0.089, 0.089,
+];
+
+/// Object keypoint similarity of predicted pixels against labelled ones (COCO's definition):
+/// `mean over visible k of exp(-d_k² / (2 s² κ_k²))` with `s²` the object's area and
+/// `κ_k = 2 σ_k`. `visible[k]` selects the labelled keypoints; `None` when none is visible.
+pub fn oks(
+    pred: &[[f64; 2]],
+    label: &[[f64; 2]],
+    visible: &[bool],
+    sigmas: &[f64],
+    area: f64,
+) -> Option<f64> {
+    let mut total = 0.0;
+    let mut count = 0;
+    for k in 0..label.len() {
+        if !visible[k] {
+            continue;
+        }
+        let d2 = (pred[k][0] - label[k][0]).powi(2) + (pred[k][1] - label[k][1]).powi(2);
+        let kappa = 2.0 * sigmas[k];
+        total += (-d2 / (2.0 * area.max(f64::EPSILON) * kappa * kappa)).exp();
+        count += 1;
+    }
+    (count > 0).then(|| total / count as f64)
+}
+
+/// The axis-aligned box enclosing some 3D points: `(centre, edge lengths)`.
+pub fn enclosing_box(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (
+        std::array::from_fn(|a| (lo[a] + hi[a]) / 2.0),
+        std::array::from_fn(|a| hi[a] - lo[a]),
+    )
+}
+
+/// A sum and a count: merged by adding both, read as their ratio.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Mean {
+    /// Sum of the values.
+    pub sum: f64,
+    /// Number of values.
+    pub count: u64,
+}
+
+impl Mean {
+    /// Adds one value.
+    pub fn add(&mut self, v: f64) {
+        self.sum += v;
+        self.count += 1;
+    }
+
+    /// Adds another mean's values.
+    pub fn merge(&mut self, other: &Mean) {
+        self.sum += other.sum;
+        self.count += other.count;
+    }
+
+    /// The mean, or `None` without values.
+    pub fn value(&self) -> Option<f64> {
+        (self.count > 0).then(|| self.sum / self.count as f64)
+    }
+}
