@@ -156,6 +156,9 @@ impl Encoder {
         ver: &ViewGeometry,
         mut record: impl FnMut(usize, &Tensor, &Tensor),
     ) -> Result<(Tensor, Tensor)> {
+        if hor.levels == ver.levels {
+            return self.forward_stacked(x_hor, x_ver, hor, record);
+        }
         for (i, layer) in self.layers.iter().enumerate() {
             let q_hor = x_hor.broadcast_add(&hor.pos)?;
             let q_ver = x_ver.broadcast_add(&ver.pos)?;
@@ -172,5 +175,31 @@ impl Encoder {
             record(i, &x_hor, &x_ver);
         }
         Ok((x_hor, x_ver))
+    }
+
+    /// The same layers when both views have one geometry: the views are stacked along the batch
+    /// (`[hor; ver]` attending to `[ver; hor]`), halving the number of operations.
+    fn forward_stacked(
+        &self,
+        x_hor: Tensor,
+        x_ver: Tensor,
+        geom: &ViewGeometry,
+        mut record: impl FnMut(usize, &Tensor, &Tensor),
+    ) -> Result<(Tensor, Tensor)> {
+        let b = x_hor.dim(0)?;
+        let mut x = Tensor::cat(&[&x_hor, &x_ver], 0)?;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let swapped = Tensor::cat(&[x.narrow(0, b, b)?, x.narrow(0, 0, b)?], 0)?;
+            let q = x.broadcast_add(&geom.pos)?;
+            let a = layer
+                .cross_attn
+                .forward(&q, &geom.reference, &swapped, &self.hor_values)?;
+            x = layer.residual(&x, &a)?;
+            record(i, &x.narrow(0, 0, b)?, &x.narrow(0, b, b)?);
+        }
+        Ok((
+            x.narrow(0, 0, b)?.contiguous()?,
+            x.narrow(0, b, b)?.contiguous()?,
+        ))
     }
 }

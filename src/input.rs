@@ -79,6 +79,27 @@ fn read_view<R: Read + Seek>(
         "[{frames}, {}, {}] or [B, {frames}, {}, {}]",
         map[0], map[1], map[0], map[1]
     );
+    let batch_of = |shape: &[usize]| match *shape {
+        [t, d, l] if t == frames && [d, l] == map => Some(1),
+        [b, t, d, l] if t == frames && [d, l] == map && b > 0 => Some(b),
+        _ => None,
+    };
+    let (shape, data) = read_float_array(npz, key, |shape| match batch_of(shape) {
+        Some(_) => Ok(()),
+        None => Err(format!("has shape {shape:?}, expected {expected}")),
+    })?;
+    let batch = batch_of(&shape).expect("checked before reading");
+    Array4::from_shape_vec((batch, frames, map[0], map[1]), data)
+        .map_err(|e| format!("key `{key}`: {e}"))
+}
+
+/// Reads the float array `key` (f16, f32 or f64, C order) as f32 after `check` accepts its
+/// shape; refuses data larger than the archive holds (or than 2 GiB). Errors name the key.
+pub(crate) fn read_float_array<R: Read + Seek>(
+    npz: &mut NpzArchive<R>,
+    key: &str,
+    check: impl FnOnce(&[usize]) -> std::result::Result<(), String>,
+) -> std::result::Result<(Vec<usize>, Vec<f32>), String> {
     let stored_size = npz
         .zip_archive()
         .by_name(&npyz::npz::file_name_from_array_name(key))
@@ -89,15 +110,7 @@ fn read_view<R: Read + Seek>(
         .map_err(|e| format!("key `{key}`: not a readable array: {e}"))?
         .ok_or_else(|| format!("key `{key}` is missing"))?;
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
-    let batch = match *shape.as_slice() {
-        [t, d, l] if t == frames && [d, l] == map => 1,
-        [b, t, d, l] if t == frames && [d, l] == map && b > 0 => b,
-        _ => {
-            return Err(format!(
-                "key `{key}` has shape {shape:?}, expected {expected}"
-            ))
-        }
-    };
+    check(&shape).map_err(|e| format!("key `{key}` {e}"))?;
     if npy.order() != npyz::Order::C {
         return Err(format!(
             "key `{key}` is in Fortran order; save it in C order"
@@ -127,8 +140,7 @@ fn read_view<R: Read + Seek>(
     }
     let data = read_floats(npy, item)
         .map_err(|e| format!("key `{key}`: truncated or corrupt data: {e}"))?;
-    Array4::from_shape_vec((batch, frames, map[0], map[1]), data)
-        .map_err(|e| format!("key `{key}`: {e}"))
+    Ok((shape, data))
 }
 
 fn read_floats<R: Read>(npy: NpyFile<R>, item: u64) -> std::io::Result<Vec<f32>> {

@@ -7,6 +7,7 @@
 mod backbone;
 pub mod config;
 pub mod coords;
+pub mod data;
 mod decoder;
 mod encoder;
 pub mod error;

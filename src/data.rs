@@ -1,0 +1,227 @@
+//! Dataset readers. MMVR (Rahman et al., ECCV 2024) in its own per-frame layout:
+//! `P1|P2/dXsY/NNN/FFFFF_{radar,pose,bbox,meta}.npz`.
+//!
+//! - `_radar.npz`: `hm_hori`, `hm_vert` `(256, 128)` float32 linear power; rows are depth (row 0
+//!   is far, 8 m), columns azimuth x in [-1, 4] m / elevation y in [-2, 3] m. `hm_vert` holds NaN.
+//! - `_pose.npz`: `kp` `(n, 17, 3)`: COCO-17 image pixels (u, v) and a confidence, 640 x 480.
+//! - `_bbox.npz`: `bbox_hori`, `bbox_vert` `(n, 4)` `[col0, row0, col1, row1]` in heatmap pixel
+//!   coordinates (edges: a coordinate c on an axis of n bins is the normalised `c / n`).
+//!
+//! Frames are grouped T at a time ending at the current one; at the start of a segment a missing
+//! earlier frame is replaced by the current one (RETR's convention: with T = 4 the segment's
+//! second frame is stacked as `[1, 1, 0, 1]`).
+
+use std::path::{Path, PathBuf};
+
+use ndarray::{Array2, Array4};
+use npyz::npz::NpzArchive;
+
+use crate::coords::Calibration;
+use crate::error::{require_file, Error, Result};
+
+/// The labels and heatmaps of one MMVR frame.
+#[derive(Clone, Debug)]
+pub struct MmvrFrame {
+    /// Horizontal heatmap `[256, 128]`, raw power.
+    pub hor: Array2<f32>,
+    /// Vertical heatmap `[256, 128]`, raw power.
+    pub ver: Array2<f32>,
+    /// Per person, 17 keypoints `(u, v, confidence)` in image pixels (empty without a pose file).
+    pub keypoints: Vec<[[f32; 3]; 17]>,
+    /// Per person, the horizontal-heatmap box `[col0, row0, col1, row1]`.
+    pub bbox_hor: Vec<[f32; 4]>,
+    /// Per person, the vertical-heatmap box `[col0, row0, col1, row1]`.
+    pub bbox_ver: Vec<[f32; 4]>,
+}
+
+/// A 3D box in metric radar coordinates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Box3 {
+    /// Centre (x, y, z), metres.
+    pub centre: [f64; 3],
+    /// Edge lengths along x, y, z, metres.
+    pub size: [f64; 3],
+}
+
+/// One segment folder (`NNN`) and its frame numbers, sorted.
+#[derive(Clone, Debug)]
+pub struct MmvrSegment {
+    /// The folder.
+    pub dir: PathBuf,
+    /// Frame numbers that have a `_radar.npz`.
+    pub frames: Vec<u32>,
+}
+
+impl MmvrSegment {
+    /// Lists the frames of a segment folder.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let entries = std::fs::read_dir(dir).map_err(|source| Error::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        let mut frames = Vec::new();
+        for entry in entries {
+            let entry = entry.map_err(|source| Error::Io {
+                path: dir.to_path_buf(),
+                source,
+            })?;
+            let name = entry.file_name();
+            let Some(stem) = name.to_str().and_then(|n| n.strip_suffix("_radar.npz")) else {
+                continue;
+            };
+            if let Ok(frame) = stem.parse::<u32>() {
+                frames.push(frame);
+            }
+        }
+        frames.sort_unstable();
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            frames,
+        })
+    }
+
+    /// The frame numbers stacked for position `index`: `t` frames ending at it, a missing earlier
+    /// frame replaced by the current one.
+    pub fn stack(&self, index: usize, t: usize) -> Vec<u32> {
+        (0..t)
+            .map(|k| {
+                let back = t - 1 - k;
+                let i = if back > index { index } else { index - back };
+                self.frames[i]
+            })
+            .collect()
+    }
+
+    /// Reads frame `frame` of the segment.
+    pub fn frame(&self, frame: u32) -> Result<MmvrFrame> {
+        read_frame(&self.dir, frame)
+    }
+
+    /// The raw heatmaps `[1, T, 256, 128]` of both views for position `index`.
+    pub fn heatmaps(&self, index: usize, t: usize) -> Result<(Array4<f32>, Array4<f32>)> {
+        let frames: Vec<MmvrFrame> = self
+            .stack(index, t)
+            .into_iter()
+            .map(|f| self.frame(f))
+            .collect::<Result<_>>()?;
+        let (rows, cols) = frames[0].hor.dim();
+        let mut hor = Array4::zeros((1, t, rows, cols));
+        let mut ver = Array4::zeros((1, t, rows, cols));
+        for (k, f) in frames.iter().enumerate() {
+            if f.hor.dim() != (rows, cols) || f.ver.dim() != (rows, cols) {
+                return Err(Error::Input(format!(
+                    "{}: frames of one segment differ in shape",
+                    self.dir.display()
+                )));
+            }
+            hor.slice_mut(ndarray::s![0, k, .., ..]).assign(&f.hor);
+            ver.slice_mut(ndarray::s![0, k, .., ..]).assign(&f.ver);
+        }
+        Ok((hor, ver))
+    }
+}
+
+/// The recording day of an MMVR path (`.../d5s2/...` -> 5), which selects the preprocessing.
+pub fn recording_day(path: &Path) -> Option<u32> {
+    path.components().find_map(|c| {
+        let s = c.as_os_str().to_str()?;
+        let rest = s.strip_prefix('d')?;
+        let (day, session) = rest.split_once('s')?;
+        session.parse::<u32>().ok()?;
+        day.parse().ok()
+    })
+}
+
+/// Reads frame `frame` (`FFFFF`) of a segment folder; the pose and box files are optional.
+pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
+    let file = |kind: &str| dir.join(format!("{frame:05}_{kind}.npz"));
+    let radar = file("radar");
+    require_file(&radar)?;
+    let mut npz = open(&radar)?;
+    let hor = read_f32(&mut npz, &radar, "hm_hori")?;
+    let ver = read_f32(&mut npz, &radar, "hm_vert")?;
+    let (hor, ver) = (
+        to_2d(&radar, "hm_hori", hor)?,
+        to_2d(&radar, "hm_vert", ver)?,
+    );
+    let mut keypoints = Vec::new();
+    let pose = file("pose");
+    if pose.is_file() {
+        let (shape, data) = read_f32(&mut open(&pose)?, &pose, "kp")?;
+        if shape.len() != 3 || shape[1] != 17 || shape[2] != 3 {
+            return Err(bad(&pose, "kp", &shape, "(n, 17, 3)"));
+        }
+        keypoints = data
+            .chunks(51)
+            .map(|p| std::array::from_fn(|k| [p[3 * k], p[3 * k + 1], p[3 * k + 2]]))
+            .collect();
+    }
+    let (mut bbox_hor, mut bbox_ver) = (Vec::new(), Vec::new());
+    let bbox = file("bbox");
+    if bbox.is_file() {
+        let mut npz = open(&bbox)?;
+        for (key, out) in [("bbox_hori", &mut bbox_hor), ("bbox_vert", &mut bbox_ver)] {
+            let (shape, data) = read_f32(&mut npz, &bbox, key)?;
+            if shape.len() != 2 || shape[1] != 4 {
+                return Err(bad(&bbox, key, &shape, "(n, 4)"));
+            }
+            *out = data.chunks(4).map(|b| [b[0], b[1], b[2], b[3]]).collect();
+        }
+    }
+    Ok(MmvrFrame {
+        hor,
+        ver,
+        keypoints,
+        bbox_hor,
+        bbox_ver,
+    })
+}
+
+/// The 3D box of one person from its two heatmap boxes: x from the horizontal box's columns,
+/// y from the vertical box's columns, z from the rows of both (their union).
+pub fn box_3d(
+    hor: [f32; 4],
+    ver: [f32; 4],
+    map: [usize; 2],
+    lateral: [usize; 2],
+    calib: &Calibration,
+) -> Box3 {
+    let (rows, cols_x, cols_y) = (map[0] as f64, lateral[0] as f64, lateral[1] as f64);
+    let [hc0, hr0, hc1, hr1] = hor.map(f64::from);
+    let [vc0, vr0, vc1, vr1] = ver.map(f64::from);
+    let lo = calib.to_radar([hc0 / cols_x, vc0 / cols_y, hr0.min(vr0) / rows]);
+    let hi = calib.to_radar([hc1 / cols_x, vc1 / cols_y, hr1.max(vr1) / rows]);
+    Box3 {
+        centre: std::array::from_fn(|a| (lo[a] + hi[a]) / 2.0),
+        size: std::array::from_fn(|a| (hi[a] - lo[a]).abs()),
+    }
+}
+
+fn open(path: &Path) -> Result<NpzArchive<std::io::BufReader<std::fs::File>>> {
+    NpzArchive::open(path)
+        .map_err(|e| Error::Input(format!("{}: not a readable .npz: {e}", path.display())))
+}
+
+fn bad(path: &Path, key: &str, shape: &[usize], expected: &str) -> Error {
+    Error::Input(format!(
+        "{}: key `{key}` has shape {shape:?}, expected {expected}",
+        path.display()
+    ))
+}
+
+fn read_f32<R: std::io::Read + std::io::Seek>(
+    npz: &mut NpzArchive<R>,
+    path: &Path,
+    key: &str,
+) -> Result<(Vec<usize>, Vec<f32>)> {
+    crate::input::read_float_array(npz, key, |_| Ok(()))
+        .map_err(|m| Error::Input(format!("{}: {m}", path.display())))
+}
+
+fn to_2d(path: &Path, key: &str, (shape, data): (Vec<usize>, Vec<f32>)) -> Result<Array2<f32>> {
+    match *shape.as_slice() {
+        [rows, cols] => Array2::from_shape_vec((rows, cols), data)
+            .map_err(|e| Error::Input(format!("{}: {key}: {e}", path.display()))),
+        _ => Err(bad(path, key, &shape, "(rows, cols)")),
+    }
+}
