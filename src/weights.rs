@@ -199,7 +199,15 @@ impl<'a> Scope<'a> {
         let found = self.store.tensors.get(&full);
         self.store.used.borrow_mut().insert(full.clone());
         match found {
-            Some(t) if t.dims() == shape => t.clone(),
+            Some(t) if t.dims() == shape => {
+                if !all_finite(t) {
+                    self.store
+                        .problems
+                        .borrow_mut()
+                        .push(format!("{full}: holds NaN or infinity"));
+                }
+                t.clone()
+            }
             Some(t) => {
                 self.store
                     .problems
@@ -250,6 +258,12 @@ fn random_tensor(name: &str, shape: &[usize], state: &mut u64) -> Tensor {
         })
         .collect();
     Tensor::from_vec(data, shape, &Device::Cpu).expect("a tensor of its own shape")
+}
+
+fn all_finite(t: &Tensor) -> bool {
+    t.flatten_all()
+        .and_then(|f| f.to_vec1::<f32>())
+        .is_ok_and(|v| v.iter().all(|x| x.is_finite()))
 }
 
 fn zeros(shape: &[usize]) -> Tensor {

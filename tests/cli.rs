@@ -459,6 +459,23 @@ fn nan_and_inf_never_reach_the_output() {
 }
 
 #[test]
+fn huge_values_are_an_error_not_nan_in_the_output() {
+    let dir = scratch("huge");
+    let input = dir.join("huge.npz");
+    let hor = vec![3.0e38f32; 4 * 32 * 48];
+    let ver = values(4 * 32 * 40, 2);
+    write_npz(
+        &input,
+        &[
+            ("hor", &[4, 32, 48], Data::F32(hor)),
+            ("ver", &[4, 32, 40], Data::F32(ver)),
+        ],
+        true,
+    );
+    assert_bad(&dir, &input, 2, &["not finite"]);
+}
+
+#[test]
 fn bad_usage_and_bad_model_files_exit_2() {
     let dir = scratch("usage");
     let input = dir.join("in.npz");

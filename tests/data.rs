@@ -10,7 +10,8 @@ fn sample() -> PathBuf {
 }
 
 fn calibration() -> Calibration {
-    Calibration::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/calib.json")).unwrap()
+    Calibration::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/calib.json"))
+        .unwrap()
 }
 
 #[test]
@@ -21,7 +22,9 @@ fn reads_the_real_frame() {
     assert_eq!(frame.ver.iter().filter(|v| v.is_nan()).count(), 63);
     assert_eq!(frame.hor.iter().filter(|v| v.is_nan()).count(), 0);
     assert_eq!(frame.keypoints.len(), 1);
-    assert!(frame.keypoints[0].iter().all(|k| (0.0..640.0).contains(&k[0]) && (0.0..480.0).contains(&k[1])));
+    assert!(frame.keypoints[0]
+        .iter()
+        .all(|k| (0.0..640.0).contains(&k[0]) && (0.0..480.0).contains(&k[1])));
     assert_eq!(frame.bbox_hor, vec![[32.0, 167.0, 48.0, 190.5]]);
     assert_eq!(frame.bbox_ver, vec![[24.5, 167.0, 67.5, 190.5]]);
 }
@@ -29,7 +32,13 @@ fn reads_the_real_frame() {
 #[test]
 fn the_3d_box_follows_both_heatmap_boxes() {
     let frame = read_frame(&sample(), 383).unwrap();
-    let b = box_3d(frame.bbox_hor[0], frame.bbox_ver[0], [256, 128], [128, 128], &calibration());
+    let b = box_3d(
+        frame.bbox_hor[0],
+        frame.bbox_ver[0],
+        [256, 128],
+        [128, 128],
+        &calibration(),
+    );
     // x: columns 32..48 of 128 over [-1, 4] m -> 0.25..0.875; y: 24.5..67.5 over [-2, 3] m ->
     // -1.043..0.637; z: rows 167..190.5 of 256 over [8, 0] m -> 2.781..2.047.
     let close = |a: f64, b: f64| assert!((a - b).abs() < 1e-9, "{a} vs {b}");
@@ -49,7 +58,10 @@ fn segments_stack_frames_like_retr() {
     let (hor, ver) = seg.heatmaps(0, 4).unwrap();
     assert_eq!(hor.shape(), &[1, 4, 256, 128]);
     assert_eq!(ver.shape(), &[1, 4, 256, 128]);
-    let synthetic = MmvrSegment { dir: sample(), frames: vec![0, 1, 2, 3, 4] };
+    let synthetic = MmvrSegment {
+        dir: sample(),
+        frames: vec![0, 1, 2, 3, 4],
+    };
     assert_eq!(synthetic.stack(1, 4), vec![1, 1, 0, 1]);
     assert_eq!(synthetic.stack(0, 4), vec![0, 0, 0, 0]);
     assert_eq!(synthetic.stack(4, 4), vec![1, 2, 3, 4]);
@@ -57,7 +69,10 @@ fn segments_stack_frames_like_retr() {
 
 #[test]
 fn recording_days_come_from_the_path() {
-    assert_eq!(recording_day(Path::new("mmvr/P1/d5s2/000/00383_radar.npz")), Some(5));
+    assert_eq!(
+        recording_day(Path::new("mmvr/P1/d5s2/000/00383_radar.npz")),
+        Some(5)
+    );
     assert_eq!(recording_day(Path::new("mmvr/P2/d12s1/003")), Some(12));
     assert_eq!(recording_day(Path::new("mmvr/sample/00383")), None);
 }
@@ -70,5 +85,8 @@ fn a_missing_or_broken_frame_is_an_error_naming_it() {
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(dir.join("00007_radar.npz"), b"not a zip").unwrap();
     let err = read_frame(&dir, 7).unwrap_err().to_string();
-    assert!(err.contains("00007_radar.npz") && err.contains("not a readable .npz"), "{err}");
+    assert!(
+        err.contains("00007_radar.npz") && err.contains("not a readable .npz"),
+        "{err}"
+    );
 }

@@ -60,6 +60,27 @@ fn every_offending_tensor_is_named() {
 }
 
 #[test]
+fn weights_with_nan_or_infinity_are_refused() {
+    let (mut tensors, cfg) = fixture_tensors("tiny");
+    for (name, value) in [
+        ("level_embed", f32::NAN),
+        ("pose_decoder.class_head.bias", f32::INFINITY),
+    ] {
+        let i = tensors.iter().position(|(n, _)| n == name).unwrap();
+        let t = &tensors[i].1;
+        tensors[i].1 = Tensor::full(value, t.dims(), &Device::Cpu).unwrap();
+    }
+    let path = temp("nan.safetensors");
+    write_safetensors(&path, &tensors, DType::F32, Some(&cfg.to_json()));
+    let err = load_err(&path);
+    assert!(err.contains("level_embed: holds NaN or infinity"), "{err}");
+    assert!(
+        err.contains("pose_decoder.class_head.bias: holds NaN or infinity"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_config_that_does_not_fit_the_tensors_is_refused() {
     let (tensors, _) = fixture_tensors("tiny");
     let json = config_with(|c| {
