@@ -1,5 +1,6 @@
-//! Dataset readers. MMVR (Rahman et al., ECCV 2024) in its own per-frame layout:
-//! `P1|P2/dXsY/NNN/FFFFF_{radar,pose,bbox,meta}.npz`.
+//! Dataset readers, each in the dataset's own on-disk layout.
+//!
+//! **MMVR** (Rahman et al., ECCV 2024): `P1|P2/dXsY/NNN/FFFFF_{radar,pose,bbox,meta}.npz`.
 //!
 //! - `_radar.npz`: `hm_hori`, `hm_vert` `(256, 128)` float32 linear power; rows are depth (row 0
 //!   is far, 8 m), columns azimuth x in [-1, 4] m / elevation y in [-2, 3] m. `hm_vert` holds NaN.
@@ -10,6 +11,14 @@
 //! Frames are grouped T at a time ending at the current one; at the start of a segment a missing
 //! earlier frame is replaced by the current one (RETR's convention: with T = 4 the segment's
 //! second frame is stacked as `[1, 1, 0, 1]`).
+//!
+//! **HIBER**: `CATEGORY/{HORIZONTAL,VERTICAL}_HEATMAPS/EE_GG/FFFF.npy`, each two consecutive radar
+//! frames (20 fps) as `(2, 160, 200)` float64 (older releases: `(160, 200, 2)`), and per sequence
+//! `CATEGORY/ANNOTATIONS/{2DPOSE,3DPOSE}/EE_GG.npy` `(frames, n, 14, 2|3)` and
+//! `CATEGORY/ANNOTATIONS/BOUNDINGBOX/{HORIZONTAL,VERTICAL}/EE_GG.npy` `(frames, n, 4)`; annotation
+//! index i belongs to heatmap file i. The joint order is believed to be the first 14 of
+//! OpenPose's COCO-18 (nose, neck, R shoulder, R elbow, R wrist, L shoulder, L elbow, L wrist,
+//! R hip, R knee, R ankle, L hip, L knee, L ankle); left and right are unverified.
 
 use std::path::{Path, PathBuf};
 
@@ -224,4 +233,179 @@ fn to_2d(path: &Path, key: &str, (shape, data): (Vec<usize>, Vec<f32>)) -> Resul
             .map_err(|e| Error::Input(format!("{}: {key}: {e}", path.display()))),
         _ => Err(bad(path, key, &shape, "(rows, cols)")),
     }
+}
+
+/// One HIBER sequence (`EE_GG`) of a category folder.
+#[derive(Clone, Debug)]
+pub struct HiberSequence {
+    /// The category folder (`WALK`, `MULTI`, ...).
+    pub dir: PathBuf,
+    /// The sequence name, `EE_GG`.
+    pub name: String,
+    /// Heatmap file numbers present in both views, sorted.
+    pub files: Vec<u32>,
+}
+
+/// A HIBER annotation array: its shape and values.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Annotation {
+    /// `(frames, n, 14, 2|3)` for poses, `(frames, n, 4)` for boxes.
+    pub shape: Vec<usize>,
+    /// Values, row-major.
+    pub data: Vec<f32>,
+}
+
+impl HiberSequence {
+    /// Lists the heatmap files of sequence `name` in a category folder.
+    pub fn open(dir: &Path, name: &str) -> Result<Self> {
+        let list = |view: &str| -> Result<Vec<u32>> {
+            let folder = dir.join(format!("{view}_HEATMAPS")).join(name);
+            let entries = std::fs::read_dir(&folder).map_err(|source| Error::Io {
+                path: folder.clone(),
+                source,
+            })?;
+            let mut files: Vec<u32> = entries
+                .filter_map(|e| {
+                    e.ok()?
+                        .file_name()
+                        .to_str()?
+                        .strip_suffix(".npy")?
+                        .parse()
+                        .ok()
+                })
+                .collect();
+            files.sort_unstable();
+            Ok(files)
+        };
+        let hor = list("HORIZONTAL")?;
+        let ver = list("VERTICAL")?;
+        let files = hor
+            .into_iter()
+            .filter(|f| ver.binary_search(f).is_ok())
+            .collect();
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            name: name.to_string(),
+            files,
+        })
+    }
+
+    fn view_frames(&self, view: &str, file: u32) -> Result<Array2Pair> {
+        let path = self
+            .dir
+            .join(format!("{view}_HEATMAPS"))
+            .join(&self.name)
+            .join(format!("{file:04}.npy"));
+        let (shape, data) = read_npy(&path)?;
+        match *shape.as_slice() {
+            [2, rows, cols] => Ok(Array2Pair::from_frames_first(rows, cols, data)),
+            [rows, cols, 2] => Ok(Array2Pair::from_frames_last(rows, cols, &data)),
+            _ => Err(bad(
+                &path,
+                "array",
+                &shape,
+                "(2, rows, cols) or (rows, cols, 2)",
+            )),
+        }
+    }
+
+    /// The raw heatmaps `[1, T, rows, cols]` of both views for heatmap file position `index`:
+    /// the T radar frames ending with that file's second frame; a frame before the sequence's
+    /// start is replaced by that last frame.
+    pub fn heatmaps(&self, index: usize, t: usize) -> Result<(Array4<f32>, Array4<f32>)> {
+        let last = 2 * index + 1;
+        let frames: Vec<usize> = (0..t)
+            .map(|k| last.checked_sub(t - 1 - k).unwrap_or(last))
+            .collect();
+        let mut out = Vec::with_capacity(2);
+        for view in ["HORIZONTAL", "VERTICAL"] {
+            let mut files = std::collections::BTreeMap::new();
+            for &f in &frames {
+                if let std::collections::btree_map::Entry::Vacant(e) = files.entry(f / 2) {
+                    e.insert(self.view_frames(view, self.files[f / 2])?);
+                }
+            }
+            let mut maps: Option<Array4<f32>> = None;
+            for (k, &f) in frames.iter().enumerate() {
+                let frame = &files[&(f / 2)].frames[f % 2];
+                let m =
+                    maps.get_or_insert_with(|| Array4::zeros((1, t, frame.nrows(), frame.ncols())));
+                if m.shape()[2..] != [frame.nrows(), frame.ncols()] {
+                    return Err(Error::Input(format!(
+                        "{}: {view} heatmaps of one sequence differ in shape",
+                        self.name
+                    )));
+                }
+                m.slice_mut(ndarray::s![0, k, .., ..]).assign(frame);
+            }
+            out.push(maps.expect("t >= 1 frames"));
+        }
+        let ver = out.pop().expect("two views");
+        Ok((out.pop().expect("two views"), ver))
+    }
+
+    /// An annotation of the sequence: `"2DPOSE"`, `"3DPOSE"`, `"BOUNDINGBOX/HORIZONTAL"` or
+    /// `"BOUNDINGBOX/VERTICAL"`.
+    pub fn annotation(&self, kind: &str) -> Result<Annotation> {
+        let path = self
+            .dir
+            .join("ANNOTATIONS")
+            .join(kind)
+            .join(format!("{}.npy", self.name));
+        let (shape, data) = read_npy(&path)?;
+        let ok = match kind {
+            "2DPOSE" => shape.len() == 4 && shape[2] == 14 && shape[3] == 2,
+            "3DPOSE" => shape.len() == 4 && shape[2] == 14 && shape[3] == 3,
+            _ => shape.len() == 3 && shape[2] == 4,
+        };
+        if !ok {
+            return Err(bad(
+                &path,
+                kind,
+                &shape,
+                "(frames, n, 14, 2|3) or (frames, n, 4)",
+            ));
+        }
+        Ok(Annotation { shape, data })
+    }
+}
+
+/// The two radar frames of one HIBER heatmap file.
+struct Array2Pair {
+    frames: [Array2<f32>; 2],
+}
+
+impl Array2Pair {
+    fn from_frames_first(rows: usize, cols: usize, data: Vec<f32>) -> Self {
+        let (a, b) = data.split_at(rows * cols);
+        let frame = |d: &[f32]| {
+            Array2::from_shape_vec((rows, cols), d.to_vec()).expect("sized by the shape")
+        };
+        Self {
+            frames: [frame(a), frame(b)],
+        }
+    }
+
+    fn from_frames_last(rows: usize, cols: usize, data: &[f32]) -> Self {
+        let frame =
+            |k: usize| Array2::from_shape_fn((rows, cols), |(r, c)| data[(r * cols + c) * 2 + k]);
+        Self {
+            frames: [frame(0), frame(1)],
+        }
+    }
+}
+
+/// Reads a standalone `.npy` float array (f16, f32 or f64) as f32, refusing data larger than
+/// the file.
+fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    require_file(path)?;
+    let fail = |m: String| Error::Input(format!("{}: {m}", path.display()));
+    let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let file = std::fs::File::open(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let npy = npyz::NpyFile::new(std::io::BufReader::new(file))
+        .map_err(|e| fail(format!("not a readable .npy: {e}")))?;
+    crate::input::decode_array(npy, size, "array", |_| Ok(())).map_err(fail)
 }

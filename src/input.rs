@@ -109,6 +109,17 @@ pub(crate) fn read_float_array<R: Read + Seek>(
         .by_name(key)
         .map_err(|e| format!("key `{key}`: not a readable array: {e}"))?
         .ok_or_else(|| format!("key `{key}` is missing"))?;
+    decode_array(npy, stored_size, key, check)
+}
+
+/// Decodes an opened float array after `check` accepts its shape, refusing data larger than
+/// `stored_size` bytes (what the container holds) or than 2 GiB.
+pub(crate) fn decode_array<R: Read>(
+    npy: NpyFile<R>,
+    stored_size: u64,
+    key: &str,
+    check: impl FnOnce(&[usize]) -> std::result::Result<(), String>,
+) -> std::result::Result<(Vec<usize>, Vec<f32>), String> {
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
     check(&shape).map_err(|e| format!("key `{key}` {e}"))?;
     if npy.order() != npyz::Order::C {

@@ -27,8 +27,19 @@ impl Linear {
         Self(candle_nn::Linear::new(weight, Some(bias)))
     }
 
+    /// `x W^T + b` over the last dimension. Leading dimensions are flattened first, so that the
+    /// product is one sgemm rather than one per batch entry.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.0.forward(x)?)
+        let dims = x.dims();
+        let (lead, d_in) = dims.split_at(dims.len() - 1);
+        if lead.len() <= 1 {
+            return Ok(self.0.forward(x)?);
+        }
+        let rows: usize = lead.iter().product();
+        let y = self.0.forward(&x.reshape((rows, d_in[0]))?)?;
+        let mut out_dims = lead.to_vec();
+        out_dims.push(y.dim(1)?);
+        Ok(y.reshape(out_dims)?)
     }
 }
 

@@ -90,3 +90,101 @@ fn a_missing_or_broken_frame_is_an_error_naming_it() {
         "{err}"
     );
 }
+
+mod hiber {
+    use std::path::Path;
+
+    use npyz::WriterBuilder;
+    use raptr::data::HiberSequence;
+
+    fn write_npy(path: &Path, shape: &[u64], data: &[f64]) {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let file = std::fs::File::create(path).unwrap();
+        let mut w = npyz::WriteOptions::<f64>::new()
+            .default_dtype()
+            .shape(shape)
+            .writer(file)
+            .begin_nd()
+            .unwrap();
+        w.extend(data.iter().copied()).unwrap();
+        w.finish().unwrap();
+    }
+
+    /// A HIBER-layout category with one sequence of 3 heatmap files of 4 x 5 maps. Value of
+    /// radar frame f at (r, c): 100 f + 10 r + c (horizontal), negated (vertical). The
+    /// horizontal files use `(2, rows, cols)`, the vertical ones the older `(rows, cols, 2)`.
+    fn fixture(root: &Path) {
+        let value = |f: usize, r: usize, c: usize| (100 * f + 10 * r + c) as f64;
+        for file in 0..3 {
+            let mut first = Vec::new();
+            let mut last = Vec::new();
+            for k in 0..2 {
+                for r in 0..4 {
+                    for c in 0..5 {
+                        first.push(value(2 * file + k, r, c));
+                    }
+                }
+            }
+            for r in 0..4 {
+                for c in 0..5 {
+                    for k in 0..2 {
+                        last.push(-value(2 * file + k, r, c));
+                    }
+                }
+            }
+            write_npy(
+                &root.join(format!("WALK/HORIZONTAL_HEATMAPS/01_02/{file:04}.npy")),
+                &[2, 4, 5],
+                &first,
+            );
+            write_npy(
+                &root.join(format!("WALK/VERTICAL_HEATMAPS/01_02/{file:04}.npy")),
+                &[4, 5, 2],
+                &last,
+            );
+        }
+        let pose: Vec<f64> = (0..3 * 14 * 3).map(|i| i as f64 / 10.0).collect();
+        write_npy(
+            &root.join("WALK/ANNOTATIONS/3DPOSE/01_02.npy"),
+            &[3, 1, 14, 3],
+            &pose,
+        );
+        write_npy(
+            &root.join("WALK/ANNOTATIONS/BOUNDINGBOX/HORIZONTAL/01_02.npy"),
+            &[3, 1, 3],
+            &[0.0; 9],
+        );
+    }
+
+    #[test]
+    fn reads_both_layouts_and_stacks_frames() {
+        let root = std::env::temp_dir().join(format!("raptr-hiber-{}", std::process::id()));
+        fixture(&root);
+        let seq = HiberSequence::open(&root.join("WALK"), "01_02").unwrap();
+        assert_eq!(seq.files, vec![0, 1, 2]);
+        // File 2 holds radar frames 4 and 5: T = 4 ends with frames 2, 3, 4, 5.
+        let (hor, ver) = seq.heatmaps(2, 4).unwrap();
+        assert_eq!(hor.shape(), &[1, 4, 4, 5]);
+        for (k, f) in [2, 3, 4, 5].into_iter().enumerate() {
+            assert_eq!(hor[[0, k, 3, 4]], (100 * f + 34) as f32);
+            assert_eq!(ver[[0, k, 1, 2]], -((100 * f + 12) as f32));
+        }
+        // At the start, frames before the first are replaced by the last one (frame 1).
+        let (hor, _) = seq.heatmaps(0, 4).unwrap();
+        let firsts: Vec<f32> = (0..4).map(|k| hor[[0, k, 0, 0]]).collect();
+        assert_eq!(firsts, vec![100.0, 100.0, 0.0, 100.0]);
+        let pose = seq.annotation("3DPOSE").unwrap();
+        assert_eq!(pose.shape, vec![3, 1, 14, 3]);
+        assert_eq!(pose.data[5], 0.5);
+        let err = seq
+            .annotation("BOUNDINGBOX/HORIZONTAL")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("01_02.npy") && err.contains("[3, 1, 3]"),
+            "{err}"
+        );
+        let err = seq.annotation("2DPOSE").unwrap_err().to_string();
+        assert!(err.contains("2DPOSE/01_02.npy"), "{err}");
+    }
+}
