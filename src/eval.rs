@@ -182,3 +182,187 @@ impl Mean {
         (self.count > 0).then(|| self.sum / self.count as f64)
     }
 }
+
+/// A predicted pose as the evaluation sees it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prediction {
+    /// K joints in metric radar coordinates.
+    pub joints: Vec<[f64; 3]>,
+    /// K image pixels, when a camera is calibrated.
+    pub pixels: Option<Vec<[f64; 2]>>,
+}
+
+/// The metrics of an evaluation, as sums and counts: [`EvalReport::merge`] of shard reports
+/// gives exactly the report of the whole. Distances are metres; the table shows centimetres.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Joint names, in label order.
+    pub joint_names: Vec<String>,
+    /// Frames evaluated.
+    pub frames: u64,
+    /// Labelled people.
+    pub labelled: u64,
+    /// Reported people.
+    pub predicted: u64,
+    /// Matched pairs (Hungarian on the mean joint distance).
+    pub matched: u64,
+    /// Mean per-joint position error over matched pairs.
+    pub mpjpe: Mean,
+    /// The same, per joint.
+    pub per_joint: Vec<Mean>,
+    /// Mean absolute error per axis: horizontal (x), vertical (y), depth (z).
+    pub per_axis: [Mean; 3],
+    /// Distance between the centres of the boxes enclosing predicted and labelled joints.
+    pub box_centre: Mean,
+    /// Absolute edge-length error of those boxes, per axis.
+    pub box_edges: [Mean; 3],
+    /// Mean image-plane error of visible keypoints, pixels.
+    pub pixel_error: Mean,
+    /// Mean OKS of matched pairs (COCO-17 only).
+    pub oks: Mean,
+}
+
+impl EvalReport {
+    /// An empty report for `joint_names`.
+    pub fn new(joint_names: Vec<String>) -> Self {
+        let per_joint = vec![Mean::default(); joint_names.len()];
+        Self {
+            joint_names,
+            per_joint,
+            ..Self::default()
+        }
+    }
+
+    /// Adds one frame: predictions matched to labels (`label_pixels` per label: `(u, v, visible)`).
+    pub fn add_frame(
+        &mut self,
+        preds: &[Prediction],
+        labels: &[Vec<[f64; 3]>],
+        label_pixels: &[Vec<[f64; 3]>],
+    ) {
+        self.frames += 1;
+        self.labelled += labels.len() as u64;
+        self.predicted += preds.len() as u64;
+        let cost: Vec<Vec<f64>> = labels
+            .iter()
+            .map(|l| {
+                preds
+                    .iter()
+                    .map(|p| mean_joint_distance(&p.joints, l))
+                    .collect()
+            })
+            .collect();
+        for (li, pi) in assign(&cost).into_iter().enumerate() {
+            let Some(pi) = pi else { continue };
+            let (pred, label) = (&preds[pi], &labels[li]);
+            self.matched += 1;
+            for (k, (p, l)) in pred.joints.iter().zip(label).enumerate() {
+                let d = distance(p, l);
+                self.mpjpe.add(d);
+                self.per_joint[k].add(d);
+                for a in 0..3 {
+                    self.per_axis[a].add((p[a] - l[a]).abs());
+                }
+            }
+            let (pc, pe) = enclosing_box(&pred.joints);
+            let (lc, le) = enclosing_box(label);
+            self.box_centre.add(distance(&pc, &lc));
+            for a in 0..3 {
+                self.box_edges[a].add((pe[a] - le[a]).abs());
+            }
+            if let (Some(pixels), Some(lp)) = (&pred.pixels, label_pixels.get(li)) {
+                self.add_pixels(pixels, lp);
+            }
+        }
+    }
+
+    fn add_pixels(&mut self, pixels: &[[f64; 2]], label: &[[f64; 3]]) {
+        let visible: Vec<bool> = label.iter().map(|k| k[2] > 0.0).collect();
+        for (p, l) in pixels.iter().zip(label).filter(|(_, l)| l[2] > 0.0) {
+            self.pixel_error
+                .add(((p[0] - l[0]).powi(2) + (p[1] - l[1]).powi(2)).sqrt());
+        }
+        if label.len() == COCO17_SIGMAS.len() {
+            let lab: Vec<[f64; 2]> = label.iter().map(|k| [k[0], k[1]]).collect();
+            let vis: Vec<&[f64; 2]> = lab
+                .iter()
+                .zip(&visible)
+                .filter(|(_, v)| **v)
+                .map(|(k, _)| k)
+                .collect();
+            let span = |i: usize| {
+                let (lo, hi) = vis
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), k| {
+                        (lo.min(k[i]), hi.max(k[i]))
+                    });
+                (hi - lo).max(1.0)
+            };
+            if !vis.is_empty() {
+                if let Some(o) = oks(pixels, &lab, &visible, &COCO17_SIGMAS, span(0) * span(1)) {
+                    self.oks.add(o);
+                }
+            }
+        }
+    }
+
+    /// Adds another report (a shard of the same evaluation). Fails when the joints differ.
+    pub fn merge(&mut self, other: &EvalReport) -> std::result::Result<(), String> {
+        if other.joint_names != self.joint_names {
+            return Err("the reports have different joints".into());
+        }
+        self.frames += other.frames;
+        self.labelled += other.labelled;
+        self.predicted += other.predicted;
+        self.matched += other.matched;
+        self.mpjpe.merge(&other.mpjpe);
+        self.box_centre.merge(&other.box_centre);
+        self.pixel_error.merge(&other.pixel_error);
+        self.oks.merge(&other.oks);
+        for (a, b) in self.per_joint.iter_mut().zip(&other.per_joint) {
+            a.merge(b);
+        }
+        for a in 0..3 {
+            self.per_axis[a].merge(&other.per_axis[a]);
+            self.box_edges[a].merge(&other.box_edges[a]);
+        }
+        Ok(())
+    }
+
+    /// A markdown table shaped like the paper's Table 1 (cm), then the per-joint errors.
+    pub fn markdown(&self) -> String {
+        let cm = |m: &Mean| {
+            m.value()
+                .map_or("-".to_string(), |v| format!("{:.1}", v * 100.0))
+        };
+        let plain = |m: &Mean, digits: usize| {
+            m.value()
+                .map_or("-".to_string(), |v| format!("{v:.digits$}"))
+        };
+        let mut s = String::new();
+        s += "| frames | people | missed | spurious | MPJPE | h | v | d | box centre | box edge h | box edge v | box edge d | 2D px | OKS |\n";
+        s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            self.frames,
+            self.labelled,
+            self.labelled - self.matched,
+            self.predicted - self.matched,
+            cm(&self.mpjpe),
+            cm(&self.per_axis[0]),
+            cm(&self.per_axis[1]),
+            cm(&self.per_axis[2]),
+            cm(&self.box_centre),
+            cm(&self.box_edges[0]),
+            cm(&self.box_edges[1]),
+            cm(&self.box_edges[2]),
+            plain(&self.pixel_error, 1),
+            plain(&self.oks, 3),
+        );
+        s += "\n| joint | MPJPE (cm) |\n|---|---|\n";
+        for (name, m) in self.joint_names.iter().zip(&self.per_joint) {
+            s += &format!("| {name} | {} |\n", cm(m));
+        }
+        s
+    }
+}

@@ -8,6 +8,7 @@ mod backbone;
 pub mod config;
 pub mod coords;
 pub mod data;
+pub mod dataset;
 mod decoder;
 mod encoder;
 pub mod error;
@@ -19,6 +20,7 @@ mod nn;
 #[cfg(feature = "onnx")]
 pub mod onnx;
 pub mod position;
+pub mod synth;
 pub mod weights;
 
 pub use config::{Config, Preprocess};

@@ -1,11 +1,12 @@
 //! The `raptr-infer` binary: the bundled sample, every bad input, formats and the schema.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
+use common::run;
 use npyz::WriterBuilder;
-
-const BIN: &str = env!("CARGO_BIN_EXE_raptr-infer");
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -17,19 +18,8 @@ fn tiny_weights() -> String {
         .to_string()
 }
 
-/// A fresh folder per test.
 fn scratch(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("raptr-cli-{}-{test}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .output()
-        .expect("the binary runs")
+    common::scratch("cli", test)
 }
 
 fn stderr(o: &Output) -> String {

@@ -152,3 +152,19 @@ pub fn fixture_tensors(name: &str) -> (Vec<(String, candle_core::Tensor)>, raptr
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
     (tensors, wf.config)
 }
+
+/// A fresh folder per test (`group` and `test` name it).
+pub fn scratch(group: &str, test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("raptr-{group}-{}-{test}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Runs the `raptr-infer` binary.
+pub fn run(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}

@@ -1,8 +1,8 @@
-//! Command-line flags, and the one step that turns them into settings.
+//! Command-line flags, and the steps that turn them into settings.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use clap::{Parser, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use raptr::config::ViewPreprocess;
 use raptr::coords::Calibration;
 use raptr::weights::WeightFile;
@@ -35,18 +35,61 @@ pub enum Format {
 ///
 /// Without --weights the bundled demo model is used: it has random weights, so its poses are
 /// meaningless; export your trained model with weights/export.py and pass it with --weights.
+///
+/// `raptr-infer synth` writes a labelled synthetic dataset, `raptr-infer eval` evaluates a model
+/// (or saved predictions) on one, and `raptr-infer eval-merge` combines shard reports.
 #[derive(Debug, Parser)]
-#[command(name = "raptr-infer", version, about, long_about)]
+#[command(
+    name = "raptr-infer",
+    version,
+    about,
+    long_about,
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true
+)]
 pub struct Cli {
+    /// A dataset command instead of inference.
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    /// Inference on heatmap files.
+    #[command(flatten)]
+    pub infer: InferArgs,
+}
+
+/// The dataset commands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Write a labelled synthetic dataset (raptr's layout) for demos and tests.
+    Synth(SynthArgs),
+    /// Evaluate a model, or saved predictions, on a dataset; prints the metrics table.
+    Eval(EvalArgs),
+    /// Combine shard reports of `eval --shard` into the report of the whole.
+    EvalMerge(MergeArgs),
+}
+
+/// Inference on heatmap files.
+#[derive(Debug, Args)]
+pub struct InferArgs {
     /// Input .npz files (one or more).
     #[arg(required = true, value_name = "INPUT")]
     pub inputs: Vec<PathBuf>,
     /// Where to write the poses; `-` for standard output.
-    #[arg(short, long, value_name = "FILE")]
-    pub output: PathBuf,
+    #[arg(short, long, value_name = "FILE", required = true)]
+    pub output: Option<PathBuf>,
     /// Output format.
     #[arg(long, value_enum, default_value_t = Format::Json)]
     pub format: Format,
+    /// Also report the pose decoder's joints, before the joint decoder's refinement.
+    #[arg(long)]
+    pub initial_poses: bool,
+    /// The model and how to run it.
+    #[command(flatten)]
+    pub model: ModelArgs,
+}
+
+/// The model, its calibration and how to run it.
+#[derive(Debug, Args)]
+pub struct ModelArgs {
     /// Weight file: .safetensors, or .onnx (a torch.onnx export of the model); defaults to the
     /// bundled demo model.
     #[arg(long, value_name = "FILE")]
@@ -74,16 +117,70 @@ pub struct Cli {
     /// Samples per forward pass.
     #[arg(long, default_value_t = 8, value_name = "N")]
     pub batch_size: usize,
-    /// Also report the pose decoder's joints, before the joint decoder's refinement.
-    #[arg(long)]
-    pub initial_poses: bool,
     /// No progress bar.
     #[arg(short, long)]
     pub quiet: bool,
 }
 
-/// Where the weights came from, for the report header.
-#[derive(Debug, Clone, serde::Serialize)]
+/// `synth`: a labelled synthetic dataset.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Number of samples.
+    #[arg(short = 'n', long, default_value_t = 64)]
+    pub count: usize,
+    /// Output folder (created; must not hold a dataset already).
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// Seed: the same seed gives the same dataset.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Most people per sample.
+    #[arg(long, default_value_t = 3)]
+    pub max_people: usize,
+    /// Take map shapes and joints from this weight file (default: the bundled model).
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Calibration for the scene and labels (default: the bundled one).
+    #[arg(long, value_name = "FILE")]
+    pub calib: Option<PathBuf>,
+}
+
+/// `eval`: metrics on a dataset.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Dataset folder in raptr's layout (`dataset.json` and `NNNNN.npz`).
+    #[arg(value_name = "DATASET")]
+    pub dataset: PathBuf,
+    /// Evaluate these saved predictions (a raptr-infer JSON report) instead of running a model.
+    #[arg(long, value_name = "FILE")]
+    pub predictions: Option<PathBuf>,
+    /// Evaluate only shard i of n (samples whose index is i modulo n), e.g. `--shard 0/4`.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<String>,
+    /// Write the JSON report here (sums and counts, mergeable with eval-merge).
+    #[arg(short, long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// What to do with a malformed sample: stop, or report it and go on.
+    #[arg(long)]
+    pub skip_bad: bool,
+    /// The model and how to run it.
+    #[command(flatten)]
+    pub model: ModelArgs,
+}
+
+/// `eval-merge`: shard reports into one.
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    /// Shard reports written by `eval --shard i/n -o FILE`.
+    #[arg(required = true, value_name = "REPORT")]
+    pub reports: Vec<PathBuf>,
+    /// Write the merged JSON report here.
+    #[arg(short, long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+}
+
+/// Where the weights came from, for report headers.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct WeightsInfo {
     /// The file, or `<bundled demo model>`.
     pub path: String,
@@ -93,7 +190,7 @@ pub struct WeightsInfo {
     pub dtype: String,
 }
 
-/// Validated settings of one run.
+/// Validated settings of one inference run.
 pub struct Settings {
     pub inputs: Vec<PathBuf>,
     pub output: PathBuf,
@@ -105,30 +202,12 @@ pub struct Settings {
     pub weights: WeightsInfo,
 }
 
-fn usage(msg: String) -> Failure {
+/// A bad-usage failure (exit 2) with this message.
+pub fn usage(msg: String) -> Failure {
     Failure {
         code: crate::EXIT_BAD_INPUT,
         error: anyhow::anyhow!(msg),
     }
-}
-
-#[cfg(feature = "onnx")]
-fn read_onnx_weights(
-    path: &std::path::Path,
-    config: Option<&std::path::Path>,
-) -> Result<WeightFile, Failure> {
-    Ok(raptr::onnx::read_onnx(path, config)?)
-}
-
-#[cfg(not(feature = "onnx"))]
-fn read_onnx_weights(
-    path: &std::path::Path,
-    _: Option<&std::path::Path>,
-) -> Result<WeightFile, Failure> {
-    Err(usage(format!(
-        "{}: this build has no ONNX support (feature `onnx`)",
-        path.display()
-    )))
 }
 
 fn sha256(bytes: &[u8]) -> String {
@@ -138,19 +217,81 @@ fn sha256(bytes: &[u8]) -> String {
         .collect()
 }
 
-impl Settings {
-    /// Checks the flags, sets the thread count, loads the model and calibration.
-    pub fn resolve(cli: Cli) -> Result<Self, Failure> {
-        if !(cli.threshold.is_finite() && (0.0..=1.0).contains(&cli.threshold)) {
+#[cfg(feature = "onnx")]
+fn read_onnx_weights(path: &Path, config: Option<&Path>) -> Result<WeightFile, Failure> {
+    Ok(raptr::onnx::read_onnx(path, config)?)
+}
+
+#[cfg(not(feature = "onnx"))]
+fn read_onnx_weights(path: &Path, _: Option<&Path>) -> Result<WeightFile, Failure> {
+    Err(usage(format!(
+        "{}: this build has no ONNX support (feature `onnx`)",
+        path.display()
+    )))
+}
+
+/// Reads a weight file (or the bundled model) with what the report header says of it.
+pub fn load_weights(
+    path: Option<&Path>,
+    onnx_config: Option<&Path>,
+) -> Result<(WeightFile, WeightsInfo), Failure> {
+    match path {
+        Some(path) => {
+            let bytes = std::fs::read(path).map_err(|source| raptr::Error::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            let wf = if path
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
+            {
+                read_onnx_weights(path, onnx_config)?
+            } else {
+                WeightFile::from_bytes(&bytes, path)?
+            };
+            let dtype = format!("{:?}", wf.dtype).to_lowercase();
+            Ok((
+                wf,
+                WeightsInfo {
+                    path: path.display().to_string(),
+                    sha256: sha256(&bytes),
+                    dtype,
+                },
+            ))
+        }
+        None => {
+            let wf = WeightFile::from_bytes(BUNDLED_MODEL, "<bundled demo model>".as_ref())?;
+            let info = WeightsInfo {
+                path: "<bundled demo model>".into(),
+                sha256: sha256(BUNDLED_MODEL),
+                dtype: "f32".into(),
+            };
+            Ok((wf, info))
+        }
+    }
+}
+
+/// Reads a calibration file, or the bundled one.
+pub fn load_calibration(path: Option<&Path>) -> Result<Calibration, Failure> {
+    Ok(match path {
+        Some(path) => Calibration::load(path)?,
+        None => Calibration::from_json(BUNDLED_CALIBRATION)?,
+    })
+}
+
+impl ModelArgs {
+    /// Checks the flags, sets the thread count, loads the model, calibration and preprocessing.
+    pub fn load(&self) -> Result<(Estimator, InferOptions, WeightsInfo), Failure> {
+        if !(self.threshold.is_finite() && (0.0..=1.0).contains(&self.threshold)) {
             return Err(usage(format!(
                 "--threshold {} must be within [0, 1]",
-                cli.threshold
+                self.threshold
             )));
         }
-        if cli.batch_size == 0 {
+        if self.batch_size == 0 {
             return Err(usage("--batch-size must be at least 1".into()));
         }
-        if let Some(threads) = cli.threads {
+        if let Some(threads) = self.threads {
             if threads == 0 {
                 return Err(usage("--threads must be at least 1".into()));
             }
@@ -161,49 +302,11 @@ impl Settings {
                 .build_global()
                 .map_err(|e| usage(format!("--threads: {e}")))?;
         }
-        let (weight_file, weights) = match &cli.weights {
-            Some(path) => {
-                let bytes = std::fs::read(path).map_err(|source| raptr::Error::Io {
-                    path: path.clone(),
-                    source,
-                })?;
-                let wf = if path
-                    .extension()
-                    .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
-                {
-                    read_onnx_weights(path, cli.onnx_config.as_deref())?
-                } else {
-                    WeightFile::from_bytes(&bytes, path)?
-                };
-                let dtype = format!("{:?}", wf.dtype).to_lowercase();
-                (
-                    wf,
-                    WeightsInfo {
-                        path: path.display().to_string(),
-                        sha256: sha256(&bytes),
-                        dtype,
-                    },
-                )
-            }
-            None => {
-                let wf = WeightFile::from_bytes(BUNDLED_MODEL, "<bundled demo model>".as_ref())?;
-                (
-                    wf,
-                    WeightsInfo {
-                        path: "<bundled demo model>".into(),
-                        sha256: sha256(BUNDLED_MODEL),
-                        dtype: "f32".into(),
-                    },
-                )
-            }
-        };
+        let (weight_file, weights) =
+            load_weights(self.weights.as_deref(), self.onnx_config.as_deref())?;
         let model = Model::from_weights(weight_file)?;
-        let calibration = match &cli.calib {
-            Some(path) => Calibration::load(path)?,
-            None => Calibration::from_json(BUNDLED_CALIBRATION)?,
-        };
-        let mut estimator = Estimator::new(model, calibration);
-        if let Some(path) = &cli.preprocess {
+        let mut estimator = Estimator::new(model, load_calibration(self.calib.as_deref())?);
+        if let Some(path) = &self.preprocess {
             let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
                 path: path.clone(),
                 source,
@@ -213,17 +316,29 @@ impl Settings {
             pre.check()?;
             estimator = estimator.with_preprocess(pre);
         }
+        let options = InferOptions {
+            threshold: self.threshold,
+            max_people: self.max_people,
+            initial_poses: false,
+        };
+        Ok((estimator, options, weights))
+    }
+}
+
+impl Settings {
+    /// Resolves the inference flags.
+    pub fn resolve(args: InferArgs) -> Result<Self, Failure> {
+        let (estimator, mut options, weights) = args.model.load()?;
+        options.initial_poses = args.initial_poses;
         Ok(Self {
-            inputs: cli.inputs,
-            output: cli.output,
-            format: cli.format,
-            batch_size: cli.batch_size,
-            options: InferOptions {
-                threshold: cli.threshold,
-                max_people: cli.max_people,
-                initial_poses: cli.initial_poses,
-            },
-            quiet: cli.quiet,
+            inputs: args.inputs,
+            output: args
+                .output
+                .expect("clap requires --output without a subcommand"),
+            format: args.format,
+            batch_size: args.model.batch_size,
+            options,
+            quiet: args.model.quiet,
             estimator,
             weights,
         })

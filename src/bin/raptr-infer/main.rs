@@ -1,6 +1,7 @@
 //! `raptr-infer`: radar heatmaps in, 3D poses out. A thin shell over the raptr library.
 
 mod args;
+mod evaluate;
 mod output;
 
 use std::io::IsTerminal;
@@ -9,7 +10,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use args::{Cli, Settings};
+use args::{Cli, Command, Settings};
 use output::{Report, SampleResult};
 
 /// Exit code for bad usage or bad input (clap uses it for usage errors too).
@@ -18,7 +19,7 @@ const EXIT_BAD_INPUT: u8 = 2;
 const EXIT_INTERNAL: u8 = 1;
 
 /// An error with the exit code it maps to.
-struct Failure {
+pub(crate) struct Failure {
     code: u8,
     error: anyhow::Error,
 }
@@ -47,19 +48,30 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), Failure> {
-    let settings = Settings::resolve(cli)?;
-    let estimator = &settings.estimator;
-    let total: usize = settings.inputs.len();
-    let progress = if settings.quiet || !std::io::stderr().is_terminal() {
+/// A progress bar on stderr, hidden when `quiet` or when stderr is not a terminal.
+pub(crate) fn progress_bar(total: usize, quiet: bool, what: &str) -> ProgressBar {
+    let progress = if quiet || !std::io::stderr().is_terminal() {
         ProgressBar::with_draw_target(Some(total as u64), ProgressDrawTarget::hidden())
     } else {
         ProgressBar::new(total as u64)
     };
-    progress.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} files {elapsed_precise} eta {eta}")
-            .expect("a valid template"),
-    );
+    let template = format!("{{bar:40}} {{pos}}/{{len}} {what} {{elapsed_precise}} eta {{eta}}");
+    progress.set_style(ProgressStyle::with_template(&template).expect("a valid template"));
+    progress
+}
+
+fn run(cli: Cli) -> Result<(), Failure> {
+    match cli.command {
+        Some(Command::Synth(args)) => evaluate::synth(args),
+        Some(Command::Eval(args)) => evaluate::eval(args),
+        Some(Command::EvalMerge(args)) => evaluate::merge(args),
+        None => infer(Settings::resolve(cli.infer)?),
+    }
+}
+
+fn infer(settings: Settings) -> Result<(), Failure> {
+    let estimator = &settings.estimator;
+    let progress = progress_bar(settings.inputs.len(), settings.quiet, "files");
     let mut samples = Vec::new();
     for path in &settings.inputs {
         let maps = raptr::input::read_npz(path, estimator.model().config())?;

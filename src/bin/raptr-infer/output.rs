@@ -111,13 +111,22 @@ fn csv_field(s: &str) -> String {
     }
 }
 
-/// Writes the report to `path` (`-`: standard output) through a temporary file in the same
-/// folder that is renamed into place only when complete: a failed run leaves no partial file.
+/// Writes the report to `path` (`-`: standard output) atomically: a failed run leaves no
+/// partial file.
 pub fn write(report: &Report, format: Format, path: &Path) -> anyhow::Result<()> {
+    write_atomic(path, |out| render(report, format, out))
+}
+
+/// Writes what `render` produces to `path` (`-`: standard output) through a temporary file in
+/// the same folder, renamed into place only when complete.
+pub fn write_atomic(
+    path: &Path,
+    render: impl FnOnce(&mut dyn Write) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     if path == Path::new("-") {
         let stdout = std::io::stdout();
         let mut lock = stdout.lock();
-        return match render(report, format, &mut lock).and_then(|_| Ok(lock.flush()?)) {
+        return match render(&mut lock).and_then(|_| Ok(lock.flush()?)) {
             Err(e) if is_broken_pipe(&e) => Ok(()),
             other => other,
         };
@@ -129,7 +138,7 @@ pub fn write(report: &Report, format: Format, path: &Path) -> anyhow::Result<()>
     let mut tmp = tempfile::NamedTempFile::new_in(dir)
         .with_context(|| format!("cannot write into {}", dir.display()))?;
     let mut buf = std::io::BufWriter::new(tmp.as_file_mut());
-    render(report, format, &mut buf).with_context(|| format!("writing {}", path.display()))?;
+    render(&mut buf).with_context(|| format!("writing {}", path.display()))?;
     buf.flush()?;
     drop(buf);
     #[cfg(unix)]

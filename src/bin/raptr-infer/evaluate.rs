@@ -1,0 +1,364 @@
+//! The dataset commands: `synth`, `eval` and `eval-merge`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use ndarray::{concatenate, Axis};
+use raptr::dataset::{write_sample, Dataset, DatasetInfo, Labels, FORMAT};
+use raptr::eval::{EvalReport, Prediction};
+use raptr::synth::SceneSpec;
+use serde::{Deserialize, Serialize};
+
+use crate::args::{
+    load_calibration, load_weights, usage, EvalArgs, MergeArgs, SynthArgs, WeightsInfo,
+};
+use crate::output::write_atomic;
+use crate::{progress_bar, Failure, EXIT_BAD_INPUT};
+
+/// What `eval -o` writes and `eval-merge` reads.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct EvalOutput {
+    /// The dataset folder.
+    pub dataset: String,
+    /// The model, when one ran (absent with --predictions).
+    pub weights: Option<WeightsInfo>,
+    /// The predictions file, with --predictions.
+    pub predictions: Option<String>,
+    /// The shards covered (`"i/n"`), `["0/1"]` for a whole run.
+    pub shards: Vec<String>,
+    /// Samples skipped as malformed (with --skip-bad), each `path: reason`.
+    pub skipped: Vec<String>,
+    /// The metrics, as sums and counts.
+    pub report: EvalReport,
+}
+
+fn bad(error: impl Into<anyhow::Error>) -> Failure {
+    Failure {
+        code: EXIT_BAD_INPUT,
+        error: error.into(),
+    }
+}
+
+/// `synth`: renders `count` labelled scenes into raptr's dataset layout. `dataset.json` is
+/// written last, so an interrupted run leaves no dataset that looks complete.
+pub fn synth(args: SynthArgs) -> Result<(), Failure> {
+    let (weights, _) = load_weights(args.weights.as_deref(), None)?;
+    let cfg = weights.config;
+    let calib = load_calibration(args.calib.as_deref())?;
+    if cfg.num_joints != 17 {
+        return Err(usage(format!(
+            "synth draws COCO-17 skeletons; the model has {} joints",
+            cfg.num_joints
+        )));
+    }
+    if args.count == 0 || args.max_people == 0 {
+        return Err(usage("-n and --max-people must be at least 1".into()));
+    }
+    if args.output.join("dataset.json").exists() {
+        return Err(usage(format!(
+            "{} already holds a dataset",
+            args.output.display()
+        )));
+    }
+    std::fs::create_dir_all(&args.output).map_err(|source| raptr::Error::Io {
+        path: args.output.clone(),
+        source,
+    })?;
+    let spec = SceneSpec {
+        frames: cfg.num_frames,
+        hor_shape: cfg.hor_shape,
+        ver_shape: cfg.ver_shape,
+        max_people: args.max_people,
+        fps: 15.0,
+    };
+    let [d, w] = cfg.hor_shape;
+    let h = cfg.ver_shape[1];
+    let (t, k) = (cfg.num_frames, cfg.num_joints);
+    for i in 0..args.count {
+        let scene = spec.render(args.seed, i as u64, &calib);
+        let joints: Vec<Vec<[f64; 3]>> = scene.joints.iter().map(|p| p.to_vec()).collect();
+        let keypoints = match &calib.camera {
+            Some(cam) => joints
+                .iter()
+                .map(|p| {
+                    p.iter()
+                        .map(|&j| match calib.to_image(j) {
+                            Some([u, v])
+                                if u >= 0.0
+                                    && v >= 0.0
+                                    && u < cam.width as f64
+                                    && v < cam.height as f64 =>
+                            {
+                                [u, v, 1.0]
+                            }
+                            _ => [0.0, 0.0, 0.0],
+                        })
+                        .collect()
+                })
+                .collect(),
+            None => Vec::new(),
+        };
+        let path = args.output.join(format!("{i:05}.npz"));
+        write_sample(
+            &path,
+            (&scene.hor, [t, d, w]),
+            (&scene.ver, [t, d, h]),
+            &Labels { joints, keypoints },
+            k,
+        )?;
+    }
+    let info = DatasetInfo {
+        format: FORMAT.into(),
+        samples: args.count,
+        num_frames: t,
+        hor_shape: cfg.hor_shape,
+        ver_shape: cfg.ver_shape,
+        joint_names: cfg.joint_names.clone(),
+        calibration: calib,
+    };
+    write_atomic(&args.output.join("dataset.json"), |out| {
+        Ok(serde_json::to_writer_pretty(out, &info)?)
+    })
+    .map_err(bad)?;
+    eprintln!(
+        "raptr-infer: wrote {} samples to {}",
+        args.count,
+        args.output.display()
+    );
+    Ok(())
+}
+
+/// `i/n` -> (i, n).
+fn parse_shard(s: &str) -> Result<(usize, usize), Failure> {
+    let parsed = s
+        .split_once('/')
+        .and_then(|(i, n)| Some((i.trim().parse().ok()?, n.trim().parse().ok()?)));
+    match parsed {
+        Some((i, n)) if n > 0 && i < n => Ok((i, n)),
+        _ => Err(usage(format!(
+            "--shard {s:?}: expected I/N with 0 <= I < N"
+        ))),
+    }
+}
+
+/// Saved predictions by dataset sample index (from the sample file's name, `NNNNN.npz`).
+fn read_predictions(path: &Path) -> Result<HashMap<usize, Vec<Prediction>>, Failure> {
+    let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let fail = |m: String| usage(format!("--predictions {}: {m}", path.display()));
+    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
+    let samples = json["samples"]
+        .as_array()
+        .ok_or_else(|| fail("no `samples` array".into()))?;
+    let mut out = HashMap::new();
+    for s in samples {
+        let file = s["file"]
+            .as_str()
+            .ok_or_else(|| fail("a sample without `file`".into()))?;
+        let stem = Path::new(file)
+            .file_stem()
+            .and_then(|f| f.to_str())
+            .unwrap_or("");
+        let index: usize = stem
+            .parse()
+            .map_err(|_| fail(format!("{file}: not a dataset sample name (NNNNN.npz)")))?;
+        let poses = s["poses"]
+            .as_array()
+            .ok_or_else(|| fail(format!("{file}: no `poses`")))?;
+        let preds = poses
+            .iter()
+            .map(|p| {
+                let joints = p["joints"].as_array().ok_or("no joints")?;
+                let vec = |v: &serde_json::Value, n: usize| -> Option<Vec<f64>> {
+                    let a = v.as_array()?;
+                    (a.len() == n)
+                        .then(|| a.iter().filter_map(serde_json::Value::as_f64).collect())
+                        .filter(|x: &Vec<f64>| x.len() == n)
+                };
+                let radar: Option<Vec<[f64; 3]>> = joints
+                    .iter()
+                    .map(|j| vec(&j["radar"], 3).map(|v| [v[0], v[1], v[2]]))
+                    .collect();
+                let pixels: Option<Vec<[f64; 2]>> = joints
+                    .iter()
+                    .map(|j| vec(&j["pixel"], 2).map(|v| [v[0], v[1]]))
+                    .collect();
+                Ok(Prediction {
+                    joints: radar.ok_or("a joint without `radar`")?,
+                    pixels,
+                })
+            })
+            .collect::<Result<Vec<_>, &str>>()
+            .map_err(|e| fail(format!("{file}: {e}")))?;
+        out.insert(index, preds);
+    }
+    Ok(out)
+}
+
+/// `eval`: batched inference (or saved predictions) over a dataset shard, then the metrics.
+pub fn eval(args: EvalArgs) -> Result<(), Failure> {
+    let dataset = Dataset::open(&args.dataset)?;
+    let (shard, shards) = args
+        .shard
+        .as_deref()
+        .map(parse_shard)
+        .transpose()?
+        .unwrap_or((0, 1));
+    let indices: Vec<usize> = (0..dataset.info.samples)
+        .filter(|i| i % shards == shard)
+        .collect();
+    let mut report = EvalReport::new(dataset.info.joint_names.clone());
+    let mut skipped = Vec::new();
+    let mut skip_or_fail = |path: PathBuf, err: raptr::Error| -> Result<(), Failure> {
+        if args.skip_bad {
+            eprintln!("raptr-infer: skipping {}: {err:#}", path.display());
+            skipped.push(format!("{}: {err}", path.display()));
+            Ok(())
+        } else {
+            Err(err.into())
+        }
+    };
+    let progress = progress_bar(indices.len(), args.model.quiet, "samples");
+    let (weights, predictions) = match &args.predictions {
+        Some(p) => (None, Some(read_predictions(p)?)),
+        None => (Some(args.model.load()?), None),
+    };
+    if let Some((estimator, _, _)) = &weights {
+        if estimator.model().config().joint_names != dataset.info.joint_names {
+            return Err(usage("the model's joints are not the dataset's".into()));
+        }
+    }
+    for chunk in indices.chunks(args.model.batch_size.max(1)) {
+        let mut batch = Vec::new();
+        for &i in chunk {
+            let path = dataset.sample_path(i);
+            match dataset.labels(i) {
+                Ok(labels) => batch.push((i, path, labels)),
+                Err(e) => skip_or_fail(path, e)?,
+            }
+        }
+        let preds: Vec<Vec<Prediction>> = match (&weights, &predictions) {
+            (_, Some(saved)) => batch
+                .iter()
+                .map(|(i, path, _)| {
+                    saved.get(i).cloned().ok_or_else(|| {
+                        usage(format!("--predictions has no entry for {}", path.display()))
+                    })
+                })
+                .collect::<Result<_, _>>()?,
+            (Some((estimator, options, _)), None) => {
+                let mut maps = Vec::new();
+                let mut kept = Vec::new();
+                for entry in batch.drain(..) {
+                    match raptr::input::read_npz(&entry.1, estimator.model().config()) {
+                        Ok(m) => {
+                            maps.push(m);
+                            kept.push(entry);
+                        }
+                        Err(e) => skip_or_fail(entry.1, e)?,
+                    }
+                }
+                batch = kept;
+                if maps.is_empty() {
+                    Vec::new()
+                } else {
+                    let hor = concatenate(
+                        Axis(0),
+                        &maps.iter().map(|m| m.hor.view()).collect::<Vec<_>>(),
+                    )
+                    .map_err(bad)?;
+                    let ver = concatenate(
+                        Axis(0),
+                        &maps.iter().map(|m| m.ver.view()).collect::<Vec<_>>(),
+                    )
+                    .map_err(bad)?;
+                    estimator
+                        .infer(&hor, &ver, options)?
+                        .into_iter()
+                        .map(|poses| {
+                            poses
+                                .into_iter()
+                                .map(|p| Prediction {
+                                    joints: p.joints.iter().map(|j| j.radar).collect(),
+                                    pixels: p.joints.iter().map(|j| j.pixel).collect(),
+                                })
+                                .collect()
+                        })
+                        .collect()
+                }
+            }
+            (None, None) => unreachable!("a model or predictions"),
+        };
+        for ((_, _, labels), preds) in batch.iter().zip(&preds) {
+            report.add_frame(preds, &labels.joints, &labels.keypoints);
+        }
+        progress.inc(chunk.len() as u64);
+    }
+    progress.finish_and_clear();
+    let out = EvalOutput {
+        dataset: args.dataset.display().to_string(),
+        weights: weights.map(|w| w.2),
+        predictions: args.predictions.map(|p| p.display().to_string()),
+        shards: vec![format!("{shard}/{shards}")],
+        skipped,
+        report,
+    };
+    finish(&out, args.output.as_deref())
+}
+
+/// Prints the table and writes the JSON report when asked.
+fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
+    if let Some(path) = path {
+        write_atomic(path, |w| Ok(serde_json::to_writer_pretty(w, out)?)).map_err(bad)?;
+    }
+    print!("{}", out.report.markdown());
+    if !out.skipped.is_empty() {
+        println!(
+            "\n{} samples skipped as malformed (listed in the JSON report)",
+            out.skipped.len()
+        );
+    }
+    Ok(())
+}
+
+/// `eval-merge`: sums the shard reports.
+pub fn merge(args: MergeArgs) -> Result<(), Failure> {
+    let mut merged: Option<EvalOutput> = None;
+    for path in &args.reports {
+        let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let part: EvalOutput = serde_json::from_str(&text)
+            .map_err(|e| usage(format!("{}: not an eval report: {e}", path.display())))?;
+        match &mut merged {
+            None => merged = Some(part),
+            Some(m) => {
+                if m.dataset != part.dataset
+                    || m.weights != part.weights
+                    || m.predictions != part.predictions
+                {
+                    return Err(usage(format!(
+                        "{}: another dataset, model or predictions",
+                        path.display()
+                    )));
+                }
+                if let Some(dup) = part.shards.iter().find(|s| m.shards.contains(s)) {
+                    return Err(usage(format!(
+                        "{}: shard {dup} is already merged",
+                        path.display()
+                    )));
+                }
+                m.report
+                    .merge(&part.report)
+                    .map_err(|e| usage(format!("{}: {e}", path.display())))?;
+                m.shards.extend(part.shards);
+                m.skipped.extend(part.skipped);
+            }
+        }
+    }
+    let merged = merged.expect("clap requires at least one report");
+    finish(&merged, args.output.as_deref())
+}

@@ -1,0 +1,209 @@
+//! `raptr-infer synth`, `eval` and `eval-merge` end to end.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::run;
+
+const SAMPLES: usize = 5;
+
+fn scratch(test: &str) -> PathBuf {
+    common::scratch("eval", test)
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8(o.stdout).unwrap()
+}
+
+fn synth(dir: &Path, seed: &str) -> PathBuf {
+    let n = std::fs::read_dir(dir).unwrap().count();
+    let out = dir.join(format!("synth-{seed}-{n}"));
+    ok(&[
+        "synth",
+        "-n",
+        &SAMPLES.to_string(),
+        "--seed",
+        seed,
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    out
+}
+
+/// Every array of a sample file (zip timestamps aside).
+fn arrays(path: &Path) -> Vec<Vec<f32>> {
+    let mut npz = npyz::npz::NpzArchive::open(path).unwrap();
+    ["hor", "ver", "joints", "keypoints"]
+        .iter()
+        .map(|k| npz.by_name(k).unwrap().unwrap().into_vec().unwrap())
+        .collect()
+}
+
+fn report(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn synth_is_seeded_and_eval_prints_the_table() {
+    let dir = scratch("table");
+    let a = synth(&dir, "3");
+    let b = synth(&dir, "3");
+    for i in 0..SAMPLES {
+        let name = format!("{i:05}.npz");
+        assert!(
+            arrays(&a.join(&name)) == arrays(&b.join(&name)),
+            "{name} differs between runs"
+        );
+    }
+    let other = synth(&dir, "4");
+    assert!(arrays(&a.join("00000.npz")) != arrays(&other.join("00000.npz")));
+    let json = dir.join("report.json");
+    let table = ok(&[
+        "eval",
+        a.to_str().unwrap(),
+        "-q",
+        "-o",
+        json.to_str().unwrap(),
+    ]);
+    assert!(
+        table.starts_with("| frames | people | missed | spurious | MPJPE |"),
+        "{table}"
+    );
+    assert!(table.contains("| nose |"));
+    let r = report(&json);
+    assert_eq!(r["report"]["frames"], SAMPLES);
+    assert!(r["report"]["labelled"].as_u64().unwrap() >= SAMPLES as u64);
+    // Refuses to overwrite a dataset.
+    let again = run(&["synth", "-n", "1", "-o", a.to_str().unwrap()]);
+    assert_eq!(again.status.code(), Some(2));
+}
+
+/// A raptr-infer report whose poses are exactly the labels.
+fn labels_as_predictions(dataset: &Path, out: &Path) {
+    let mut samples = Vec::new();
+    for i in 0..SAMPLES {
+        let file = dataset.join(format!("{i:05}.npz"));
+        let mut npz = npyz::npz::NpzArchive::open(&file).unwrap();
+        let joints: Vec<f32> = npz.by_name("joints").unwrap().unwrap().into_vec().unwrap();
+        let keypoints: Vec<f32> = npz
+            .by_name("keypoints")
+            .unwrap()
+            .unwrap()
+            .into_vec()
+            .unwrap();
+        let poses: Vec<serde_json::Value> = joints
+            .chunks(17 * 3)
+            .zip(keypoints.chunks(17 * 3))
+            .map(|(p, k)| {
+                let joints: Vec<serde_json::Value> = p
+                    .chunks(3)
+                    .zip(k.chunks(3))
+                    .map(|(j, kp)| {
+                        let f = |v: f32| v as f64; // exactly the value the reader sees
+                        serde_json::json!({"radar": [f(j[0]), f(j[1]), f(j[2])], "pixel": [f(kp[0]), f(kp[1])]})
+                    })
+                    .collect();
+                serde_json::json!({"joints": joints})
+            })
+            .collect();
+        samples.push(
+            serde_json::json!({"file": file.display().to_string(), "index": 0, "poses": poses}),
+        );
+    }
+    std::fs::write(out, serde_json::json!({"samples": samples}).to_string()).unwrap();
+}
+
+#[test]
+fn labels_fed_back_as_predictions_give_zero_error() {
+    let dir = scratch("zero");
+    let data = synth(&dir, "5");
+    let preds = dir.join("preds.json");
+    labels_as_predictions(&data, &preds);
+    let json = dir.join("r.json");
+    ok(&[
+        "eval",
+        data.to_str().unwrap(),
+        "--predictions",
+        preds.to_str().unwrap(),
+        "-o",
+        json.to_str().unwrap(),
+    ]);
+    let r = &report(&json)["report"];
+    assert_eq!(r["matched"], r["labelled"]);
+    assert_eq!(r["predicted"], r["labelled"]);
+    assert_eq!(r["mpjpe"]["sum"], 0.0);
+    assert!(r["mpjpe"]["count"].as_u64().unwrap() > 0);
+    assert_eq!(r["box_centre"]["sum"], 0.0);
+    assert_eq!(r["pixel_error"]["sum"], 0.0);
+    let oks = r["oks"]["sum"].as_f64().unwrap() / r["oks"]["count"].as_f64().unwrap();
+    assert!((oks - 1.0).abs() < 1e-12, "OKS {oks}");
+}
+
+#[test]
+fn merged_shards_equal_the_whole() {
+    let dir = scratch("shards");
+    let data = synth(&dir, "6");
+    let d = data.to_str().unwrap();
+    let path = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    ok(&["eval", d, "-q", "-o", &path("whole.json")]);
+    ok(&["eval", d, "-q", "--shard", "0/2", "-o", &path("a.json")]);
+    ok(&["eval", d, "-q", "--shard", "1/2", "-o", &path("b.json")]);
+    let merged_table = ok(&[
+        "eval-merge",
+        &path("a.json"),
+        &path("b.json"),
+        "-o",
+        &path("merged.json"),
+    ]);
+    let whole_table = ok(&["eval", d, "-q"]);
+    assert_eq!(merged_table, whole_table);
+    let (whole, merged) = (
+        report(&dir.join("whole.json")),
+        report(&dir.join("merged.json")),
+    );
+    let (w, m) = (&whole["report"], &merged["report"]);
+    for key in ["frames", "labelled", "predicted", "matched"] {
+        assert_eq!(w[key], m[key], "{key}");
+    }
+    // Sums agree up to the order of floating-point additions.
+    let close = |a: &serde_json::Value, b: &serde_json::Value| {
+        assert_eq!(a["count"], b["count"]);
+        let (x, y) = (a["sum"].as_f64().unwrap(), b["sum"].as_f64().unwrap());
+        assert!((x - y).abs() <= 1e-9 * x.abs().max(1.0), "{x} vs {y}");
+    };
+    close(&w["mpjpe"], &m["mpjpe"]);
+    close(&w["box_centre"], &m["box_centre"]);
+    for k in 0..17 {
+        close(&w["per_joint"][k], &m["per_joint"][k]);
+    }
+    assert_eq!(merged["shards"], serde_json::json!(["0/2", "1/2"]));
+    // The same shard twice is refused.
+    let twice = run(&["eval-merge", &path("a.json"), &path("a.json")]);
+    assert_eq!(twice.status.code(), Some(2));
+    assert!(run(&["eval", d, "--shard", "2/2"]).status.code() == Some(2));
+}
+
+#[test]
+fn malformed_samples_are_reported_by_path() {
+    let dir = scratch("malformed");
+    let data = synth(&dir, "7");
+    std::fs::write(data.join("00002.npz"), b"truncated").unwrap();
+    let d = data.to_str().unwrap();
+    let o = run(&["eval", d, "-q"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("00002.npz"));
+    let json = dir.join("r.json");
+    let o = run(&["eval", d, "-q", "--skip-bad", "-o", json.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("skipping"));
+    let r = report(&json);
+    assert_eq!(r["report"]["frames"], SAMPLES - 1);
+    assert!(r["skipped"][0].as_str().unwrap().contains("00002.npz"));
+}
