@@ -1,5 +1,7 @@
 //! Model hyper-parameters (contract section 1): the file form and the validated form.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -102,6 +104,7 @@ struct FileConfig {
     view_selection: Option<bool>,
     joint_names: Option<Vec<String>>,
     preprocess: Option<ViewPreprocess>,
+    preprocess_days: Option<BTreeMap<String, ViewPreprocess>>,
 }
 
 /// Validated hyper-parameters; see contract section 1 for each key.
@@ -143,6 +146,10 @@ pub struct Config {
     pub joint_names: Vec<String>,
     /// Per-view preprocessing (identity when the file has none).
     pub preprocess: ViewPreprocess,
+    /// Per-recording-day preprocessing (MMVR's `dXsY` folders), replacing `preprocess` for that
+    /// day's recordings; stored as `{"5": {"hor": ..., "ver": ...}}`.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub preprocess_days: BTreeMap<u32, ViewPreprocess>,
 }
 
 macro_rules! required {
@@ -181,6 +188,13 @@ impl Config {
             hor: Preprocess::identity(),
             ver: Preprocess::identity(),
         });
+        let mut preprocess_days = BTreeMap::new();
+        for (day, p) in file.preprocess_days.unwrap_or_default() {
+            let number = day.parse().map_err(|_| {
+                Error::Config(format!("`preprocess_days` key {day:?} is not a day number"))
+            })?;
+            preprocess_days.insert(number, p);
+        }
         let cfg = Config {
             num_frames,
             hor_shape,
@@ -200,6 +214,7 @@ impl Config {
             view_selection,
             joint_names,
             preprocess,
+            preprocess_days,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -256,13 +271,10 @@ impl Config {
                 self.num_joints
             ));
         }
-        for (view, p) in [("hor", &self.preprocess.hor), ("ver", &self.preprocess.ver)] {
-            if !(p.std.is_finite() && p.std != 0.0 && p.mean.is_finite() && p.nan_fill.is_finite())
-            {
-                return bad(format!(
-                    "`preprocess.{view}` needs finite values and a non-zero std"
-                ));
-            }
+        self.preprocess.check()?;
+        for (day, p) in &self.preprocess_days {
+            p.check()
+                .map_err(|e| Error::Config(format!("`preprocess_days.{day}`: {e}")))?;
         }
         Ok(())
     }
@@ -286,6 +298,12 @@ impl Config {
             }
         }
         levels
+    }
+
+    /// The preprocessing of recording day `day`, or the default one.
+    pub fn preprocess_for_day(&self, day: Option<u32>) -> &ViewPreprocess {
+        day.and_then(|d| self.preprocess_days.get(&d))
+            .unwrap_or(&self.preprocess)
     }
 
     /// The config as the JSON that weight files carry.

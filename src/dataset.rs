@@ -1,4 +1,6 @@
-//! raptr's own labelled dataset layout (what `raptr-infer synth` writes and `eval` reads):
+//! Datasets to evaluate: raptr's own labelled layout (what `raptr-infer synth` writes), and the
+//! [`Source`] that `eval` reads, which also takes MMVR and HIBER in their own layouts
+//! ([`crate::data`]). raptr's layout:
 //!
 //! ```text
 //! DIR/dataset.json   {"format": "raptr-dataset", "samples": N, "num_frames": T,
@@ -14,9 +16,13 @@ use std::path::{Path, PathBuf};
 use npyz::WriterBuilder;
 use serde::{Deserialize, Serialize};
 
+use crate::config::Config;
 use crate::coords::Calibration;
+use crate::data::{box_3d, recording_day, Annotation, HiberSequence, MmvrSegment};
 use crate::error::{require_file, Error, Result};
+use crate::eval::Labels;
 use crate::input::read_float_array;
+use crate::input::Heatmaps;
 
 /// The `format` value of `dataset.json`.
 pub const FORMAT: &str = "raptr-dataset";
@@ -39,15 +45,6 @@ pub struct DatasetInfo {
     pub joint_names: Vec<String>,
     /// The calibration the labels were made with.
     pub calibration: Calibration,
-}
-
-/// The labels of one sample.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Labels {
-    /// Per person, K joints in metric radar coordinates.
-    pub joints: Vec<Vec<[f64; 3]>>,
-    /// Per person, K image keypoints `(u, v, visible)`; empty without a camera.
-    pub keypoints: Vec<Vec<[f64; 3]>>,
 }
 
 /// A dataset folder in raptr's layout.
@@ -123,7 +120,11 @@ impl Dataset {
         } else {
             Vec::new()
         };
-        Ok(Labels { joints, keypoints })
+        Ok(Labels {
+            joints,
+            keypoints,
+            boxes: Vec::new(),
+        })
     }
 }
 
@@ -179,4 +180,300 @@ pub fn write_sample(
         .map_err(io)?;
     }
     Ok(())
+}
+
+/// A dataset to evaluate, in any of the layouts raptr reads: its own, MMVR's or HIBER's.
+#[derive(Clone, Debug)]
+pub enum Source {
+    /// raptr's layout (`dataset.json`).
+    Raptr(Box<Dataset>),
+    /// MMVR segment folders (each holding `FFFFF_radar.npz` files).
+    Mmvr(Vec<MmvrSegment>),
+    /// HIBER sequences with their annotations.
+    Hiber(Vec<HiberSource>),
+}
+
+/// One HIBER sequence and its labels, read once.
+#[derive(Clone, Debug)]
+pub struct HiberSource {
+    /// The sequence.
+    pub sequence: HiberSequence,
+    /// `3DPOSE`, `(frames, n, 14, 3)`.
+    pub poses_3d: Annotation,
+    /// `2DPOSE`, `(frames, n, 14, 2)`, when present.
+    pub poses_2d: Option<Annotation>,
+}
+
+/// One sample of a [`Source`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SampleRef {
+    /// A name for messages and reports: the file or folder it comes from.
+    pub name: String,
+    /// The recording day (MMVR), which selects the preprocessing.
+    pub day: Option<u32>,
+    part: usize,
+    position: usize,
+}
+
+impl SampleRef {
+    /// The sample's position in its segment or sequence (in raptr's layout: its index).
+    pub fn position(&self) -> usize {
+        self.position
+    }
+}
+
+/// Folders below `root` (itself included, at most `depth` levels down), sorted.
+fn folders(root: &Path, depth: usize) -> Vec<PathBuf> {
+    let mut out = vec![root.to_path_buf()];
+    if depth > 0 {
+        if let Ok(entries) = std::fs::read_dir(root) {
+            let mut subs: Vec<PathBuf> = entries
+                .filter_map(|e| e.ok())
+                .map(|e| e.path())
+                .filter(|p| p.is_dir())
+                .collect();
+            subs.sort();
+            for s in subs {
+                out.extend(folders(&s, depth - 1));
+            }
+        }
+    }
+    out
+}
+
+impl Source {
+    /// Opens `dir`: raptr's layout when it has `dataset.json`, else MMVR when folders below it
+    /// hold `*_radar.npz` frames, else HIBER when categories below it hold `HORIZONTAL_HEATMAPS`.
+    /// `split`, when given, keeps only the MMVR segments (or HIBER sequences) it names, one path
+    /// relative to `dir` per line.
+    pub fn open(dir: &Path, split: Option<&Path>) -> Result<Self> {
+        if dir.join("dataset.json").is_file() {
+            return Ok(Source::Raptr(Box::new(Dataset::open(dir)?)));
+        }
+        require_dir(dir)?;
+        let keep = match split {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+                    path: path.to_path_buf(),
+                    source,
+                })?;
+                Some(
+                    text.lines()
+                        .map(str::trim)
+                        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+                        .map(|l| dir.join(l))
+                        .collect::<Vec<_>>(),
+                )
+            }
+            None => None,
+        };
+        let kept = |p: &Path| keep.as_ref().is_none_or(|k| k.iter().any(|s| s == p));
+        let all = folders(dir, 4);
+        let mut segments = Vec::new();
+        for folder in &all {
+            let segment = MmvrSegment::open(folder)?;
+            if !segment.frames.is_empty() && kept(folder) {
+                segments.push(segment);
+            }
+        }
+        if !segments.is_empty() {
+            return Ok(Source::Mmvr(segments));
+        }
+        let mut sequences = Vec::new();
+        for category in all
+            .iter()
+            .filter(|f| f.join("HORIZONTAL_HEATMAPS").is_dir())
+        {
+            for seq_dir in folders(&category.join("HORIZONTAL_HEATMAPS"), 1)
+                .into_iter()
+                .skip(1)
+            {
+                let name = seq_dir
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .unwrap_or_default()
+                    .to_string();
+                if !kept(&category.join(&name)) {
+                    continue;
+                }
+                let sequence = HiberSequence::open(category, &name)?;
+                let poses_3d = sequence.annotation("3DPOSE")?;
+                let poses_2d = sequence.annotation("2DPOSE").ok();
+                sequences.push(HiberSource {
+                    sequence,
+                    poses_3d,
+                    poses_2d,
+                });
+            }
+        }
+        if !sequences.is_empty() {
+            return Ok(Source::Hiber(sequences));
+        }
+        Err(Error::Input(format!(
+            "{}: no dataset.json, no MMVR frames (*_radar.npz) and no HIBER category (HORIZONTAL_HEATMAPS) below it",
+            dir.display()
+        )))
+    }
+
+    /// Every sample, in a fixed order (sharding slices this list).
+    pub fn samples(&self) -> Vec<SampleRef> {
+        match self {
+            Source::Raptr(d) => (0..d.info.samples)
+                .map(|i| SampleRef {
+                    name: d.sample_path(i).display().to_string(),
+                    day: None,
+                    part: 0,
+                    position: i,
+                })
+                .collect(),
+            Source::Mmvr(segments) => segments
+                .iter()
+                .enumerate()
+                .flat_map(|(s, seg)| {
+                    let day = recording_day(&seg.dir);
+                    seg.frames.iter().enumerate().map(move |(i, f)| SampleRef {
+                        name: seg
+                            .dir
+                            .join(format!("{f:05}_radar.npz"))
+                            .display()
+                            .to_string(),
+                        day,
+                        part: s,
+                        position: i,
+                    })
+                })
+                .collect(),
+            Source::Hiber(seqs) => seqs
+                .iter()
+                .enumerate()
+                .flat_map(|(s, h)| {
+                    let seq = &h.sequence;
+                    seq.files.iter().enumerate().map(move |(i, f)| SampleRef {
+                        name: seq
+                            .dir
+                            .join("HORIZONTAL_HEATMAPS")
+                            .join(&seq.name)
+                            .join(format!("{f:04}.npy"))
+                            .display()
+                            .to_string(),
+                        day: None,
+                        part: s,
+                        position: i,
+                    })
+                })
+                .collect(),
+        }
+    }
+
+    /// The labels' joint names, where the dataset fixes them.
+    pub fn joint_names(&self) -> Option<Vec<String>> {
+        match self {
+            Source::Raptr(d) => Some(d.info.joint_names.clone()),
+            Source::Mmvr(_) | Source::Hiber(_) => None,
+        }
+    }
+
+    /// The raw heatmaps `[1, T, D, L]` and labels of one sample; MMVR boxes go through `calib`.
+    pub fn load(
+        &self,
+        s: &SampleRef,
+        cfg: &Config,
+        calib: &Calibration,
+    ) -> Result<(Heatmaps, Labels)> {
+        let t = cfg.num_frames;
+        let (hor, ver, labels) = match self {
+            Source::Raptr(d) => {
+                let maps = crate::input::read_npz(&d.sample_path(s.position), cfg)?;
+                return Ok((maps, d.labels(s.position)?));
+            }
+            Source::Mmvr(segments) => {
+                let seg = &segments[s.part];
+                let (hor, ver) = seg.heatmaps(s.position, t)?;
+                let frame = seg.frame(seg.frames[s.position])?;
+                let lateral = [cfg.hor_shape[1], cfg.ver_shape[1]];
+                let boxes = frame
+                    .bbox_hor
+                    .iter()
+                    .zip(&frame.bbox_ver)
+                    .map(|(h, v)| box_3d(*h, *v, cfg.hor_shape, lateral, calib))
+                    .collect();
+                let keypoints = frame
+                    .keypoints
+                    .iter()
+                    .map(|p| {
+                        p.iter()
+                            .map(|k| [k[0] as f64, k[1] as f64, if k[2] > 0.0 { 1.0 } else { 0.0 }])
+                            .collect()
+                    })
+                    .collect();
+                (
+                    hor,
+                    ver,
+                    Labels {
+                        joints: Vec::new(),
+                        keypoints,
+                        boxes,
+                    },
+                )
+            }
+            Source::Hiber(seqs) => {
+                let h = &seqs[s.part];
+                let (hor, ver) = h.sequence.heatmaps(s.position, t)?;
+                let rows = |a: &Annotation, c: usize| -> Vec<Vec<[f64; 3]>> {
+                    let per_frame = a.shape[1] * 14 * c;
+                    let start = s.position * per_frame;
+                    a.data
+                        .get(start..start + per_frame)
+                        .map_or_else(Vec::new, |d| {
+                            d.chunks(14 * c)
+                                .map(|p| {
+                                    p.chunks(c)
+                                        .map(|j| {
+                                            [
+                                                j[0] as f64,
+                                                j[1] as f64,
+                                                if c == 3 { j[2] as f64 } else { 1.0 },
+                                            ]
+                                        })
+                                        .collect()
+                                })
+                                .collect()
+                        })
+                };
+                let joints = rows(&h.poses_3d, 3);
+                let keypoints = h.poses_2d.as_ref().map(|a| rows(a, 2)).unwrap_or_default();
+                (
+                    hor,
+                    ver,
+                    Labels {
+                        joints,
+                        keypoints,
+                        boxes: Vec::new(),
+                    },
+                )
+            }
+        };
+        let expect = |name: &str, got: &[usize], want: [usize; 2]| {
+            if got[2..] != want {
+                return Err(Error::Input(format!(
+                    "{}: {name} maps are {:?}, the model expects {want:?}",
+                    s.name,
+                    &got[2..]
+                )));
+            }
+            Ok(())
+        };
+        expect("horizontal", hor.shape(), cfg.hor_shape)?;
+        expect("vertical", ver.shape(), cfg.ver_shape)?;
+        Ok((Heatmaps { hor, ver }, labels))
+    }
+}
+
+fn require_dir(dir: &Path) -> Result<()> {
+    std::fs::read_dir(dir)
+        .map(|_| ())
+        .map_err(|source| Error::Io {
+            path: dir.to_path_buf(),
+            source,
+        })
 }

@@ -120,9 +120,21 @@ impl Estimator {
         ver: &Array4<f32>,
         opts: &InferOptions,
     ) -> Result<Vec<Vec<Pose>>> {
+        self.infer_with(hor, ver, &self.preprocess, opts)
+    }
+
+    /// Like [`Estimator::infer`] with another preprocessing for this call (e.g. the recording
+    /// day's statistics, [`crate::Config::preprocess_for_day`]).
+    pub fn infer_with(
+        &self,
+        hor: &Array4<f32>,
+        ver: &Array4<f32>,
+        preprocess: &ViewPreprocess,
+        opts: &InferOptions,
+    ) -> Result<Vec<Vec<Pose>>> {
         let out = self.model.forward(
-            &self.prepare(hor, &self.preprocess.hor)?,
-            &self.prepare(ver, &self.preprocess.ver)?,
+            &self.prepare(hor, &preprocess.hor)?,
+            &self.prepare(ver, &preprocess.ver)?,
         )?;
         self.poses(&out, opts)
     }

@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::data::Box3;
+
 /// Optimal assignment of rows to columns minimising the total cost (Hungarian algorithm,
 /// O(n²m)). `cost` is `rows x cols`, any shape; every row gets a column when `rows <= cols`,
 /// otherwise every column gets a row. Returns, per row, its column (or `None`). Non-finite costs
@@ -183,6 +185,32 @@ impl Mean {
     }
 }
 
+/// The labels of one frame; a dataset has joints, boxes, or both.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Labels {
+    /// Per person, K joints in metric radar coordinates (empty where the dataset has none).
+    pub joints: Vec<Vec<[f64; 3]>>,
+    /// Per person, K image keypoints `(u, v, visible)`; empty without them.
+    pub keypoints: Vec<Vec<[f64; 3]>>,
+    /// Per person, a 3D box in metric radar coordinates (MMVR); empty without them.
+    pub boxes: Vec<Box3>,
+}
+
+impl Labels {
+    /// Number of labelled people.
+    pub fn people(&self) -> usize {
+        self.joints.len().max(self.boxes.len())
+    }
+
+    /// The 3D box of person `i`: its label box, else the box enclosing its joints.
+    fn person_box(&self, i: usize) -> ([f64; 3], [f64; 3]) {
+        match self.boxes.get(i) {
+            Some(b) => (b.centre, b.size),
+            None => enclosing_box(&self.joints[i]),
+        }
+    }
+}
+
 /// A predicted pose as the evaluation sees it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Prediction {
@@ -233,44 +261,44 @@ impl EvalReport {
         }
     }
 
-    /// Adds one frame: predictions matched to labels (`label_pixels` per label: `(u, v, visible)`).
-    pub fn add_frame(
-        &mut self,
-        preds: &[Prediction],
-        labels: &[Vec<[f64; 3]>],
-        label_pixels: &[Vec<[f64; 3]>],
-    ) {
+    /// Adds one frame. Predictions are matched to labelled people by the mean joint distance
+    /// (or, for labels without joints, the distance between box centres).
+    pub fn add_frame(&mut self, preds: &[Prediction], labels: &Labels) {
         self.frames += 1;
-        self.labelled += labels.len() as u64;
+        self.labelled += labels.people() as u64;
         self.predicted += preds.len() as u64;
-        let cost: Vec<Vec<f64>> = labels
-            .iter()
+        let cost: Vec<Vec<f64>> = (0..labels.people())
             .map(|l| {
                 preds
                     .iter()
-                    .map(|p| mean_joint_distance(&p.joints, l))
+                    .map(|p| match labels.joints.get(l) {
+                        Some(joints) => mean_joint_distance(&p.joints, joints),
+                        None => distance(&enclosing_box(&p.joints).0, &labels.person_box(l).0),
+                    })
                     .collect()
             })
             .collect();
         for (li, pi) in assign(&cost).into_iter().enumerate() {
             let Some(pi) = pi else { continue };
-            let (pred, label) = (&preds[pi], &labels[li]);
+            let pred = &preds[pi];
             self.matched += 1;
-            for (k, (p, l)) in pred.joints.iter().zip(label).enumerate() {
-                let d = distance(p, l);
-                self.mpjpe.add(d);
-                self.per_joint[k].add(d);
-                for a in 0..3 {
-                    self.per_axis[a].add((p[a] - l[a]).abs());
+            if let Some(label) = labels.joints.get(li) {
+                for (k, (p, l)) in pred.joints.iter().zip(label).enumerate() {
+                    let d = distance(p, l);
+                    self.mpjpe.add(d);
+                    self.per_joint[k].add(d);
+                    for a in 0..3 {
+                        self.per_axis[a].add((p[a] - l[a]).abs());
+                    }
                 }
             }
             let (pc, pe) = enclosing_box(&pred.joints);
-            let (lc, le) = enclosing_box(label);
+            let (lc, le) = labels.person_box(li);
             self.box_centre.add(distance(&pc, &lc));
             for a in 0..3 {
                 self.box_edges[a].add((pe[a] - le[a]).abs());
             }
-            if let (Some(pixels), Some(lp)) = (&pred.pixels, label_pixels.get(li)) {
+            if let (Some(pixels), Some(lp)) = (&pred.pixels, labels.keypoints.get(li)) {
                 self.add_pixels(pixels, lp);
             }
         }

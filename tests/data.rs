@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use npyz::WriterBuilder;
 use raptr::data::{box_3d, read_frame, recording_day, MmvrSegment};
 use raptr::Calibration;
 
@@ -91,70 +92,68 @@ fn a_missing_or_broken_frame_is_an_error_naming_it() {
     );
 }
 
-mod hiber {
-    use std::path::Path;
+fn write_npy(path: &Path, shape: &[u64], data: &[f64]) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let file = std::fs::File::create(path).unwrap();
+    let mut w = npyz::WriteOptions::<f64>::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(file)
+        .begin_nd()
+        .unwrap();
+    w.extend(data.iter().copied()).unwrap();
+    w.finish().unwrap();
+}
 
-    use npyz::WriterBuilder;
-    use raptr::data::HiberSequence;
-
-    fn write_npy(path: &Path, shape: &[u64], data: &[f64]) {
-        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-        let file = std::fs::File::create(path).unwrap();
-        let mut w = npyz::WriteOptions::<f64>::new()
-            .default_dtype()
-            .shape(shape)
-            .writer(file)
-            .begin_nd()
-            .unwrap();
-        w.extend(data.iter().copied()).unwrap();
-        w.finish().unwrap();
-    }
-
-    /// A HIBER-layout category with one sequence of 3 heatmap files of 4 x 5 maps. Value of
-    /// radar frame f at (r, c): 100 f + 10 r + c (horizontal), negated (vertical). The
-    /// horizontal files use `(2, rows, cols)`, the vertical ones the older `(rows, cols, 2)`.
-    fn fixture(root: &Path) {
-        let value = |f: usize, r: usize, c: usize| (100 * f + 10 * r + c) as f64;
-        for file in 0..3 {
-            let mut first = Vec::new();
-            let mut last = Vec::new();
-            for k in 0..2 {
-                for r in 0..4 {
-                    for c in 0..5 {
-                        first.push(value(2 * file + k, r, c));
-                    }
-                }
-            }
+/// A HIBER-layout category with one sequence of 3 heatmap files of 4 x 5 maps. Value of
+/// radar frame f at (r, c): 100 f + 10 r + c (horizontal), negated (vertical). The
+/// horizontal files use `(2, rows, cols)`, the vertical ones the older `(rows, cols, 2)`.
+fn hiber_fixture(root: &Path) {
+    let value = |f: usize, r: usize, c: usize| (100 * f + 10 * r + c) as f64;
+    for file in 0..3 {
+        let mut first = Vec::new();
+        let mut last = Vec::new();
+        for k in 0..2 {
             for r in 0..4 {
                 for c in 0..5 {
-                    for k in 0..2 {
-                        last.push(-value(2 * file + k, r, c));
-                    }
+                    first.push(value(2 * file + k, r, c));
                 }
             }
-            write_npy(
-                &root.join(format!("WALK/HORIZONTAL_HEATMAPS/01_02/{file:04}.npy")),
-                &[2, 4, 5],
-                &first,
-            );
-            write_npy(
-                &root.join(format!("WALK/VERTICAL_HEATMAPS/01_02/{file:04}.npy")),
-                &[4, 5, 2],
-                &last,
-            );
         }
-        let pose: Vec<f64> = (0..3 * 14 * 3).map(|i| i as f64 / 10.0).collect();
+        for r in 0..4 {
+            for c in 0..5 {
+                for k in 0..2 {
+                    last.push(-value(2 * file + k, r, c));
+                }
+            }
+        }
         write_npy(
-            &root.join("WALK/ANNOTATIONS/3DPOSE/01_02.npy"),
-            &[3, 1, 14, 3],
-            &pose,
+            &root.join(format!("WALK/HORIZONTAL_HEATMAPS/01_02/{file:04}.npy")),
+            &[2, 4, 5],
+            &first,
         );
         write_npy(
-            &root.join("WALK/ANNOTATIONS/BOUNDINGBOX/HORIZONTAL/01_02.npy"),
-            &[3, 1, 3],
-            &[0.0; 9],
+            &root.join(format!("WALK/VERTICAL_HEATMAPS/01_02/{file:04}.npy")),
+            &[4, 5, 2],
+            &last,
         );
     }
+    let pose: Vec<f64> = (0..3 * 14 * 3).map(|i| i as f64 / 10.0).collect();
+    write_npy(
+        &root.join("WALK/ANNOTATIONS/3DPOSE/01_02.npy"),
+        &[3, 1, 14, 3],
+        &pose,
+    );
+    write_npy(
+        &root.join("WALK/ANNOTATIONS/BOUNDINGBOX/HORIZONTAL/01_02.npy"),
+        &[3, 1, 3],
+        &[0.0; 9],
+    );
+}
+
+mod hiber_reader {
+    use super::hiber_fixture as fixture;
+    use raptr::data::HiberSequence;
 
     #[test]
     fn reads_both_layouts_and_stacks_frames() {
@@ -187,4 +186,43 @@ mod hiber {
         let err = seq.annotation("2DPOSE").unwrap_err().to_string();
         assert!(err.contains("2DPOSE/01_02.npy"), "{err}");
     }
+}
+
+#[test]
+fn hiber_and_mmvr_sources_load_samples_with_labels() {
+    use raptr::dataset::Source;
+    let root = std::env::temp_dir().join(format!("raptr-source-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    hiber_fixture(&root);
+    let source = Source::open(&root, None).unwrap();
+    let samples = source.samples();
+    assert_eq!(samples.len(), 3);
+    let json = serde_json::json!({
+        "num_frames": 4, "hor_shape": [4, 5], "ver_shape": [4, 5], "num_joints": 14,
+        "backbone_width": 4, "d_model": 32, "ffn_dim": 64, "num_heads": 4, "num_levels": 3,
+        "enc_layers": 1, "pose_layers": 1, "joint_layers": 1, "num_queries": 2, "enc_points": 1,
+        "joint_points": 1, "view_selection": true, "joint_names": vec!["j"; 14],
+    });
+    let cfg = raptr::Config::from_json(&json.to_string()).unwrap();
+    let (maps, labels) = source.load(&samples[2], &cfg, &calibration()).unwrap();
+    assert_eq!(maps.hor.shape(), &[1, 4, 4, 5]);
+    assert_eq!(labels.joints.len(), 1);
+    assert_eq!(
+        labels.joints[0][0],
+        [84.0 / 10.0, 85.0 / 10.0, 86.0 / 10.0].map(|v: f64| (v as f32) as f64)
+    );
+    let wrong = raptr::Config::from_json(
+        &json
+            .to_string()
+            .replace("[4, 5]", "[8, 5]")
+            .replace("[4,5]", "[8,5]"),
+    )
+    .unwrap();
+    let err = source
+        .load(&samples[0], &wrong, &calibration())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("the model expects [8, 5]"), "{err}");
+    let mmvr = Source::open(&sample(), None).unwrap();
+    assert_eq!(mmvr.samples().len(), 1);
 }

@@ -207,3 +207,48 @@ fn malformed_samples_are_reported_by_path() {
     assert_eq!(r["report"]["frames"], SAMPLES - 1);
     assert!(r["skipped"][0].as_str().unwrap().contains("00002.npz"));
 }
+
+/// An MMVR-layout dataset holding the real frame, as `P1/d5s2/000/00383_*.npz`.
+fn mmvr_dataset(dir: &Path) -> PathBuf {
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mmvr-sample");
+    let segment = dir.join("mmvr/P1/d5s2/000");
+    std::fs::create_dir_all(&segment).unwrap();
+    for kind in ["radar", "pose", "bbox", "meta"] {
+        let name = format!("00383_{kind}.npz");
+        std::fs::copy(sample.join(&name), segment.join(&name)).unwrap();
+    }
+    dir.join("mmvr")
+}
+
+#[test]
+fn eval_reads_mmvr_in_its_own_layout() {
+    let dir = scratch("mmvr");
+    let data = mmvr_dataset(&dir);
+    let json = dir.join("r.json");
+    let d = data.to_str().unwrap();
+    let table = ok(&[
+        "eval",
+        d,
+        "-q",
+        "--threshold",
+        "0",
+        "-o",
+        json.to_str().unwrap(),
+    ]);
+    assert!(
+        table.contains("| 1 | 1 | 0 | 9 |"),
+        "one frame, one person, 10 queries: {table}"
+    );
+    let r = &report(&json)["report"];
+    assert_eq!(r["matched"], 1);
+    assert_eq!(r["mpjpe"]["count"], 0, "MMVR has no 3D joints");
+    assert_eq!(r["box_centre"]["count"], 1);
+    assert!(r["pixel_error"]["count"].as_u64().unwrap() > 0);
+    // A split file that names no segment leaves nothing to evaluate.
+    let split = dir.join("split.txt");
+    std::fs::write(&split, "# test split\nP2/d1s1/000\n").unwrap();
+    let o = run(&["eval", d, "-q", "--split", split.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    std::fs::write(&split, "P1/d5s2/000\n").unwrap();
+    ok(&["eval", d, "-q", "--split", split.to_str().unwrap()]);
+}

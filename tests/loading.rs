@@ -142,6 +142,25 @@ fn config_errors_name_the_key() {
 }
 
 #[test]
+fn recording_days_select_their_preprocessing() {
+    let day5 = serde_json::json!({"hor": {"log": true, "nan_fill": 17.2021, "mean": 17.2371, "std": 0.6942},
+                                  "ver": {"log": true, "nan_fill": 16.162, "mean": 16.2571, "std": 0.3502}});
+    let json = config_with(|c| c["preprocess_days"] = serde_json::json!({ "5": day5 }));
+    let cfg = raptr::Config::from_json(&json).unwrap();
+    assert_eq!(cfg.preprocess_for_day(Some(5)).hor.mean, 17.2371);
+    assert_eq!(cfg.preprocess_for_day(Some(3)), &cfg.preprocess);
+    assert_eq!(cfg.preprocess_for_day(None), &cfg.preprocess);
+    let bad_key = config_with(|c| c["preprocess_days"] = serde_json::json!({ "five": day5 }));
+    let err = raptr::Config::from_json(&bad_key).unwrap_err().to_string();
+    assert!(err.contains("\"five\" is not a day number"), "{err}");
+    let mut zero_std = day5.clone();
+    zero_std["ver"]["std"] = 0.0.into();
+    let bad = config_with(|c| c["preprocess_days"] = serde_json::json!({ "2": zero_std }));
+    let err = raptr::Config::from_json(&bad).unwrap_err().to_string();
+    assert!(err.contains("preprocess_days.2"), "{err}");
+}
+
+#[test]
 fn broken_files_are_errors() {
     let (tensors, _) = fixture_tensors("tiny");
     let no_meta = temp("no-meta.safetensors");

@@ -60,9 +60,14 @@ class RaptrConfig:
     joint_names: list
     preprocess: dict = field(default_factory=lambda: {"hor": identity_preprocess(),
                                                       "ver": identity_preprocess()})
+    # Per recording day ("5": {"hor": ..., "ver": ...}), replacing `preprocess` for that day.
+    preprocess_days: dict = field(default_factory=dict)
 
     def to_json_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not d["preprocess_days"]:
+            del d["preprocess_days"]
+        return d
 
     @staticmethod
     def from_json_dict(d: dict) -> "RaptrConfig":

@@ -148,7 +148,8 @@ pub struct SynthArgs {
 /// `eval`: metrics on a dataset.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Dataset folder in raptr's layout (`dataset.json` and `NNNNN.npz`).
+    /// Dataset folder: raptr's layout (`dataset.json`, from `synth`), MMVR's
+    /// (`P1|P2/dXsY/NNN/FFFFF_*.npz`) or HIBER's (`CATEGORY/{HORIZONTAL,VERTICAL}_HEATMAPS/...`).
     #[arg(value_name = "DATASET")]
     pub dataset: PathBuf,
     /// Evaluate these saved predictions (a raptr-infer JSON report) instead of running a model.
@@ -160,9 +161,13 @@ pub struct EvalArgs {
     /// Write the JSON report here (sums and counts, mergeable with eval-merge).
     #[arg(short, long, value_name = "FILE")]
     pub output: Option<PathBuf>,
-    /// What to do with a malformed sample: stop, or report it and go on.
+    /// Report a malformed sample and go on (default: stop at the first one, exit 2).
     #[arg(long)]
     pub skip_bad: bool,
+    /// Keep only the MMVR segments or HIBER sequences listed in this file (one path relative to
+    /// DATASET per line; `#` starts a comment), e.g. an official split.
+    #[arg(long, value_name = "FILE")]
+    pub split: Option<PathBuf>,
     /// The model and how to run it.
     #[command(flatten)]
     pub model: ModelArgs,

@@ -1,11 +1,12 @@
 //! The dataset commands: `synth`, `eval` and `eval-merge`.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use ndarray::{concatenate, Axis};
-use raptr::dataset::{write_sample, Dataset, DatasetInfo, Labels, FORMAT};
-use raptr::eval::{EvalReport, Prediction};
+use raptr::dataset::{write_sample, DatasetInfo, SampleRef, Source, FORMAT};
+use raptr::eval::{EvalReport, Labels, Prediction};
+use raptr::input::Heatmaps;
 use raptr::synth::SceneSpec;
 use serde::{Deserialize, Serialize};
 
@@ -103,7 +104,11 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
             &path,
             (&scene.hor, [t, d, w]),
             (&scene.ver, [t, d, h]),
-            &Labels { joints, keypoints },
+            &Labels {
+                joints,
+                keypoints,
+                boxes: Vec::new(),
+            },
             k,
         )?;
     }
@@ -199,100 +204,128 @@ fn read_predictions(path: &Path) -> Result<HashMap<usize, Vec<Prediction>>, Fail
 
 /// `eval`: batched inference (or saved predictions) over a dataset shard, then the metrics.
 pub fn eval(args: EvalArgs) -> Result<(), Failure> {
-    let dataset = Dataset::open(&args.dataset)?;
+    let source = Source::open(&args.dataset, args.split.as_deref())?;
     let (shard, shards) = args
         .shard
         .as_deref()
         .map(parse_shard)
         .transpose()?
         .unwrap_or((0, 1));
-    let indices: Vec<usize> = (0..dataset.info.samples)
-        .filter(|i| i % shards == shard)
+    let samples: Vec<SampleRef> = source
+        .samples()
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| i % shards == shard)
+        .map(|(_, s)| s)
         .collect();
-    let mut report = EvalReport::new(dataset.info.joint_names.clone());
     let mut skipped = Vec::new();
-    let mut skip_or_fail = |path: PathBuf, err: raptr::Error| -> Result<(), Failure> {
+    let mut skip_or_fail = |name: &str, err: raptr::Error| -> Result<(), Failure> {
         if args.skip_bad {
-            eprintln!("raptr-infer: skipping {}: {err:#}", path.display());
-            skipped.push(format!("{}: {err}", path.display()));
+            eprintln!("raptr-infer: skipping {name}: {err:#}");
+            skipped.push(format!("{name}: {err}"));
             Ok(())
         } else {
             Err(err.into())
         }
     };
-    let progress = progress_bar(indices.len(), args.model.quiet, "samples");
     let (weights, predictions) = match &args.predictions {
-        Some(p) => (None, Some(read_predictions(p)?)),
+        Some(p) if matches!(source, Source::Raptr(_)) => (None, Some(read_predictions(p)?)),
+        Some(_) => {
+            return Err(usage(
+                "--predictions needs a dataset in raptr's layout".into(),
+            ))
+        }
         None => (Some(args.model.load()?), None),
     };
-    if let Some((estimator, _, _)) = &weights {
-        if estimator.model().config().joint_names != dataset.info.joint_names {
-            return Err(usage("the model's joints are not the dataset's".into()));
-        }
-    }
-    for chunk in indices.chunks(args.model.batch_size.max(1)) {
-        let mut batch = Vec::new();
-        for &i in chunk {
-            let path = dataset.sample_path(i);
-            match dataset.labels(i) {
-                Ok(labels) => batch.push((i, path, labels)),
-                Err(e) => skip_or_fail(path, e)?,
+    let calib = match &weights {
+        Some((estimator, _, _)) => estimator.calibration().clone(),
+        None => load_calibration(args.model.calib.as_deref())?,
+    };
+    let joint_names = match (&weights, source.joint_names()) {
+        (Some((estimator, _, _)), names) => {
+            let cfg = estimator.model().config();
+            let want = match (&source, names) {
+                (_, Some(names)) if names != cfg.joint_names => {
+                    Some(format!("the dataset's joints {names:?}"))
+                }
+                (Source::Mmvr(_), _) if cfg.num_joints != 17 => {
+                    Some("MMVR's 17 COCO keypoints".into())
+                }
+                (Source::Hiber(_), _) if cfg.num_joints != 14 => Some("HIBER's 14 joints".into()),
+                _ => None,
+            };
+            if let Some(want) = want {
+                return Err(usage(format!(
+                    "the model's {} joints do not match {want}",
+                    cfg.num_joints
+                )));
             }
+            cfg.joint_names.clone()
         }
-        let preds: Vec<Vec<Prediction>> = match (&weights, &predictions) {
-            (_, Some(saved)) => batch
-                .iter()
-                .map(|(i, path, _)| {
-                    saved.get(i).cloned().ok_or_else(|| {
-                        usage(format!("--predictions has no entry for {}", path.display()))
-                    })
-                })
-                .collect::<Result<_, _>>()?,
-            (Some((estimator, options, _)), None) => {
-                let mut maps = Vec::new();
-                let mut kept = Vec::new();
-                for entry in batch.drain(..) {
-                    match raptr::input::read_npz(&entry.1, estimator.model().config()) {
-                        Ok(m) => {
-                            maps.push(m);
-                            kept.push(entry);
+        (None, names) => names.expect("--predictions is refused for other layouts"),
+    };
+    let mut report = EvalReport::new(joint_names);
+    let progress = progress_bar(samples.len(), args.model.quiet, "samples");
+    for chunk in samples.chunks(args.model.batch_size.max(1)) {
+        match (&weights, &predictions) {
+            (_, Some(saved)) => {
+                for s in chunk {
+                    let Source::Raptr(d) = &source else {
+                        unreachable!("checked above")
+                    };
+                    let index = s.position();
+                    match d.labels(index) {
+                        Ok(labels) => {
+                            let preds = saved.get(&index).ok_or_else(|| {
+                                usage(format!("--predictions has no entry for {}", s.name))
+                            })?;
+                            report.add_frame(preds, &labels);
                         }
-                        Err(e) => skip_or_fail(entry.1, e)?,
+                        Err(e) => skip_or_fail(&s.name, e)?,
                     }
                 }
-                batch = kept;
-                if maps.is_empty() {
-                    Vec::new()
-                } else {
+            }
+            (Some((estimator, options, _)), None) => {
+                let cfg = estimator.model().config();
+                // Samples of one recording day share a forward pass (they share the preprocessing).
+                let mut loaded: Vec<(Option<u32>, Heatmaps, Labels)> = Vec::new();
+                for s in chunk {
+                    match source.load(s, cfg, &calib) {
+                        Ok((maps, labels)) => loaded.push((s.day, maps, labels)),
+                        Err(e) => skip_or_fail(&s.name, e)?,
+                    }
+                }
+                let mut start = 0;
+                while start < loaded.len() {
+                    let day = loaded[start].0;
+                    let end = start + loaded[start..].iter().take_while(|l| l.0 == day).count();
+                    let group = &loaded[start..end];
                     let hor = concatenate(
                         Axis(0),
-                        &maps.iter().map(|m| m.hor.view()).collect::<Vec<_>>(),
+                        &group.iter().map(|g| g.1.hor.view()).collect::<Vec<_>>(),
                     )
                     .map_err(bad)?;
                     let ver = concatenate(
                         Axis(0),
-                        &maps.iter().map(|m| m.ver.view()).collect::<Vec<_>>(),
+                        &group.iter().map(|g| g.1.ver.view()).collect::<Vec<_>>(),
                     )
                     .map_err(bad)?;
-                    estimator
-                        .infer(&hor, &ver, options)?
-                        .into_iter()
-                        .map(|poses| {
-                            poses
-                                .into_iter()
-                                .map(|p| Prediction {
-                                    joints: p.joints.iter().map(|j| j.radar).collect(),
-                                    pixels: p.joints.iter().map(|j| j.pixel).collect(),
-                                })
-                                .collect()
-                        })
-                        .collect()
+                    let poses =
+                        estimator.infer_with(&hor, &ver, cfg.preprocess_for_day(day), options)?;
+                    for ((_, _, labels), poses) in group.iter().zip(poses) {
+                        let preds: Vec<Prediction> = poses
+                            .into_iter()
+                            .map(|p| Prediction {
+                                joints: p.joints.iter().map(|j| j.radar).collect(),
+                                pixels: p.joints.iter().map(|j| j.pixel).collect(),
+                            })
+                            .collect();
+                        report.add_frame(&preds, labels);
+                    }
+                    start = end;
                 }
             }
             (None, None) => unreachable!("a model or predictions"),
-        };
-        for ((_, _, labels), preds) in batch.iter().zip(&preds) {
-            report.add_frame(preds, &labels.joints, &labels.keypoints);
         }
         progress.inc(chunk.len() as u64);
     }
