@@ -8,7 +8,8 @@
 //!                     "calibration": {...}}
 //! DIR/00000.npz ...  hor [T, D, W], ver [T, D, H] raw power (f32);
 //!                    joints [n, K, 3] metric radar coordinates (m, f32);
-//!                    keypoints [n, K, 3] image (u, v, visible) when the calibration has a camera
+//!                    keypoints [n, K, 3] image (u, v, visible) when the calibration has a camera;
+//!                    boxes [n, 6] 3D boxes in metric radar coordinates (centre xyz, size xyz)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -18,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::coords::Calibration;
-use crate::data::{box_3d, recording_day, Annotation, HiberSequence, MmvrSegment};
+use crate::data::{box_3d, recording_day, Annotation, Box3, HiberSequence, MmvrSegment};
 use crate::error::{require_file, Error, Result};
 use crate::eval::Labels;
 use crate::input::read_float_array;
@@ -120,10 +121,26 @@ impl Dataset {
         } else {
             Vec::new()
         };
+        let boxes = if npz.array_names().any(|n| n == "boxes") {
+            let n = shape[0];
+            let check = |b: &[usize]| match *b {
+                [m, 6] if m == n => Ok(()),
+                _ => Err(format!("has shape {b:?}, expected [{n}, 6]")),
+            };
+            let (_, b) = read_float_array(&mut npz, "boxes", check).map_err(fail)?;
+            b.chunks(6)
+                .map(|b| Box3 {
+                    centre: [b[0] as f64, b[1] as f64, b[2] as f64],
+                    size: [b[3] as f64, b[4] as f64, b[5] as f64],
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         Ok(Labels {
             joints,
             keypoints,
-            boxes: Vec::new(),
+            boxes,
         })
     }
 }
@@ -178,6 +195,14 @@ pub fn write_sample(
             &flat(&labels.keypoints),
         )
         .map_err(io)?;
+    }
+    if !labels.boxes.is_empty() {
+        let boxes: Vec<f32> = labels
+            .boxes
+            .iter()
+            .flat_map(|b| b.centre.iter().chain(&b.size).map(|&v| v as f32))
+            .collect();
+        put("boxes", &[labels.boxes.len(), 6], &boxes).map_err(io)?;
     }
     Ok(())
 }

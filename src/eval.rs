@@ -202,11 +202,12 @@ impl Labels {
         self.joints.len().max(self.boxes.len())
     }
 
-    /// The 3D box of person `i`: its label box, else the box enclosing its joints.
+    /// The 3D box of person `i`: the box enclosing its labelled joints, else its box label
+    /// (MMVR has boxes but no 3D joints).
     fn person_box(&self, i: usize) -> ([f64; 3], [f64; 3]) {
-        match self.boxes.get(i) {
-            Some(b) => (b.centre, b.size),
-            None => enclosing_box(&self.joints[i]),
+        match self.joints.get(i) {
+            Some(joints) => enclosing_box(joints),
+            None => (self.boxes[i].centre, self.boxes[i].size),
         }
     }
 }

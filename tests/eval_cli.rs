@@ -40,7 +40,7 @@ fn synth(dir: &Path, seed: &str) -> PathBuf {
 /// Every array of a sample file (zip timestamps aside).
 fn arrays(path: &Path) -> Vec<Vec<f32>> {
     let mut npz = npyz::npz::NpzArchive::open(path).unwrap();
-    ["hor", "ver", "joints", "keypoints"]
+    ["hor", "ver", "joints", "keypoints", "boxes"]
         .iter()
         .map(|k| npz.by_name(k).unwrap().unwrap().into_vec().unwrap())
         .collect()

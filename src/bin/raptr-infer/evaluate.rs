@@ -105,9 +105,9 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
             (&scene.hor, [t, d, w]),
             (&scene.ver, [t, d, h]),
             &Labels {
+                boxes: joints.iter().map(|p| box_of(p)).collect(),
                 joints,
                 keypoints,
-                boxes: Vec::new(),
             },
             k,
         )?;
@@ -131,6 +131,12 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
         args.output.display()
     );
     Ok(())
+}
+
+/// The 3D box label of a synthetic person: the box enclosing its joints.
+fn box_of(joints: &[[f64; 3]]) -> raptr::data::Box3 {
+    let (centre, size) = raptr::eval::enclosing_box(joints);
+    raptr::data::Box3 { centre, size }
 }
 
 /// `i/n` -> (i, n).
