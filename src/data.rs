@@ -401,11 +401,14 @@ fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     require_file(path)?;
     let fail = |m: String| Error::Input(format!("{}: {m}", path.display()));
     let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-    let file = std::fs::File::open(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let npy = npyz::NpyFile::new(std::io::BufReader::new(file))
+    let open = || {
+        std::fs::File::open(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    };
+    crate::input::check_header_shape(&mut open()?).map_err(fail)?;
+    let npy = npyz::NpyFile::new(std::io::BufReader::new(open()?))
         .map_err(|e| fail(format!("not a readable .npy: {e}")))?;
     crate::input::decode_array(npy, size, "array", |_| Ok(())).map_err(fail)
 }

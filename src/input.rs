@@ -100,16 +100,67 @@ pub(crate) fn read_float_array<R: Read + Seek>(
     key: &str,
     check: impl FnOnce(&[usize]) -> std::result::Result<(), String>,
 ) -> std::result::Result<(Vec<usize>, Vec<f32>), String> {
-    let stored_size = npz
-        .zip_archive()
-        .by_name(&npyz::npz::file_name_from_array_name(key))
-        .map(|f| f.size())
-        .map_err(|e| format!("key `{key}`: {e}"))?;
+    let stored_size = {
+        let mut entry = npz
+            .zip_archive()
+            .by_name(&npyz::npz::file_name_from_array_name(key))
+            .map_err(|e| format!("key `{key}`: {e}"))?;
+        check_header_shape(&mut entry).map_err(|e| format!("key `{key}`: {e}"))?;
+        entry.size()
+    };
     let npy = npz
         .by_name(key)
         .map_err(|e| format!("key `{key}`: not a readable array: {e}"))?
         .ok_or_else(|| format!("key `{key}` is missing"))?;
     decode_array(npy, stored_size, key, check)
+}
+
+/// Reads the `.npy` header at the start of `reader` and refuses a shape whose element count
+/// overflows (npyz would overflow computing it). Anything else is left to npyz.
+pub(crate) fn check_header_shape(reader: &mut impl Read) -> std::result::Result<(), String> {
+    let mut head = [0u8; 12];
+    if reader.read_exact(&mut head).is_err() || &head[..6] != b"\x93NUMPY" {
+        return Ok(());
+    }
+    let (len, mut text) = match head[6] {
+        1 => (
+            u16::from_le_bytes([head[8], head[9]]) as usize,
+            head[10..].to_vec(),
+        ),
+        _ => (
+            u32::from_le_bytes([head[8], head[9], head[10], head[11]]) as usize,
+            Vec::new(),
+        ),
+    };
+    let mut rest = vec![0u8; len.min(1 << 16).saturating_sub(text.len())];
+    if reader.read_exact(&mut rest).is_err() {
+        return Ok(());
+    }
+    text.extend(rest);
+    let text = String::from_utf8_lossy(&text);
+    let Some(dims) = text
+        .split("'shape':")
+        .nth(1)
+        .and_then(|t| t.split(')').next())
+    else {
+        return Ok(());
+    };
+    let mut count: u64 = 1;
+    for d in dims
+        .trim()
+        .trim_start_matches('(')
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+    {
+        let d: u64 = d
+            .parse()
+            .map_err(|_| format!("the header's shape ({dims}) is not a list of sizes"))?;
+        count = count
+            .checked_mul(d)
+            .ok_or_else(|| format!("the header claims an impossible shape ({dims})"))?;
+    }
+    Ok(())
 }
 
 /// Decodes an opened float array after `check` accepts its shape, refusing data larger than

@@ -393,6 +393,43 @@ fn bad_inputs_name_the_file_the_key_and_the_expectation() {
     assert_bad(&dir, &absent, 2, &["absent.npz", "No such file"]);
 }
 
+/// An .npz whose `hor` header claims `shape` but holds 16 bytes of data.
+fn hostile_npz(path: &Path, shape: &str) {
+    use std::io::Write;
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut npy = b"\x93NUMPY\x01\x00".to_vec();
+    npy.extend((header.len() as u16).to_le_bytes());
+    npy.extend(header.as_bytes());
+    npy.extend([0u8; 16]);
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
+    for name in ["hor.npy", "ver.npy"] {
+        zip.start_file(name, zip::write::FileOptions::default())
+            .unwrap();
+        zip.write_all(&npy).unwrap();
+    }
+    zip.finish().unwrap();
+}
+
+#[test]
+fn hostile_headers_are_refused_without_allocating() {
+    let dir = scratch("hostile");
+    let huge = dir.join("huge.npz");
+    hostile_npz(&huge, "(1000000000, 4, 32, 48)");
+    assert_bad(
+        &dir,
+        &huge,
+        2,
+        &["huge.npz", "key `hor` claims", "the archive holds"],
+    );
+    let overflow = dir.join("overflow.npz");
+    hostile_npz(&overflow, "(18446744073709551615, 4, 32, 48)");
+    assert_bad(&dir, &overflow, 2, &["overflow.npz"]);
+}
+
 #[test]
 fn a_bad_file_among_good_ones_leaves_no_output() {
     let dir = scratch("partial");
