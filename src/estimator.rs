@@ -148,19 +148,17 @@ impl Estimator {
     /// Turns model output into reported poses (selection, sorting, coordinates).
     pub fn poses(&self, out: &ModelOutput, opts: &InferOptions) -> Result<Vec<Vec<Pose>>> {
         let joints = to_nested(&out.joints)?;
-        let finite = |t: &Tensor| -> Result<bool> {
-            Ok(t.flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .all(|v| v.is_finite()))
-        };
-        if !finite(&out.joints)? || !finite(&out.scores)? || !finite(&out.initial_joints)? {
+        let initial = to_nested(&out.initial_joints)?;
+        let scores: Vec<Vec<f32>> = out.scores.to_vec2()?;
+        let coordinates = joints.iter().chain(&initial).flatten().flatten().flatten();
+        if !coordinates
+            .chain(scores.iter().flatten())
+            .all(|v| v.is_finite())
+        {
             return Err(Error::Input(
                 "the model's output is not finite (are the input values far out of range?)".into(),
             ));
         }
-        let initial = to_nested(&out.initial_joints)?;
-        let scores: Vec<Vec<f32>> = out.scores.to_vec2()?;
         let names = &self.model.config().joint_names;
         let mut result = Vec::with_capacity(scores.len());
         for (b, sample_scores) in scores.iter().enumerate() {
