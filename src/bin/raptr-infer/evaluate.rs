@@ -182,11 +182,14 @@ fn read_predictions(path: &Path) -> Result<HashMap<usize, Vec<Prediction>>, Fail
             .iter()
             .map(|p| {
                 let joints = p["joints"].as_array().ok_or("no joints")?;
+                // `n` numbers, or None.
                 let vec = |v: &serde_json::Value, n: usize| -> Option<Vec<f64>> {
-                    let a = v.as_array()?;
-                    (a.len() == n)
-                        .then(|| a.iter().filter_map(serde_json::Value::as_f64).collect())
-                        .filter(|x: &Vec<f64>| x.len() == n)
+                    let numbers: Option<Vec<f64>> = v
+                        .as_array()?
+                        .iter()
+                        .map(serde_json::Value::as_f64)
+                        .collect();
+                    numbers.filter(|x| x.len() == n)
                 };
                 let radar: Option<Vec<[f64; 3]>> = joints
                     .iter()
