@@ -16,16 +16,22 @@ struct BasicBlock {
     downsample: Option<PackedConv>,
 }
 
+/// Every map between the backbone's convolutions carries this zero border: the padding of the
+/// 3x3 convolutions that read it (the 1x1 downsampling reads inside it).
+const BORDER: usize = 1;
+
 fn run(
     conv: &PackedConv,
     x: &FeatureMap,
     residual: Option<&FeatureMap>,
     relu: bool,
 ) -> Result<FeatureMap> {
-    conv.forward(x, residual, relu).ok_or_else(|| {
+    conv.forward(x, residual, relu, BORDER).ok_or_else(|| {
         Error::Input(format!(
-            "backbone: a {}-channel map does not fit {:?}",
-            x.channels,
+            "backbone: a {}x{} map of {} channels does not fit {:?}",
+            x.rows(),
+            x.cols(),
+            x.channels(),
             conv.geometry()
         ))
     })
@@ -96,25 +102,30 @@ impl Backbone {
         Ok(Self { stem, layers })
     }
 
-    /// `x` `[B, T, D, L]` -> the three levels `[B, C_s, D_s, L_s]`.
+    /// `x` `[B, T, D, L]` -> the three levels, channels last: `[B, D_s, L_s, C_s]`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
-        let (batch, channels, rows, cols) = x.dims4()?;
-        let input = FeatureMap {
-            data: x.flatten_all()?.to_vec1()?,
-            batch,
-            channels,
-            rows,
-            cols,
-        };
-        let mut x = max_pool_3x3_s2(&run(&self.stem, &input, None, true)?);
+        let dims = x.dims4()?;
+        let data = x.flatten_all()?.to_vec1::<f32>()?;
+        let stem_pad = self.stem.geometry().padding;
+        let input = FeatureMap::from_nchw(&data, [dims.0, dims.1, dims.2, dims.3], stem_pad)
+            .expect("the length of a [B, T, D, L] tensor");
+        // The max-pool clips its windows itself, so the stem's output needs no border.
+        let stem = self.stem.forward(&input, None, true, 0);
+        let stem = stem.ok_or_else(|| {
+            Error::Input(format!(
+                "backbone: a {}x{} map is too small",
+                dims.2, dims.3
+            ))
+        })?;
+        let mut x = max_pool_3x3_s2(&stem, BORDER);
         let mut levels = Vec::with_capacity(3);
         for (i, layer) in self.layers.iter().enumerate() {
             for block in layer {
                 x = block.forward(&x)?;
             }
             if i >= 1 {
-                let shape = (x.batch, x.channels, x.rows, x.cols);
-                levels.push(Tensor::from_slice(&x.data, shape, &Device::Cpu)?);
+                let shape = (x.batch(), x.rows(), x.cols(), x.channels());
+                levels.push(Tensor::from_vec(x.to_nhwc(), shape, &Device::Cpu)?);
             }
         }
         Ok(levels)

@@ -63,8 +63,8 @@ fn refine(reference: &Tensor, delta: &Tensor) -> Result<Tensor> {
 /// Pseudo-3D deformable attention with the optional view-selection mask.
 #[derive(Clone, Debug)]
 struct Pseudo3dAttn {
-    sampling_offsets: Linear,
-    attention_weights: Linear,
+    /// `sampling_offsets` and `attention_weights` as one product on the query.
+    query_proj: Linear,
     value_proj: Linear,
     output_proj: Linear,
     view_mask: Option<Mlp>,
@@ -76,20 +76,27 @@ struct Pseudo3dAttn {
 const VIEWS: usize = 2;
 
 impl Pseudo3dAttn {
-    fn load(vb: &Scope, cfg: &Config, points: usize) -> Self {
+    fn load(vb: &Scope, cfg: &Config, points: usize) -> Result<Self> {
         let (d, m, s) = (cfg.d_model, cfg.num_heads, cfg.num_levels);
-        Self {
-            sampling_offsets: Linear::load(&vb.pp("sampling_offsets"), d, m * s * points * 3),
-            attention_weights: Linear::load(&vb.pp("attention_weights"), d, m * s * points * VIEWS),
-            value_proj: Linear::load(&vb.pp("value_proj"), d, d),
-            output_proj: Linear::load(&vb.pp("output_proj"), d, d),
+        let query_proj = Linear::stacked(
+            &[
+                (vb.pp("sampling_offsets"), m * s * points * 3),
+                (vb.pp("attention_weights"), m * s * points * VIEWS),
+            ],
+            d,
+        )?;
+        Ok(Self {
+            query_proj,
+            value_proj: Linear::load(&vb.pp("value_proj"), d, d)?,
+            output_proj: Linear::load(&vb.pp("output_proj"), d, d)?,
             view_mask: cfg
                 .view_selection
-                .then(|| Mlp::load(&vb.pp("view_mask"), &[d, d, points * VIEWS])),
+                .then(|| Mlp::load(&vb.pp("view_mask"), &[d, d, points * VIEWS]))
+                .transpose()?,
             heads: m,
             levels: s,
             points,
-        }
+        })
     }
 
     /// `memory` `[B, n_hor + n_ver, d]` -> values `[B, n, M, Dh]`.
@@ -119,16 +126,15 @@ impl Pseudo3dAttn {
             .broadcast_as((bq, q, j, per_ref, 3))?
             .contiguous()?
             .reshape((bq, q, 1, 1, p, 3))?;
-        let offsets = self
-            .sampling_offsets
-            .forward(query)?
+        let projected = self.query_proj.forward(query)?;
+        let offsets = projected
+            .narrow(2, 0, m * s * p * 3)?
             .reshape((bq, q, m, s, p, 3))?;
         let loc = offsets
             .broadcast_div(&geom.normalizer)?
             .broadcast_add(&reference)?;
-        let logits = self
-            .attention_weights
-            .forward(query)?
+        let logits = projected
+            .narrow(2, m * s * p * 3, m * s * p * VIEWS)?
             .reshape((bq, q, m, s * p * VIEWS))?;
         let mut weights = softmax_last_dim(&logits)?.reshape((bq, q, m, s, p, VIEWS))?;
         let mask_logits = match &self.view_mask {
@@ -162,10 +168,10 @@ impl DecoderLayer {
         Ok(Self {
             self_attn: MultiheadAttention::load(&vb.pp("self_attn"), d, cfg.num_heads)?,
             norm1: LayerNorm::load(&vb.pp("norm1"), d),
-            cross_attn: Pseudo3dAttn::load(&vb.pp("cross_attn"), cfg, points),
+            cross_attn: Pseudo3dAttn::load(&vb.pp("cross_attn"), cfg, points)?,
             norm2: LayerNorm::load(&vb.pp("norm2"), d),
-            linear1: Linear::load(&vb.pp("linear1"), d, cfg.ffn_dim),
-            linear2: Linear::load(&vb.pp("linear2"), cfg.ffn_dim, d),
+            linear1: Linear::load(&vb.pp("linear1"), d, cfg.ffn_dim)?,
+            linear2: Linear::load(&vb.pp("linear2"), cfg.ffn_dim, d)?,
             norm3: LayerNorm::load(&vb.pp("norm3"), d),
         })
     }
@@ -187,8 +193,9 @@ impl DecoderLayer {
             self.cross_attn
                 .forward(&(&tgt + pos)?, reference, &values, geom)?;
         let tgt = self.norm2.forward(&(tgt + attended)?)?;
-        let ffn = self.linear2.forward(&self.linear1.forward(&tgt)?.relu()?)?;
-        Ok((self.norm3.forward(&(tgt + ffn)?)?, mask_logits))
+        let hidden = self.linear1.forward_fused(&tgt, None, true)?;
+        let out = self.linear2.forward_fused(&hidden, Some(&tgt), false)?;
+        Ok((self.norm3.forward(&out)?, mask_logits))
     }
 }
 
@@ -245,9 +252,9 @@ impl PoseDecoder {
         Ok(Self {
             query_pos,
             query_tgt,
-            ref_pose_head: Linear::load(&vb.pp("ref_pose_head"), d, 3 * k),
-            pose_head: Mlp::load(&vb.pp("pose_head"), &[d, d, d, 3 * k]),
-            class_head: Linear::load(&vb.pp("class_head"), d, 1),
+            ref_pose_head: Linear::load(&vb.pp("ref_pose_head"), d, 3 * k)?,
+            pose_head: Mlp::load(&vb.pp("pose_head"), &[d, d, d, 3 * k])?,
+            class_head: Linear::load(&vb.pp("class_head"), d, 1)?,
             layers,
             joints: k,
         })
@@ -317,7 +324,7 @@ impl JointDecoder {
         Ok(Self {
             query_pos,
             query_tgt,
-            joint_head: Mlp::load(&vb.pp("joint_head"), &[d, d, d, 3]),
+            joint_head: Mlp::load(&vb.pp("joint_head"), &[d, d, d, 3])?,
             layers,
         })
     }

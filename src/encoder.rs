@@ -1,7 +1,6 @@
 //! Cross-view deformable encoder (contract section 4).
 
-use candle_core::{Device, Tensor};
-use candle_nn::ops::softmax_last_dim;
+use candle_core::Tensor;
 use raptr_kernels::{DeformSampling, ViewLayout};
 
 use crate::config::Config;
@@ -13,20 +12,18 @@ use crate::weights::Scope;
 /// Deformable DETR's multi-scale deformable attention.
 #[derive(Clone, Debug)]
 struct MsDeformAttn {
-    sampling_offsets: Linear,
-    attention_weights: Linear,
+    /// `sampling_offsets` and `attention_weights` as one product on the query.
+    query_proj: Linear,
     value_proj: Linear,
     output_proj: Linear,
     heads: usize,
-    levels: usize,
-    points: usize,
 }
 
-/// Where the attention samples: the value view's levels, and `(cols, rows)` per level `[S, 2]`.
+/// Where the attention samples: the value view's levels, offsets divided by each level's
+/// `(cols, rows)`.
 #[derive(Clone, Debug)]
 struct ValueView {
     sampler: DeformSampling,
-    normalizer: Tensor,
 }
 
 impl ValueView {
@@ -36,29 +33,28 @@ impl ValueView {
             col_axis: 0,
             row_axis: 1,
         };
-        let norm: Vec<f32> = levels
-            .iter()
-            .flat_map(|&(r, c)| [c as f32, r as f32])
-            .collect();
         Ok(Self {
             sampler: DeformSampling::new(vec![layout], 2)?,
-            normalizer: Tensor::from_vec(norm, (1, 1, 1, levels.len(), 1, 2), &Device::Cpu)?,
         })
     }
 }
 
 impl MsDeformAttn {
-    fn load(vb: &Scope, cfg: &Config) -> Self {
+    fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
         let (d, m, s, p) = (cfg.d_model, cfg.num_heads, cfg.num_levels, cfg.enc_points);
-        Self {
-            sampling_offsets: Linear::load(&vb.pp("sampling_offsets"), d, m * s * p * 2),
-            attention_weights: Linear::load(&vb.pp("attention_weights"), d, m * s * p),
-            value_proj: Linear::load(&vb.pp("value_proj"), d, d),
-            output_proj: Linear::load(&vb.pp("output_proj"), d, d),
+        let query_proj = Linear::stacked(
+            &[
+                (vb.pp("sampling_offsets"), m * s * p * 2),
+                (vb.pp("attention_weights"), m * s * p),
+            ],
+            d,
+        )?;
+        Ok(Self {
+            query_proj,
+            value_proj: Linear::load(&vb.pp("value_proj"), d, d)?,
+            output_proj: Linear::load(&vb.pp("output_proj"), d, d)?,
             heads: m,
-            levels: s,
-            points: p,
-        }
+        })
     }
 
     /// `query` `[B, n, d]` with `reference` `[n, 2]`, sampling `value` `[B, n_v, d]` laid out as
@@ -71,24 +67,15 @@ impl MsDeformAttn {
         view: &ValueView,
     ) -> Result<Tensor> {
         let (b, n, d) = query.dims3()?;
-        let (m, s, p) = (self.heads, self.levels, self.points);
+        let m = self.heads;
         let v = self
             .value_proj
             .forward(value)?
             .reshape((b, value.dim(1)?, m, d / m))?;
-        let offsets = self
-            .sampling_offsets
-            .forward(query)?
-            .reshape((b, n, m, s, p, 2))?;
-        let loc = offsets
-            .broadcast_div(&view.normalizer)?
-            .broadcast_add(&reference.reshape((1, n, 1, 1, 1, 2))?)?;
-        let logits = self
-            .attention_weights
-            .forward(query)?
-            .reshape((b, n, m, s * p))?;
-        let weights = softmax_last_dim(&logits)?.reshape((b, n, m, s, p, 1))?;
-        let out = view.sampler.forward(&v, &loc, &weights)?;
+        // Offsets and logits in one product; softmax and locations happen in the kernel.
+        let projected = self.query_proj.forward(query)?;
+        let reference = reference.reshape((1, n, 1, 2))?;
+        let out = view.sampler.forward_projected(&v, &projected, &reference)?;
         self.output_proj.forward(&out)
     }
 }
@@ -104,21 +91,22 @@ struct EncoderLayer {
 }
 
 impl EncoderLayer {
-    fn load(vb: &Scope, cfg: &Config) -> Self {
+    fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
         let d = cfg.d_model;
-        Self {
-            cross_attn: MsDeformAttn::load(&vb.pp("cross_attn"), cfg),
+        Ok(Self {
+            cross_attn: MsDeformAttn::load(&vb.pp("cross_attn"), cfg)?,
             norm1: LayerNorm::load(&vb.pp("norm1"), d),
-            linear1: Linear::load(&vb.pp("linear1"), d, cfg.ffn_dim),
-            linear2: Linear::load(&vb.pp("linear2"), cfg.ffn_dim, d),
+            linear1: Linear::load(&vb.pp("linear1"), d, cfg.ffn_dim)?,
+            linear2: Linear::load(&vb.pp("linear2"), cfg.ffn_dim, d)?,
             norm2: LayerNorm::load(&vb.pp("norm2"), d),
-        }
+        })
     }
 
     fn residual(&self, x: &Tensor, attended: &Tensor) -> Result<Tensor> {
         let x = self.norm1.forward(&(x + attended)?)?;
-        let ffn = self.linear2.forward(&self.linear1.forward(&x)?.relu()?)?;
-        self.norm2.forward(&(x + ffn)?)
+        let hidden = self.linear1.forward_fused(&x, None, true)?;
+        self.norm2
+            .forward(&self.linear2.forward_fused(&hidden, Some(&x), false)?)
     }
 }
 
@@ -139,7 +127,7 @@ impl Encoder {
     ) -> Result<Self> {
         let layers = (0..cfg.enc_layers)
             .map(|i| EncoderLayer::load(&vb.pp("layers").pp(i), cfg))
-            .collect();
+            .collect::<Result<_>>()?;
         Ok(Self {
             layers,
             hor_values: ValueView::new(&hor.levels)?,

@@ -148,8 +148,9 @@ impl Model {
         }
     }
 
-    /// Stage 1: the backbone's three levels `[B, C_s, D_s, L_s]` for each view (preprocessed,
-    /// shape-checked inputs; one pass over both views when their maps have one shape).
+    /// Stage 1: the backbone's three levels for each view, channels last: `[B, D_s, L_s, C_s]`
+    /// (preprocessed, shape-checked inputs; one pass over both views when their maps have one
+    /// shape).
     pub fn backbone_levels(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
         if hor.dims() != ver.dims() {
             return Ok([self.backbone.forward(hor)?, self.backbone.forward(ver)?]);
@@ -196,10 +197,15 @@ impl Model {
         {
             let mut flat = Vec::with_capacity(levels.len());
             for (s, (c, proj)) in levels.iter().zip(&self.input_proj).enumerate() {
-                put(format!("backbone.{view}.{s}"), c);
+                // Recorded channels first, as the reference's NCHW tensors.
+                put(format!("backbone.{view}.{s}"), &c.permute((0, 3, 1, 2))?);
                 let p = proj.forward(c)?;
-                put(format!("proj.{view}.{s}"), &p);
-                flat.push(p.flatten_from(2)?.transpose(1, 2)?);
+                let (b, rows, cols, _) = c.dims4()?;
+                let nchw = p
+                    .reshape((b, rows, cols, p.dim(2)?))?
+                    .permute((0, 3, 1, 2))?;
+                put(format!("proj.{view}.{s}"), &nchw);
+                flat.push(p);
             }
             put(format!("pos.{view}"), &geom.pos);
             tokens.push(Tensor::cat(&flat, 1)?);

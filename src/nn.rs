@@ -3,43 +3,87 @@
 use candle_core::{Module, Tensor, D};
 use candle_nn::ops::softmax_last_dim;
 
-use raptr_kernels::conv::{ConvGeometry, PackedConv};
+use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::weights::Scope;
 
 /// PyTorch's LayerNorm, GroupNorm and BatchNorm default epsilon.
 const NORM_EPS: f64 = 1e-5;
 
-/// `nn.Linear(d_in, d_out)` with bias.
+/// `nn.Linear(d_in, d_out)` with bias, packed as a 1x1 convolution over the tokens so that
+/// bias, residual and ReLU fuse into the product (the kernels' [`PackedConv`]).
 #[derive(Clone, Debug)]
-pub(crate) struct Linear(candle_nn::Linear);
+pub(crate) struct Linear(PackedConv);
 
 impl Linear {
-    pub(crate) fn load(vb: &Scope, d_in: usize, d_out: usize) -> Self {
-        Self(candle_nn::Linear::new(
-            vb.get(&[d_out, d_in], "weight"),
-            Some(vb.get(&[d_out], "bias")),
-        ))
+    pub(crate) fn load(vb: &Scope, d_in: usize, d_out: usize) -> Result<Self> {
+        Self::from_parts(&vb.get(&[d_out, d_in], "weight"), &vb.get(&[d_out], "bias"))
     }
 
-    pub(crate) fn from_parts(weight: Tensor, bias: Tensor) -> Self {
-        Self(candle_nn::Linear::new(weight, Some(bias)))
+    /// From `weight` `[d_out, d_in]` and `bias` `[d_out]`.
+    pub(crate) fn from_parts(weight: &Tensor, bias: &Tensor) -> Result<Self> {
+        let (d_out, d_in) = weight.dims2()?;
+        let g = ConvGeometry {
+            cin: d_in,
+            cout: d_out,
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+        };
+        let packed = PackedConv::new(g, &weight.flatten_all()?.to_vec1()?, &bias.to_vec1()?);
+        Ok(Self(packed.ok_or_else(|| {
+            Error::Input(format!(
+                "a linear bias of {:?} for {d_out} outputs",
+                bias.dims()
+            ))
+        })?))
     }
 
-    /// `x W^T + b` over the last dimension. Leading dimensions are flattened first, so that the
-    /// product is one sgemm rather than one per batch entry.
+    /// The linears of `scopes`, all reading one input, as one product whose outputs are theirs
+    /// side by side.
+    pub(crate) fn stacked(scopes: &[(Scope<'_>, usize)], d_in: usize) -> Result<Self> {
+        let weights: Vec<Tensor> = scopes
+            .iter()
+            .map(|(vb, d_out)| vb.get(&[*d_out, d_in], "weight"))
+            .collect();
+        let biases: Vec<Tensor> = scopes
+            .iter()
+            .map(|(vb, d_out)| vb.get(&[*d_out], "bias"))
+            .collect();
+        Self::from_parts(&Tensor::cat(&weights, 0)?, &Tensor::cat(&biases, 0)?)
+    }
+
+    /// `x W^T + b` over the last dimension.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_fused(x, None, false)
+    }
+
+    /// `relu?(x W^T + b + residual?)` over the last dimension; `residual` has the output's shape.
+    pub(crate) fn forward_fused(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let g = self.0.geometry();
         let dims = x.dims();
-        let (lead, d_in) = dims.split_at(dims.len() - 1);
-        if lead.len() <= 1 {
-            return Ok(self.0.forward(x)?);
+        let rows = x.elem_count() / g.cin.max(1);
+        let mut out_dims = dims.to_vec();
+        if let Some(last) = out_dims.last_mut() {
+            *last = g.cout;
         }
-        let rows: usize = lead.iter().product();
-        let y = self.0.forward(&x.reshape((rows, d_in[0]))?)?;
-        let mut out_dims = lead.to_vec();
-        out_dims.push(y.dim(1)?);
-        Ok(y.reshape(out_dims)?)
+        let map = |t: &Tensor, channels| -> Result<FeatureMap> {
+            let data = t.flatten_all()?.to_vec1::<f32>()?;
+            FeatureMap::from_nhwc(data, [1, 1, rows, channels]).ok_or_else(|| {
+                Error::Input(format!("a linear of {} inputs on {:?}", g.cin, t.dims()))
+            })
+        };
+        let residual = residual.map(|r| map(r, g.cout)).transpose()?;
+        let y = self.0.forward(&map(x, g.cin)?, residual.as_ref(), relu, 0);
+        let y =
+            y.ok_or_else(|| Error::Input(format!("a linear of {} inputs on {dims:?}", g.cin)))?;
+        Ok(Tensor::from_vec(y.into_nhwc(), out_dims, x.device())?)
     }
 }
 
@@ -68,23 +112,20 @@ pub(crate) struct Mlp {
 }
 
 impl Mlp {
-    pub(crate) fn load(vb: &Scope, dims: &[usize]) -> Self {
+    pub(crate) fn load(vb: &Scope, dims: &[usize]) -> Result<Self> {
         let vb = vb.pp("layers");
         let layers = dims
             .windows(2)
             .enumerate()
             .map(|(i, w)| Linear::load(&vb.pp(i), w[0], w[1]))
-            .collect();
-        Self { layers }
+            .collect::<Result<_>>()?;
+        Ok(Self { layers })
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(&x)?;
-            if i + 1 < self.layers.len() {
-                x = x.relu()?;
-            }
+            x = layer.forward_fused(&x, None, i + 1 < self.layers.len())?;
         }
         Ok(x)
     }
@@ -101,41 +142,63 @@ pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<
     let scale = (gamma / (var + NORM_EPS)?.sqrt()?)?;
     let weight = w.broadcast_mul(&scale.reshape((g.cout, 1, 1, 1))?)?;
     let bias = (beta - (mean * &scale)?)?;
-    let packed = PackedConv::new(g, weight.flatten_all()?.to_vec1()?, bias.to_vec1()?);
+    let packed = PackedConv::new(g, &weight.flatten_all()?.to_vec1()?, &bias.to_vec1()?);
     Ok(packed.expect("shapes checked by the store"))
 }
+
+/// Groups of `nn.GroupNorm` in the input projections.
+const GROUPS: usize = 32;
 
 /// `nn.Conv2d(cin, d, 1)` then `nn.GroupNorm(32, d)`: the input projection of one level.
 #[derive(Clone, Debug)]
 pub(crate) struct InputProj {
-    conv_weight: Tensor,
-    conv_bias: Tensor,
-    norm: candle_nn::GroupNorm,
+    conv: Linear,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
 }
 
 impl InputProj {
     pub(crate) fn load(vb: &Scope, cin: usize, d: usize) -> Result<Self> {
-        let conv = vb.pp(0);
-        let norm = vb.pp(1);
-        let gn = candle_nn::GroupNorm::new(
-            norm.get(&[d], "weight"),
-            norm.get(&[d], "bias"),
-            d,
-            32,
-            NORM_EPS,
-        )?;
+        let (conv, norm) = (vb.pp(0), vb.pp(1));
         Ok(Self {
-            conv_weight: conv.get(&[d, cin, 1, 1], "weight"),
-            conv_bias: conv.get(&[d], "bias").reshape((1, d, 1, 1))?,
-            norm: gn,
+            conv: Linear::from_parts(
+                &conv.get(&[d, cin, 1, 1], "weight").reshape((d, cin))?,
+                &conv.get(&[d], "bias"),
+            )?,
+            gamma: norm.get(&[d], "weight").to_vec1()?,
+            beta: norm.get(&[d], "bias").to_vec1()?,
         })
     }
 
+    /// A level `[B, D_s, L_s, C_s]` (channels last) -> its tokens `[B, D_s * L_s, d]`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x
-            .conv2d(&self.conv_weight, 0, 1, 1, 1)?
-            .broadcast_add(&self.conv_bias)?;
-        Ok(self.norm.forward(&y)?)
+        let (b, rows, cols, c) = x.dims4()?;
+        let y = self.conv.forward(&x.reshape((b, rows * cols, c))?)?;
+        let d = y.dim(2)?;
+        let mut data = y.flatten_all()?.to_vec1::<f32>()?;
+        data.chunks_mut(rows * cols * d)
+            .for_each(|sample| group_norm(sample, d, &self.gamma, &self.beta));
+        Ok(Tensor::from_vec(data, (b, rows * cols, d), x.device())?)
+    }
+}
+
+/// GroupNorm of one sample's tokens `[n, d]` in place: each group of `d / 32` channels is
+/// normalised over all tokens (statistics in f64), then scaled and shifted per channel.
+fn group_norm(tokens: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) {
+    let width = d / GROUPS;
+    let count = (tokens.len() / d * width) as f64;
+    for g in 0..GROUPS {
+        let channels = g * width..(g + 1) * width;
+        let group = || tokens.chunks(d).flat_map(|t| &t[channels.clone()]);
+        let mean = group().map(|&v| v as f64).sum::<f64>() / count;
+        let var = group().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / count;
+        let inv = 1.0 / (var + NORM_EPS).sqrt();
+        for token in tokens.chunks_mut(d) {
+            for c in channels.clone() {
+                let v = (token[c] as f64 - mean) * inv;
+                token[c] = v as f32 * gamma[c] + beta[c];
+            }
+        }
     }
 }
 
@@ -154,16 +217,13 @@ impl MultiheadAttention {
         let w = vb.get(&[3 * d, d], "in_proj_weight");
         let b = vb.get(&[3 * d], "in_proj_bias");
         let part = |i: usize| -> Result<Linear> {
-            Ok(Linear::from_parts(
-                w.narrow(0, i * d, d)?,
-                b.narrow(0, i * d, d)?,
-            ))
+            Linear::from_parts(&w.narrow(0, i * d, d)?, &b.narrow(0, i * d, d)?)
         };
         Ok(Self {
             q: part(0)?,
             k: part(1)?,
             v: part(2)?,
-            out: Linear::load(&vb.pp("out_proj"), d, d),
+            out: Linear::load(&vb.pp("out_proj"), d, d)?,
             heads,
         })
     }

@@ -40,19 +40,20 @@ fn convolutions(c: &mut Criterion) {
             stride,
             padding: kernel / 2,
         };
-        let conv =
-            PackedConv::new(g, values(cout * cin * kernel * kernel, 1), values(cout, 2)).unwrap();
-        let x = FeatureMap {
-            data: values(2 * cin * rows * cols, 3),
-            batch: 2,
-            channels: cin,
-            rows,
-            cols,
-        };
-        let (r, cc) = g.output(rows, cols);
+        let conv = PackedConv::new(
+            g,
+            &values(cout * cin * kernel * kernel, 1),
+            &values(cout, 2),
+        )
+        .unwrap();
+        let data = values(2 * cin * rows * cols, 3);
+        let x = FeatureMap::from_nchw(&data, [2, cin, rows, cols], kernel / 2).unwrap();
+        let (r, cc) = g.output(rows, cols).unwrap();
         let flops = 2 * 2 * cout * r * cc * cin * kernel * kernel;
         group.throughput(Throughput::Elements(flops as u64));
-        group.bench_function(name, |b| b.iter(|| conv.forward(&x, None, true).unwrap()));
+        group.bench_function(name, |b| {
+            b.iter(|| conv.forward(&x, None, true, 1).unwrap())
+        });
     }
     group.finish();
 }

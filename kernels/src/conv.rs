@@ -1,11 +1,19 @@
-//! A convolution for the backbone: pre-packed weights with BatchNorm folded in, im2col and one
-//! multi-threaded sgemm per sample, with bias, residual and ReLU fused into the output.
+//! The backbone's convolution: NHWC activations with a zero border, weights packed once (with
+//! BatchNorm folded in by the caller), a direct convolution with no im2col, and bias, residual
+//! and ReLU fused into the write of the output.
 //!
-//! candle's CPU `conv2d` copies the input to NHWC and re-flattens the kernel on every call and
-//! runs single-threaded; this keeps NCHW throughout, packs the kernel once at load time and
-//! hands the whole product to the `gemm` crate (AVX-512 kernels where the CPU has them).
+//! candle's CPU `conv2d` copies the input to NHWC and re-flattens the kernel on every call. Here
+//! the activations stay NHWC from the stem to the last level, each map carrying the zero border
+//! its consumer's padding needs, so a convolution reads its input in place: for a tile of
+//! output pixels and a block of output channels, [`Microkernel`] sums every tap and input
+//! channel in registers.
 
 use rayon::prelude::*;
+
+use crate::microkernel::{Accumulators, Microkernel, TileInput, WeightRow, BLOCK, MAX_TILE};
+
+/// Tiles of one output row that one parallel task computes.
+const TILES_PER_TASK: usize = 8;
 
 /// Geometry of a square convolution.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -23,56 +31,200 @@ pub struct ConvGeometry {
 }
 
 impl ConvGeometry {
-    /// Output `(rows, cols)` for an input of `(rows, cols)`.
-    pub fn output(&self, rows: usize, cols: usize) -> (usize, usize) {
-        let out = |n: usize| (n + 2 * self.padding - self.kernel) / self.stride + 1;
-        (out(rows), out(cols))
+    /// Output `(rows, cols)` for an input of `(rows, cols)`; `None` when the kernel does not fit
+    /// the padded input.
+    pub fn output(&self, rows: usize, cols: usize) -> Option<(usize, usize)> {
+        let out = |n: usize| {
+            (n + 2 * self.padding)
+                .checked_sub(self.kernel)
+                .map(|d| d / self.stride + 1)
+        };
+        Some((out(rows)?, out(cols)?))
     }
 }
 
-/// A convolution with its weights packed as a `[cout, cin*k*k]` row-major matrix and a bias.
-#[derive(Clone, Debug)]
-pub struct PackedConv {
-    geometry: ConvGeometry,
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-}
-
-/// An NCHW feature map on the host.
+/// An NHWC feature map with a zero border: `[batch, rows + 2 pad, cols + 2 pad, channels]`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FeatureMap {
-    /// `[batch, channels, rows, cols]` row-major.
-    pub data: Vec<f32>,
-    /// Batch size.
-    pub batch: usize,
-    /// Channels.
-    pub channels: usize,
-    /// Rows.
-    pub rows: usize,
-    /// Columns.
-    pub cols: usize,
+    data: Vec<f32>,
+    batch: usize,
+    rows: usize,
+    cols: usize,
+    channels: usize,
+    pad: usize,
 }
 
 impl FeatureMap {
-    fn plane(&self) -> usize {
-        self.rows * self.cols
+    /// A map of zeros.
+    pub fn zeros(batch: usize, rows: usize, cols: usize, channels: usize, pad: usize) -> Self {
+        let len = batch * (rows + 2 * pad) * (cols + 2 * pad) * channels;
+        Self {
+            data: vec![0.0; len],
+            batch,
+            rows,
+            cols,
+            channels,
+            pad,
+        }
+    }
+
+    /// Copies `data` `[batch, channels, rows, cols]` (NCHW, row-major) into a map with a border
+    /// of `pad`; `None` when the length does not match.
+    pub fn from_nchw(
+        data: &[f32],
+        [batch, channels, rows, cols]: [usize; 4],
+        pad: usize,
+    ) -> Option<Self> {
+        if data.len() != batch * channels * rows * cols {
+            return None;
+        }
+        let mut map = Self::zeros(batch, rows, cols, channels, pad);
+        let row_stride = map.row_stride();
+        map.data
+            .par_chunks_mut(row_stride)
+            .enumerate()
+            .for_each(|(i, dst)| {
+                let (b, y) = (i / (rows + 2 * pad), i % (rows + 2 * pad));
+                if y < pad || y >= rows + pad {
+                    return;
+                }
+                for c in 0..channels {
+                    let src = &data[((b * channels + c) * rows + y - pad) * cols..][..cols];
+                    for (x, &v) in src.iter().enumerate() {
+                        dst[(x + pad) * channels + c] = v;
+                    }
+                }
+            });
+        Some(map)
+    }
+
+    /// Wraps `data` `[batch, rows, cols, channels]` (NHWC, row-major) as a map without a
+    /// border; `None` when the length does not match.
+    pub fn from_nhwc(data: Vec<f32>, [batch, rows, cols, channels]: [usize; 4]) -> Option<Self> {
+        (data.len() == batch * rows * cols * channels).then_some(Self {
+            data,
+            batch,
+            rows,
+            cols,
+            channels,
+            pad: 0,
+        })
+    }
+
+    /// The interior, `[batch, rows, cols, channels]` (NHWC): the data itself when there is no
+    /// border.
+    pub fn into_nhwc(self) -> Vec<f32> {
+        if self.pad == 0 {
+            self.data
+        } else {
+            self.to_nhwc()
+        }
+    }
+
+    /// The interior without the border, `[batch, rows, cols, channels]` (NHWC).
+    pub fn to_nhwc(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.batch * self.rows * self.cols * self.channels);
+        for b in 0..self.batch {
+            for y in 0..self.rows {
+                let start = self.at(b, y as isize, 0);
+                out.extend_from_slice(&self.data[start..][..self.cols * self.channels]);
+            }
+        }
+        out
+    }
+
+    /// Batch size.
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+    /// Rows of the interior.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    /// Columns of the interior.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+    /// Channels.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    fn row_stride(&self) -> usize {
+        (self.cols + 2 * self.pad) * self.channels
+    }
+
+    /// Offset of interior pixel `(y, x)` of sample `b`; `y` and `x` may reach `-pad`.
+    fn at(&self, b: usize, y: isize, x: isize) -> usize {
+        let padded_rows = self.rows + 2 * self.pad;
+        let row = b * padded_rows + (y + self.pad as isize) as usize;
+        row * self.row_stride() + (x + self.pad as isize) as usize * self.channels
+    }
+}
+
+/// A convolution with its weights packed as `[cout / BLOCK][k * k][cin]` rows of [`BLOCK`]
+/// output channels (zero beyond `cout`) and a bias.
+#[derive(Clone, Debug)]
+pub struct PackedConv {
+    geometry: ConvGeometry,
+    weight: Vec<WeightRow>,
+    bias: Vec<f32>,
+    kernel: Microkernel,
+}
+
+/// The output buffer, written by several tasks at disjoint offsets.
+struct SharedOutput(*mut f32);
+// SAFETY: tasks write disjoint (pixel, channel block) ranges, see `PackedConv::forward`.
+unsafe impl Sync for SharedOutput {}
+
+impl SharedOutput {
+    /// The buffer's `lanes` floats from `at`.
+    ///
+    /// # Safety
+    /// `at..at + lanes` is inside the buffer and no other live slice overlaps it.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, at: usize, lanes: usize) -> &mut [f32] {
+        std::slice::from_raw_parts_mut(self.0.add(at), lanes)
     }
 }
 
 impl PackedConv {
-    /// Packs `weight` `[cout, cin, k, k]` (row-major) and `bias` `[cout]`; `None` when the lengths
-    /// do not fit the geometry.
-    pub fn new(geometry: ConvGeometry, weight: Vec<f32>, bias: Vec<f32>) -> Option<Self> {
+    /// Packs `weight` `[cout, cin, k, k]` (row-major) and `bias` `[cout]` for the fastest
+    /// microkernel of this CPU; `None` when the lengths do not fit the geometry.
+    pub fn new(geometry: ConvGeometry, weight: &[f32], bias: &[f32]) -> Option<Self> {
         let g = geometry;
-        let ok = weight.len() == g.cout * g.cin * g.kernel * g.kernel
+        let taps = g.kernel * g.kernel;
+        let ok = weight.len() == g.cout * g.cin * taps
             && bias.len() == g.cout
             && g.kernel > 0
             && g.stride > 0;
-        ok.then_some(Self {
+        if !ok {
+            return None;
+        }
+        let blocks = g.cout.div_ceil(BLOCK);
+        let mut packed = vec![WeightRow([0.0; BLOCK]); blocks * taps * g.cin];
+        for (i, row) in packed.iter_mut().enumerate() {
+            let (blk, tap, ci) = (i / (taps * g.cin), i / g.cin % taps, i % g.cin);
+            for (lane, w) in row.0.iter_mut().enumerate() {
+                let co = blk * BLOCK + lane;
+                if co < g.cout {
+                    *w = weight[(co * g.cin + ci) * taps + tap];
+                }
+            }
+        }
+        let mut padded_bias = bias.to_vec();
+        padded_bias.resize(blocks * BLOCK, 0.0);
+        Some(Self {
             geometry,
-            weight,
-            bias,
+            weight: packed,
+            bias: padded_bias,
+            kernel: Microkernel::best(),
         })
+    }
+
+    /// The same convolution on another microkernel; `None` when this CPU cannot run it.
+    pub fn with_microkernel(self, kernel: Microkernel) -> Option<Self> {
+        kernel.runs_here().then_some(Self { kernel, ..self })
     }
 
     /// The geometry.
@@ -80,187 +232,135 @@ impl PackedConv {
         self.geometry
     }
 
-    /// `relu?(conv(x) + bias + residual?)`. `residual`, when given, has the output's shape.
-    /// Returns `None` when `x` or `residual` do not fit.
+    /// `relu?(conv(x) + bias + residual?)` as a map with a zero border of `out_pad`.
+    /// `residual`, when given, has the output's shape (any border). Returns `None` when `x`
+    /// (channels, or a border narrower than the padding) or `residual` do not fit.
     pub fn forward(
         &self,
         x: &FeatureMap,
         residual: Option<&FeatureMap>,
         relu: bool,
+        out_pad: usize,
     ) -> Option<FeatureMap> {
         let g = self.geometry;
-        if x.channels != g.cin || x.data.len() != x.batch * g.cin * x.plane() {
+        if x.channels != g.cin || x.pad < g.padding {
             return None;
         }
-        if x.rows + 2 * g.padding < g.kernel || x.cols + 2 * g.padding < g.kernel {
-            return None;
-        }
-        let (rows, cols) = g.output(x.rows, x.cols);
-        let plane = rows * cols;
-        let per_sample = g.cout * plane;
+        let (rows, cols) = g.output(x.rows, x.cols)?;
         if let Some(r) = residual {
-            if r.data.len() != x.batch * per_sample
-                || r.channels != g.cout
-                || (r.rows, r.cols) != (rows, cols)
-            {
+            if (r.batch, r.rows, r.cols, r.channels) != (x.batch, rows, cols, g.cout) {
                 return None;
             }
         }
-        let depth = g.cin * g.kernel * g.kernel;
-        // One product for the whole batch: columns [depth, B*plane] (sample b in columns
-        // b*plane..), product [cout, B*plane], then bias, residual and ReLU on the way to NCHW.
-        let n = x.batch * plane;
-        let mut columns = vec![0f32; depth * n];
-        im2col(x, g, rows, cols, &mut columns);
-        let mut product = vec![0f32; g.cout * n];
-        sgemm(g.cout, n, depth, &self.weight, &columns, &mut product);
-        let mut out = vec![0f32; x.batch * per_sample];
-        out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
-            let (b, c) = (i / g.cout, i % g.cout);
-            let src = &product[c * n + b * plane..][..plane];
-            let bias = self.bias[c];
-            let floor = if relu { 0.0 } else { f32::NEG_INFINITY };
-            match residual {
-                Some(r) => {
-                    let res = &r.data[i * plane..][..plane];
-                    for ((d, &p), &r) in dst.iter_mut().zip(src).zip(res) {
-                        *d = (p + bias + r).max(floor);
+        let mut out = FeatureMap::zeros(x.batch, rows, cols, g.cout, out_pad);
+        let taps: Vec<usize> = (0..g.kernel)
+            .flat_map(|ky| (0..g.kernel).map(move |kx| ky * x.row_stride() + kx * g.cin))
+            .collect();
+        let tiles = row_tiles(cols);
+        let chunks = tiles.len().div_ceil(TILES_PER_TASK);
+        let out_rows = x.batch * rows;
+        let blocks = g.cout.div_ceil(BLOCK);
+        let block_weights = taps.len() * g.cin;
+        let shared = SharedOutput(out.data.as_mut_ptr());
+        let out_map = &out;
+        // Tasks in (block, row, chunk) order: each thread sweeps the rows for one block of
+        // weights at a time, which keeps those weights in its cache.
+        (0..blocks * out_rows * chunks)
+            .into_par_iter()
+            .for_each(|task| {
+                let (blk, row) = (task / (out_rows * chunks), task / chunks % out_rows);
+                let (b, oy) = (row / rows, row % rows);
+                let iy = (oy * g.stride) as isize - g.padding as isize;
+                let mut acc: Accumulators = [[0.0; BLOCK]; MAX_TILE];
+                let chunk = task % chunks * TILES_PER_TASK;
+                for &(ox, pixels) in tiles.iter().skip(chunk).take(TILES_PER_TASK) {
+                    let ix = (ox * g.stride) as isize - g.padding as isize;
+                    let input = TileInput {
+                        input: &x.data,
+                        base: x.at(b, iy, ix),
+                        step: g.stride * g.cin,
+                        taps: &taps,
+                        channels: g.cin,
+                        weights: &self.weight[blk * block_weights..][..block_weights],
+                    };
+                    self.kernel.tile(pixels, &input, &mut acc);
+                    let lanes = BLOCK.min(g.cout - blk * BLOCK);
+                    let bias = &self.bias[blk * BLOCK..][..lanes];
+                    for (p, acc) in acc.iter().take(pixels).enumerate() {
+                        let (y, x) = (oy as isize, (ox + p) as isize);
+                        let at = out_map.at(b, y, x) + blk * BLOCK;
+                        // SAFETY: `at..at + lanes` is pixel (b, y, x)'s slice of this block's
+                        // channels, inside the output; no other task writes it.
+                        let dst = unsafe { shared.slice(at, lanes) };
+                        let res = residual.map(|r| &r.data[r.at(b, y, x) + blk * BLOCK..][..lanes]);
+                        epilogue(dst, &acc[..lanes], bias, res, relu);
                     }
                 }
-                None => {
-                    for (d, &p) in dst.iter_mut().zip(src) {
-                        *d = (p + bias).max(floor);
-                    }
-                }
+            });
+        Some(out)
+    }
+}
+
+/// `dst = relu?(acc + bias + residual?)`; NaN stays NaN, as in PyTorch.
+fn epilogue(dst: &mut [f32], acc: &[f32], bias: &[f32], residual: Option<&[f32]>, relu: bool) {
+    let relu = |v: f32| if relu && v < 0.0 { 0.0 } else { v };
+    match residual {
+        Some(res) => {
+            for (((d, &a), &b), &r) in dst.iter_mut().zip(acc).zip(bias).zip(res) {
+                *d = relu(a + b + r);
             }
-        });
-        Some(FeatureMap {
-            data: out,
-            batch: x.batch,
-            channels: g.cout,
-            rows,
-            cols,
+        }
+        None => {
+            for ((d, &a), &b) in dst.iter_mut().zip(acc).zip(bias) {
+                *d = relu(a + b);
+            }
+        }
+    }
+}
+
+/// Splits a row of `cols` output pixels into `(first, pixels)` tiles of at most [`MAX_TILE`],
+/// as even as possible (50 columns: five tiles of 10, not four of 12 and one of 2).
+fn row_tiles(cols: usize) -> Vec<(usize, usize)> {
+    let count = cols.div_ceil(MAX_TILE);
+    let (size, longer) = (cols / count.max(1), cols % count.max(1));
+    let mut first = 0;
+    (0..count)
+        .map(|i| {
+            let pixels = size + usize::from(i < longer);
+            first += pixels;
+            (first - pixels, pixels)
         })
-    }
+        .collect()
 }
 
-/// `dst [m, n] = lhs [m, k] · rhs [k, n]`, all row-major, on rayon's threads.
-fn sgemm(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32], dst: &mut [f32]) {
-    assert!(lhs.len() >= m * k && rhs.len() >= k * n && dst.len() >= m * n);
-    let threads = rayon::current_num_threads();
-    let parallelism = if threads > 1 && m * n * k > 32 * 1024 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: the asserts above keep every access of the row-major strides in bounds, and
-    // `dst` does not alias `lhs` or `rhs` (it is a distinct `&mut`).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            1,
-            k as isize,
-            rhs.as_ptr(),
-            1,
-            n as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-}
-
-/// Unfolds `x` `[B, cin, rows, cols]` into `columns` `[cin*k*k, B*out_rows*out_cols]` with zero
-/// padding; sample b fills columns `b*plane..(b+1)*plane`.
-fn im2col(x: &FeatureMap, g: ConvGeometry, out_rows: usize, out_cols: usize, columns: &mut [f32]) {
-    let k = g.kernel;
-    let plane = out_rows * out_cols;
-    let n = x.batch * plane;
-    let (in_rows, in_cols) = (x.rows, x.cols);
-    columns
-        .par_chunks_mut(k * k * n)
+/// `MaxPool2d(3, stride 2, padding 1)` with -inf padding, as torchvision's ResNet stem; the
+/// output has a zero border of `out_pad`.
+pub fn max_pool_3x3_s2(x: &FeatureMap, out_pad: usize) -> FeatureMap {
+    let (out_rows, out_cols) = (x.rows.div_ceil(2), x.cols.div_ceil(2));
+    let mut out = FeatureMap::zeros(x.batch, out_rows, out_cols, x.channels, out_pad);
+    let (c, padded_rows) = (x.channels, out_rows + 2 * out_pad);
+    let row_stride = out.row_stride();
+    out.data
+        .par_chunks_mut(row_stride)
         .enumerate()
-        .for_each(|(c, block)| {
-            for b in 0..x.batch {
-                let src = &x.data[(b * g.cin + c) * in_rows * in_cols..][..in_rows * in_cols];
-                for ky in 0..k {
-                    for kx in 0..k {
-                        let row_out = &mut block[(ky * k + kx) * n + b * plane..][..plane];
-                        // Output columns whose input column is inside the map: [lo, hi).
-                        let lo = g
-                            .padding
-                            .saturating_sub(kx)
-                            .div_ceil(g.stride)
-                            .min(out_cols);
-                        let hi = (in_cols + g.padding)
-                            .saturating_sub(kx)
-                            .div_ceil(g.stride)
-                            .clamp(lo, out_cols);
-                        for oy in 0..out_rows {
-                            let iy = (oy * g.stride + ky) as isize - g.padding as isize;
-                            let dst = &mut row_out[oy * out_cols..][..out_cols];
-                            if iy < 0 || iy as usize >= in_rows || lo == hi {
-                                dst.fill(0.0);
-                                continue;
-                            }
-                            let src_row = &src[iy as usize * in_cols..][..in_cols];
-                            dst[..lo].fill(0.0);
-                            dst[hi..].fill(0.0);
-                            let first = lo * g.stride + kx - g.padding;
-                            let inside = src_row[first..].iter().step_by(g.stride);
-                            for (d, v) in dst[lo..hi].iter_mut().zip(inside) {
-                                *d = *v;
-                            }
+        .for_each(|(i, dst)| {
+            let (b, y) = (i / padded_rows, i % padded_rows);
+            if y < out_pad || y >= out_rows + out_pad {
+                return;
+            }
+            let oy = y - out_pad;
+            for ox in 0..out_cols {
+                let m = &mut dst[(ox + out_pad) * c..][..c];
+                m.fill(f32::NEG_INFINITY);
+                for iy in (2 * oy).saturating_sub(1)..(2 * oy + 2).min(x.rows) {
+                    for ix in (2 * ox).saturating_sub(1)..(2 * ox + 2).min(x.cols) {
+                        let src = &x.data[x.at(b, iy as isize, ix as isize)..][..c];
+                        for (m, &v) in m.iter_mut().zip(src) {
+                            *m = m.max(v);
                         }
                     }
                 }
             }
         });
-}
-
-/// `MaxPool2d(3, stride 2, padding 1)` with -inf padding, as torchvision's ResNet stem.
-pub fn max_pool_3x3_s2(x: &FeatureMap) -> FeatureMap {
-    let out_rows = (x.rows + 2 - 3) / 2 + 1;
-    let out_cols = (x.cols + 2 - 3) / 2 + 1;
-    let mut data = vec![0f32; x.batch * x.channels * out_rows * out_cols];
-    data.par_chunks_mut(out_rows * out_cols)
-        .enumerate()
-        .for_each(|(bc, dst)| {
-            let src = &x.data[bc * x.plane()..][..x.plane()];
-            for oy in 0..out_rows {
-                for ox in 0..out_cols {
-                    let mut m = f32::NEG_INFINITY;
-                    for dy in 0..3 {
-                        let iy = (oy * 2 + dy) as isize - 1;
-                        if iy < 0 || iy as usize >= x.rows {
-                            continue;
-                        }
-                        for dx in 0..3 {
-                            let ix = (ox * 2 + dx) as isize - 1;
-                            if ix >= 0 && (ix as usize) < x.cols {
-                                m = m.max(src[iy as usize * x.cols + ix as usize]);
-                            }
-                        }
-                    }
-                    dst[oy * out_cols + ox] = m;
-                }
-            }
-        });
-    FeatureMap {
-        data,
-        batch: x.batch,
-        channels: x.channels,
-        rows: out_rows,
-        cols: out_cols,
-    }
+    out
 }

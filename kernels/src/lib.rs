@@ -9,8 +9,8 @@
 //!   the pseudo-3D deformable attention core (both decoders). Any number of views V >= 1 works.
 //! - [`apply_view_mask`]: the hard view-selection mask and its redistribution rule.
 //!
-//! [`conv`] holds the backbone's convolution (packed weights, im2col, multi-threaded sgemm with
-//! fused bias, residual and ReLU) and its max-pool.
+//! [`conv`] holds the backbone's convolution (NHWC maps with a zero border, packed weights, a
+//! direct AVX-512 convolution with fused bias, residual and ReLU) and its max-pool.
 //!
 //! Each op has a naive scalar twin ([`naive`]) written straight from the contract's formulas; the
 //! tests hold one against the other. CPU kernels run in parallel over batch, queries and heads
@@ -20,10 +20,12 @@
 
 pub mod conv;
 mod mask;
+mod microkernel;
 pub mod naive;
 mod sampling;
 
 pub use mask::apply_view_mask;
+pub use microkernel::{Microkernel, BLOCK, MAX_TILE};
 pub use sampling::{DeformSampling, SamplingShape, ViewLayout};
 
 /// Borrows the f32 data of a contiguous CPU storage, or says why it cannot.

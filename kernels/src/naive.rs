@@ -97,6 +97,71 @@ pub fn deform_sampling(
     out
 }
 
+/// The locations `[Bq, Q, M, S, P, C]` and weights `[Bq, Q, M, S, P, V]` that a query
+/// projection `[Bq, Q, M*S*P*C + M*S*P*V]` and reference points `[1 or Bq, Q, R, C]` stand
+/// for: per head, `softmax` of its `S*P*V` logits, and `reference[p / (P/R)] +
+/// offset / extent[s]` with `extent[s][axis]` the level's size along the axis (see
+/// `DeformSampling::forward_projected`). Computed in f64.
+pub fn project_points(
+    views: &[ViewLayout],
+    shape: SamplingShape,
+    projected: &[f32],
+    reference: &[f32],
+    refs: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let SamplingShape {
+        query_batch,
+        queries,
+        heads,
+        points,
+        loc_dim: c,
+        ..
+    } = shape;
+    let (levels, v) = (views[0].levels.len(), views.len());
+    let extent = |s: usize, axis: usize| {
+        let along = views.iter().find_map(|view| {
+            let (rows, cols) = view.levels[s];
+            if view.col_axis == axis {
+                Some(cols)
+            } else if view.row_axis == axis {
+                Some(rows)
+            } else {
+                None
+            }
+        });
+        along.unwrap_or(1) as f64
+    };
+    let shared = reference.len() == queries * refs * c;
+    let (per_head_loc, per_head_w) = (levels * points * c, levels * points * v);
+    let mut loc = Vec::with_capacity(query_batch * queries * heads * per_head_loc);
+    let mut weights = Vec::with_capacity(query_batch * queries * heads * per_head_w);
+    for query in 0..query_batch * queries {
+        let features = &projected[query * heads * (per_head_loc + per_head_w)..];
+        let ref_query = if shared { query % queries } else { query };
+        let refs_of_query = &reference[ref_query * refs * c..][..refs * c];
+        for m in 0..heads {
+            for i in 0..per_head_loc {
+                let (s, p, axis) = (i / (points * c), i / c % points, i % c);
+                let r = refs_of_query[p / (points / refs) * c + axis] as f64;
+                let offset = features[m * per_head_loc + i] as f64;
+                loc.push((r + offset / extent(s, axis)) as f32);
+            }
+            let logits = &features[heads * per_head_loc + m * per_head_w..][..per_head_w];
+            let max = logits
+                .iter()
+                .map(|&l| l as f64)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let total: f64 = logits.iter().map(|&l| (l as f64 - max).exp()).sum();
+            weights.extend(
+                logits
+                    .iter()
+                    .map(|&l| ((l as f64 - max).exp() / total) as f32),
+            );
+        }
+    }
+    (loc, weights)
+}
+
 /// The view-selection rule entry by entry: `weights` `[R, M, S, P, V]`, `logits` `[R, P, V]`.
 pub fn view_mask(
     weights: &[f32],

@@ -3,6 +3,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::microkernel::Microkernel;
 use crate::{as_f32, f32_slice};
 
 /// One view of the sampled value: the `(rows, cols)` of each level, and which coordinates of a
@@ -38,7 +39,11 @@ pub struct DeformSampling {
     loc_dim: usize,
     /// First token of each view's levels, `level_starts[v][s]`.
     level_starts: Vec<Vec<usize>>,
+    /// Size of each level along each location axis, `extents[s][axis]` (1 on an axis no view
+    /// spans): the divisor of a projected offset.
+    extents: Vec<Vec<f32>>,
     tokens: usize,
+    kernel: Microkernel,
 }
 
 /// Sizes of one sampling call (see [`DeformSampling`] for their meaning).
@@ -99,12 +104,34 @@ impl DeformSampling {
             }
             level_starts.push(starts);
         }
+        let extents = (0..levels)
+            .map(|s| {
+                (0..loc_dim)
+                    .map(|axis| {
+                        let along = views.iter().find_map(|v| {
+                            let (rows, cols) = v.levels[s];
+                            (v.col_axis == axis)
+                                .then_some(cols)
+                                .or((v.row_axis == axis).then_some(rows))
+                        });
+                        along.unwrap_or(1) as f32
+                    })
+                    .collect()
+            })
+            .collect();
         Ok(Self {
             views,
             loc_dim,
             level_starts,
+            extents,
             tokens,
+            kernel: Microkernel::best(),
         })
+    }
+
+    /// The same sampler on another microkernel; `None` when this CPU cannot run it.
+    pub fn with_microkernel(self, kernel: Microkernel) -> Option<Self> {
+        kernel.runs_here().then_some(Self { kernel, ..self })
     }
 
     /// Number of value tokens over all views and levels.
@@ -133,8 +160,30 @@ impl DeformSampling {
         as_f32(value)?.apply_op3_no_bwd(&as_f32(loc)?, &as_f32(weights)?, self)
     }
 
-    fn dims(&self, value: &[usize], loc: &[usize], weights: &[usize]) -> Result<SamplingShape> {
-        let (s, c, v) = (self.levels(), self.loc_dim, self.views.len());
+    /// The attention core straight from the query projection, with the softmax and the
+    /// locations computed in the kernel:
+    ///
+    /// - `projected` `[Bq, Q, M*S*P*C + M*S*P*V]`: the raw sampling offsets `[M, S, P, C]` then
+    ///   the attention logits `[M, S*P*V]` of each query (one `Linear` on the query);
+    /// - `reference` `[1 or Bq, Q, R, C]`: reference points, point p using `p / (P/R)`.
+    ///
+    /// Per head, the weights are `softmax` over its `S*P*V` logits and the locations
+    /// `reference + offset / extent[s]`, with `extent[s]` the level's size along each axis
+    /// (columns along a view's column axis, rows along its row axis, from the first view that
+    /// spans it). Then as [`DeformSampling::forward`].
+    pub fn forward_projected(
+        &self,
+        value: &Tensor,
+        projected: &Tensor,
+        reference: &Tensor,
+    ) -> Result<Tensor> {
+        self.projected_dims(value.dims(), projected.dims(), reference.dims())?;
+        let op = Projected(self);
+        as_f32(value)?.apply_op3_no_bwd(&as_f32(projected)?, &as_f32(reference)?, &op)
+    }
+
+    /// `(B, M, Dh)` of a value `[B, n, M, Dh]` that fits the layout.
+    fn value_dims(&self, value: &[usize]) -> Result<(usize, usize, usize)> {
         let &[batch, tokens, heads, head_dim] = value else {
             candle_core::bail!("deform sampling: value must be [B, n, M, Dh], got {value:?}");
         };
@@ -144,6 +193,70 @@ impl DeformSampling {
                 self.tokens
             );
         }
+        Ok((batch, heads, head_dim))
+    }
+
+    fn check_batches(batch: usize, query_batch: usize) -> Result<()> {
+        if batch == 0 || !query_batch.is_multiple_of(batch) {
+            candle_core::bail!(
+                "deform sampling: query batch {query_batch} is not a multiple of value batch {batch}"
+            );
+        }
+        Ok(())
+    }
+
+    /// The shape of a projected call and the number R of reference points per query.
+    fn projected_dims(
+        &self,
+        value: &[usize],
+        projected: &[usize],
+        reference: &[usize],
+    ) -> Result<(SamplingShape, usize)> {
+        let (s, c, v) = (self.levels(), self.loc_dim, self.views.len());
+        let (batch, heads, head_dim) = self.value_dims(value)?;
+        let &[query_batch, queries, features] = projected else {
+            candle_core::bail!("deform sampling: projected must be [Bq, Q, F], got {projected:?}");
+        };
+        let per_point = heads * s * (c + v);
+        if per_point == 0 || features == 0 || !features.is_multiple_of(per_point) {
+            candle_core::bail!(
+                "deform sampling: {features} projected features are not P x {per_point} \
+                 (M={heads}, S={s}, C={c}, V={v})"
+            );
+        }
+        let points = features / per_point;
+        let fits = match reference {
+            &[rb, rq, r, rc] => {
+                (rb == 1 || rb == query_batch)
+                    && rq == queries
+                    && r > 0
+                    && points.is_multiple_of(r)
+                    && rc == c
+            }
+            _ => false,
+        };
+        if !fits {
+            candle_core::bail!(
+                "deform sampling: reference {reference:?} does not fit [1 or {query_batch}, \
+                 {queries}, R, {c}] with {points} points a multiple of R"
+            );
+        }
+        Self::check_batches(batch, query_batch)?;
+        let shape = SamplingShape {
+            batch,
+            query_batch,
+            queries,
+            heads,
+            head_dim,
+            points,
+            loc_dim: c,
+        };
+        Ok((shape, reference[2]))
+    }
+
+    fn dims(&self, value: &[usize], loc: &[usize], weights: &[usize]) -> Result<SamplingShape> {
+        let (s, c, v) = (self.levels(), self.loc_dim, self.views.len());
+        let (batch, heads, head_dim) = self.value_dims(value)?;
         let &[query_batch, queries, lh, ls, points, lc] = loc else {
             candle_core::bail!("deform sampling: loc must be [Bq, Q, M, S, P, C], got {loc:?}");
         };
@@ -156,11 +269,7 @@ impl DeformSampling {
                 [query_batch, queries, heads, s, points, v]
             );
         }
-        if batch == 0 || query_batch % batch != 0 {
-            candle_core::bail!(
-                "deform sampling: query batch {query_batch} is not a multiple of value batch {batch}"
-            );
-        }
+        Self::check_batches(batch, query_batch)?;
         Ok(SamplingShape {
             batch,
             query_batch,
@@ -172,53 +281,162 @@ impl DeformSampling {
         })
     }
 
-    fn run(&self, dims: SamplingShape, value: &[f32], loc: &[f32], weights: &[f32]) -> Vec<f32> {
+    fn run(&self, dims: SamplingShape, value: &[f32], points: Points) -> Vec<f32> {
         let SamplingShape {
             batch,
             query_batch,
             queries,
             heads,
             head_dim,
-            points,
+            points: p,
             loc_dim: c,
         } = dims;
-        let levels = self.levels();
-        let v = self.views.len();
+        let (s, v) = (self.levels(), self.views.len());
         let per_sample = query_batch / batch;
         let batch_stride = self.tokens * heads * head_dim;
         let mut out = vec![0f32; query_batch * queries * heads * head_dim];
-        out.par_chunks_mut(head_dim)
-            .enumerate()
-            .for_each(|(row, acc)| {
+        let scratch = || (vec![0f32; s * p * c], vec![0f32; s * p * v]);
+        out.par_chunks_mut(head_dim).enumerate().for_each_init(
+            scratch,
+            |(loc_buf, weight_buf), (row, acc)| {
                 // row = (bq * Q + q) * M + m
-                let m = row % heads;
-                let bq = row / (heads * queries);
-                let value_b = &value[(bq / per_sample) * batch_stride..][..batch_stride];
-                for s in 0..levels {
-                    for p in 0..points {
-                        let point = (row * levels + s) * points + p;
-                        let l = &loc[point * c..][..c];
-                        let w = &weights[point * v..][..v];
-                        for (vi, view) in self.views.iter().enumerate() {
-                            if w[vi] == 0.0 {
-                                continue;
-                            }
-                            let (rows, cols) = view.levels[s];
-                            let grid = Grid {
-                                value: value_b,
-                                start: self.level_starts[vi][s],
-                                rows,
-                                cols,
-                                heads,
-                                head: m,
-                            };
-                            grid.accumulate(l[view.col_axis], l[view.row_axis], w[vi], acc);
-                        }
+                let (m, query) = (row % heads, row / heads);
+                let bq = query / queries;
+                let (loc, weights) = match points {
+                    Points::Given { loc, weights } => (
+                        &loc[row * s * p * c..][..s * p * c],
+                        &weights[row * s * p * v..][..s * p * v],
+                    ),
+                    Points::Projected {
+                        projected,
+                        reference,
+                        shared_reference,
+                        refs,
+                    } => {
+                        let features = heads * s * p * (c + v);
+                        let ref_query = if shared_reference {
+                            query % queries
+                        } else {
+                            query
+                        };
+                        self.project(
+                            &projected[query * features..][..features],
+                            &reference[ref_query * refs * c..][..refs * c],
+                            (m, heads, p),
+                            loc_buf,
+                            weight_buf,
+                        );
+                        (&loc_buf[..], &weight_buf[..])
                     }
+                };
+                let row = Row {
+                    value: &value[(bq / per_sample) * batch_stride..][..batch_stride],
+                    head: m,
+                    heads,
+                    points: p,
+                    loc,
+                    weights,
+                };
+                match self.kernel {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: `Avx512` is only chosen where the CPU has AVX-512F.
+                    Microkernel::Avx512 => unsafe { self.sample_avx512(&row, acc) },
+                    _ => self.sample(&row, acc),
                 }
-            });
+            },
+        );
         out
     }
+
+    /// Head `m`'s locations `[S, P, C]` and softmaxed weights `[S, P, V]` from one query's
+    /// `projected` features and its `reference` points `[R, C]`.
+    fn project(
+        &self,
+        projected: &[f32],
+        reference: &[f32],
+        (m, heads, p): (usize, usize, usize),
+        loc: &mut [f32],
+        weights: &mut [f32],
+    ) {
+        let (s, c) = (self.levels(), self.loc_dim);
+        let per_ref = p / (reference.len() / c);
+        let offsets = &projected[m * s * p * c..][..s * p * c];
+        let logits = &projected[heads * s * p * c + m * weights.len()..][..weights.len()];
+        let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for (w, &l) in weights.iter_mut().zip(logits) {
+            *w = (l - max).exp();
+            sum += *w;
+        }
+        weights.iter_mut().for_each(|w| *w /= sum);
+        for (i, (l, &o)) in loc.iter_mut().zip(offsets).enumerate() {
+            let (level, point, axis) = (i / (p * c), i / c % p, i % c);
+            *l = reference[point / per_ref * c + axis] + o / self.extents[level][axis];
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn sample_avx512(&self, row: &Row, acc: &mut [f32]) {
+        self.sample(row, acc)
+    }
+
+    /// `acc = Σ_{s,p,v} w * bilinear(value, loc)` for one (query, head) row.
+    #[inline(always)]
+    fn sample(&self, row: &Row, acc: &mut [f32]) {
+        let (c, v) = (self.loc_dim, self.views.len());
+        for (s, (locs, weights)) in row
+            .loc
+            .chunks(row.points * c)
+            .zip(row.weights.chunks(row.points * v))
+            .enumerate()
+        {
+            for (l, w) in locs.chunks(c).zip(weights.chunks(v)) {
+                for (vi, view) in self.views.iter().enumerate() {
+                    if w[vi] == 0.0 {
+                        continue;
+                    }
+                    let (rows, cols) = view.levels[s];
+                    let grid = Grid {
+                        value: row.value,
+                        start: self.level_starts[vi][s],
+                        rows,
+                        cols,
+                        heads: row.heads,
+                        head: row.head,
+                    };
+                    grid.accumulate(l[view.col_axis], l[view.row_axis], w[vi], acc);
+                }
+            }
+        }
+    }
+}
+
+/// Where the points of a call come from.
+#[derive(Clone, Copy)]
+enum Points<'a> {
+    /// Locations `[Bq, Q, M, S, P, C]` and weights `[Bq, Q, M, S, P, V]` as given.
+    Given { loc: &'a [f32], weights: &'a [f32] },
+    /// The query projection `[Bq, Q, F]` and reference points `[1 or Bq, Q, R, C]`.
+    Projected {
+        projected: &'a [f32],
+        reference: &'a [f32],
+        shared_reference: bool,
+        refs: usize,
+    },
+}
+
+/// One (query, head) row: its sample's value, its points' locations `[S, P, C]` and weights
+/// `[S, P, V]`.
+struct Row<'a> {
+    value: &'a [f32],
+    head: usize,
+    heads: usize,
+    points: usize,
+    loc: &'a [f32],
+    weights: &'a [f32],
 }
 
 /// One head of one level of one view's value, `[rows, cols, M, Dh]` inside the sample's tokens.
@@ -233,18 +451,18 @@ struct Grid<'a> {
 
 impl Grid<'_> {
     /// `acc += weight * bilinear(self, (x, y))` with normalised (x, y).
+    #[inline(always)]
     fn accumulate(&self, x: f32, y: f32, weight: f32, acc: &mut [f32]) {
         let px = x * self.cols as f32 - 0.5;
         let py = y * self.rows as f32 - 0.5;
-        if !px.is_finite() || !py.is_finite() {
+        // Outside by more than a pixel (floor below -1 or at the size): all four corners are
+        // off the map. NaN fails every comparison, so it returns here too.
+        let inside = |p: f32, n: usize| p >= -1.0 && p < n as f32;
+        if !inside(px, self.cols) || !inside(py, self.rows) {
             return;
         }
         let (fx, fy) = (px.floor(), py.floor());
         let (wx, wy) = (px - fx, py - fy);
-        // Outside by more than a pixel: all four corners are off the map.
-        if fx < -1.0 || fy < -1.0 || fx >= self.cols as f32 || fy >= self.rows as f32 {
-            return;
-        }
         let (x0, y0) = (fx as isize, fy as isize);
         let corners = [
             (x0, y0, (1.0 - wx) * (1.0 - wy)),
@@ -285,8 +503,43 @@ impl CustomOp3 for DeformSampling {
         let value = f32_slice(s1, l1, "deform sampling value")?;
         let loc = f32_slice(s2, l2, "deform sampling loc")?;
         let weights = f32_slice(s3, l3, "deform sampling weights")?;
-        let out = self.run(dims, value, loc, weights);
-        let shape = Shape::from((dims.query_batch, dims.queries, dims.heads * dims.head_dim));
-        Ok((CpuStorage::F32(out), shape))
+        let out = self.run(dims, value, Points::Given { loc, weights });
+        Ok((CpuStorage::F32(out), dims.output_shape()))
+    }
+}
+
+impl SamplingShape {
+    fn output_shape(&self) -> Shape {
+        Shape::from((self.query_batch, self.queries, self.heads * self.head_dim))
+    }
+}
+
+/// [`DeformSampling::forward_projected`] as a custom op.
+struct Projected<'a>(&'a DeformSampling);
+
+impl CustomOp3 for Projected<'_> {
+    fn name(&self) -> &'static str {
+        "raptr-deform-sampling-projected"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (dims, refs) = self.0.projected_dims(l1.dims(), l2.dims(), l3.dims())?;
+        let points = Points::Projected {
+            projected: f32_slice(s2, l2, "deform sampling projection")?,
+            reference: f32_slice(s3, l3, "deform sampling reference")?,
+            shared_reference: l3.dims()[0] == 1,
+            refs,
+        };
+        let value = f32_slice(s1, l1, "deform sampling value")?;
+        let out = self.0.run(dims, value, points);
+        Ok((CpuStorage::F32(out), dims.output_shape()))
     }
 }

@@ -2,7 +2,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use raptr_kernels::naive::{self, SamplingShape};
-use raptr_kernels::{apply_view_mask, DeformSampling, ViewLayout};
+use raptr_kernels::{apply_view_mask, DeformSampling, Microkernel, ViewLayout};
 
 /// Largest absolute difference allowed between the f32 kernels and the f64 twins.
 const TOL: f32 = 1e-5;
@@ -104,10 +104,24 @@ fn case(views: Vec<ViewLayout>, loc_dim: usize, seed: u64) -> Case {
     }
 }
 
-fn run_fast(c: &Case) -> Vec<f32> {
+/// The microkernels this CPU runs: the portable one, and AVX-512 where there is one.
+fn microkernels() -> Vec<Microkernel> {
+    let mut all = vec![Microkernel::Portable];
+    if Microkernel::best() != Microkernel::Portable {
+        all.push(Microkernel::best());
+    }
+    all
+}
+
+fn sampler(c: &Case, kernel: Microkernel) -> DeformSampling {
+    let op = DeformSampling::new(c.views.clone(), c.shape.loc_dim).unwrap();
+    op.with_microkernel(kernel).unwrap()
+}
+
+fn run_fast(c: &Case, kernel: Microkernel) -> Vec<f32> {
     let s = c.shape;
     let levels = c.views[0].levels.len();
-    let op = DeformSampling::new(c.views.clone(), s.loc_dim).unwrap();
+    let op = sampler(c, kernel);
     let dev = Device::Cpu;
     let value =
         Tensor::from_slice(&c.value, (s.batch, op.tokens(), s.heads, s.head_dim), &dev).unwrap();
@@ -138,11 +152,49 @@ fn run_fast(c: &Case) -> Vec<f32> {
 }
 
 fn check(c: &Case) {
-    let fast = run_fast(c);
     let slow = naive::deform_sampling(&c.views, c.shape, &c.value, &c.loc, &c.weights);
-    let diff = max_diff(&fast, &slow);
-    assert!(diff <= TOL, "max difference {diff} > {TOL}");
     assert!(slow.iter().any(|&x| x != 0.0), "the case samples nothing");
+    for kernel in microkernels() {
+        let diff = max_diff(&run_fast(c, kernel), &slow);
+        assert!(diff <= TOL, "{kernel:?}: max difference {diff} > {TOL}");
+    }
+    check_projected(c);
+}
+
+/// `forward_projected` on a random projection (offsets of a few pixels, logits of a few
+/// units) against the naive projection then the naive sampling; with one reference point per
+/// query shared by the batch, and with one per point and query batch entry.
+fn check_projected(c: &Case) {
+    let s = c.shape;
+    let (levels, v, dev) = (c.views[0].levels.len(), c.views.len(), Device::Cpu);
+    let features = s.heads * levels * s.points * (s.loc_dim + v);
+    let mut rng = Rng(s.points as u64 * 31 + v as u64);
+    let mut projected = rng.uniform(s.query_batch * s.queries * features, -3.0, 3.0);
+    projected[0] = f32::NAN; // a NaN offset samples nothing at that point
+    for (ref_batch, refs) in [(1, 1), (s.query_batch, s.points)] {
+        let reference = rng.uniform(ref_batch * s.queries * refs * s.loc_dim, -0.2, 1.2);
+        let (loc, weights) = naive::project_points(&c.views, s, &projected, &reference, refs);
+        let want = naive::deform_sampling(&c.views, s, &c.value, &loc, &weights);
+        assert!(want.iter().all(|x| x.is_finite()));
+        for kernel in microkernels() {
+            let op = sampler(c, kernel);
+            let value_shape = (s.batch, op.tokens(), s.heads, s.head_dim);
+            let got = op
+                .forward_projected(
+                    &Tensor::from_slice(&c.value, value_shape, &dev).unwrap(),
+                    &Tensor::from_slice(&projected, (s.query_batch, s.queries, features), &dev)
+                        .unwrap(),
+                    &Tensor::from_slice(&reference, (ref_batch, s.queries, refs, s.loc_dim), &dev)
+                        .unwrap(),
+                )
+                .unwrap();
+            let diff = max_diff(&got.flatten_all().unwrap().to_vec1().unwrap(), &want);
+            assert!(
+                diff <= TOL,
+                "{kernel:?} refs {refs}: max difference {diff} > {TOL}"
+            );
+        }
+    }
 }
 
 #[test]
@@ -289,6 +341,24 @@ fn wrong_shapes_are_errors() {
         DeformSampling::new(vec![hor()], 2).is_err(),
         "row axis 2 needs 3-D locations"
     );
+    // Projected: M*S*(C+V) = 2*3*5 = 30 features per point.
+    let value = Tensor::zeros((1, op.tokens(), 2, 3), DType::F32, &dev).unwrap();
+    let projected = |f: usize| Tensor::zeros((2, 4, f), DType::F32, &dev).unwrap();
+    let reference = |dims: (usize, usize, usize, usize)| Tensor::zeros(dims, DType::F32, &dev);
+    let good = reference((1, 4, 2, 3)).unwrap();
+    assert!(op.forward_projected(&value, &projected(60), &good).is_ok());
+    let err = op
+        .forward_projected(&value, &projected(61), &good)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("61 projected features"), "{err}");
+    for bad in [(3, 4, 2, 3), (1, 5, 2, 3), (1, 4, 3, 3), (1, 4, 2, 2)] {
+        let err = op
+            .forward_projected(&value, &projected(60), &reference(bad).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("reference"), "{bad:?}: {err}");
+    }
 }
 
 fn mask_case(logits: Vec<f32>, seed: u64) -> (Vec<f32>, Vec<f32>, [usize; 6]) {
@@ -352,30 +422,35 @@ fn mask_keeps_everything_when_all_logits_are_positive() {
 }
 
 mod conv {
-    use super::{max_diff, Rng};
+    use super::{max_diff, microkernels, Rng};
     use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
-    use raptr_kernels::naive;
+    use raptr_kernels::{naive, BLOCK, MAX_TILE};
 
-    fn map(rng: &mut Rng, batch: usize, channels: usize, rows: usize, cols: usize) -> FeatureMap {
-        FeatureMap {
-            data: rng.uniform(batch * channels * rows * cols, -1.0, 1.0),
-            batch,
-            channels,
-            rows,
-            cols,
+    /// `[B, H, W, C]` -> `[B, C, H, W]`.
+    fn nchw(nhwc: &[f32], [_, h, w, c]: [usize; 4]) -> Vec<f32> {
+        let mut out = vec![0.0; nhwc.len()];
+        for (i, &v) in nhwc.iter().enumerate() {
+            let (bi, y, x, ci) = (i / (h * w * c), i / (w * c) % h, i / c % w, i % c);
+            out[((bi * c + ci) * h + y) * w + x] = v;
         }
+        out
     }
 
     #[test]
     fn packed_conv_matches_direct_convolution() {
         let mut rng = Rng(11);
-        // The backbone's shapes: the 7x7 stem, 3x3 stride 1 and 2, 1x1 stride 2 and 1, odd sizes.
+        // The backbone's shapes: the 7x7 stem, 3x3 stride 1 and 2, 1x1 stride 2 and 1, odd
+        // sizes; channel counts below, at and above one block, rows longer than one tile.
+        let (long, wide) = (2 * MAX_TILE + 3, BLOCK + 5);
         for (cin, cout, kernel, stride, padding, rows, cols) in [
             (4, 6, 7, 2, 3, 17, 12),
             (5, 7, 3, 1, 1, 9, 8),
             (5, 6, 3, 2, 1, 9, 7),
             (5, 8, 1, 2, 0, 7, 6),
             (6, 3, 1, 1, 0, 4, 5),
+            (3, BLOCK, 3, 1, 1, 3, long),
+            (7, wide, 3, 2, 1, 5, long),
+            (9, 2 * BLOCK, 1, 1, 0, 2, 1),
         ] {
             let g = ConvGeometry {
                 cin,
@@ -386,10 +461,9 @@ mod conv {
             };
             let weight = rng.uniform(cout * cin * kernel * kernel, -0.5, 0.5);
             let bias = rng.uniform(cout, -0.5, 0.5);
-            let conv = PackedConv::new(g, weight.clone(), bias.clone()).unwrap();
-            let x = map(&mut rng, 2, cin, rows, cols);
+            let input = rng.uniform(2 * cin * rows * cols, -1.0, 1.0);
             let want = naive::conv2d(
-                &x.data,
+                &input,
                 2,
                 (cin, rows, cols),
                 &weight,
@@ -398,17 +472,75 @@ mod conv {
                 stride,
                 padding,
             );
-            let plain = conv.forward(&x, None, false).unwrap();
-            assert!(max_diff(&plain.data, &want) < 1e-5, "{g:?}");
-            // Fused residual and ReLU.
-            let residual = map(&mut rng, 2, cout, plain.rows, plain.cols);
-            let fused = conv.forward(&x, Some(&residual), true).unwrap();
+            let (out_rows, out_cols) = g.output(rows, cols).unwrap();
+            let out_shape = [2, out_rows, out_cols, cout];
+            let residual = rng.uniform(want.len(), -1.0, 1.0);
             let expect: Vec<f32> = want
                 .iter()
-                .zip(&residual.data)
+                .zip(&residual)
                 .map(|(a, r)| (a + r).max(0.0))
                 .collect();
-            assert!(max_diff(&fused.data, &expect) < 1e-5, "{g:?} fused");
+            // A border wider than the padding, and one output border, change nothing.
+            for pad in [padding, padding + 2] {
+                let x = FeatureMap::from_nchw(&input, [2, cin, rows, cols], pad).unwrap();
+                let res = FeatureMap::from_nchw(&residual, [2, cout, out_rows, out_cols], 1);
+                for kernel in microkernels() {
+                    let conv = PackedConv::new(g, &weight, &bias)
+                        .unwrap()
+                        .with_microkernel(kernel)
+                        .unwrap();
+                    let plain = conv.forward(&x, None, false, 0).unwrap();
+                    let got = nchw(&plain.to_nhwc(), out_shape);
+                    assert!(max_diff(&got, &want) < 1e-5, "{g:?} {kernel:?}");
+                    let fused = conv.forward(&x, res.as_ref(), true, 1).unwrap();
+                    let got = nchw(&fused.to_nhwc(), out_shape);
+                    assert!(max_diff(&got, &expect) < 1e-5, "{g:?} {kernel:?} fused");
+                }
+            }
+        }
+    }
+
+    /// `y = weight * x + bias` on one channel.
+    fn affine(weight: f32, bias: f32) -> (ConvGeometry, PackedConv) {
+        let g = ConvGeometry {
+            cin: 1,
+            cout: 1,
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+        };
+        (g, PackedConv::new(g, &[weight], &[bias]).unwrap())
+    }
+
+    #[test]
+    fn output_border_is_zero() {
+        let (g, conv) = affine(2.0, 1.0);
+        let x = FeatureMap::from_nchw(&[1.0, 2.0], [1, 1, 1, 2], 0).unwrap();
+        let y = conv.forward(&x, None, false, 1).unwrap();
+        assert_eq!(y.to_nhwc(), vec![3.0, 5.0]);
+        // Read back through a 3x3 convolution that sums its window: the border adds nothing.
+        let sum = ConvGeometry {
+            kernel: 3,
+            padding: 1,
+            ..g
+        };
+        let ones = PackedConv::new(sum, &[1.0; 9], &[0.0]).unwrap();
+        assert_eq!(
+            ones.forward(&y, None, false, 0).unwrap().to_nhwc(),
+            vec![8.0, 8.0]
+        );
+    }
+
+    /// A NaN input must reach the output as NaN (as in PyTorch), with or without ReLU: the
+    /// estimator's finiteness check relies on it. Neither -inf nor 0 may stand in for it.
+    #[test]
+    fn nan_stays_nan_through_relu_and_residual() {
+        let (_, conv) = affine(1.0, 0.0);
+        let x = FeatureMap::from_nchw(&[f32::NAN, -1.0], [1, 1, 1, 2], 0).unwrap();
+        for relu in [false, true] {
+            let y = conv.forward(&x, Some(&x), relu, 0).unwrap().to_nhwc();
+            assert!(y[0].is_nan(), "relu {relu}: {y:?}");
+            assert_eq!(y[1], if relu { 0.0 } else { -2.0 });
         }
     }
 
@@ -421,29 +553,23 @@ mod conv {
             stride: 1,
             padding: 1,
         };
-        assert!(PackedConv::new(g, vec![0.0; 5], vec![0.0; 3]).is_none());
-        let conv = PackedConv::new(g, vec![0.0; 54], vec![0.0; 3]).unwrap();
-        let x = FeatureMap {
-            data: vec![0.0; 3 * 4 * 4],
-            batch: 1,
-            channels: 3,
-            rows: 4,
-            cols: 4,
-        };
-        assert!(conv.forward(&x, None, false).is_none());
+        assert!(PackedConv::new(g, &[0.0; 5], &[0.0; 3]).is_none());
+        let conv = PackedConv::new(g, &[0.0; 54], &[0.0; 3]).unwrap();
+        let three_channels = FeatureMap::zeros(1, 4, 4, 3, 1);
+        assert!(conv.forward(&three_channels, None, false, 0).is_none());
+        let no_border = FeatureMap::zeros(1, 4, 4, 2, 0);
+        assert!(conv.forward(&no_border, None, false, 0).is_none());
+        let bad_residual = FeatureMap::zeros(1, 4, 3, 3, 0);
+        let x = FeatureMap::zeros(1, 4, 4, 2, 1);
+        assert!(conv.forward(&x, Some(&bad_residual), false, 0).is_none());
+        assert!(FeatureMap::from_nchw(&[0.0; 7], [1, 2, 2, 2], 0).is_none());
     }
 
     #[test]
     fn max_pool_pads_with_minus_infinity() {
-        let x = FeatureMap {
-            data: vec![-1., -2., -3., -4., -5., -6.],
-            batch: 1,
-            channels: 1,
-            rows: 2,
-            cols: 3,
-        };
-        let y = max_pool_3x3_s2(&x);
-        assert_eq!((y.rows, y.cols), (1, 2));
-        assert_eq!(y.data, vec![-1.0, -2.0]);
+        let x = FeatureMap::from_nchw(&[-1., -2., -3., -4., -5., -6.], [1, 1, 2, 3], 0).unwrap();
+        let y = max_pool_3x3_s2(&x, 1);
+        assert_eq!((y.rows(), y.cols()), (1, 2));
+        assert_eq!(y.to_nhwc(), vec![-1.0, -2.0]);
     }
 }
