@@ -57,26 +57,37 @@ impl MsDeformAttn {
         })
     }
 
-    /// `query` `[B, n, d]` with `reference` `[n, 2]`, sampling `value` `[B, n_v, d]` laid out as
+    /// The query projection's share of the positions `pos` `[n, d]`, `[1, n, F]`: the query
+    /// is `x + pos`, so its projection is `x W^T + b` plus this constant.
+    fn project_positions(&self, pos: &Tensor) -> Result<Tensor> {
+        let projected = self.query_proj.without_bias().forward(pos)?;
+        Ok(projected.unsqueeze(0)?)
+    }
+
+    /// `x + attn(x + pos)`: `x` `[B, n, d]` with reference points `[n, 2]` and its positions'
+    /// projection ([`Self::project_positions`]), sampling `value` `[B, n_v, d]` laid out as
     /// `view`.
     fn forward(
         &self,
-        query: &Tensor,
+        x: &Tensor,
+        pos_projected: &Tensor,
         reference: &Tensor,
         value: &Tensor,
         view: &ValueView,
     ) -> Result<Tensor> {
-        let (b, n, d) = query.dims3()?;
+        let (b, n, d) = x.dims3()?;
         let m = self.heads;
         let v = self
             .value_proj
             .forward(value)?
             .reshape((b, value.dim(1)?, m, d / m))?;
         // Offsets and logits in one product; softmax and locations happen in the kernel.
-        let projected = self.query_proj.forward(query)?;
+        let projected = self
+            .query_proj
+            .forward_fused(x, Some(pos_projected), false)?;
         let reference = reference.reshape((1, n, 1, 2))?;
         let out = view.sampler.forward_projected(&v, &projected, &reference)?;
-        self.output_proj.forward(&out)
+        self.output_proj.forward_fused(&out, Some(x), false)
     }
 }
 
@@ -84,6 +95,9 @@ impl MsDeformAttn {
 #[derive(Clone, Debug)]
 struct EncoderLayer {
     cross_attn: MsDeformAttn,
+    /// [`MsDeformAttn::project_positions`] of each view.
+    hor_pos: Tensor,
+    ver_pos: Tensor,
     norm1: LayerNorm,
     linear1: Linear,
     linear2: Linear,
@@ -91,10 +105,13 @@ struct EncoderLayer {
 }
 
 impl EncoderLayer {
-    fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
+    fn load(vb: &Scope, cfg: &Config, hor: &ViewGeometry, ver: &ViewGeometry) -> Result<Self> {
         let d = cfg.d_model;
+        let cross_attn = MsDeformAttn::load(&vb.pp("cross_attn"), cfg)?;
         Ok(Self {
-            cross_attn: MsDeformAttn::load(&vb.pp("cross_attn"), cfg)?,
+            hor_pos: cross_attn.project_positions(&hor.pos)?,
+            ver_pos: cross_attn.project_positions(&ver.pos)?,
+            cross_attn,
             norm1: LayerNorm::load(&vb.pp("norm1"), d),
             linear1: Linear::load(&vb.pp("linear1"), d, cfg.ffn_dim)?,
             linear2: Linear::load(&vb.pp("linear2"), cfg.ffn_dim, d)?,
@@ -102,8 +119,9 @@ impl EncoderLayer {
         })
     }
 
-    fn residual(&self, x: &Tensor, attended: &Tensor) -> Result<Tensor> {
-        let x = self.norm1.forward(&(x + attended)?)?;
+    /// The norms and FFN after the attention; `attended` is `x + attn(x + pos)`.
+    fn residual(&self, attended: &Tensor) -> Result<Tensor> {
+        let x = self.norm1.forward(attended)?;
         let hidden = self.linear1.forward_fused(&x, None, true)?;
         self.norm2
             .forward(&self.linear2.forward_fused(&hidden, Some(&x), false)?)
@@ -126,7 +144,7 @@ impl Encoder {
         ver: &ViewGeometry,
     ) -> Result<Self> {
         let layers = (0..cfg.enc_layers)
-            .map(|i| EncoderLayer::load(&vb.pp("layers").pp(i), cfg))
+            .map(|i| EncoderLayer::load(&vb.pp("layers").pp(i), cfg, hor, ver))
             .collect::<Result<_>>()?;
         Ok(Self {
             layers,
@@ -148,18 +166,23 @@ impl Encoder {
             return self.forward_stacked(x_hor, x_ver, hor, record);
         }
         for (i, layer) in self.layers.iter().enumerate() {
-            let q_hor = x_hor.broadcast_add(&hor.pos)?;
-            let q_ver = x_ver.broadcast_add(&ver.pos)?;
-            let a_hor =
-                layer
-                    .cross_attn
-                    .forward(&q_hor, &hor.reference, &x_ver, &self.ver_values)?;
-            let a_ver =
-                layer
-                    .cross_attn
-                    .forward(&q_ver, &ver.reference, &x_hor, &self.hor_values)?;
-            x_hor = layer.residual(&x_hor, &a_hor)?;
-            x_ver = layer.residual(&x_ver, &a_ver)?;
+            let attn = &layer.cross_attn;
+            let a_hor = attn.forward(
+                &x_hor,
+                &layer.hor_pos,
+                &hor.reference,
+                &x_ver,
+                &self.ver_values,
+            )?;
+            let a_ver = attn.forward(
+                &x_ver,
+                &layer.ver_pos,
+                &ver.reference,
+                &x_hor,
+                &self.hor_values,
+            )?;
+            x_hor = layer.residual(&a_hor)?;
+            x_ver = layer.residual(&a_ver)?;
             record(i, &x_hor, &x_ver);
         }
         Ok((x_hor, x_ver))
@@ -178,11 +201,14 @@ impl Encoder {
         let mut x = Tensor::cat(&[&x_hor, &x_ver], 0)?;
         for (i, layer) in self.layers.iter().enumerate() {
             let swapped = Tensor::cat(&[x.narrow(0, b, b)?, x.narrow(0, 0, b)?], 0)?;
-            let q = x.broadcast_add(&geom.pos)?;
-            let a = layer
-                .cross_attn
-                .forward(&q, &geom.reference, &swapped, &self.hor_values)?;
-            x = layer.residual(&x, &a)?;
+            let a = layer.cross_attn.forward(
+                &x,
+                &layer.hor_pos,
+                &geom.reference,
+                &swapped,
+                &self.hor_values,
+            )?;
+            x = layer.residual(&a)?;
             record(i, &x.narrow(0, 0, b)?, &x.narrow(0, b, b)?);
         }
         Ok((

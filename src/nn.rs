@@ -59,7 +59,13 @@ impl Linear {
         self.forward_fused(x, None, false)
     }
 
-    /// `relu?(x W^T + b + residual?)` over the last dimension; `residual` has the output's shape.
+    /// `x W^T` without the bias.
+    pub(crate) fn without_bias(&self) -> Self {
+        Self(self.0.without_bias())
+    }
+
+    /// `relu?(x W^T + b + residual?)` over the last dimension of `x` `[B, .., d_in]`;
+    /// `residual` has the output's shape, or a first dimension of 1 that every `B` adds.
     pub(crate) fn forward_fused(
         &self,
         x: &Tensor,
@@ -68,14 +74,16 @@ impl Linear {
     ) -> Result<Tensor> {
         let g = self.0.geometry();
         let dims = x.dims();
-        let rows = x.elem_count() / g.cin.max(1);
         let mut out_dims = dims.to_vec();
         if let Some(last) = out_dims.last_mut() {
             *last = g.cout;
         }
-        let map = |t: &Tensor, channels| -> Result<FeatureMap> {
+        // [B, 1, rows per B, channels]: a map whose batch the residual may broadcast over.
+        let map = |t: &Tensor, channels: usize| -> Result<FeatureMap> {
+            let batch = if t.rank() >= 3 { t.dim(0)? } else { 1 };
+            let rows = t.elem_count() / (batch * channels).max(1);
             let data = t.flatten_all()?.to_vec1::<f32>()?;
-            FeatureMap::from_nhwc(data, [1, 1, rows, channels]).ok_or_else(|| {
+            FeatureMap::from_nhwc(data, [batch, 1, rows, channels]).ok_or_else(|| {
                 Error::Input(format!("a linear of {} inputs on {:?}", g.cin, t.dims()))
             })
         };

@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use crate::microkernel::{Accumulators, Microkernel, TileInput, WeightRow, BLOCK, MAX_TILE};
+use crate::microkernel::{Microkernel, TileInput, TileOutput, WeightRow, BLOCK, MAX_TILE};
 
 /// Tiles of one output row that one parallel task computes.
 const TILES_PER_TASK: usize = 8;
@@ -178,13 +178,9 @@ struct SharedOutput(*mut f32);
 unsafe impl Sync for SharedOutput {}
 
 impl SharedOutput {
-    /// The buffer's `lanes` floats from `at`.
-    ///
-    /// # Safety
-    /// `at..at + lanes` is inside the buffer and no other live slice overlaps it.
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn slice(&self, at: usize, lanes: usize) -> &mut [f32] {
-        std::slice::from_raw_parts_mut(self.0.add(at), lanes)
+    /// The address `at` floats into the buffer (no access).
+    fn at(&self, at: usize) -> *mut f32 {
+        self.0.wrapping_add(at)
     }
 }
 
@@ -203,12 +199,13 @@ impl PackedConv {
         }
         let blocks = g.cout.div_ceil(BLOCK);
         let mut packed = vec![WeightRow([0.0; BLOCK]); blocks * taps * g.cin];
-        for (i, row) in packed.iter_mut().enumerate() {
-            let (blk, tap, ci) = (i / (taps * g.cin), i / g.cin % taps, i % g.cin);
-            for (lane, w) in row.0.iter_mut().enumerate() {
-                let co = blk * BLOCK + lane;
-                if co < g.cout {
-                    *w = weight[(co * g.cin + ci) * taps + tap];
+        // Source order (each output channel's [cin, k, k] in turn), one block at a time, so
+        // that the reads stream and the writes stay within one block.
+        for (co, src) in weight.chunks(g.cin * taps).enumerate() {
+            let block = &mut packed[co / BLOCK * taps * g.cin..][..taps * g.cin];
+            for (ci, src) in src.chunks(taps).enumerate() {
+                for (tap, &w) in src.iter().enumerate() {
+                    block[tap * g.cin + ci].0[co % BLOCK] = w;
                 }
             }
         }
@@ -232,9 +229,19 @@ impl PackedConv {
         self.geometry
     }
 
+    /// The same convolution with a zero bias.
+    pub fn without_bias(&self) -> Self {
+        let bias = vec![0.0; self.bias.len()];
+        Self {
+            bias,
+            ..self.clone()
+        }
+    }
+
     /// `relu?(conv(x) + bias + residual?)` as a map with a zero border of `out_pad`.
-    /// `residual`, when given, has the output's shape (any border). Returns `None` when `x`
-    /// (channels, or a border narrower than the padding) or `residual` do not fit.
+    /// `residual`, when given, has the output's shape (any border), or a batch of 1 that every
+    /// sample adds. Returns `None` when `x` (channels, or a border narrower than the padding)
+    /// or `residual` do not fit.
     pub fn forward(
         &self,
         x: &FeatureMap,
@@ -248,7 +255,8 @@ impl PackedConv {
         }
         let (rows, cols) = g.output(x.rows, x.cols)?;
         if let Some(r) = residual {
-            if (r.batch, r.rows, r.cols, r.channels) != (x.batch, rows, cols, g.cout) {
+            let batch_fits = r.batch == x.batch || r.batch == 1;
+            if !batch_fits || (r.rows, r.cols, r.channels) != (rows, cols, g.cout) {
                 return None;
             }
         }
@@ -261,7 +269,7 @@ impl PackedConv {
         let out_rows = x.batch * rows;
         let blocks = g.cout.div_ceil(BLOCK);
         let block_weights = taps.len() * g.cin;
-        let shared = SharedOutput(out.data.as_mut_ptr());
+        let (shared, out_len) = (SharedOutput(out.data.as_mut_ptr()), out.data.len());
         let out_map = &out;
         // Tasks in (block, row, chunk) order: each thread sweeps the rows for one block of
         // weights at a time, which keeps those weights in its cache.
@@ -271,7 +279,6 @@ impl PackedConv {
                 let (blk, row) = (task / (out_rows * chunks), task / chunks % out_rows);
                 let (b, oy) = (row / rows, row % rows);
                 let iy = (oy * g.stride) as isize - g.padding as isize;
-                let mut acc: Accumulators = [[0.0; BLOCK]; MAX_TILE];
                 let chunk = task % chunks * TILES_PER_TASK;
                 for &(ox, pixels) in tiles.iter().skip(chunk).take(TILES_PER_TASK) {
                     let ix = (ox * g.stride) as isize - g.padding as isize;
@@ -283,38 +290,25 @@ impl PackedConv {
                         channels: g.cin,
                         weights: &self.weight[blk * block_weights..][..block_weights],
                     };
-                    self.kernel.tile(pixels, &input, &mut acc);
+                    let (y, x) = (oy as isize, ox as isize);
                     let lanes = BLOCK.min(g.cout - blk * BLOCK);
-                    let bias = &self.bias[blk * BLOCK..][..lanes];
-                    for (p, acc) in acc.iter().take(pixels).enumerate() {
-                        let (y, x) = (oy as isize, (ox + p) as isize);
-                        let at = out_map.at(b, y, x) + blk * BLOCK;
-                        // SAFETY: `at..at + lanes` is pixel (b, y, x)'s slice of this block's
-                        // channels, inside the output; no other task writes it.
-                        let dst = unsafe { shared.slice(at, lanes) };
-                        let res = residual.map(|r| &r.data[r.at(b, y, x) + blk * BLOCK..][..lanes]);
-                        epilogue(dst, &acc[..lanes], bias, res, relu);
-                    }
+                    let at = out_map.at(b, y, x) + blk * BLOCK;
+                    assert!(at + (pixels - 1) * g.cout + lanes <= out_len);
+                    let output = TileOutput {
+                        dst: shared.at(at),
+                        step: g.cout,
+                        lanes,
+                        bias: self.bias[blk * BLOCK..][..BLOCK].try_into().expect("BLOCK"),
+                        residual: residual
+                            .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x) + blk * BLOCK..]),
+                        relu,
+                    };
+                    // SAFETY: the tile writes this block's channels of its own pixels, which
+                    // no other task touches.
+                    unsafe { self.kernel.tile(pixels, &input, &output) };
                 }
             });
         Some(out)
-    }
-}
-
-/// `dst = relu?(acc + bias + residual?)`; NaN stays NaN, as in PyTorch.
-fn epilogue(dst: &mut [f32], acc: &[f32], bias: &[f32], residual: Option<&[f32]>, relu: bool) {
-    let relu = |v: f32| if relu && v < 0.0 { 0.0 } else { v };
-    match residual {
-        Some(res) => {
-            for (((d, &a), &b), &r) in dst.iter_mut().zip(acc).zip(bias).zip(res) {
-                *d = relu(a + b + r);
-            }
-        }
-        None => {
-            for ((d, &a), &b) in dst.iter_mut().zip(acc).zip(bias) {
-                *d = relu(a + b);
-            }
-        }
     }
 }
 

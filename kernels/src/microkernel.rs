@@ -39,8 +39,16 @@ pub(crate) struct TileInput<'a> {
     pub(crate) weights: &'a [WeightRow],
 }
 
-/// The accumulators of a tile: `[pixel][output channel in the block]`.
-pub(crate) type Accumulators = [[f32; BLOCK]; MAX_TILE];
+/// Where a tile writes: `relu?(acc + bias + residual?)` for pixel `p`, channel `lane < lanes`
+/// at `dst + p * step + lane`, the residual at `residual[p * step + lane]`.
+pub(crate) struct TileOutput<'a> {
+    pub(crate) dst: *mut f32,
+    pub(crate) step: usize,
+    pub(crate) lanes: usize,
+    pub(crate) bias: &'a [f32; BLOCK],
+    pub(crate) residual: Option<&'a [f32]>,
+    pub(crate) relu: bool,
+}
 
 impl Microkernel {
     /// The fastest kernel this CPU runs.
@@ -57,43 +65,53 @@ impl Microkernel {
         self == Self::Portable || self == Self::best()
     }
 
-    /// Sums the products of a tile of `pixels` (1 to [`MAX_TILE`]) into `acc[..pixels]`.
+    /// Sums the products of a tile of `pixels` (1 to [`MAX_TILE`]) and writes them out.
     ///
-    /// Panics when a read would leave `input` or `weights`.
-    pub(crate) fn tile(self, pixels: usize, t: &TileInput, acc: &mut Accumulators) {
-        assert!((1..=MAX_TILE).contains(&pixels));
+    /// Panics when a read would leave `input`, `weights` or the residual.
+    ///
+    /// # Safety
+    /// `out.dst + p * out.step + lane` for `p < pixels`, `lane < out.lanes` is writable, and
+    /// nothing else reads or writes it during the call.
+    pub(crate) unsafe fn tile(self, pixels: usize, t: &TileInput, out: &TileOutput) {
+        assert!((1..=MAX_TILE).contains(&pixels) && out.lanes <= BLOCK);
         let last_tap = t.taps.iter().copied().max().unwrap_or(0);
         assert!(t.base + last_tap + (pixels - 1) * t.step + t.channels <= t.input.len());
         assert!(t.weights.len() >= t.taps.len() * t.channels);
+        if let Some(r) = out.residual {
+            assert!((pixels - 1) * out.step + out.lanes <= r.len());
+        }
         macro_rules! by_pixels {
             ($kernel:ident) => {
                 match pixels {
-                    1 => $kernel::<1>(t, acc),
-                    2 => $kernel::<2>(t, acc),
-                    3 => $kernel::<3>(t, acc),
-                    4 => $kernel::<4>(t, acc),
-                    5 => $kernel::<5>(t, acc),
-                    6 => $kernel::<6>(t, acc),
-                    7 => $kernel::<7>(t, acc),
-                    8 => $kernel::<8>(t, acc),
-                    9 => $kernel::<9>(t, acc),
-                    10 => $kernel::<10>(t, acc),
-                    11 => $kernel::<11>(t, acc),
-                    _ => $kernel::<12>(t, acc),
+                    1 => $kernel::<1>(t, out),
+                    2 => $kernel::<2>(t, out),
+                    3 => $kernel::<3>(t, out),
+                    4 => $kernel::<4>(t, out),
+                    5 => $kernel::<5>(t, out),
+                    6 => $kernel::<6>(t, out),
+                    7 => $kernel::<7>(t, out),
+                    8 => $kernel::<8>(t, out),
+                    9 => $kernel::<9>(t, out),
+                    10 => $kernel::<10>(t, out),
+                    11 => $kernel::<11>(t, out),
+                    _ => $kernel::<12>(t, out),
                 }
             };
         }
         match self {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `Avx512` is only chosen where the CPU has AVX-512F (`best`, or a caller
-            // that checked), and the asserts above keep every read in bounds.
-            Self::Avx512 => unsafe { by_pixels!(tile_avx512) },
+            // that checked), the asserts above keep every read in bounds, and the caller
+            // vouches for the writes.
+            Self::Avx512 => by_pixels!(tile_avx512),
             _ => by_pixels!(tile_portable),
         }
     }
 }
 
-fn tile_portable<const PIXELS: usize>(t: &TileInput, out: &mut Accumulators) {
+/// # Safety
+/// As [`Microkernel::tile`].
+unsafe fn tile_portable<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
     let mut acc = [[0f32; BLOCK]; PIXELS];
     let mut rows = t.weights.iter();
     for &tap in t.taps {
@@ -107,14 +125,22 @@ fn tile_portable<const PIXELS: usize>(t: &TileInput, out: &mut Accumulators) {
             }
         }
     }
-    out[..PIXELS].copy_from_slice(&acc);
+    for (p, acc) in acc.iter().enumerate() {
+        let dst = std::slice::from_raw_parts_mut(out.dst.add(p * out.step), out.lanes);
+        let res = out.residual.map(|r| &r[p * out.step..][..out.lanes]);
+        for (lane, d) in dst.iter_mut().enumerate() {
+            let v = acc[lane] + out.bias[lane] + res.map_or(0.0, |r| r[lane]);
+            *d = if out.relu && v < 0.0 { 0.0 } else { v };
+        }
+    }
 }
 
 /// # Safety
-/// The CPU has AVX-512F and every read of `t` is in bounds (checked by [`Microkernel::tile`]).
+/// The CPU has AVX-512F, every read of `t` is in bounds (checked by [`Microkernel::tile`]) and
+/// the writes are as [`Microkernel::tile`] requires.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn tile_avx512<const PIXELS: usize>(t: &TileInput, out: &mut Accumulators) {
+unsafe fn tile_avx512<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
     use std::arch::x86_64::*;
     let mut acc = [[_mm512_setzero_ps(); 2]; PIXELS];
     let mut w = t.weights.as_ptr() as *const f32;
@@ -132,8 +158,26 @@ unsafe fn tile_avx512<const PIXELS: usize>(t: &TileInput, out: &mut Accumulators
             }
         }
     }
-    for (o, a) in out.iter_mut().zip(&acc) {
-        _mm512_storeu_ps(o.as_mut_ptr(), a[0]);
-        _mm512_storeu_ps(o.as_mut_ptr().add(16), a[1]);
+    // Bias, residual, ReLU (max(0, v) keeps NaN: vmaxps returns its second operand when
+    // either is NaN), and a store masked to the block's real channels.
+    let mask = (1u64 << out.lanes) - 1;
+    let masks = [mask as u16, (mask >> 16) as u16];
+    let bias = [
+        _mm512_loadu_ps(out.bias.as_ptr()),
+        _mm512_loadu_ps(out.bias.as_ptr().add(16)),
+    ];
+    let zero = _mm512_setzero_ps();
+    for (p, a) in acc.iter().enumerate() {
+        for half in 0..2 {
+            let mut v = _mm512_add_ps(a[half], bias[half]);
+            if let Some(r) = out.residual {
+                let src = r.as_ptr().add(p * out.step + 16 * half);
+                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(masks[half], src));
+            }
+            if out.relu {
+                v = _mm512_max_ps(zero, v);
+            }
+            _mm512_mask_storeu_ps(out.dst.add(p * out.step + 16 * half), masks[half], v);
+        }
     }
 }

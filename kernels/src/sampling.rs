@@ -295,10 +295,19 @@ impl DeformSampling {
         let per_sample = query_batch / batch;
         let batch_stride = self.tokens * heads * head_dim;
         let mut out = vec![0f32; query_batch * queries * heads * head_dim];
-        let scratch = || (vec![0f32; s * p * c], vec![0f32; s * p * v]);
+        let scratch = || Scratch {
+            loc: vec![0f32; s * p * c],
+            weights: vec![0f32; s * p * v],
+            taps: Taps::with_capacity(4 * s * p * v),
+        };
         out.par_chunks_mut(head_dim).enumerate().for_each_init(
             scratch,
-            |(loc_buf, weight_buf), (row, acc)| {
+            |Scratch {
+                 loc: loc_buf,
+                 weights: weight_buf,
+                 taps,
+             },
+             (row, acc)| {
                 // row = (bq * Q + q) * M + m
                 let (m, query) = (row % heads, row / heads);
                 let bq = query / queries;
@@ -330,18 +339,19 @@ impl DeformSampling {
                     }
                 };
                 let row = Row {
-                    value: &value[(bq / per_sample) * batch_stride..][..batch_stride],
                     head: m,
                     heads,
+                    head_dim,
                     points: p,
                     loc,
                     weights,
                 };
+                let value = &value[(bq / per_sample) * batch_stride..][..batch_stride];
                 match self.kernel {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: `Avx512` is only chosen where the CPU has AVX-512F.
-                    Microkernel::Avx512 => unsafe { self.sample_avx512(&row, acc) },
-                    _ => self.sample(&row, acc),
+                    Microkernel::Avx512 => unsafe { self.sample_avx512(&row, value, taps, acc) },
+                    _ => self.sample(&row, value, taps, acc),
                 }
             },
         );
@@ -369,9 +379,17 @@ impl DeformSampling {
             sum += *w;
         }
         weights.iter_mut().for_each(|w| *w /= sum);
-        for (i, (l, &o)) in loc.iter_mut().zip(offsets).enumerate() {
-            let (level, point, axis) = (i / (p * c), i / c % p, i % c);
-            *l = reference[point / per_ref * c + axis] + o / self.extents[level][axis];
+        // loc and offsets are [S, P, C]; the nested loops avoid integer divisions per entry.
+        let (mut locs, mut offsets) = (loc.chunks_mut(c), offsets.chunks(c));
+        for extent in &self.extents {
+            for point in 0..p {
+                let (l, o) = (locs.next(), offsets.next());
+                let (Some(l), Some(o)) = (l, o) else { return };
+                let r = &reference[point / per_ref * c..][..c];
+                for (((l, &o), &r), &e) in l.iter_mut().zip(o).zip(r).zip(extent) {
+                    *l = r + o / e;
+                }
+            }
         }
     }
 
@@ -379,35 +397,107 @@ impl DeformSampling {
     /// The CPU has AVX-512F.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn sample_avx512(&self, row: &Row, acc: &mut [f32]) {
-        self.sample(row, acc)
+    unsafe fn sample_avx512(&self, row: &Row, value: &[f32], taps: &mut Taps, acc: &mut [f32]) {
+        self.sample(row, value, taps, acc)
     }
 
-    /// `acc = Σ_{s,p,v} w * bilinear(value, loc)` for one (query, head) row.
+    /// `acc = Σ_{v,s,p} w * bilinear(value, loc)` for one (query, head) row.
     #[inline(always)]
-    fn sample(&self, row: &Row, acc: &mut [f32]) {
-        let (c, v) = (self.loc_dim, self.views.len());
-        for (s, (locs, weights)) in row
-            .loc
-            .chunks(row.points * c)
-            .zip(row.weights.chunks(row.points * v))
-            .enumerate()
-        {
-            for (l, w) in locs.chunks(c).zip(weights.chunks(v)) {
-                for (vi, view) in self.views.iter().enumerate() {
-                    if w[vi] == 0.0 {
-                        continue;
-                    }
-                    let (rows, cols) = view.levels[s];
-                    let grid = Grid {
-                        value: row.value,
-                        start: self.level_starts[vi][s],
-                        rows,
-                        cols,
-                        heads: row.heads,
-                        head: row.head,
+    fn sample(&self, row: &Row, value: &[f32], taps: &mut Taps, acc: &mut [f32]) {
+        self.taps(row, taps);
+        gather_by_width(value, taps, acc);
+    }
+
+    /// The four bilinear corners of every point of `row`, for every view and level: where each
+    /// corner's channels start in the sample's value, and its weight.
+    ///
+    /// Branch-free: whether a point or a corner falls off the map depends on the data and
+    /// would be mispredicted often, so an off-map corner reads a clamped pixel with weight 0.
+    #[inline(always)]
+    fn taps(&self, row: &Row, taps: &mut Taps) {
+        taps.offsets.clear();
+        taps.weights.clear();
+        let (c, v, p) = (self.loc_dim, self.views.len(), row.points);
+        for (vi, view) in self.views.iter().enumerate() {
+            for (s, &(rows, cols)) in view.levels.iter().enumerate() {
+                let start = self.level_starts[vi][s];
+                for i in s * p..(s + 1) * p {
+                    let weight = row.weights[i * v + vi];
+                    let x = row.loc[i * c + view.col_axis] * cols as f32 - 0.5;
+                    let y = row.loc[i * c + view.row_axis] * rows as f32 - 0.5;
+                    // Outside by more than a pixel (floor below -1 or at the size), or NaN.
+                    let inside = x >= -1.0 && x < cols as f32 && y >= -1.0 && y < rows as f32;
+                    let (x, y, weight) = if inside {
+                        (x, y, weight)
+                    } else {
+                        (0.0, 0.0, 0.0)
                     };
-                    grid.accumulate(l[view.col_axis], l[view.row_axis], w[vi], acc);
+                    let (fx, fy) = (x.floor(), y.floor());
+                    let ((xa, wxa), (xb, wxb)) = corners(fx as isize, x - fx, cols);
+                    let ((ya, wya), (yb, wyb)) = corners(fy as isize, y - fy, rows);
+                    for (cx, cy, w) in [
+                        (xa, ya, wxa * wya),
+                        (xb, ya, wxb * wya),
+                        (xa, yb, wxa * wyb),
+                        (xb, yb, wxb * wyb),
+                    ] {
+                        let token = start + cy * cols + cx;
+                        taps.offsets
+                            .push((token * row.heads + row.head) * row.head_dim);
+                        taps.weights.push(weight * w);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The corners of one (query, head) row: where each corner's channels start in the value, and
+/// its weight.
+struct Taps {
+    offsets: Vec<usize>,
+    weights: Vec<f32>,
+}
+
+impl Taps {
+    fn with_capacity(n: usize) -> Self {
+        Self {
+            offsets: Vec::with_capacity(n),
+            weights: Vec::with_capacity(n),
+        }
+    }
+}
+
+/// A worker's buffers for the rows it runs.
+struct Scratch {
+    loc: Vec<f32>,
+    weights: Vec<f32>,
+    taps: Taps,
+}
+
+/// `acc = Σ weight * value[offset..][..Dh]` over the taps, the accumulator in registers for
+/// the usual head widths.
+#[inline(always)]
+fn gather_by_width(value: &[f32], taps: &Taps, out: &mut [f32]) {
+    #[inline(always)]
+    fn fixed<const N: usize>(value: &[f32], taps: &Taps, out: &mut [f32]) {
+        let mut acc = [0f32; N];
+        for (&o, &w) in taps.offsets.iter().zip(&taps.weights) {
+            let src: &[f32; N] = value[o..o + N].try_into().expect("N channels");
+            for (a, &s) in acc.iter_mut().zip(src) {
+                *a += w * s;
+            }
+        }
+        out.copy_from_slice(&acc);
+    }
+    match out.len() {
+        16 => fixed::<16>(value, taps, out),
+        32 => fixed::<32>(value, taps, out),
+        dh => {
+            out.fill(0.0);
+            for (&o, &w) in taps.offsets.iter().zip(&taps.weights) {
+                for (a, &s) in out.iter_mut().zip(&value[o..o + dh]) {
+                    *a += w * s;
                 }
             }
         }
@@ -428,61 +518,29 @@ enum Points<'a> {
     },
 }
 
-/// One (query, head) row: its sample's value, its points' locations `[S, P, C]` and weights
-/// `[S, P, V]`.
+/// One (query, head) row: its head among `heads` of `head_dim` channels, its points'
+/// locations `[S, P, C]` and weights `[S, P, V]`.
 struct Row<'a> {
-    value: &'a [f32],
     head: usize,
     heads: usize,
+    head_dim: usize,
     points: usize,
     loc: &'a [f32],
     weights: &'a [f32],
 }
 
-/// One head of one level of one view's value, `[rows, cols, M, Dh]` inside the sample's tokens.
-struct Grid<'a> {
-    value: &'a [f32],
-    start: usize,
-    rows: usize,
-    cols: usize,
-    heads: usize,
-    head: usize,
-}
-
-impl Grid<'_> {
-    /// `acc += weight * bilinear(self, (x, y))` with normalised (x, y).
-    #[inline(always)]
-    fn accumulate(&self, x: f32, y: f32, weight: f32, acc: &mut [f32]) {
-        let px = x * self.cols as f32 - 0.5;
-        let py = y * self.rows as f32 - 0.5;
-        // Outside by more than a pixel (floor below -1 or at the size): all four corners are
-        // off the map. NaN fails every comparison, so it returns here too.
-        let inside = |p: f32, n: usize| p >= -1.0 && p < n as f32;
-        if !inside(px, self.cols) || !inside(py, self.rows) {
-            return;
-        }
-        let (fx, fy) = (px.floor(), py.floor());
-        let (wx, wy) = (px - fx, py - fy);
-        let (x0, y0) = (fx as isize, fy as isize);
-        let corners = [
-            (x0, y0, (1.0 - wx) * (1.0 - wy)),
-            (x0 + 1, y0, wx * (1.0 - wy)),
-            (x0, y0 + 1, (1.0 - wx) * wy),
-            (x0 + 1, y0 + 1, wx * wy),
-        ];
-        let dh = acc.len();
-        for (cx, cy, cw) in corners {
-            if cx < 0 || cy < 0 || cx as usize >= self.cols || cy as usize >= self.rows {
-                continue;
-            }
-            let token = self.start + cy as usize * self.cols + cx as usize;
-            let src = &self.value[(token * self.heads + self.head) * dh..][..dh];
-            let w = weight * cw;
-            for (a, &s) in acc.iter_mut().zip(src) {
-                *a += w * s;
-            }
-        }
-    }
+/// The two corners along one axis of `n` pixels around a point at `floor + frac`
+/// (`floor >= -1`): each corner's pixel index, clamped onto the map, and its bilinear weight,
+/// zero where the corner is off the map.
+#[inline(always)]
+fn corners(floor: isize, frac: f32, n: usize) -> ((usize, f32), (usize, f32)) {
+    let last = n as isize - 1;
+    let low = if floor >= 0 { 1.0 - frac } else { 0.0 };
+    let high = if floor < last { frac } else { 0.0 };
+    (
+        (floor.max(0) as usize, low),
+        ((floor + 1).min(last) as usize, high),
+    )
 }
 
 impl CustomOp3 for DeformSampling {

@@ -531,6 +531,17 @@ mod conv {
         );
     }
 
+    #[test]
+    fn a_residual_of_one_sample_is_added_to_every_sample() {
+        let (_, conv) = affine(2.0, 0.0);
+        let x = FeatureMap::from_nhwc(vec![1.0, 2.0, 3.0, 4.0], [2, 1, 2, 1]).unwrap();
+        let one = FeatureMap::from_nhwc(vec![10.0, 20.0], [1, 1, 2, 1]).unwrap();
+        let y = conv.forward(&x, Some(&one), false, 0).unwrap();
+        assert_eq!(y.to_nhwc(), vec![12.0, 24.0, 16.0, 28.0]);
+        let three = FeatureMap::from_nhwc(vec![0.0; 6], [3, 1, 2, 1]).unwrap();
+        assert!(conv.forward(&x, Some(&three), false, 0).is_none());
+    }
+
     /// A NaN input must reach the output as NaN (as in PyTorch), with or without ReLU: the
     /// estimator's finiteness check relies on it. Neither -inf nor 0 may stand in for it.
     #[test]
