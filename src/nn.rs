@@ -1,6 +1,6 @@
 //! The small layers the blocks are built from, each loaded from its weight scope.
 
-use candle_core::{Module, Tensor, D};
+use candle_core::{CpuStorage, DType, Module, Storage, Tensor, D};
 use candle_nn::ops::softmax_last_dim;
 
 use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
@@ -10,6 +10,23 @@ use crate::weights::Scope;
 
 /// PyTorch's LayerNorm, GroupNorm and BatchNorm default epsilon.
 const NORM_EPS: f64 = 1e-5;
+
+/// Runs `f` on the f32 data of `t`, borrowed when `t` is a contiguous f32 tensor on the CPU
+/// (no copy), copied otherwise.
+pub(crate) fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            return Ok(f(&data[start..end]));
+        }
+    }
+    Ok(f(&t
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?))
+}
 
 /// `nn.Linear(d_in, d_out)` with bias, packed as a 1x1 convolution over the tokens so that
 /// bias, residual and ReLU fuse into the product (the kernels' [`PackedConv`]).
@@ -31,11 +48,12 @@ impl Linear {
             stride: 1,
             padding: 0,
         };
-        let packed = PackedConv::new(g, &weight.flatten_all()?.to_vec1()?, &bias.to_vec1()?);
+        let bias = bias.to_vec1::<f32>()?;
+        let packed = with_host_f32(weight, |w| PackedConv::new(g, w, &bias))?;
         Ok(Self(packed.ok_or_else(|| {
             Error::Input(format!(
-                "a linear bias of {:?} for {d_out} outputs",
-                bias.dims()
+                "a linear bias of {} for {d_out} outputs",
+                bias.len()
             ))
         })?))
     }
@@ -142,16 +160,20 @@ impl Mlp {
 /// Loads a bias-free convolution `conv.weight` and folds its eval-mode BatchNorm
 /// `bn.{weight,bias,running_mean,running_var}` into packed weights and a bias.
 pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<PackedConv> {
-    let w = conv.get(&[g.cout, g.cin, g.kernel, g.kernel], "weight");
-    let gamma = bn.get(&[g.cout], "weight");
-    let beta = bn.get(&[g.cout], "bias");
-    let mean = bn.get(&[g.cout], "running_mean");
-    let var = bn.get(&[g.cout], "running_var");
-    let scale = (gamma / (var + NORM_EPS)?.sqrt()?)?;
-    let weight = w.broadcast_mul(&scale.reshape((g.cout, 1, 1, 1))?)?;
-    let bias = (beta - (mean * &scale)?)?;
-    let packed = PackedConv::new(g, &weight.flatten_all()?.to_vec1()?, &bias.to_vec1()?);
-    Ok(packed.expect("shapes checked by the store"))
+    let mut weight: Vec<f32> = conv
+        .get(&[g.cout, g.cin, g.kernel, g.kernel], "weight")
+        .flatten_all()?
+        .to_vec1()?;
+    let vector = |name| -> Result<Vec<f32>> { Ok(bn.get(&[g.cout], name).to_vec1()?) };
+    let (gamma, beta) = (vector("weight")?, vector("bias")?);
+    let (mean, var) = (vector("running_mean")?, vector("running_var")?);
+    let mut bias = Vec::with_capacity(g.cout);
+    for (co, kernel) in weight.chunks_mut(g.cin * g.kernel * g.kernel).enumerate() {
+        let scale = gamma[co] / (var[co] + NORM_EPS as f32).sqrt();
+        kernel.iter_mut().for_each(|w| *w *= scale);
+        bias.push(beta[co] - mean[co] * scale);
+    }
+    Ok(PackedConv::new(g, &weight, &bias).expect("shapes checked by the store"))
 }
 
 /// Groups of `nn.GroupNorm` in the input projections.

@@ -261,9 +261,12 @@ fn random_tensor(name: &str, shape: &[usize], state: &mut u64) -> Tensor {
 }
 
 fn all_finite(t: &Tensor) -> bool {
-    t.flatten_all()
-        .and_then(|f| f.to_vec1::<f32>())
-        .is_ok_and(|v| v.iter().all(|x| x.is_finite()))
+    // Chunks without an early exit inside, so that the check vectorises.
+    let finite = |v: &[f32]| {
+        v.chunks(4096)
+            .all(|c| c.iter().fold(true, |all, x| all & x.is_finite()))
+    };
+    crate::nn::with_host_f32(t, finite).unwrap_or(false)
 }
 
 fn zeros(shape: &[usize]) -> Tensor {

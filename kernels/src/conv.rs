@@ -199,13 +199,18 @@ impl PackedConv {
         }
         let blocks = g.cout.div_ceil(BLOCK);
         let mut packed = vec![WeightRow([0.0; BLOCK]); blocks * taps * g.cin];
-        // Source order (each output channel's [cin, k, k] in turn), one block at a time, so
-        // that the reads stream and the writes stay within one block.
-        for (co, src) in weight.chunks(g.cin * taps).enumerate() {
-            let block = &mut packed[co / BLOCK * taps * g.cin..][..taps * g.cin];
-            for (ci, src) in src.chunks(taps).enumerate() {
-                for (tap, &w) in src.iter().enumerate() {
-                    block[tap * g.cin + ci].0[co % BLOCK] = w;
+        // One block of output channels at a time: its source rows ([cin, k, k] per channel)
+        // stay in cache while every (tap, input channel) row of the block is written whole.
+        for (blk, block) in packed.chunks_mut(taps * g.cin).enumerate() {
+            let first = blk * BLOCK;
+            let lanes = BLOCK.min(g.cout - first);
+            let src = &weight[first * g.cin * taps..][..lanes * g.cin * taps];
+            for ci in 0..g.cin {
+                for tap in 0..taps {
+                    let row = &mut block[tap * g.cin + ci].0;
+                    for (lane, w) in row.iter_mut().take(lanes).enumerate() {
+                        *w = src[(lane * g.cin + ci) * taps + tap];
+                    }
                 }
             }
         }
