@@ -26,15 +26,16 @@ fn run(
     residual: Option<&FeatureMap>,
     relu: bool,
 ) -> Result<FeatureMap> {
-    conv.forward(x, residual, relu, BORDER).ok_or_else(|| {
-        Error::Input(format!(
-            "backbone: a {}x{} map of {} channels does not fit {:?}",
-            x.rows(),
-            x.cols(),
-            x.channels(),
-            conv.geometry()
-        ))
-    })
+    conv.forward(x, residual.map(FeatureMap::view), relu, BORDER)
+        .ok_or_else(|| {
+            Error::Input(format!(
+                "backbone: a {}x{} map of {} channels does not fit {:?}",
+                x.rows(),
+                x.cols(),
+                x.channels(),
+                conv.geometry()
+            ))
+        })
 }
 
 impl BasicBlock {

@@ -96,19 +96,30 @@ impl Linear {
         if let Some(last) = out_dims.last_mut() {
             *last = g.cout;
         }
-        // [B, 1, rows per B, channels]: a map whose batch the residual may broadcast over.
-        let map = |t: &Tensor, channels: usize| -> Result<FeatureMap> {
+        // [B, 1, rows per B, channels]: a map whose batch the residual may broadcast over,
+        // borrowing the tensor's data.
+        let shape = |t: &Tensor, channels: usize| -> Result<[usize; 4]> {
             let batch = if t.rank() >= 3 { t.dim(0)? } else { 1 };
-            let rows = t.elem_count() / (batch * channels).max(1);
-            let data = t.flatten_all()?.to_vec1::<f32>()?;
-            FeatureMap::from_nhwc(data, [batch, 1, rows, channels]).ok_or_else(|| {
-                Error::Input(format!("a linear of {} inputs on {:?}", g.cin, t.dims()))
-            })
+            Ok([
+                batch,
+                1,
+                t.elem_count() / (batch * channels).max(1),
+                channels,
+            ])
         };
-        let residual = residual.map(|r| map(r, g.cout)).transpose()?;
-        let y = self.0.forward(&map(x, g.cin)?, residual.as_ref(), relu, 0);
-        let y =
-            y.ok_or_else(|| Error::Input(format!("a linear of {} inputs on {dims:?}", g.cin)))?;
+        let misfit = || Error::Input(format!("a linear of {} inputs on {dims:?}", g.cin));
+        let (x_shape, r_shape) = (shape(x, g.cin)?, residual.map(|r| shape(r, g.cout)));
+        let y = with_host_f32(x, |xd| -> Result<FeatureMap> {
+            let x = FeatureMap::from_nhwc(xd, x_shape).ok_or_else(misfit)?;
+            let y = match (residual, r_shape) {
+                (Some(r), Some(r_shape)) => with_host_f32(r, |rd| {
+                    let r = FeatureMap::from_nhwc(rd, r_shape?).ok_or_else(misfit)?;
+                    self.0.forward(&x, Some(r), relu, 0).ok_or_else(misfit)
+                })??,
+                _ => self.0.forward(&x, None, relu, 0).ok_or_else(misfit)?,
+            };
+            Ok(y)
+        })??;
         Ok(Tensor::from_vec(y.into_nhwc(), out_dims, x.device())?)
     }
 }

@@ -43,10 +43,11 @@ impl ConvGeometry {
     }
 }
 
-/// An NHWC feature map with a zero border: `[batch, rows + 2 pad, cols + 2 pad, channels]`.
+/// An NHWC feature map with a zero border: `[batch, rows + 2 pad, cols + 2 pad, channels]`,
+/// owning its data (`Vec<f32>`) or borrowing it (`&[f32]`, see [`FeatureMap::from_nhwc`]).
 #[derive(Clone, Debug, PartialEq)]
-pub struct FeatureMap {
-    data: Vec<f32>,
+pub struct FeatureMap<D = Vec<f32>> {
+    data: D,
     batch: usize,
     rows: usize,
     cols: usize,
@@ -98,19 +99,6 @@ impl FeatureMap {
         Some(map)
     }
 
-    /// Wraps `data` `[batch, rows, cols, channels]` (NHWC, row-major) as a map without a
-    /// border; `None` when the length does not match.
-    pub fn from_nhwc(data: Vec<f32>, [batch, rows, cols, channels]: [usize; 4]) -> Option<Self> {
-        (data.len() == batch * rows * cols * channels).then_some(Self {
-            data,
-            batch,
-            rows,
-            cols,
-            channels,
-            pad: 0,
-        })
-    }
-
     /// The interior, `[batch, rows, cols, channels]` (NHWC): the data itself when there is no
     /// border.
     pub fn into_nhwc(self) -> Vec<f32> {
@@ -120,6 +108,33 @@ impl FeatureMap {
             self.to_nhwc()
         }
     }
+}
+
+impl<D: AsRef<[f32]>> FeatureMap<D> {
+    /// Wraps `data` `[batch, rows, cols, channels]` (NHWC, row-major; owned or borrowed) as a
+    /// map without a border; `None` when the length does not match.
+    pub fn from_nhwc(data: D, [batch, rows, cols, channels]: [usize; 4]) -> Option<Self> {
+        (data.as_ref().len() == batch * rows * cols * channels).then_some(Self {
+            data,
+            batch,
+            rows,
+            cols,
+            channels,
+            pad: 0,
+        })
+    }
+
+    /// The map borrowing this one's data.
+    pub fn view(&self) -> FeatureMap<&[f32]> {
+        FeatureMap {
+            data: self.data.as_ref(),
+            batch: self.batch,
+            rows: self.rows,
+            cols: self.cols,
+            channels: self.channels,
+            pad: self.pad,
+        }
+    }
 
     /// The interior without the border, `[batch, rows, cols, channels]` (NHWC).
     pub fn to_nhwc(&self) -> Vec<f32> {
@@ -127,7 +142,7 @@ impl FeatureMap {
         for b in 0..self.batch {
             for y in 0..self.rows {
                 let start = self.at(b, y as isize, 0);
-                out.extend_from_slice(&self.data[start..][..self.cols * self.channels]);
+                out.extend_from_slice(&self.data.as_ref()[start..][..self.cols * self.channels]);
             }
         }
         out
@@ -247,10 +262,10 @@ impl PackedConv {
     /// `residual`, when given, has the output's shape (any border), or a batch of 1 that every
     /// sample adds. Returns `None` when `x` (channels, or a border narrower than the padding)
     /// or `residual` do not fit.
-    pub fn forward(
+    pub fn forward<X: AsRef<[f32]> + Sync>(
         &self,
-        x: &FeatureMap,
-        residual: Option<&FeatureMap>,
+        x: &FeatureMap<X>,
+        residual: Option<FeatureMap<&[f32]>>,
         relu: bool,
         out_pad: usize,
     ) -> Option<FeatureMap> {
@@ -259,7 +274,7 @@ impl PackedConv {
             return None;
         }
         let (rows, cols) = g.output(x.rows, x.cols)?;
-        if let Some(r) = residual {
+        if let Some(r) = &residual {
             let batch_fits = r.batch == x.batch || r.batch == 1;
             if !batch_fits || (r.rows, r.cols, r.channels) != (rows, cols, g.cout) {
                 return None;
@@ -288,7 +303,7 @@ impl PackedConv {
                 for &(ox, pixels) in tiles.iter().skip(chunk).take(TILES_PER_TASK) {
                     let ix = (ox * g.stride) as isize - g.padding as isize;
                     let input = TileInput {
-                        input: &x.data,
+                        input: x.data.as_ref(),
                         base: x.at(b, iy, ix),
                         step: g.stride * g.cin,
                         taps: &taps,
@@ -305,6 +320,7 @@ impl PackedConv {
                         lanes,
                         bias: self.bias[blk * BLOCK..][..BLOCK].try_into().expect("BLOCK"),
                         residual: residual
+                            .as_ref()
                             .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x) + blk * BLOCK..]),
                         relu,
                     };

@@ -492,7 +492,9 @@ mod conv {
                     let plain = conv.forward(&x, None, false, 0).unwrap();
                     let got = nchw(&plain.to_nhwc(), out_shape);
                     assert!(max_diff(&got, &want) < 1e-5, "{g:?} {kernel:?}");
-                    let fused = conv.forward(&x, res.as_ref(), true, 1).unwrap();
+                    let fused = conv
+                        .forward(&x, res.as_ref().map(FeatureMap::view), true, 1)
+                        .unwrap();
                     let got = nchw(&fused.to_nhwc(), out_shape);
                     assert!(max_diff(&got, &expect) < 1e-5, "{g:?} {kernel:?} fused");
                 }
@@ -536,10 +538,10 @@ mod conv {
         let (_, conv) = affine(2.0, 0.0);
         let x = FeatureMap::from_nhwc(vec![1.0, 2.0, 3.0, 4.0], [2, 1, 2, 1]).unwrap();
         let one = FeatureMap::from_nhwc(vec![10.0, 20.0], [1, 1, 2, 1]).unwrap();
-        let y = conv.forward(&x, Some(&one), false, 0).unwrap();
+        let y = conv.forward(&x, Some(one.view()), false, 0).unwrap();
         assert_eq!(y.to_nhwc(), vec![12.0, 24.0, 16.0, 28.0]);
         let three = FeatureMap::from_nhwc(vec![0.0; 6], [3, 1, 2, 1]).unwrap();
-        assert!(conv.forward(&x, Some(&three), false, 0).is_none());
+        assert!(conv.forward(&x, Some(three.view()), false, 0).is_none());
     }
 
     /// A NaN input must reach the output as NaN (as in PyTorch), with or without ReLU: the
@@ -549,7 +551,7 @@ mod conv {
         let (_, conv) = affine(1.0, 0.0);
         let x = FeatureMap::from_nchw(&[f32::NAN, -1.0], [1, 1, 1, 2], 0).unwrap();
         for relu in [false, true] {
-            let y = conv.forward(&x, Some(&x), relu, 0).unwrap().to_nhwc();
+            let y = conv.forward(&x, Some(x.view()), relu, 0).unwrap().to_nhwc();
             assert!(y[0].is_nan(), "relu {relu}: {y:?}");
             assert_eq!(y[1], if relu { 0.0 } else { -2.0 });
         }
@@ -572,7 +574,9 @@ mod conv {
         assert!(conv.forward(&no_border, None, false, 0).is_none());
         let bad_residual = FeatureMap::zeros(1, 4, 3, 3, 0);
         let x = FeatureMap::zeros(1, 4, 4, 2, 1);
-        assert!(conv.forward(&x, Some(&bad_residual), false, 0).is_none());
+        assert!(conv
+            .forward(&x, Some(bad_residual.view()), false, 0)
+            .is_none());
         assert!(FeatureMap::from_nchw(&[0.0; 7], [1, 2, 2, 2], 0).is_none());
     }
 
