@@ -29,6 +29,8 @@ sys.path.insert(0, str(ROOT / "weights"))
 BATCH = 8
 AXES = [(-1.0, 4.0), (-2.0, 3.0), (8.0, 0.0)]  # the bundled calibration's axis ranges
 AGREE_M = 1e-3
+# Issue 6's targets: raptr's batch-1 latency over each peer's, at most.
+TARGET_RATIOS = {"pytorch": 0.5, "onnxruntime": 0.7, "openvino": 0.9}
 
 
 def peak_rss_mib() -> float:
@@ -246,12 +248,25 @@ def main() -> None:
     ours = results["raptr"]["latency_ms_b1"]
     for name, r in results.items():
         thr = BATCH / (r["latency_ms_batch"] / 1e3)
-        ratio = "-" if name == "raptr" else f"{ours / r['latency_ms_b1']:.2f}x"
+        ratio = "-" if name == "raptr" else f"{ours / r['latency_ms_b1']:.3f}x"
         rss = r.get("peak_rss_mib")
         print(f"| {name} | {r['latency_ms_b1']:.1f} | {thr:.1f} | {r['load_ms']:.0f} | "
               f"{rss:.0f} | {r['max_joint_diff_m']:.1e} | {ratio} |")
     gflops = total_flops / 1e9 / (ours / 1e3)
-    print(f"\nraptr at batch 1: {gflops:.0f} GFLOP/s overall, {gflops / sgemm:.0%} of the sgemm rate")
+    backbone_ms = results["raptr"]["backbone_ms_b1"]
+    backbone_gflops = backbone_flops / 1e9 / (backbone_ms / 1e3)
+    print(f"\nraptr at batch 1: {gflops:.0f} GFLOP/s overall, {gflops / sgemm:.0%} of the sgemm rate; "
+          f"backbone {backbone_ms:.1f} ms, {backbone_gflops:.0f} GFLOP/s, "
+          f"{backbone_gflops / sgemm:.0%} of the sgemm rate")
+    print("\ntargets (issue 6), from this run:")
+    checks = [(f"latency <= {limit}x {peer}", ours / results[peer]["latency_ms_b1"], limit)
+              for peer, limit in TARGET_RATIOS.items() if peer in results]
+    checks += [("backbone >= 50% of sgemm", backbone_gflops / sgemm, 0.5),
+               ("load <= 100 ms", results["raptr"]["load_ms"], 100.0),
+               ("peak RSS <= 400 MB", results["raptr"]["peak_rss_mib"] * 1.048576, 400.0)]
+    for what, value, limit in checks:
+        met = value >= limit if what.startswith("backbone") else value <= limit
+        print(f"- {what}: {value:.3g} ({'met' if met else 'NOT met'})")
     agree = all(r["max_joint_diff_m"] <= AGREE_M for r in results.values())
     print(f"all runtimes agree within {AGREE_M} m: {'yes' if agree else 'NO'}")
     if not agree:

@@ -59,6 +59,13 @@ fn main() -> anyhow::Result<()> {
             .collect()
     };
     let b1 = median(time(&hor1, &ver1, iterations)?);
+    let backbone: Vec<f64> = (0..iterations)
+        .map(|_| {
+            let t = Instant::now();
+            model.backbone_levels(&hor1, &ver1)?;
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<anyhow::Result<_>>()?;
     let bn = median(time(&hor, &ver, (iterations / 4).max(3))?);
     if let Some(out) = rest.get(1) {
         let joints = model.forward(&hor, &ver)?.joints;
@@ -78,6 +85,7 @@ fn main() -> anyhow::Result<()> {
         serde_json::json!({
             "load_ms": load_ms,
             "latency_ms_b1": b1,
+            "backbone_ms_b1": median(backbone),
             "batch": batch,
             "latency_ms_batch": bn,
             "throughput_per_s": batch as f64 / (bn / 1e3),
