@@ -5,7 +5,7 @@ use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv}
 
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::nn::load_conv_bn;
+use crate::nn::{load_conv_bn, with_host_f32};
 use crate::weights::Scope;
 
 /// A torchvision `BasicBlock`: two 3x3 convolutions and a residual, optionally downsampled.
@@ -20,13 +20,16 @@ struct BasicBlock {
 /// 3x3 convolutions that read it (the 1x1 downsampling reads inside it).
 const BORDER: usize = 1;
 
+/// `conv` on `x` with the output border `out_pad`, or an error naming the map and the
+/// convolution that do not fit.
 fn run(
     conv: &PackedConv,
     x: &FeatureMap,
     residual: Option<&FeatureMap>,
     relu: bool,
+    out_pad: usize,
 ) -> Result<FeatureMap> {
-    conv.forward(x, residual.map(FeatureMap::view), relu, BORDER)
+    conv.forward(x, residual.map(FeatureMap::view), relu, out_pad)
         .ok_or_else(|| {
             Error::Input(format!(
                 "backbone: a {}x{} map of {} channels does not fit {:?}",
@@ -64,10 +67,13 @@ impl BasicBlock {
 
     /// `relu(bn2(conv2(relu(bn1(conv1(x))))) + shortcut(x))`, the residual and ReLU fused.
     fn forward(&self, x: &FeatureMap) -> Result<FeatureMap> {
-        let y = run(&self.conv1, x, None, true)?;
+        let y = run(&self.conv1, x, None, true, BORDER)?;
         match &self.downsample {
-            Some(ds) => run(&self.conv2, &y, Some(&run(ds, x, None, false)?), true),
-            None => run(&self.conv2, &y, Some(x), true),
+            Some(ds) => {
+                let shortcut = run(ds, x, None, false, BORDER)?;
+                run(&self.conv2, &y, Some(&shortcut), true, BORDER)
+            }
+            None => run(&self.conv2, &y, Some(x), true, BORDER),
         }
     }
 }
@@ -105,19 +111,14 @@ impl Backbone {
 
     /// `x` `[B, T, D, L]` -> the three levels, channels last: `[B, D_s, L_s, C_s]`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
-        let dims = x.dims4()?;
-        let data = x.flatten_all()?.to_vec1::<f32>()?;
+        let (b, t, rows, cols) = x.dims4()?;
         let stem_pad = self.stem.geometry().padding;
-        let input = FeatureMap::from_nchw(&data, [dims.0, dims.1, dims.2, dims.3], stem_pad)
-            .expect("the length of a [B, T, D, L] tensor");
-        // The max-pool clips its windows itself, so the stem's output needs no border.
-        let stem = self.stem.forward(&input, None, true, 0);
-        let stem = stem.ok_or_else(|| {
-            Error::Input(format!(
-                "backbone: a {}x{} map is too small",
-                dims.2, dims.3
-            ))
+        let input = with_host_f32(x, |data| {
+            FeatureMap::from_nchw(data, [b, t, rows, cols], stem_pad)
+                .expect("the length of a [B, T, D, L] tensor")
         })?;
+        // The max-pool clips its windows itself, so the stem's output needs no border.
+        let stem = run(&self.stem, &input, None, true, 0)?;
         let mut x = max_pool_3x3_s2(&stem, BORDER);
         let mut levels = Vec::with_capacity(3);
         for (i, layer) in self.layers.iter().enumerate() {

@@ -107,18 +107,30 @@ impl Linear {
                 channels,
             ])
         };
-        let misfit = || Error::Input(format!("a linear of {} inputs on {dims:?}", g.cin));
-        let (x_shape, r_shape) = (shape(x, g.cin)?, residual.map(|r| shape(r, g.cout)));
+        let misfit = |what: &str, t: &Tensor| {
+            Error::Input(format!(
+                "a linear of {} inputs to {out_dims:?}: {what} {:?} does not fit",
+                g.cin,
+                t.dims()
+            ))
+        };
         let y = with_host_f32(x, |xd| -> Result<FeatureMap> {
-            let x = FeatureMap::from_nhwc(xd, x_shape).ok_or_else(misfit)?;
-            let y = match (residual, r_shape) {
-                (Some(r), Some(r_shape)) => with_host_f32(r, |rd| {
-                    let r = FeatureMap::from_nhwc(rd, r_shape?).ok_or_else(misfit)?;
-                    self.0.forward(&x, Some(r), relu, 0).ok_or_else(misfit)
-                })??,
-                _ => self.0.forward(&x, None, relu, 0).ok_or_else(misfit)?,
+            let x_map =
+                FeatureMap::from_nhwc(xd, shape(x, g.cin)?).ok_or_else(|| misfit("input", x))?;
+            let Some(r) = residual else {
+                return self
+                    .0
+                    .forward(&x_map, None, relu, 0)
+                    .ok_or_else(|| misfit("input", x));
             };
-            Ok(y)
+            let r_shape = shape(r, g.cout)?;
+            with_host_f32(r, |rd| {
+                let r_map =
+                    FeatureMap::from_nhwc(rd, r_shape).ok_or_else(|| misfit("residual", r))?;
+                self.0
+                    .forward(&x_map, Some(r_map), relu, 0)
+                    .ok_or_else(|| misfit("residual", r))
+            })?
         })??;
         Ok(Tensor::from_vec(y.into_nhwc(), out_dims, x.device())?)
     }
