@@ -1,4 +1,4 @@
-//! The MMVR reader on the real frame in `../shared/data/mmvr-sample/`.
+//! The MMVR reader on the real frame in `weights/fixtures/mmvr-sample/`.
 
 use std::path::{Path, PathBuf};
 
@@ -7,7 +7,7 @@ use raptr::data::{box_3d, read_frame, recording_day, MmvrSegment};
 use raptr::Calibration;
 
 fn sample() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mmvr-sample")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/mmvr-sample")
 }
 
 fn calibration() -> Calibration {

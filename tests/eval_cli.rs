@@ -210,7 +210,7 @@ fn malformed_samples_are_reported_by_path() {
 
 /// An MMVR-layout dataset holding the real frame, as `P1/d5s2/000/00383_*.npz`.
 fn mmvr_dataset(dir: &Path) -> PathBuf {
-    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mmvr-sample");
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/mmvr-sample");
     let segment = dir.join("mmvr/P1/d5s2/000");
     std::fs::create_dir_all(&segment).unwrap();
     for kind in ["radar", "pose", "bbox", "meta"] {

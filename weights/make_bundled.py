@@ -26,7 +26,7 @@ from raptr_ref import Raptr, preset  # noqa: E402
 
 PRESETS = ["tiny", "mmvr-small", "mmvr-demo", "mmvr", "hiber"]
 
-SAMPLE = HERE.parent.parent / "shared" / "data" / "mmvr-sample" / "00383_radar.npz"
+SAMPLE = HERE / "fixtures" / "mmvr-sample" / "00383_radar.npz"
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""PyTorch reference of RAPTR, written block by block from `RAPTR-CONTRACT.md`.
+"""PyTorch reference of RAPTR, written block by block from the model contract (`weights/CONTRACT.md`).
 
 This module defines what the raptr engine computes. It is plain PyTorch: the deformable attentions
 use `torch.nn.functional.grid_sample` (no custom kernel) and take any number of views. Module and
