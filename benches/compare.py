@@ -1,7 +1,12 @@
 """raptr against PyTorch eager, ONNX Runtime and OpenVINO on the same weights and input.
 
     pip install torch torchvision safetensors onnx onnxruntime openvino threadpoolctl
-    python benches/compare.py [--preset hiber] [--threads 2] [--iterations 20]
+    python benches/compare.py [--preset hiber] [--threads 2] [--iterations 20] [--kernels PATH]
+
+`--kernels avx512|avx2|neon|portable` picks raptr's kernel path (default: the fastest this CPU
+runs). With `--kernels avx2` the peers are capped to AVX2 where they allow it (PyTorch through
+ATEN_CPU_CAPABILITY, MKL_ENABLE_INSTRUCTIONS and ONEDNN_MAX_CPU_ISA, numpy's OpenBLAS through
+OPENBLAS_CORETYPE=Haswell); the table says which peers could not be capped.
 
 Exports one random-init model (seed 0) to safetensors and ONNX, builds raptr's timing example
 (release), runs every runtime in its own process on the same input with the same thread count,
@@ -29,8 +34,23 @@ sys.path.insert(0, str(ROOT / "weights"))
 BATCH = 8
 AXES = [(-1.0, 4.0), (-2.0, 3.0), (8.0, 0.0)]  # the bundled calibration's axis ranges
 AGREE_M = 1e-3
-# Issue 6's targets: raptr's batch-1 latency over each peer's, at most.
-TARGET_RATIOS = {"pytorch": 0.5, "onnxruntime": 0.7, "openvino": 0.9}
+# Issue 11's target: raptr's batch-1 latency at most this share of the fastest peer's.
+TARGET_FASTEST_PEER = 0.9
+# The earlier per-peer aims on AVX-512 (issue 6): raptr's batch-1 latency over each peer's.
+AIM_RATIOS_AVX512 = {"pytorch": 0.5, "onnxruntime": 0.7, "openvino": 0.9}
+# Environment that caps a peer to AVX2, for the peers (and the sgemm reference) that have such
+# switches.
+AVX2_CAPS = {
+    "pytorch": {"ATEN_CPU_CAPABILITY": "avx2", "MKL_ENABLE_INSTRUCTIONS": "AVX2",
+                "ONEDNN_MAX_CPU_ISA": "AVX2"},
+    "sgemm": {"ATEN_CPU_CAPABILITY": "avx2", "MKL_ENABLE_INSTRUCTIONS": "AVX2",
+              "ONEDNN_MAX_CPU_ISA": "AVX2", "OPENBLAS_CORETYPE": "Haswell"},
+}
+# The peers that cannot be capped, and why.
+UNCAPPED = {
+    "onnxruntime": "its MLAS kernels pick the ISA by CPUID, with no switch",
+    "openvino": "ONEDNN_MAX_CPU_ISA=AVX2 makes OpenVINO 2026.4 crash (SIGSEGV)",
+}
 
 
 def peak_rss_mib() -> float:
@@ -118,6 +138,11 @@ def run_openvino(work: Path, threads: int, iterations: int) -> dict:
     return {"load_ms": load_ms, "latency_ms_b1": b1, "latency_ms_batch": bn, "peak_rss_mib": peak_rss_mib()}
 
 
+def run_sgemm(work: Path, threads: int, iterations: int) -> dict:
+    gflops, source = sgemm_gflops(threads)
+    return {"gflops": gflops, "source": source}
+
+
 RUNNERS = {"pytorch": run_torch, "onnxruntime": run_onnxruntime, "openvino": run_openvino}
 
 
@@ -138,7 +163,8 @@ def machine() -> str:
 
 
 def sgemm_gflops(threads: int) -> tuple[float, str]:
-    """Best of numpy and torch on 1024^3 (and 2048^3) f32 products with `threads` threads."""
+    """Best of numpy and torch on 1024^3 (and 2048^3) f32 products with `threads` threads, in
+    this process's environment (see `sgemm_in`)."""
     import numpy as np
     import torch
     from threadpoolctl import threadpool_limits
@@ -186,12 +212,15 @@ def main() -> None:
     p.add_argument("--preset", default="hiber")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--iterations", type=int, default=20)
+    p.add_argument("--kernels", default=None,
+                   help="raptr's kernel path (avx512, avx2, neon, portable); default: the best")
     p.add_argument("--run", nargs=4, metavar=("RUNTIME", "WORKDIR", "THREADS", "ITERATIONS"),
                    help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.run:
         name, work, threads, iterations = args.run
-        print(json.dumps(RUNNERS[name](Path(work), int(threads), int(iterations))))
+        runner = run_sgemm if name == "sgemm" else RUNNERS[name]
+        print(json.dumps(runner(Path(work), int(threads), int(iterations))))
         return
 
     import numpy as np
@@ -214,20 +243,34 @@ def main() -> None:
     del model
 
     env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads), OMP_NUM_THREADS=str(args.threads))
+    env.pop("RAPTR_KERNELS", None)
+    # The peers (and the sgemm reference) run without the OpenBLAS settings these machines
+    # carry (they slow a current numpy), capped to AVX2 when raptr runs its AVX2 path.
+    peer_env = {k: v for k, v in env.items() if k not in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")}
+    capped = args.kernels == "avx2" and "avx512f" in machine()
+    raptr_env = dict(env, RAPTR_KERNELS=args.kernels) if args.kernels else env
     subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "timing"], cwd=ROOT,
                    check=True)
     results = {}
     raptr_out = subprocess.run(
         [str(ROOT / "target/release/examples/timing"), str(work / "model.safetensors"),
          str(work / "input.npz"), str(args.iterations), str(work / "joints-raptr.npy")],
-        env=env, check=True, capture_output=True, text=True)
+        env=raptr_env, capture_output=True, text=True)
+    if raptr_out.returncode != 0:
+        sys.exit(f"raptr failed: {raptr_out.stderr.strip()}")
     results["raptr"] = json.loads(raptr_out.stdout.strip().splitlines()[-1])
-    for name in RUNNERS:
+    sgemm, sgemm_src = float("nan"), "not measured"
+    for name in [*RUNNERS, "sgemm"]:
         try:
             out = subprocess.run([sys.executable, __file__, "--run", name, str(work),
                                   str(args.threads), str(args.iterations)],
-                                 env=env, check=True, capture_output=True, text=True)
-            results[name] = json.loads(out.stdout.strip().splitlines()[-1])
+                                 env=dict(peer_env, **AVX2_CAPS.get(name, {})) if capped else peer_env,
+                                 check=True, capture_output=True, text=True)
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            if name == "sgemm":
+                sgemm, sgemm_src = r["gflops"], r["source"]
+            else:
+                results[name] = r
         except (subprocess.CalledProcessError, ValueError) as e:
             err = getattr(e, "stderr", "") or str(e)
             print(f"{name}: failed: {err.strip().splitlines()[-1] if err.strip() else e}")
@@ -236,9 +279,14 @@ def main() -> None:
     for name in results:
         got = metric(np.load(work / f"joints-{name}.npy"))
         results[name]["max_joint_diff_m"] = float(np.abs(got - want).max())
-    sgemm, sgemm_src = sgemm_gflops(args.threads)
 
-    print(f"\nmachine: {machine()}; threads: {args.threads}")
+    kernels = results["raptr"]["kernels"]
+    print(f"\nmachine: {machine()}; threads: {args.threads}; raptr kernel path: {kernels}")
+    if capped:
+        for name, caps in AVX2_CAPS.items():
+            print(f"capped to AVX2: {name} ({', '.join(f'{k}={v}' for k, v in caps.items())})")
+        for name, why in UNCAPPED.items():
+            print(f"NOT capped (runs AVX-512): {name}: {why}")
     print(f"preset {args.preset}: {total_flops / 1e9:.2f} GFLOP per sample "
           f"(backbone, both views: {backbone_flops / 1e9:.2f}); best sgemm here: {sgemm:.0f} GFLOP/s "
           f"({sgemm_src})\n")
@@ -250,7 +298,8 @@ def main() -> None:
         thr = BATCH / (r["latency_ms_batch"] / 1e3)
         ratio = "-" if name == "raptr" else f"{ours / r['latency_ms_b1']:.3f}x"
         rss = r.get("peak_rss_mib")
-        print(f"| {name} | {r['latency_ms_b1']:.1f} | {thr:.1f} | {r['load_ms']:.0f} | "
+        label = f"raptr ({kernels})" if name == "raptr" else name
+        print(f"| {label} | {r['latency_ms_b1']:.1f} | {thr:.1f} | {r['load_ms']:.0f} | "
               f"{rss:.0f} | {r['max_joint_diff_m']:.1e} | {ratio} |")
     gflops = total_flops / 1e9 / (ours / 1e3)
     backbone_ms = results["raptr"]["backbone_ms_b1"]
@@ -258,12 +307,23 @@ def main() -> None:
     print(f"\nraptr at batch 1: {gflops:.0f} GFLOP/s overall, {gflops / sgemm:.0%} of the sgemm rate; "
           f"backbone {backbone_ms:.1f} ms, {backbone_gflops:.0f} GFLOP/s, "
           f"{backbone_gflops / sgemm:.0%} of the sgemm rate")
-    print("\ntargets (issue 6), from this run:")
-    checks = [(f"latency <= {limit}x {peer}", ours / results[peer]["latency_ms_b1"], limit)
-              for peer, limit in TARGET_RATIOS.items() if peer in results]
-    checks += [("backbone >= 50% of sgemm", backbone_gflops / sgemm, 0.5),
-               ("load <= 100 ms", results["raptr"]["load_ms"], 100.0),
-               ("peak RSS <= 400 MB", results["raptr"]["peak_rss_mib"] * 1.048576, 400.0)]
+    r = results["raptr"]
+    print(f"raptr streaming (one sample at a time, {r['stream_frames']} frames): "
+          f"{r['stream_fps']:.1f} frames/s, p50 {r['stream_p50_ms']:.1f} ms, "
+          f"p99 {r['stream_p99_ms']:.1f} ms")
+    peers = [n for n in RUNNERS if n in results]
+    print(f"\ntargets (issue 11), from this run ({kernels}):")
+    checks = []
+    if peers:
+        fastest = min(peers, key=lambda n: results[n]["latency_ms_b1"])
+        checks.append((f"latency <= {TARGET_FASTEST_PEER}x the fastest peer ({fastest})",
+                       ours / results[fastest]["latency_ms_b1"], TARGET_FASTEST_PEER))
+    if kernels == "avx512":
+        checks += [(f"aim: latency <= {limit}x {peer}", ours / results[peer]["latency_ms_b1"], limit)
+                   for peer, limit in AIM_RATIOS_AVX512.items() if peer in results]
+    checks += [("backbone >= 60% of sgemm", backbone_gflops / sgemm, 0.6),
+               ("load <= 100 ms", r["load_ms"], 100.0),
+               ("peak RSS <= 400 MB", r["peak_rss_mib"] * 1.048576, 400.0)]
     for what, value, limit in checks:
         met = value >= limit if what.startswith("backbone") else value <= limit
         print(f"- {what}: {value:.3g} ({'met' if met else 'NOT met'})")

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion};
-use raptr::{Config, Model};
+use raptr::{Config, KernelPath, LoadOptions, Model};
 
 fn preset(name: &str) -> Config {
     let path = format!("{}/weights/presets/{name}.json", env!("CARGO_MANIFEST_DIR"));
@@ -61,8 +61,9 @@ fn backbone_flops(cfg: &Config, shape: [usize; 2]) -> f64 {
 
 fn bench_preset(c: &mut Criterion, name: &str) {
     let cfg = preset(name);
-    let model = Model::random(cfg.clone(), 0).unwrap();
-    let mut group = c.benchmark_group(name);
+    let kernels = KernelPath::from_env().unwrap_or_else(|e| panic!("{e}"));
+    let model = Model::random(cfg.clone(), 0, &LoadOptions { kernels }).unwrap();
+    let mut group = c.benchmark_group(format!("{name} {kernels}"));
     group
         .sample_size(10)
         .measurement_time(Duration::from_secs(5));
@@ -81,7 +82,7 @@ fn bench_preset(c: &mut Criterion, name: &str) {
     }
     let secs = t.elapsed().as_secs_f64() / runs as f64;
     println!(
-        "{name} backbone: {:.2} GFLOP (both views), {:.0} GFLOP/s",
+        "{name} {kernels} backbone: {:.2} GFLOP (both views), {:.0} GFLOP/s",
         flops / 1e9,
         flops / secs / 1e9
     );

@@ -5,19 +5,34 @@
 //! cargo run --release --example timing -- WEIGHTS INPUT.npz [ITERATIONS] [JOINTS_OUT.npy]
 //! ```
 //!
+//! Also times a stream of single samples (fps, p50 and p99 latency).
+//!
 //! INPUT holds preprocessed `hor`, `ver` `[B, T, D, L]`; the first sample is the batch-1 input,
 //! all B samples the batch input. The joints of the batch (`[B, N, K, 3]`, normalised) are
-//! written to JOINTS_OUT for the agreement check. Threads: `RAYON_NUM_THREADS`.
+//! written to JOINTS_OUT for the agreement check. Threads: `RAYON_NUM_THREADS`; kernel path:
+//! `RAPTR_KERNELS` (the fastest this CPU runs when unset), reported as `kernels`.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use raptr::Model;
+use raptr::{KernelPath, LoadOptions, Model};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
+}
+
+/// The median time of `iterations` calls of `f`, in ms.
+fn median_ms<T>(iterations: usize, f: impl Fn() -> raptr::Result<T>) -> anyhow::Result<f64> {
+    let times = (0..iterations)
+        .map(|_| {
+            let t = Instant::now();
+            f()?;
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    Ok(median(times))
 }
 
 /// Peak resident memory of this process, in MiB (Linux `VmHWM`).
@@ -35,7 +50,8 @@ fn main() -> anyhow::Result<()> {
     };
     let iterations: usize = rest.first().map(|s| s.parse()).transpose()?.unwrap_or(20);
     let t0 = Instant::now();
-    let model = Model::load(&PathBuf::from(weights))?;
+    let kernels = KernelPath::from_env()?;
+    let model = Model::load_with(&PathBuf::from(weights), &LoadOptions { kernels })?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let maps = raptr::input::read_npz(input.as_ref(), model.config())?;
     let to_tensor = |a: &ndarray::Array4<f32>| -> anyhow::Result<Tensor> {
@@ -59,14 +75,30 @@ fn main() -> anyhow::Result<()> {
             .collect()
     };
     let b1 = median(time(&hor1, &ver1, iterations)?);
-    let backbone: Vec<f64> = (0..iterations)
-        .map(|_| {
+    // Each stage at batch 1, on the previous stage's output.
+    let levels = model.backbone_levels(&hor1, &ver1)?;
+    let memory = model.encode(&levels)?;
+    let (poses, _) = model.decode_poses(&memory)?;
+    let backbone_ms = median_ms(iterations, || model.backbone_levels(&hor1, &ver1))?;
+    let encoder_ms = median_ms(iterations, || model.encode(&levels))?;
+    let pose_ms = median_ms(iterations, || model.decode_poses(&memory))?;
+    let joint_ms = median_ms(iterations, || model.refine_joints(&poses, &memory))?;
+    let bn = median(time(&hor, &ver, (iterations / 4).max(3))?);
+    // Streaming: one sample at a time, back to back, cycling through the batch's samples as
+    // frames arrive from a radar that never waits.
+    let frames = 4 * iterations;
+    let started = Instant::now();
+    let mut stream: Vec<f64> = (0..frames)
+        .map(|i| {
+            let (h, v) = (hor.narrow(0, i % batch, 1)?, ver.narrow(0, i % batch, 1)?);
             let t = Instant::now();
-            model.backbone_levels(&hor1, &ver1)?;
+            model.forward(&h, &v)?;
             Ok(t.elapsed().as_secs_f64() * 1e3)
         })
         .collect::<anyhow::Result<_>>()?;
-    let bn = median(time(&hor, &ver, (iterations / 4).max(3))?);
+    let stream_fps = frames as f64 / started.elapsed().as_secs_f64();
+    stream.sort_by(f64::total_cmp);
+    let percentile = |q: f64| stream[((frames - 1) as f64 * q).round() as usize];
     if let Some(out) = rest.get(1) {
         let joints = model.forward(&hor, &ver)?.joints;
         let shape: Vec<u64> = joints.dims().iter().map(|&d| d as u64).collect();
@@ -83,12 +115,20 @@ fn main() -> anyhow::Result<()> {
     println!(
         "{}",
         serde_json::json!({
+            "kernels": kernels.to_string(),
             "load_ms": load_ms,
             "latency_ms_b1": b1,
-            "backbone_ms_b1": median(backbone),
+            "backbone_ms_b1": backbone_ms,
+            "encoder_ms_b1": encoder_ms,
+            "pose_decoder_ms_b1": pose_ms,
+            "joint_decoder_ms_b1": joint_ms,
             "batch": batch,
             "latency_ms_batch": bn,
             "throughput_per_s": batch as f64 / (bn / 1e3),
+            "stream_frames": frames,
+            "stream_fps": stream_fps,
+            "stream_p50_ms": percentile(0.5),
+            "stream_p99_ms": percentile(0.99),
             "peak_rss_mib": peak_rss_mib(),
         })
     );

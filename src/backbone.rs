@@ -2,6 +2,7 @@
 
 use candle_core::{Device, Tensor};
 use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
+use raptr_kernels::KernelPath;
 
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -83,6 +84,8 @@ impl BasicBlock {
 pub(crate) struct Backbone {
     stem: PackedConv,
     layers: Vec<Vec<BasicBlock>>,
+    /// The kernel path of the max-pool (the convolutions carry their own).
+    kernels: KernelPath,
 }
 
 impl Backbone {
@@ -106,7 +109,11 @@ impl Backbone {
             layers.push(vec![first, second]);
             cin = cout;
         }
-        Ok(Self { stem, layers })
+        Ok(Self {
+            stem,
+            layers,
+            kernels: vb.kernels(),
+        })
     }
 
     /// `x` `[B, T, D, L]` -> the three levels, channels last: `[B, D_s, L_s, C_s]`.
@@ -119,7 +126,7 @@ impl Backbone {
         })?;
         // The max-pool clips its windows itself, so the stem's output needs no border.
         let stem = run(&self.stem, &input, None, true, 0)?;
-        let mut x = max_pool_3x3_s2(&stem, BORDER);
+        let mut x = max_pool_3x3_s2(&stem, BORDER, self.kernels);
         let mut levels = Vec::with_capacity(3);
         for (i, layer) in self.layers.iter().enumerate() {
             for block in layer {

@@ -3,7 +3,7 @@
 
 use candle_core::{Device, Tensor};
 use candle_nn::ops::{sigmoid, softmax_last_dim};
-use raptr_kernels::{apply_view_mask, DeformSampling, ViewLayout};
+use raptr_kernels::{apply_view_mask, DeformSampling, KernelPath, ViewLayout};
 
 use crate::config::Config;
 use crate::error::Result;
@@ -20,7 +20,7 @@ pub(crate) struct DecoderGeometry {
 }
 
 impl DecoderGeometry {
-    pub(crate) fn new(hor: &ViewGeometry, ver: &ViewGeometry) -> Result<Self> {
+    pub(crate) fn new(hor: &ViewGeometry, ver: &ViewGeometry, kernels: KernelPath) -> Result<Self> {
         let views = vec![
             ViewLayout {
                 levels: hor.levels.clone(),
@@ -41,7 +41,7 @@ impl DecoderGeometry {
             .collect();
         let levels = hor.levels.len();
         Ok(Self {
-            sampler: DeformSampling::new(views, 3)?,
+            sampler: DeformSampling::new(views, 3, kernels)?,
             normalizer: Tensor::from_vec(norm, (1, 1, 1, levels, 1, 3), &Device::Cpu)?,
         })
     }

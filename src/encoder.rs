@@ -1,7 +1,7 @@
 //! Cross-view deformable encoder (contract section 4).
 
 use candle_core::Tensor;
-use raptr_kernels::{DeformSampling, ViewLayout};
+use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
 use crate::config::Config;
 use crate::error::Result;
@@ -27,14 +27,14 @@ struct ValueView {
 }
 
 impl ValueView {
-    fn new(levels: &[(usize, usize)]) -> Result<Self> {
+    fn new(levels: &[(usize, usize)], kernels: KernelPath) -> Result<Self> {
         let layout = ViewLayout {
             levels: levels.to_vec(),
             col_axis: 0,
             row_axis: 1,
         };
         Ok(Self {
-            sampler: DeformSampling::new(vec![layout], 2)?,
+            sampler: DeformSampling::new(vec![layout], 2, kernels)?,
         })
     }
 }
@@ -148,8 +148,8 @@ impl Encoder {
             .collect::<Result<_>>()?;
         Ok(Self {
             layers,
-            hor_values: ValueView::new(&hor.levels)?,
-            ver_values: ValueView::new(&ver.levels)?,
+            hor_values: ValueView::new(&hor.levels, vb.kernels())?,
+            ver_values: ValueView::new(&ver.levels, vb.kernels())?,
         })
     }
 

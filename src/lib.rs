@@ -27,4 +27,5 @@ pub use config::{Config, Preprocess};
 pub use coords::Calibration;
 pub use error::{Error, Result};
 pub use estimator::{Estimator, InferOptions, Joint, Pose};
-pub use model::{Model, ModelOutput, Stages};
+pub use model::{LoadOptions, Model, ModelOutput, Stages};
+pub use raptr_kernels::{Isa, KernelPath, PathError, KERNELS_VAR};

@@ -4,6 +4,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Tensor};
 use candle_nn::ops::sigmoid;
+use raptr_kernels::KernelPath;
 
 use crate::backbone::Backbone;
 use crate::config::Config;
@@ -29,10 +30,27 @@ pub struct ModelOutput {
 /// `pose.0.ref`, `joint.1.joints`, ...).
 pub type Stages = BTreeMap<String, Tensor>;
 
+/// Choices made once, when a model is loaded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// The kernel path the weights are packed for and every layer runs
+    /// ([`KernelPath::best`] by default; [`KernelPath::from_name`] picks another).
+    pub kernels: KernelPath,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self {
+            kernels: KernelPath::best(),
+        }
+    }
+}
+
 /// A loaded RAPTR model. Immutable after loading: `Send + Sync`, shareable across threads.
 #[derive(Clone, Debug)]
 pub struct Model {
     config: Config,
+    kernels: KernelPath,
     backbone: Backbone,
     input_proj: Vec<InputProj>,
     hor: ViewGeometry,
@@ -47,6 +65,11 @@ impl Model {
     /// Builds the model from a weight file, checking every tensor against the config: missing,
     /// unexpected and mis-shaped tensors are reported together.
     pub fn from_weights(weights: WeightFile) -> Result<Self> {
+        Self::from_weights_with(weights, &LoadOptions::default())
+    }
+
+    /// [`Model::from_weights`] with the given options.
+    pub fn from_weights_with(weights: WeightFile, opts: &LoadOptions) -> Result<Self> {
         let WeightFile {
             path,
             config: cfg,
@@ -54,16 +77,16 @@ impl Model {
             unmapped_initializers,
             ..
         } = weights;
-        let store = Store::new(tensors);
+        let store = Store::new(tensors, opts.kernels);
         Self::build(cfg, store, &path, &unmapped_initializers)
     }
 
     /// A model of `config` with seeded random weights, for benchmarks and demos: its poses are
     /// meaningless.
-    pub fn random(config: Config, seed: u64) -> Result<Self> {
+    pub fn random(config: Config, seed: u64, opts: &LoadOptions) -> Result<Self> {
         Self::build(
             config,
-            Store::random(seed),
+            Store::random(seed, opts.kernels),
             std::path::Path::new("<random weights>"),
             &[],
         )
@@ -76,6 +99,7 @@ impl Model {
         unmapped_initializers: &[String],
     ) -> Result<Self> {
         let root = store.root();
+        let kernels = root.kernels();
         let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
         let backbone = Backbone::load(&root.pp("backbone"), &cfg)?;
         let input_proj = [2 * w, 4 * w, 8 * w]
@@ -87,7 +111,7 @@ impl Model {
         let hor = ViewGeometry::new(Config::level_shapes(cfg.hor_shape), &level_embed, d)?;
         let ver = ViewGeometry::new(Config::level_shapes(cfg.ver_shape), &level_embed, d)?;
         let encoder = Encoder::load(&root.pp("encoder"), &cfg, &hor, &ver)?;
-        let decoder_geometry = DecoderGeometry::new(&hor, &ver)?;
+        let decoder_geometry = DecoderGeometry::new(&hor, &ver, kernels)?;
         let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), &cfg)?;
         let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), &cfg)?;
         store.finish(path).map_err(|e| match e {
@@ -102,6 +126,7 @@ impl Model {
         })?;
         Ok(Self {
             config: cfg,
+            kernels,
             backbone,
             input_proj,
             hor,
@@ -115,12 +140,22 @@ impl Model {
 
     /// Reads a safetensors weight file and builds the model.
     pub fn load(path: &std::path::Path) -> Result<Self> {
-        Self::from_weights(WeightFile::read_safetensors(path)?)
+        Self::load_with(path, &LoadOptions::default())
+    }
+
+    /// [`Model::load`] with the given options.
+    pub fn load_with(path: &std::path::Path, opts: &LoadOptions) -> Result<Self> {
+        Self::from_weights_with(WeightFile::read_safetensors(path)?, opts)
     }
 
     /// The model's config.
     pub fn config(&self) -> &Config {
         &self.config
+    }
+
+    /// The kernel path the model runs.
+    pub fn kernels(&self) -> KernelPath {
+        self.kernels
     }
 
     /// Runs the model on preprocessed heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]`.

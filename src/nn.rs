@@ -4,6 +4,7 @@ use candle_core::{CpuStorage, DType, Module, Storage, Tensor, D};
 use candle_nn::ops::softmax_last_dim;
 
 use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
+use raptr_kernels::KernelPath;
 
 use crate::error::{Error, Result};
 use crate::weights::Scope;
@@ -35,11 +36,15 @@ pub(crate) struct Linear(PackedConv);
 
 impl Linear {
     pub(crate) fn load(vb: &Scope, d_in: usize, d_out: usize) -> Result<Self> {
-        Self::from_parts(&vb.get(&[d_out, d_in], "weight"), &vb.get(&[d_out], "bias"))
+        Self::from_parts(
+            &vb.get(&[d_out, d_in], "weight"),
+            &vb.get(&[d_out], "bias"),
+            vb.kernels(),
+        )
     }
 
-    /// From `weight` `[d_out, d_in]` and `bias` `[d_out]`.
-    pub(crate) fn from_parts(weight: &Tensor, bias: &Tensor) -> Result<Self> {
+    /// From `weight` `[d_out, d_in]` and `bias` `[d_out]`, packed for `kernels`.
+    pub(crate) fn from_parts(weight: &Tensor, bias: &Tensor, kernels: KernelPath) -> Result<Self> {
         let (d_out, d_in) = weight.dims2()?;
         let g = ConvGeometry {
             cin: d_in,
@@ -49,7 +54,7 @@ impl Linear {
             padding: 0,
         };
         let bias = bias.to_vec1::<f32>()?;
-        let packed = with_host_f32(weight, |w| PackedConv::new(g, w, &bias))?;
+        let packed = with_host_f32(weight, |w| PackedConv::new(g, w, &bias, kernels))?;
         Ok(Self(packed.ok_or_else(|| {
             Error::Input(format!(
                 "a linear bias of {} for {d_out} outputs",
@@ -69,7 +74,14 @@ impl Linear {
             .iter()
             .map(|(vb, d_out)| vb.get(&[*d_out], "bias"))
             .collect();
-        Self::from_parts(&Tensor::cat(&weights, 0)?, &Tensor::cat(&biases, 0)?)
+        let kernels = scopes
+            .first()
+            .map_or_else(KernelPath::best, |(vb, _)| vb.kernels());
+        Self::from_parts(
+            &Tensor::cat(&weights, 0)?,
+            &Tensor::cat(&biases, 0)?,
+            kernels,
+        )
     }
 
     /// `x W^T + b` over the last dimension.
@@ -196,7 +208,7 @@ pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<
         kernel.iter_mut().for_each(|w| *w *= scale);
         bias.push(beta[co] - mean[co] * scale);
     }
-    Ok(PackedConv::new(g, &weight, &bias).expect("shapes checked by the store"))
+    Ok(PackedConv::new(g, &weight, &bias, conv.kernels()).expect("shapes checked by the store"))
 }
 
 /// Groups of `nn.GroupNorm` in the input projections.
@@ -217,6 +229,7 @@ impl InputProj {
             conv: Linear::from_parts(
                 &conv.get(&[d, cin, 1, 1], "weight").reshape((d, cin))?,
                 &conv.get(&[d], "bias"),
+                conv.kernels(),
             )?,
             gamma: norm.get(&[d], "weight").to_vec1()?,
             beta: norm.get(&[d], "bias").to_vec1()?,
@@ -270,7 +283,11 @@ impl MultiheadAttention {
         let w = vb.get(&[3 * d, d], "in_proj_weight");
         let b = vb.get(&[3 * d], "in_proj_bias");
         let part = |i: usize| -> Result<Linear> {
-            Linear::from_parts(&w.narrow(0, i * d, d)?, &b.narrow(0, i * d, d)?)
+            Linear::from_parts(
+                &w.narrow(0, i * d, d)?,
+                &b.narrow(0, i * d, d)?,
+                vb.kernels(),
+            )
         };
         Ok(Self {
             q: part(0)?,

@@ -7,6 +7,7 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use raptr_kernels::KernelPath;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::config::Config;
@@ -115,6 +116,8 @@ impl WeightFile {
 /// shape so that the build goes on and finds every other defect; `finish` then fails.
 pub(crate) struct Store {
     tensors: HashMap<String, Tensor>,
+    /// The kernel path the weights are packed for.
+    kernels: KernelPath,
     /// When set, every tensor asked for is drawn at random from this generator state instead.
     random: Option<RefCell<u64>>,
     used: RefCell<BTreeSet<String>>,
@@ -122,9 +125,10 @@ pub(crate) struct Store {
 }
 
 impl Store {
-    pub(crate) fn new(tensors: HashMap<String, Tensor>) -> Self {
+    pub(crate) fn new(tensors: HashMap<String, Tensor>, kernels: KernelPath) -> Self {
         Self {
             tensors,
+            kernels,
             random: None,
             used: RefCell::default(),
             problems: RefCell::default(),
@@ -132,10 +136,10 @@ impl Store {
     }
 
     /// A store that makes up seeded random weights of whatever shape is asked for.
-    pub(crate) fn random(seed: u64) -> Self {
+    pub(crate) fn random(seed: u64, kernels: KernelPath) -> Self {
         Self {
             random: Some(RefCell::new(seed | 1)),
-            ..Self::new(HashMap::new())
+            ..Self::new(HashMap::new(), kernels)
         }
     }
 
@@ -177,6 +181,11 @@ pub(crate) struct Scope<'a> {
 }
 
 impl<'a> Scope<'a> {
+    /// The kernel path that layers built from this scope pack their weights for.
+    pub(crate) fn kernels(&self) -> KernelPath {
+        self.store.kernels
+    }
+
     /// The child scope `prefix.name`.
     pub(crate) fn pp(&self, name: impl Display) -> Scope<'a> {
         let prefix = if self.prefix.is_empty() {

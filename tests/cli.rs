@@ -97,10 +97,11 @@ fn tiny_input(path: &Path, batch: Option<u64>) {
     );
 }
 
-/// Runs the tiny model on `input` at threshold 0 and returns the JSON report it prints.
-fn every_query_to_stdout(input: &Path) -> String {
+/// Runs the tiny model on `input` at threshold 0, with `extra` flags, and returns the JSON
+/// report it prints.
+fn every_query_to_stdout(input: &Path, extra: &[&str]) -> String {
     let w = tiny_weights();
-    let o = run(&[
+    let args = [
         input.to_str().unwrap(),
         "--weights",
         &w,
@@ -108,8 +109,9 @@ fn every_query_to_stdout(input: &Path) -> String {
         "0",
         "-o",
         "-",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    ];
+    let o = run(&[&args[..], extra].concat());
+    assert!(o.status.success(), "{extra:?}: {}", stderr(&o));
     String::from_utf8(o.stdout).unwrap()
 }
 
@@ -233,7 +235,8 @@ fn dtypes_layouts_and_batches_agree() {
         ],
         true,
     );
-    let json: serde_json::Value = serde_json::from_str(&every_query_to_stdout(&input)).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&every_query_to_stdout(&input, &[])).unwrap();
     assert_eq!(json["samples"][1]["poses"].as_array().unwrap().len(), 4);
 }
 
@@ -469,7 +472,7 @@ fn nan_and_inf_never_reach_the_output() {
         ],
         true,
     );
-    let text = every_query_to_stdout(&input);
+    let text = every_query_to_stdout(&input, &[]);
     let json: serde_json::Value = serde_json::from_str(&text).expect("valid JSON has no NaN");
     let poses = json["samples"][0]["poses"].as_array().unwrap();
     assert_eq!(poses.len(), 4);
@@ -599,5 +602,67 @@ fn onnx_weights_agree_with_safetensors() {
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
         assert!(err <= 1e-5, "{style}: world joints differ by {err:.2e} m");
+    }
+}
+
+/// `--kernels` and `RAPTR_KERNELS` pick the path the header names; every path this CPU runs
+/// gives the same poses within 1e-5 m; an unknown path, or one this CPU lacks, is refused.
+#[test]
+fn kernel_paths_are_chosen_named_and_refused() {
+    let dir = scratch("kernels");
+    let input = dir.join("tiny.npz");
+    tiny_input(&input, Some(2));
+    let w = tiny_weights();
+    let report = |extra: &[&str]| -> serde_json::Value {
+        serde_json::from_str(&every_query_to_stdout(&input, extra)).unwrap()
+    };
+    let best = report(&[]);
+    assert_eq!(best["kernels"], raptr::KernelPath::best().to_string());
+    for path in raptr::KernelPath::available() {
+        let r = report(&["--kernels", &path.to_string()]);
+        assert_eq!(r["kernels"], path.to_string());
+        let (a, b) = (world_joints(&best), world_joints(&r));
+        assert_eq!(a.len(), b.len());
+        let diff = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(diff <= 1e-5, "{path}: world joints differ by {diff} m");
+    }
+    let refused = |args: &[&str], env: Option<&str>, wants: &[&str]| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"));
+        cmd.args([input.to_str().unwrap(), "--weights", &w, "-o", "-"])
+            .args(args);
+        if let Some(name) = env {
+            cmd.env(raptr::KERNELS_VAR, name);
+        }
+        let o = cmd.output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?} {env:?}: {}", stderr(&o));
+        for want in wants {
+            assert!(
+                stderr(&o).contains(want),
+                "{args:?}: {} lacks {want}",
+                stderr(&o)
+            );
+        }
+    };
+    refused(
+        &["--kernels", "sse9"],
+        None,
+        &["--kernels", "unknown kernel path `sse9`", "avx2"],
+    );
+    refused(
+        &[],
+        Some("sse9"),
+        &["RAPTR_KERNELS", "unknown kernel path `sse9`"],
+    );
+    let lacking = raptr::Isa::ALL.into_iter().find(|isa| !isa.runs_here());
+    if let Some(isa) = lacking {
+        refused(
+            &["--kernels", isa.name()],
+            None,
+            &[&format!("the {isa} kernels need"), "it runs:"],
+        );
     }
 }

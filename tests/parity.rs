@@ -1,9 +1,24 @@
-//! Parity with the PyTorch reference: every stage of every golden fixture, in f32.
+//! Parity with the PyTorch reference: every stage of every golden fixture, in f32, on every
+//! kernel path this CPU runs (`RAPTR_KERNELS` narrows the run to one).
 
 mod common;
 
-use common::{fixture_dir, golden, max_abs_error, tensor, values};
-use raptr::Model;
+use common::{fixture_dir, golden, kernel_paths, max_abs_error, tensor, values};
+use raptr::{KernelPath, LoadOptions, Model};
+
+/// Every fixture with every kernel path to test.
+fn fixtures_on_every_path() -> Vec<(&'static str, KernelPath)> {
+    FIXTURES
+        .into_iter()
+        .flat_map(|name| kernel_paths().map(move |k| (name, k)))
+        .collect()
+}
+
+/// A fixture's model, packed for `kernels`.
+fn fixture_model(name: &str, kernels: KernelPath) -> Model {
+    let path = fixture_dir(name).join("model.safetensors");
+    Model::load_with(&path, &LoadOptions { kernels }).unwrap()
+}
 
 /// Allowed absolute error per stage, relative to the stage's scale when that exceeds 1
 /// (backbone activations reach ~100).
@@ -50,9 +65,10 @@ fn preprocessing_matches_reference() {
 
 #[test]
 fn every_stage_matches_reference() {
-    for name in FIXTURES {
+    for (name, kernels) in fixtures_on_every_path() {
         let g = golden(name);
-        let model = Model::load(&fixture_dir(name).join("model.safetensors")).unwrap();
+        let model = fixture_model(name, kernels);
+        assert_eq!(model.kernels(), kernels);
         let (_, stages) = model
             .forward_with_stages(&tensor(&g["pre.hor"]), &tensor(&g["pre.ver"]))
             .unwrap();
@@ -62,6 +78,7 @@ fn every_stage_matches_reference() {
                 .get(key)
                 .unwrap_or_else(|| panic!("{name}: the engine has no stage {key}"));
             assert_eq!(got.elem_count(), want.len(), "{name} {key}: size");
+            let name = format!("{name} ({kernels})");
             let want: Vec<f64> = want.iter().copied().collect();
             let (err, scale) = max_abs_error(&values(got), &want);
             let tol = STAGE_TOL * scale.max(1.0);
@@ -117,13 +134,15 @@ fn world_error(name: &str, model: Model) -> (f64, f64) {
 
 #[test]
 fn world_joints_match_reference_in_f32() {
-    for name in FIXTURES {
-        let model = Model::load(&fixture_dir(name).join("model.safetensors")).unwrap();
-        let (err, px_err) = world_error(name, model);
-        assert!(err <= 1e-4, "{name}: world joints off by {err:.2e} m");
+    for (name, kernels) in fixtures_on_every_path() {
+        let (err, px_err) = world_error(name, fixture_model(name, kernels));
+        assert!(
+            err <= 1e-4,
+            "{name} ({kernels}): world joints off by {err:.2e} m"
+        );
         assert!(
             px_err <= 1e-4,
-            "{name}: image joints off by {px_err:.2e} (relative)"
+            "{name} ({kernels}): image joints off by {px_err:.2e} (relative)"
         );
     }
 }

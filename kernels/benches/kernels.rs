@@ -1,14 +1,20 @@
 //! The kernels alone: the backbone's convolutions at hiber resolution (both views, batch 1) with
 //! their GFLOP/s, and the two deformable samplings at hiber sizes.
 //!
-//! `cargo bench -p raptr-kernels` (threads: `RAYON_NUM_THREADS`).
+//! `cargo bench -p raptr-kernels` (threads: `RAYON_NUM_THREADS`; kernel path: `RAPTR_KERNELS`,
+//! named in every group).
 
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
-use raptr_kernels::{DeformSampling, ViewLayout};
+use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
+
+/// The kernel path of `RAPTR_KERNELS` (the best one when unset).
+fn path() -> KernelPath {
+    KernelPath::from_env().unwrap_or_else(|e| panic!("{e}"))
+}
 
 fn values(n: usize, seed: u32) -> Vec<f32> {
     (0..n)
@@ -21,7 +27,7 @@ fn values(n: usize, seed: u32) -> Vec<f32> {
 }
 
 fn convolutions(c: &mut Criterion) {
-    let mut group = c.benchmark_group("conv");
+    let mut group = c.benchmark_group(format!("conv {}", path()));
     group.measurement_time(Duration::from_secs(3));
     // (name, cin, cout, kernel, stride, rows, cols): ResNet-18 at 160 x 200, two views.
     let shapes = [
@@ -44,6 +50,7 @@ fn convolutions(c: &mut Criterion) {
             g,
             &values(cout * cin * kernel * kernel, 1),
             &values(cout, 2),
+            path(),
         )
         .unwrap();
         let data = values(2 * cin * rows * cols, 3);
@@ -60,7 +67,7 @@ fn convolutions(c: &mut Criterion) {
 
 fn samplings(c: &mut Criterion) {
     let dev = Device::Cpu;
-    let mut group = c.benchmark_group("deform sampling");
+    let mut group = c.benchmark_group(format!("deform sampling {}", path()));
     let hor = vec![(20, 25), (10, 13), (5, 7)];
     // Encoder: 665 queries of one view sampling the other, 8 heads, 3 levels, 4 points.
     let enc = DeformSampling::new(
@@ -70,6 +77,7 @@ fn samplings(c: &mut Criterion) {
             row_axis: 1,
         }],
         2,
+        path(),
     )
     .unwrap();
     let n = enc.tokens();
@@ -92,7 +100,7 @@ fn samplings(c: &mut Criterion) {
             row_axis: 2,
         },
     ];
-    let dec = DeformSampling::new(views, 3).unwrap();
+    let dec = DeformSampling::new(views, 3, path()).unwrap();
     let n = dec.tokens();
     let value = Tensor::from_vec(values(n * 128, 7), (1, n, 8, 16), &dev).unwrap();
     let q = 140;

@@ -5,12 +5,13 @@
 //! candle's CPU `conv2d` copies the input to NHWC and re-flattens the kernel on every call. Here
 //! the activations stay NHWC from the stem to the last level, each map carrying the zero border
 //! its consumer's padding needs, so a convolution reads its input in place: for a tile of
-//! output pixels and a block of output channels, [`Microkernel`] sums every tap and input
-//! channel in registers.
+//! output pixels and a block of output channels, the kernel path's [`ConvKernel`] sums every tap
+//! and input channel in registers.
 
 use rayon::prelude::*;
 
-use crate::microkernel::{Microkernel, TileInput, TileOutput, WeightRow, BLOCK, MAX_TILE};
+use crate::isa::{KernelPath, Vectorized};
+use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
 
 /// Tiles of one output row that one parallel task computes.
 const TILES_PER_TASK: usize = 8;
@@ -177,14 +178,21 @@ impl<D: AsRef<[f32]>> FeatureMap<D> {
     }
 }
 
-/// A convolution with its weights packed as `[cout / BLOCK][k * k][cin]` rows of [`BLOCK`]
-/// output channels (zero beyond `cout`) and a bias.
-#[derive(Clone, Debug)]
+/// A convolution with its weights packed for one kernel path: `[cout / block][k * k][cin]`
+/// rows of `block` output channels (zero beyond `cout`), `block` being the path's
+/// [`ConvKernel`] tile width, and a bias.
+#[derive(Clone)]
 pub struct PackedConv {
     geometry: ConvGeometry,
-    weight: Vec<WeightRow>,
+    kernel: ConvKernel,
+    weight: Vec<Line>,
     bias: Vec<f32>,
-    kernel: Microkernel,
+}
+
+impl std::fmt::Debug for PackedConv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedConv({:?}, {:?})", self.geometry, self.kernel)
+    }
 }
 
 /// The output buffer, written by several tasks at disjoint offsets.
@@ -200,53 +208,63 @@ impl SharedOutput {
 }
 
 impl PackedConv {
-    /// Packs `weight` `[cout, cin, k, k]` (row-major) and `bias` `[cout]` for the fastest
-    /// microkernel of this CPU; `None` when the lengths do not fit the geometry.
-    pub fn new(geometry: ConvGeometry, weight: &[f32], bias: &[f32]) -> Option<Self> {
+    /// Packs `weight` `[cout, cin, k, k]` (row-major) and `bias` `[cout]` for the kernels of
+    /// `path`; `None` when the lengths do not fit the geometry.
+    pub fn new(
+        geometry: ConvGeometry,
+        weight: &[f32],
+        bias: &[f32],
+        path: KernelPath,
+    ) -> Option<Self> {
         let g = geometry;
         let taps = g.kernel * g.kernel;
         let ok = weight.len() == g.cout * g.cin * taps
             && bias.len() == g.cout
             && g.kernel > 0
-            && g.stride > 0;
+            && g.stride > 0
+            && g.cin > 0
+            && g.cout > 0;
         if !ok {
             return None;
         }
-        let blocks = g.cout.div_ceil(BLOCK);
-        let mut packed = vec![WeightRow([0.0; BLOCK]); blocks * taps * g.cin];
+        let kernel = ConvKernel::of(path);
+        let block = kernel.block;
+        let blocks = g.cout.div_ceil(block);
+        let mut packed = vec![Line([0.0; LINE]); blocks * taps * g.cin * block / LINE];
+        let floats = as_floats_mut(&mut packed);
         // One block of output channels at a time: its source rows ([cin, k, k] per channel)
         // stay in cache while every (tap, input channel) row of the block is written whole.
-        for (blk, block) in packed.chunks_mut(taps * g.cin).enumerate() {
-            let first = blk * BLOCK;
-            let lanes = BLOCK.min(g.cout - first);
+        for (blk, rows) in floats.chunks_mut(taps * g.cin * block).enumerate() {
+            let first = blk * block;
+            let lanes = block.min(g.cout - first);
             let src = &weight[first * g.cin * taps..][..lanes * g.cin * taps];
             for ci in 0..g.cin {
                 for tap in 0..taps {
-                    let row = &mut block[tap * g.cin + ci].0;
-                    for (lane, w) in row.iter_mut().take(lanes).enumerate() {
+                    let row = &mut rows[(tap * g.cin + ci) * block..][..lanes];
+                    for (lane, w) in row.iter_mut().enumerate() {
                         *w = src[(lane * g.cin + ci) * taps + tap];
                     }
                 }
             }
         }
         let mut padded_bias = bias.to_vec();
-        padded_bias.resize(blocks * BLOCK, 0.0);
+        padded_bias.resize(blocks * block, 0.0);
         Some(Self {
             geometry,
+            kernel,
             weight: packed,
             bias: padded_bias,
-            kernel: Microkernel::best(),
         })
-    }
-
-    /// The same convolution on another microkernel; `None` when this CPU cannot run it.
-    pub fn with_microkernel(self, kernel: Microkernel) -> Option<Self> {
-        kernel.runs_here().then_some(Self { kernel, ..self })
     }
 
     /// The geometry.
     pub fn geometry(&self) -> ConvGeometry {
         self.geometry
+    }
+
+    /// The kernel the weights are packed for.
+    pub fn kernel(&self) -> ConvKernel {
+        self.kernel
     }
 
     /// The same convolution with a zero bias.
@@ -281,14 +299,19 @@ impl PackedConv {
             }
         }
         let mut out = FeatureMap::zeros(x.batch, rows, cols, g.cout, out_pad);
+        if out.data.is_empty() {
+            return Some(out);
+        }
         let taps: Vec<usize> = (0..g.kernel)
             .flat_map(|ky| (0..g.kernel).map(move |kx| ky * x.row_stride() + kx * g.cin))
             .collect();
-        let tiles = row_tiles(cols);
+        let block = self.kernel.block;
+        let tiles = row_tiles(cols, self.kernel.max_pixels);
         let chunks = tiles.len().div_ceil(TILES_PER_TASK);
         let out_rows = x.batch * rows;
-        let blocks = g.cout.div_ceil(BLOCK);
-        let block_weights = taps.len() * g.cin;
+        let blocks = g.cout.div_ceil(block);
+        let block_weights = taps.len() * g.cin * block;
+        let weights = as_floats(&self.weight);
         let (shared, out_len) = (SharedOutput(out.data.as_mut_ptr()), out.data.len());
         let out_map = &out;
         // Tasks in (block, row, chunk) order: each thread sweeps the rows for one block of
@@ -308,24 +331,24 @@ impl PackedConv {
                         step: g.stride * g.cin,
                         taps: &taps,
                         channels: g.cin,
-                        weights: &self.weight[blk * block_weights..][..block_weights],
+                        weights: &weights[blk * block_weights..][..block_weights],
                     };
                     let (y, x) = (oy as isize, ox as isize);
-                    let lanes = BLOCK.min(g.cout - blk * BLOCK);
-                    let at = out_map.at(b, y, x) + blk * BLOCK;
+                    let lanes = block.min(g.cout - blk * block);
+                    let at = out_map.at(b, y, x) + blk * block;
                     assert!(at + (pixels - 1) * g.cout + lanes <= out_len);
                     let output = TileOutput {
                         dst: shared.at(at),
                         step: g.cout,
                         lanes,
-                        bias: self.bias[blk * BLOCK..][..BLOCK].try_into().expect("BLOCK"),
+                        bias: &self.bias[blk * block..][..block],
                         residual: residual
                             .as_ref()
-                            .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x) + blk * BLOCK..]),
+                            .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x) + blk * block..]),
                         relu,
                     };
                     // SAFETY: the tile writes this block's channels of its own pixels, which
-                    // no other task touches.
+                    // are inside the output (asserted above) and which no other task touches.
                     unsafe { self.kernel.tile(pixels, &input, &output) };
                 }
             });
@@ -333,10 +356,23 @@ impl PackedConv {
     }
 }
 
-/// Splits a row of `cols` output pixels into `(first, pixels)` tiles of at most [`MAX_TILE`],
-/// as even as possible (50 columns: five tiles of 10, not four of 12 and one of 2).
-fn row_tiles(cols: usize) -> Vec<(usize, usize)> {
-    let count = cols.div_ceil(MAX_TILE);
+/// The packed lines as floats.
+fn as_floats(lines: &[Line]) -> &[f32] {
+    // SAFETY: `Line` is `repr(C)` around `[f32; LINE]` with an alignment that is a multiple of
+    // f32's and no padding (64 bytes of floats), so the lines are `LINE * len` floats in a row.
+    unsafe { std::slice::from_raw_parts(lines.as_ptr().cast(), lines.len() * LINE) }
+}
+
+/// The packed lines as floats, mutably.
+fn as_floats_mut(lines: &mut [Line]) -> &mut [f32] {
+    // SAFETY: as `as_floats`, and the borrow is unique.
+    unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr().cast(), lines.len() * LINE) }
+}
+
+/// Splits a row of `cols` output pixels into `(first, pixels)` tiles of at most `max`, as even
+/// as possible (50 columns, 12 at most: five tiles of 10, not four of 12 and one of 2).
+fn row_tiles(cols: usize, max: usize) -> Vec<(usize, usize)> {
+    let count = cols.div_ceil(max);
     let (size, longer) = (cols / count.max(1), cols % count.max(1));
     let mut first = 0;
     (0..count)
@@ -348,13 +384,16 @@ fn row_tiles(cols: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
-/// `MaxPool2d(3, stride 2, padding 1)` with -inf padding, as torchvision's ResNet stem; the
-/// output has a zero border of `out_pad`.
-pub fn max_pool_3x3_s2(x: &FeatureMap, out_pad: usize) -> FeatureMap {
+/// `MaxPool2d(3, stride 2, padding 1)` with -inf padding, as torchvision's ResNet stem, on the
+/// kernels of `path`; the output has a zero border of `out_pad`. NaN wins, as in PyTorch.
+pub fn max_pool_3x3_s2(x: &FeatureMap, out_pad: usize, path: KernelPath) -> FeatureMap {
     let (out_rows, out_cols) = (x.rows.div_ceil(2), x.cols.div_ceil(2));
     let mut out = FeatureMap::zeros(x.batch, out_rows, out_cols, x.channels, out_pad);
     let (c, padded_rows) = (x.channels, out_rows + 2 * out_pad);
     let row_stride = out.row_stride();
+    if out.data.is_empty() {
+        return out;
+    }
     out.data
         .par_chunks_mut(row_stride)
         .enumerate()
@@ -363,19 +402,42 @@ pub fn max_pool_3x3_s2(x: &FeatureMap, out_pad: usize) -> FeatureMap {
             if y < out_pad || y >= out_rows + out_pad {
                 return;
             }
-            let oy = y - out_pad;
-            for ox in 0..out_cols {
-                let m = &mut dst[(ox + out_pad) * c..][..c];
-                m.fill(f32::NEG_INFINITY);
-                for iy in (2 * oy).saturating_sub(1)..(2 * oy + 2).min(x.rows) {
-                    for ix in (2 * ox).saturating_sub(1)..(2 * ox + 2).min(x.cols) {
-                        let src = &x.data[x.at(b, iy as isize, ix as isize)..][..c];
-                        for (m, &v) in m.iter_mut().zip(src) {
-                            *m = m.max(v);
-                        }
+            path.vectorize(PoolRow {
+                x,
+                b,
+                oy: y - out_pad,
+                dst: &mut dst[out_pad * c..][..out_cols * c],
+            })
+        });
+    out
+}
+
+/// One output row of [`max_pool_3x3_s2`] (its interior, `[cols, channels]`), as work for
+/// [`KernelPath::vectorize`].
+struct PoolRow<'a> {
+    x: &'a FeatureMap,
+    b: usize,
+    oy: usize,
+    dst: &'a mut [f32],
+}
+
+impl Vectorized for PoolRow<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<const FMA: bool>(self) {
+        let (x, c, oy) = (self.x, self.x.channels, self.oy);
+        for (ox, m) in self.dst.chunks_exact_mut(c).enumerate() {
+            m.fill(f32::NEG_INFINITY);
+            for iy in (2 * oy).saturating_sub(1)..(2 * oy + 2).min(x.rows) {
+                for ix in (2 * ox).saturating_sub(1)..(2 * ox + 2).min(x.cols) {
+                    let src = &x.data[x.at(self.b, iy as isize, ix as isize)..][..c];
+                    for (m, &v) in m.iter_mut().zip(src) {
+                        // `v > m` is false for NaN: a NaN, once in, stays.
+                        *m = if v > *m || v.is_nan() { v } else { *m };
                     }
                 }
             }
-        });
-    out
+        }
+    }
 }

@@ -10,7 +10,12 @@
 //! - [`apply_view_mask`]: the hard view-selection mask and its redistribution rule.
 //!
 //! [`conv`] holds the backbone's convolution (NHWC maps with a zero border, packed weights, a
-//! direct AVX-512 convolution with fused bias, residual and ReLU) and its max-pool.
+//! direct convolution with fused bias, residual and ReLU) and its max-pool.
+//!
+//! Every kernel has one implementation per instruction set ([`Isa`]: AVX-512, AVX2+FMA, NEON
+//! and a portable one), chosen once as a [`KernelPath`] when a kernel is built, never by global
+//! state; a path the CPU cannot run cannot be made. The convolution's tile shape and weight
+//! packing belong to each path ([`ConvKernel`]).
 //!
 //! Each op has a naive scalar twin ([`naive`]) written straight from the contract's formulas; the
 //! tests hold one against the other. CPU kernels run in parallel over batch, queries and heads
@@ -18,14 +23,19 @@
 //! GPU kernels belong behind the `cuda` feature (none is written yet: on a CUDA tensor the ops
 //! return candle's "no cuda implementation" error).
 
+#![deny(unsafe_op_in_unsafe_fn)]
+
 pub mod conv;
+mod isa;
 mod mask;
+mod math;
 mod microkernel;
 pub mod naive;
 mod sampling;
 
+pub use isa::{mul_add, Isa, KernelPath, PathError, Vectorized, BASELINE_FMA, KERNELS_VAR};
 pub use mask::apply_view_mask;
-pub use microkernel::{Microkernel, BLOCK, MAX_TILE};
+pub use microkernel::ConvKernel;
 pub use sampling::{DeformSampling, SamplingShape, ViewLayout};
 
 /// Borrows the f32 data of a contiguous CPU storage, or says why it cannot.

@@ -47,19 +47,28 @@ impl CustomOp2 for ViewMask {
         let (_, head_levels, points, views) = mask_dims(l1.dims(), l2.dims())?;
         let weights = f32_slice(s1, l1, "view mask weights")?;
         let logits = f32_slice(s2, l2, "view mask logits")?;
-        let heads = l1.dims()[2];
-        let levels = head_levels / heads;
         let mut out = vec![0f32; weights.len()];
+        if out.is_empty() {
+            return Ok((CpuStorage::F32(out), l1.shape().clone()));
+        }
+        let levels = head_levels / l1.dims()[2];
         let per_row = head_levels * points * views;
+        // Each worker's buffers for the rows it runs: whether each (point, view) is kept, and
+        // how many views each point keeps.
+        let scratch = || {
+            (
+                Vec::with_capacity(points * views),
+                Vec::with_capacity(points),
+            )
+        };
         out.par_chunks_mut(per_row)
             .zip(weights.par_chunks(per_row))
             .zip(logits.par_chunks(points * views))
-            .for_each(|((out, a), logit)| {
-                let keep: Vec<bool> = logit.iter().map(|&l| l > 0.0).collect();
-                let kept_per_point: Vec<usize> = keep
-                    .chunks(views)
-                    .map(|k| k.iter().filter(|&&b| b).count())
-                    .collect();
+            .for_each_init(scratch, |(keep, kept_per_point), ((out, a), logit)| {
+                keep.clear();
+                keep.extend(logit.iter().map(|&l| l > 0.0));
+                kept_per_point.clear();
+                kept_per_point.extend(keep.chunks(views).map(|k| k.iter().filter(|&&b| b).count()));
                 let kept_per_head = levels * kept_per_point.iter().sum::<usize>();
                 if kept_per_head == 0 {
                     return; // every entry dropped: the head outputs zero
@@ -68,7 +77,7 @@ impl CustomOp2 for ViewMask {
                     .chunks_mut(levels * points * views)
                     .zip(a.chunks(levels * points * views))
                 {
-                    redistribute_head(a, &keep, &kept_per_point, kept_per_head, out);
+                    redistribute_head(a, keep, kept_per_point, kept_per_head, out);
                 }
             });
         Ok((CpuStorage::F32(out), l1.shape().clone()))

@@ -3,7 +3,8 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::microkernel::Microkernel;
+use crate::isa::{mul_add, KernelPath, Vectorized};
+use crate::math;
 use crate::{as_f32, f32_slice};
 
 /// One view of the sampled value: the `(rows, cols)` of each level, and which coordinates of a
@@ -43,7 +44,7 @@ pub struct DeformSampling {
     /// spans): the divisor of a projected offset.
     extents: Vec<Vec<f32>>,
     tokens: usize,
-    kernel: Microkernel,
+    path: KernelPath,
 }
 
 /// Sizes of one sampling call (see [`DeformSampling`] for their meaning).
@@ -66,9 +67,10 @@ pub struct SamplingShape {
 }
 
 impl DeformSampling {
-    /// A sampler over `views` with `loc_dim`-dimensional locations. Every view must have the same
-    /// number of levels (at least one), non-empty maps, and axes below `loc_dim`.
-    pub fn new(views: Vec<ViewLayout>, loc_dim: usize) -> Result<Self> {
+    /// A sampler over `views` with `loc_dim`-dimensional locations, running the kernels of
+    /// `path`. Every view must have the same number of levels (at least one), non-empty maps,
+    /// and axes below `loc_dim`.
+    pub fn new(views: Vec<ViewLayout>, loc_dim: usize, path: KernelPath) -> Result<Self> {
         let Some(first) = views.first() else {
             candle_core::bail!("deform sampling: at least one view is needed");
         };
@@ -125,13 +127,13 @@ impl DeformSampling {
             level_starts,
             extents,
             tokens,
-            kernel: Microkernel::best(),
+            path,
         })
     }
 
-    /// The same sampler on another microkernel; `None` when this CPU cannot run it.
-    pub fn with_microkernel(self, kernel: Microkernel) -> Option<Self> {
-        kernel.runs_here().then_some(Self { kernel, ..self })
+    /// The kernel path the sampler runs.
+    pub fn path(&self) -> KernelPath {
+        self.path
     }
 
     /// Number of value tokens over all views and levels.
@@ -283,6 +285,54 @@ impl DeformSampling {
 
     fn run(&self, dims: SamplingShape, value: &[f32], points: Points) -> Vec<f32> {
         let SamplingShape {
+            query_batch,
+            queries,
+            heads,
+            head_dim,
+            points: p,
+            loc_dim: c,
+            ..
+        } = dims;
+        let (s, v) = (self.levels(), self.views.len());
+        let mut out = vec![0f32; query_batch * queries * heads * head_dim];
+        if out.is_empty() {
+            return out;
+        }
+        let scratch = || Scratch {
+            loc: vec![0f32; s * p * c],
+            weights: vec![0f32; s * p * v],
+            taps: Taps::with_capacity(4 * s * p * v),
+        };
+        let call = Call {
+            dims,
+            value,
+            points,
+        };
+        out.par_chunks_mut(head_dim)
+            .enumerate()
+            .for_each_init(scratch, |scratch, (row, acc)| {
+                self.path.vectorize(RowJob {
+                    sampler: self,
+                    call: &call,
+                    row,
+                    scratch,
+                    acc,
+                })
+            });
+        out
+    }
+
+    /// One (query, head) row `row = (bq * Q + q) * M + m` of the output: its points (given,
+    /// or projected from the query), their taps, and the weighted sum of the value.
+    #[inline(always)]
+    fn row<const FMA: bool>(
+        &self,
+        call: &Call,
+        row: usize,
+        scratch: &mut Scratch,
+        acc: &mut [f32],
+    ) {
+        let SamplingShape {
             batch,
             query_batch,
             queries,
@@ -290,76 +340,58 @@ impl DeformSampling {
             head_dim,
             points: p,
             loc_dim: c,
-        } = dims;
+        } = call.dims;
         let (s, v) = (self.levels(), self.views.len());
-        let per_sample = query_batch / batch;
-        let batch_stride = self.tokens * heads * head_dim;
-        let mut out = vec![0f32; query_batch * queries * heads * head_dim];
-        let scratch = || Scratch {
-            loc: vec![0f32; s * p * c],
-            weights: vec![0f32; s * p * v],
-            taps: Taps::with_capacity(4 * s * p * v),
+        let (m, query) = (row % heads, row / heads);
+        let bq = query / queries;
+        let (loc, weights) = match call.points {
+            Points::Given { loc, weights } => (
+                &loc[row * s * p * c..][..s * p * c],
+                &weights[row * s * p * v..][..s * p * v],
+            ),
+            Points::Projected {
+                projected,
+                reference,
+                shared_reference,
+                refs,
+            } => {
+                let features = heads * s * p * (c + v);
+                let ref_query = if shared_reference {
+                    query % queries
+                } else {
+                    query
+                };
+                self.project(
+                    &projected[query * features..][..features],
+                    &reference[ref_query * refs * c..][..refs * c],
+                    (m, heads, p),
+                    &mut scratch.loc,
+                    &mut scratch.weights,
+                );
+                (&scratch.loc[..], &scratch.weights[..])
+            }
         };
-        out.par_chunks_mut(head_dim).enumerate().for_each_init(
-            scratch,
-            |Scratch {
-                 loc: loc_buf,
-                 weights: weight_buf,
-                 taps,
-             },
-             (row, acc)| {
-                // row = (bq * Q + q) * M + m
-                let (m, query) = (row % heads, row / heads);
-                let bq = query / queries;
-                let (loc, weights) = match points {
-                    Points::Given { loc, weights } => (
-                        &loc[row * s * p * c..][..s * p * c],
-                        &weights[row * s * p * v..][..s * p * v],
-                    ),
-                    Points::Projected {
-                        projected,
-                        reference,
-                        shared_reference,
-                        refs,
-                    } => {
-                        let features = heads * s * p * (c + v);
-                        let ref_query = if shared_reference {
-                            query % queries
-                        } else {
-                            query
-                        };
-                        self.project(
-                            &projected[query * features..][..features],
-                            &reference[ref_query * refs * c..][..refs * c],
-                            (m, heads, p),
-                            loc_buf,
-                            weight_buf,
-                        );
-                        (&loc_buf[..], &weight_buf[..])
-                    }
-                };
-                let row = Row {
-                    head: m,
-                    heads,
-                    head_dim,
-                    points: p,
-                    loc,
-                    weights,
-                };
-                let value = &value[(bq / per_sample) * batch_stride..][..batch_stride];
-                match self.kernel {
-                    #[cfg(target_arch = "x86_64")]
-                    // SAFETY: `Avx512` is only chosen where the CPU has AVX-512F.
-                    Microkernel::Avx512 => unsafe { self.sample_avx512(&row, value, taps, acc) },
-                    _ => self.sample(&row, value, taps, acc),
-                }
-            },
+        let row = Row {
+            head: m,
+            heads,
+            head_dim,
+            points: p,
+            loc,
+            weights,
+        };
+        let batch_stride = self.tokens * heads * head_dim;
+        let sample = bq / (query_batch / batch);
+        self.taps(&row, &mut scratch.taps);
+        gather_by_width::<FMA>(
+            &call.value[sample * batch_stride..][..batch_stride],
+            &scratch.taps,
+            acc,
         );
-        out
     }
 
     /// Head `m`'s locations `[S, P, C]` and softmaxed weights `[S, P, V]` from one query's
     /// `projected` features and its `reference` points `[R, C]`.
+    #[inline(always)]
     fn project(
         &self,
         projected: &[f32],
@@ -373,12 +405,11 @@ impl DeformSampling {
         let offsets = &projected[m * s * p * c..][..s * p * c];
         let logits = &projected[heads * s * p * c + m * weights.len()..][..weights.len()];
         let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0;
         for (w, &l) in weights.iter_mut().zip(logits) {
-            *w = (l - max).exp();
-            sum += *w;
+            *w = math::exp(l - max);
         }
-        weights.iter_mut().for_each(|w| *w /= sum);
+        let inv = 1.0 / weights.iter().sum::<f32>();
+        weights.iter_mut().for_each(|w| *w *= inv);
         // loc and offsets are [S, P, C]; the nested loops avoid integer divisions per entry.
         let (mut locs, mut offsets) = (loc.chunks_mut(c), offsets.chunks(c));
         for extent in &self.extents {
@@ -391,21 +422,6 @@ impl DeformSampling {
                 }
             }
         }
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn sample_avx512(&self, row: &Row, value: &[f32], taps: &mut Taps, acc: &mut [f32]) {
-        self.sample(row, value, taps, acc)
-    }
-
-    /// `acc = Σ_{v,s,p} w * bilinear(value, loc)` for one (query, head) row.
-    #[inline(always)]
-    fn sample(&self, row: &Row, value: &[f32], taps: &mut Taps, acc: &mut [f32]) {
-        self.taps(row, taps);
-        gather_by_width(value, taps, acc);
     }
 
     /// The four bilinear corners of every point of `row`, for every view and level: where each
@@ -468,6 +484,32 @@ impl Taps {
     }
 }
 
+/// One row of a call, as work for [`KernelPath::vectorize`].
+struct RowJob<'a, 'b> {
+    sampler: &'a DeformSampling,
+    call: &'a Call<'a>,
+    row: usize,
+    scratch: &'b mut Scratch,
+    acc: &'b mut [f32],
+}
+
+impl Vectorized for RowJob<'_, '_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<const FMA: bool>(self) {
+        self.sampler
+            .row::<FMA>(self.call, self.row, self.scratch, self.acc)
+    }
+}
+
+/// The inputs of one call, shared by its rows.
+struct Call<'a> {
+    dims: SamplingShape,
+    value: &'a [f32],
+    points: Points<'a>,
+}
+
 /// A worker's buffers for the rows it runs.
 struct Scratch {
     loc: Vec<f32>,
@@ -478,26 +520,26 @@ struct Scratch {
 /// `acc = Σ weight * value[offset..][..Dh]` over the taps, the accumulator in registers for
 /// the usual head widths.
 #[inline(always)]
-fn gather_by_width(value: &[f32], taps: &Taps, out: &mut [f32]) {
+fn gather_by_width<const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
     #[inline(always)]
-    fn fixed<const N: usize>(value: &[f32], taps: &Taps, out: &mut [f32]) {
+    fn fixed<const N: usize, const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
         let mut acc = [0f32; N];
         for (&o, &w) in taps.offsets.iter().zip(&taps.weights) {
             let src: &[f32; N] = value[o..o + N].try_into().expect("N channels");
             for (a, &s) in acc.iter_mut().zip(src) {
-                *a += w * s;
+                *a = mul_add::<FMA>(w, s, *a);
             }
         }
         out.copy_from_slice(&acc);
     }
     match out.len() {
-        16 => fixed::<16>(value, taps, out),
-        32 => fixed::<32>(value, taps, out),
+        16 => fixed::<16, FMA>(value, taps, out),
+        32 => fixed::<32, FMA>(value, taps, out),
         dh => {
             out.fill(0.0);
             for (&o, &w) in taps.offsets.iter().zip(&taps.weights) {
                 for (a, &s) in out.iter_mut().zip(&value[o..o + dh]) {
-                    *a += w * s;
+                    *a = mul_add::<FMA>(w, s, *a);
                 }
             }
         }

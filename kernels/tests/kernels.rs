@@ -2,7 +2,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use raptr_kernels::naive::{self, SamplingShape};
-use raptr_kernels::{apply_view_mask, DeformSampling, Microkernel, ViewLayout};
+use raptr_kernels::{apply_view_mask, DeformSampling, KernelPath, ViewLayout};
 
 /// Largest absolute difference allowed between the f32 kernels and the f64 twins.
 const TOL: f32 = 1e-5;
@@ -104,21 +104,41 @@ fn case(views: Vec<ViewLayout>, loc_dim: usize, seed: u64) -> Case {
     }
 }
 
-/// The microkernels this CPU runs: the portable one, and AVX-512 where there is one.
-fn microkernels() -> Vec<Microkernel> {
-    let mut all = vec![Microkernel::Portable];
-    if Microkernel::best() != Microkernel::Portable {
-        all.push(Microkernel::best());
+/// Every kernel path this CPU runs (the portable one included), each tested on its own.
+fn paths() -> Vec<KernelPath> {
+    KernelPath::available()
+}
+
+/// The SIMD path every CPU of the architecture has is among the tested ones (NEON on aarch64;
+/// AVX2 and AVX-512 depend on the x86-64 CPU), and paths are chosen, named and refused.
+#[test]
+fn paths_are_detected_named_and_refused() {
+    use raptr_kernels::{Isa, PathError};
+    let names: Vec<String> = paths().iter().map(|p| p.to_string()).collect();
+    assert_eq!(names.last().map(String::as_str), Some("portable"));
+    assert_eq!(paths()[0], KernelPath::best());
+    if cfg!(target_arch = "aarch64") {
+        assert_eq!(KernelPath::best().isa(), Isa::Neon);
     }
-    all
+    for isa in Isa::ALL {
+        match KernelPath::from_name(isa.name()) {
+            Ok(path) => assert!(isa.runs_here() && path.isa() == isa),
+            Err(e) => {
+                assert!(!isa.runs_here());
+                assert_eq!(e, PathError::Unsupported(isa));
+                assert!(e.to_string().contains("it runs:"), "{e}");
+            }
+        }
+    }
+    let unknown = KernelPath::from_name("sse9").unwrap_err();
+    assert!(unknown.to_string().contains("unknown kernel path `sse9`"));
 }
 
-fn sampler(c: &Case, kernel: Microkernel) -> DeformSampling {
-    let op = DeformSampling::new(c.views.clone(), c.shape.loc_dim).unwrap();
-    op.with_microkernel(kernel).unwrap()
+fn sampler(c: &Case, path: KernelPath) -> DeformSampling {
+    DeformSampling::new(c.views.clone(), c.shape.loc_dim, path).unwrap()
 }
 
-fn run_fast(c: &Case, kernel: Microkernel) -> Vec<f32> {
+fn run_fast(c: &Case, kernel: KernelPath) -> Vec<f32> {
     let s = c.shape;
     let levels = c.views[0].levels.len();
     let op = sampler(c, kernel);
@@ -154,7 +174,7 @@ fn run_fast(c: &Case, kernel: Microkernel) -> Vec<f32> {
 fn check(c: &Case) {
     let slow = naive::deform_sampling(&c.views, c.shape, &c.value, &c.loc, &c.weights);
     assert!(slow.iter().any(|&x| x != 0.0), "the case samples nothing");
-    for kernel in microkernels() {
+    for kernel in paths() {
         let diff = max_diff(&run_fast(c, kernel), &slow);
         assert!(diff <= TOL, "{kernel:?}: max difference {diff} > {TOL}");
     }
@@ -176,7 +196,7 @@ fn check_projected(c: &Case) {
         let (loc, weights) = naive::project_points(&c.views, s, &projected, &reference, refs);
         let want = naive::deform_sampling(&c.views, s, &c.value, &loc, &weights);
         assert!(want.iter().all(|x| x.is_finite()));
-        for kernel in microkernels() {
+        for kernel in paths() {
             let op = sampler(c, kernel);
             let value_shape = (s.batch, op.tokens(), s.heads, s.head_dim);
             let got = op
@@ -242,7 +262,7 @@ fn sample_one(x: f32, y: f32) -> f32 {
         col_axis: 0,
         row_axis: 1,
     };
-    let op = DeformSampling::new(vec![view], 2).unwrap();
+    let op = DeformSampling::new(vec![view], 2, KernelPath::best()).unwrap();
     let dev = Device::Cpu;
     let value = Tensor::new(&[1f32, 2., 3., 4., 5., 6.], &dev)
         .unwrap()
@@ -290,7 +310,7 @@ fn borders_fade_to_zero_outside() {
 fn f16_and_bf16_inputs_are_accepted() {
     let c = case(vec![hor(), ver()], 3, 5);
     let s = c.shape;
-    let op = DeformSampling::new(c.views.clone(), 3).unwrap();
+    let op = DeformSampling::new(c.views.clone(), 3, KernelPath::best()).unwrap();
     let dev = Device::Cpu;
     let value =
         Tensor::from_slice(&c.value, (s.batch, op.tokens(), s.heads, s.head_dim), &dev).unwrap();
@@ -329,16 +349,16 @@ fn f16_and_bf16_inputs_are_accepted() {
 
 #[test]
 fn wrong_shapes_are_errors() {
-    let op = DeformSampling::new(vec![hor(), ver()], 3).unwrap();
+    let op = DeformSampling::new(vec![hor(), ver()], 3, KernelPath::best()).unwrap();
     let dev = Device::Cpu;
     let value = Tensor::zeros((1, op.tokens() + 1, 2, 3), DType::F32, &dev).unwrap();
     let loc = Tensor::zeros((1, 1, 2, 3, 1, 3), DType::F32, &dev).unwrap();
     let w = Tensor::zeros((1, 1, 2, 3, 1, 2), DType::F32, &dev).unwrap();
     let err = op.forward(&value, &loc, &w).unwrap_err().to_string();
     assert!(err.contains("tokens"), "{err}");
-    assert!(DeformSampling::new(vec![], 3).is_err());
+    assert!(DeformSampling::new(vec![], 3, KernelPath::best()).is_err());
     assert!(
-        DeformSampling::new(vec![hor()], 2).is_err(),
+        DeformSampling::new(vec![hor()], 2, KernelPath::best()).is_err(),
         "row axis 2 needs 3-D locations"
     );
     // Projected: M*S*(C+V) = 2*3*5 = 30 features per point.
@@ -422,9 +442,9 @@ fn mask_keeps_everything_when_all_logits_are_positive() {
 }
 
 mod conv {
-    use super::{max_diff, microkernels, Rng};
+    use super::{max_diff, paths, Rng};
     use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
-    use raptr_kernels::{naive, BLOCK, MAX_TILE};
+    use raptr_kernels::{naive, KernelPath};
 
     /// `[B, H, W, C]` -> `[B, C, H, W]`.
     fn nchw(nhwc: &[f32], [_, h, w, c]: [usize; 4]) -> Vec<f32> {
@@ -440,17 +460,20 @@ mod conv {
     fn packed_conv_matches_direct_convolution() {
         let mut rng = Rng(11);
         // The backbone's shapes: the 7x7 stem, 3x3 stride 1 and 2, 1x1 stride 2 and 1, odd
-        // sizes; channel counts below, at and above one block, rows longer than one tile.
-        let (long, wide) = (2 * MAX_TILE + 3, BLOCK + 5);
+        // sizes; channel counts below, at and above one block of every path (16 or 32
+        // channels), rows longer than two tiles of every path (4, 6 or 12 pixels).
+        let long = 2 * 12 + 3;
         for (cin, cout, kernel, stride, padding, rows, cols) in [
             (4, 6, 7, 2, 3, 17, 12),
             (5, 7, 3, 1, 1, 9, 8),
             (5, 6, 3, 2, 1, 9, 7),
             (5, 8, 1, 2, 0, 7, 6),
             (6, 3, 1, 1, 0, 4, 5),
-            (3, BLOCK, 3, 1, 1, 3, long),
-            (7, wide, 3, 2, 1, 5, long),
-            (9, 2 * BLOCK, 1, 1, 0, 2, 1),
+            (3, 16, 3, 1, 1, 3, long),
+            (3, 32, 3, 1, 1, 3, long),
+            (7, 21, 3, 2, 1, 5, long),
+            (7, 37, 3, 2, 1, 5, long),
+            (9, 64, 1, 1, 0, 2, 1),
         ] {
             let g = ConvGeometry {
                 cin,
@@ -484,11 +507,8 @@ mod conv {
             for pad in [padding, padding + 2] {
                 let x = FeatureMap::from_nchw(&input, [2, cin, rows, cols], pad).unwrap();
                 let res = FeatureMap::from_nchw(&residual, [2, cout, out_rows, out_cols], 1);
-                for kernel in microkernels() {
-                    let conv = PackedConv::new(g, &weight, &bias)
-                        .unwrap()
-                        .with_microkernel(kernel)
-                        .unwrap();
+                for kernel in paths() {
+                    let conv = PackedConv::new(g, &weight, &bias, kernel).unwrap();
                     let plain = conv.forward(&x, None, false, 0).unwrap();
                     let got = nchw(&plain.to_nhwc(), out_shape);
                     assert!(max_diff(&got, &want) < 1e-5, "{g:?} {kernel:?}");
@@ -511,7 +531,10 @@ mod conv {
             stride: 1,
             padding: 0,
         };
-        (g, PackedConv::new(g, &[weight], &[bias]).unwrap())
+        (
+            g,
+            PackedConv::new(g, &[weight], &[bias], KernelPath::best()).unwrap(),
+        )
     }
 
     #[test]
@@ -526,7 +549,7 @@ mod conv {
             padding: 1,
             ..g
         };
-        let ones = PackedConv::new(sum, &[1.0; 9], &[0.0]).unwrap();
+        let ones = PackedConv::new(sum, &[1.0; 9], &[0.0], KernelPath::best()).unwrap();
         assert_eq!(
             ones.forward(&y, None, false, 0).unwrap().to_nhwc(),
             vec![8.0, 8.0]
@@ -566,8 +589,8 @@ mod conv {
             stride: 1,
             padding: 1,
         };
-        assert!(PackedConv::new(g, &[0.0; 5], &[0.0; 3]).is_none());
-        let conv = PackedConv::new(g, &[0.0; 54], &[0.0; 3]).unwrap();
+        assert!(PackedConv::new(g, &[0.0; 5], &[0.0; 3], KernelPath::best()).is_none());
+        let conv = PackedConv::new(g, &[0.0; 54], &[0.0; 3], KernelPath::best()).unwrap();
         let three_channels = FeatureMap::zeros(1, 4, 4, 3, 1);
         assert!(conv.forward(&three_channels, None, false, 0).is_none());
         let no_border = FeatureMap::zeros(1, 4, 4, 2, 0);
@@ -583,8 +606,20 @@ mod conv {
     #[test]
     fn max_pool_pads_with_minus_infinity() {
         let x = FeatureMap::from_nchw(&[-1., -2., -3., -4., -5., -6.], [1, 1, 2, 3], 0).unwrap();
-        let y = max_pool_3x3_s2(&x, 1);
-        assert_eq!((y.rows(), y.cols()), (1, 2));
-        assert_eq!(y.to_nhwc(), vec![-1.0, -2.0]);
+        for path in paths() {
+            let y = max_pool_3x3_s2(&x, 1, path);
+            assert_eq!((y.rows(), y.cols()), (1, 2));
+            assert_eq!(y.to_nhwc(), vec![-1.0, -2.0], "{path}");
+        }
+    }
+
+    #[test]
+    fn max_pool_keeps_nan_as_pytorch() {
+        let x = FeatureMap::from_nchw(&[1., f32::NAN, 3., 4., 5., 6.], [1, 1, 2, 3], 0).unwrap();
+        for path in paths() {
+            let y = max_pool_3x3_s2(&x, 0, path).to_nhwc();
+            assert!(y[0].is_nan(), "{path}: {y:?}");
+            assert!(y[1].is_nan(), "{path}: {y:?}");
+        }
     }
 }

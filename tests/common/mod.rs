@@ -6,6 +6,15 @@ use std::path::PathBuf;
 
 use ndarray::ArrayD;
 
+/// The kernel paths to test: the one `RAPTR_KERNELS` names, else every path this CPU runs.
+pub fn kernel_paths() -> impl Iterator<Item = raptr::KernelPath> {
+    let paths = match std::env::var(raptr::KERNELS_VAR) {
+        Ok(name) if !name.is_empty() => vec![raptr::KernelPath::from_name(&name).unwrap()],
+        _ => raptr::KernelPath::available(),
+    };
+    paths.into_iter()
+}
+
 /// `weights/fixtures/<name>`.
 pub fn fixture_dir(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

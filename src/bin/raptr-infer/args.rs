@@ -6,7 +6,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use raptr::config::ViewPreprocess;
 use raptr::coords::Calibration;
 use raptr::weights::WeightFile;
-use raptr::{Estimator, InferOptions, Model};
+use raptr::{Estimator, InferOptions, KernelPath, LoadOptions, Model, KERNELS_VAR};
 use sha2::{Digest, Sha256};
 
 use crate::Failure;
@@ -117,6 +117,10 @@ pub struct ModelArgs {
     /// Samples per forward pass.
     #[arg(long, default_value_t = 8, value_name = "N")]
     pub batch_size: usize,
+    /// Kernel path: avx512, avx2, neon or portable (default: $RAPTR_KERNELS, else the fastest
+    /// this CPU runs). A path this CPU cannot run is refused.
+    #[arg(long, value_name = "PATH")]
+    pub kernels: Option<String>,
     /// No progress bar.
     #[arg(short, long)]
     pub quiet: bool,
@@ -309,7 +313,11 @@ impl ModelArgs {
         }
         let (weight_file, weights) =
             load_weights(self.weights.as_deref(), self.onnx_config.as_deref())?;
-        let model = Model::from_weights(weight_file)?;
+        let kernels = match &self.kernels {
+            Some(name) => KernelPath::from_name(name).map_err(|e| usage(format!("--kernels: {e}"))),
+            None => KernelPath::from_env().map_err(|e| usage(format!("{KERNELS_VAR}: {e}"))),
+        }?;
+        let model = Model::from_weights_with(weight_file, &LoadOptions { kernels })?;
         let mut estimator = Estimator::new(model, load_calibration(self.calib.as_deref())?);
         if let Some(path) = &self.preprocess {
             let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {

@@ -28,6 +28,8 @@ pub struct SampleResult {
 #[derive(Debug, Serialize)]
 pub struct Header {
     pub raptr_version: &'static str,
+    /// The kernel path that ran the model (`avx512`, `avx2`, `neon`, `portable`).
+    pub kernels: String,
     pub weights: WeightsInfo,
     pub config: Config,
     pub preprocess: ViewPreprocess,
@@ -48,6 +50,7 @@ impl Report {
     pub fn new(s: &Settings, samples: Vec<SampleResult>) -> Self {
         let header = Header {
             raptr_version: env!("CARGO_PKG_VERSION"),
+            kernels: s.estimator.model().kernels().to_string(),
             weights: s.weights.clone(),
             config: s.estimator.model().config().clone(),
             preprocess: s.estimator.preprocess().clone(),

@@ -1,0 +1,86 @@
+//! The AVX-512 tile: up to 12 pixels x 32 output channels, two 16-lane accumulators a pixel.
+
+use std::arch::x86_64::*;
+
+use super::{accumulate, by_pixels, Lanes, TileInput, TileOutput};
+
+/// AVX-512 registers of 16 floats.
+struct Avx512;
+
+impl Lanes for Avx512 {
+    type V = __m512;
+    const WIDTH: usize = 16;
+    #[inline(always)]
+    unsafe fn zero() -> __m512 {
+        // SAFETY: the caller runs on AVX-512F.
+        unsafe { _mm512_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> __m512 {
+        // SAFETY: the caller vouches for 16 aligned floats at `p`.
+        unsafe { _mm512_load_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn splat(p: *const f32) -> __m512 {
+        // SAFETY: the caller vouches for `p`.
+        unsafe { _mm512_set1_ps(*p) }
+    }
+    #[inline(always)]
+    unsafe fn fma(x: __m512, w: __m512, acc: __m512) -> __m512 {
+        // SAFETY: the caller runs on AVX-512F.
+        unsafe { _mm512_fmadd_ps(x, w, acc) }
+    }
+}
+
+/// # Safety
+/// As [`super::TileFn`]: the CPU has AVX-512F, `pixels` is 1 to 12 and every access is in
+/// bounds.
+pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        by_pixels!(
+            pixels,
+            tile_n,
+            t,
+            out,
+            [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]
+        )
+    }
+}
+
+/// # Safety
+/// As [`tile`].
+#[target_feature(enable = "avx512f")]
+unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
+    // SAFETY: the caller has AVX-512F and checked the reads.
+    let acc = unsafe { accumulate::<Avx512, PIXELS, 2>(t) };
+    // Bias, residual, ReLU (max(0, v) keeps NaN: vmaxps returns its second operand when
+    // either is NaN), and a store masked to the block's real channels. A half with no real
+    // channel is skipped whole: its address may lie past the output.
+    let zero = _mm512_setzero_ps();
+    for half in 0..2 {
+        let lanes = out.lanes.saturating_sub(16 * half).min(16);
+        if lanes == 0 {
+            break;
+        }
+        let mask = ((1u32 << lanes) - 1) as u16;
+        // SAFETY: `bias` holds the block's 32 floats.
+        let bias = unsafe { _mm512_loadu_ps(out.bias.as_ptr().add(16 * half)) };
+        for (p, a) in acc.iter().enumerate() {
+            let at = p * out.step + 16 * half;
+            let mut v = _mm512_add_ps(a[half], bias);
+            if let Some(r) = out.residual {
+                // SAFETY: the caller checked `(pixels - 1) * step + lanes <= r.len()`, and
+                // the mask reads only this half's real lanes.
+                v = _mm512_add_ps(v, unsafe {
+                    _mm512_maskz_loadu_ps(mask, r.as_ptr().add(at))
+                });
+            }
+            if out.relu {
+                v = _mm512_max_ps(zero, v);
+            }
+            // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes.
+            unsafe { _mm512_mask_storeu_ps(out.dst.add(at), mask, v) };
+        }
+    }
+}

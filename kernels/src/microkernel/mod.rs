@@ -1,0 +1,195 @@
+//! The inner loop of the convolution, one per instruction set: a tile of output pixels of one
+//! row by a block of output channels, accumulated over every tap and input channel.
+//!
+//! The activations are NHWC, so the input of pixel `p` at tap `t`, channel `ci` sits at
+//! `base + taps[t] + p * step + ci`: a kernel reads them in place (no im2col) and broadcasts
+//! each against one packed row of `block` weights. Each instruction set brings its own tile
+//! shape, described by its [`ConvKernel`]: the `pixels x block` accumulators fill most of its
+//! registers, and the weights are packed in rows of its `block` (see `conv::PackedConv`).
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
+mod portable;
+
+use crate::isa::{Isa, KernelPath};
+
+/// Sixteen floats on a cache line: the unit the packed weights are allocated in, so that every
+/// packed row (a multiple of 16 floats) starts 64-byte aligned.
+#[derive(Clone, Copy, PartialEq)]
+#[repr(C, align(64))]
+pub(crate) struct Line(pub(crate) [f32; LINE]);
+
+/// Floats in a [`Line`].
+pub(crate) const LINE: usize = 16;
+
+/// Where a tile reads: `input[base + taps[t] + p * step + ci]` for pixel `p`, tap `t`, channel
+/// `ci < channels`, against the packed row `weights[(t * channels + ci) * block..][..block]`.
+pub(crate) struct TileInput<'a> {
+    pub(crate) input: &'a [f32],
+    pub(crate) base: usize,
+    pub(crate) step: usize,
+    pub(crate) taps: &'a [usize],
+    pub(crate) channels: usize,
+    /// Starts 64-byte aligned.
+    pub(crate) weights: &'a [f32],
+}
+
+/// Where a tile writes: `relu?(acc + bias + residual?)` for pixel `p`, channel `lane < lanes`
+/// at `dst + p * step + lane`, the residual at `residual[p * step + lane]`.
+pub(crate) struct TileOutput<'a> {
+    pub(crate) dst: *mut f32,
+    pub(crate) step: usize,
+    pub(crate) lanes: usize,
+    /// `block` floats.
+    pub(crate) bias: &'a [f32],
+    pub(crate) residual: Option<&'a [f32]>,
+    pub(crate) relu: bool,
+}
+
+/// A tile function: `pixels` (1 to the kernel's `max_pixels`) output pixels.
+///
+/// # Safety
+/// The instruction set of the kernel runs on this CPU, the reads of `t` and the residual are
+/// in bounds, and the writes are as [`ConvKernel::tile`] requires.
+type TileFn = unsafe fn(pixels: usize, t: &TileInput, out: &TileOutput);
+
+/// One instruction set's convolution kernel: its tile shape and the function that computes a
+/// tile. The weights it reads are packed in rows of `block` output channels.
+#[derive(Clone, Copy)]
+pub struct ConvKernel {
+    /// Output channels of a tile (a multiple of 16 floats, the packing's row).
+    pub block: usize,
+    /// Most output pixels of a tile.
+    pub max_pixels: usize,
+    isa: Isa,
+    tile: TileFn,
+}
+
+impl std::fmt::Debug for ConvKernel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "ConvKernel({}: {} pixels x {} channels)",
+            self.isa, self.max_pixels, self.block
+        )
+    }
+}
+
+impl ConvKernel {
+    /// The convolution kernel of `path`.
+    pub fn of(path: KernelPath) -> Self {
+        let (block, max_pixels, tile): (usize, usize, TileFn) = match path.isa() {
+            // 24 accumulators of 16 lanes, 2 weight registers and a broadcast of the 32.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => (32, 12, avx512::tile),
+            // 12 accumulators of 8 lanes, 2 weight registers and a broadcast of the 16.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => (16, 6, avx2::tile),
+            // 24 accumulators of 4 lanes, 4 weight registers and a broadcast of the 32.
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => (16, 6, neon::tile),
+            _ => (16, 4, portable::tile),
+        };
+        Self {
+            block,
+            max_pixels,
+            isa: path.isa(),
+            tile,
+        }
+    }
+
+    /// Sums the products of a tile of `pixels` (1 to `max_pixels`) and writes them out.
+    ///
+    /// Panics when a read would leave `input`, `weights`, `bias` or the residual.
+    ///
+    /// # Safety
+    /// `out.dst + p * out.step + lane` for `p < pixels`, `lane < out.lanes` is writable, and
+    /// nothing else reads or writes it during the call.
+    pub(crate) unsafe fn tile(&self, pixels: usize, t: &TileInput, out: &TileOutput) {
+        assert!((1..=self.max_pixels).contains(&pixels) && (1..=self.block).contains(&out.lanes));
+        let last_tap = t.taps.iter().copied().max().unwrap_or(0);
+        assert!(t.base + last_tap + (pixels - 1) * t.step + t.channels <= t.input.len());
+        assert!(t.weights.len() >= t.taps.len() * t.channels * self.block);
+        assert!(t.weights.as_ptr().align_offset(64) == 0 && out.bias.len() >= self.block);
+        if let Some(r) = out.residual {
+            assert!((pixels - 1) * out.step + out.lanes <= r.len());
+        }
+        // SAFETY: a `ConvKernel` is only made from a `KernelPath`, which this CPU runs; the
+        // asserts above keep every read in bounds, and the caller vouches for the writes.
+        unsafe { (self.tile)(pixels, t, out) }
+    }
+}
+
+/// The vector operations a tile's accumulation needs, on one instruction set's registers of
+/// `WIDTH` floats. Implementations are `#[inline(always)]` wrappers of intrinsics, called only
+/// from functions compiled for their instruction set.
+pub(crate) trait Lanes {
+    /// A register.
+    type V: Copy;
+    /// Floats in a register.
+    const WIDTH: usize;
+    /// # Safety
+    /// The instruction set runs on this CPU.
+    unsafe fn zero() -> Self::V;
+    /// # Safety
+    /// As [`Lanes::zero`], and `p..p + WIDTH` is readable and 64-byte aligned.
+    unsafe fn load(p: *const f32) -> Self::V;
+    /// # Safety
+    /// As [`Lanes::zero`], and `p` is readable.
+    unsafe fn splat(p: *const f32) -> Self::V;
+    /// `x * w + acc`, fused.
+    ///
+    /// # Safety
+    /// As [`Lanes::zero`].
+    unsafe fn fma(x: Self::V, w: Self::V, acc: Self::V) -> Self::V;
+}
+
+/// The accumulators of a tile of `PIXELS` pixels by `REGS` registers of output channels: every
+/// tap and input channel's broadcast input times its packed weight row, summed.
+///
+/// # Safety
+/// The instruction set of `L` runs on this CPU, and the reads of `t` are in bounds (checked by
+/// [`ConvKernel::tile`]: packed rows of `REGS * WIDTH` floats, one per tap and channel).
+#[inline(always)]
+pub(crate) unsafe fn accumulate<L: Lanes, const PIXELS: usize, const REGS: usize>(
+    t: &TileInput,
+) -> [[L::V; REGS]; PIXELS] {
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        let mut acc = [[L::zero(); REGS]; PIXELS];
+        let mut w = t.weights.as_ptr();
+        let input = t.input.as_ptr().add(t.base);
+        for &tap in t.taps {
+            let x = input.add(tap);
+            for ci in 0..t.channels {
+                let mut row = [L::zero(); REGS];
+                for (r, reg) in row.iter_mut().enumerate() {
+                    *reg = L::load(w.add(r * L::WIDTH));
+                }
+                w = w.add(REGS * L::WIDTH);
+                for (p, acc) in acc.iter_mut().enumerate() {
+                    let xp = L::splat(x.add(p * t.step + ci));
+                    for (a, &wr) in acc.iter_mut().zip(&row) {
+                        *a = L::fma(xp, wr, *a);
+                    }
+                }
+            }
+        }
+        acc
+    }
+}
+
+/// Calls `$kernel::<N>($t, $out)` for `N = $pixels`, one of the listed tile widths.
+macro_rules! by_pixels {
+    ($pixels:expr, $kernel:ident, $t:expr, $out:expr, [$($n:literal),+]) => {
+        match $pixels {
+            $($n => $kernel::<$n>($t, $out),)+
+            _ => unreachable!("a tile of {} pixels", $pixels),
+        }
+    };
+}
+pub(crate) use by_pixels;
