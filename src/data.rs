@@ -90,15 +90,22 @@ impl MmvrSegment {
     }
 
     /// The frame numbers stacked for position `index`: `t` frames ending at it, a missing earlier
-    /// frame replaced by the current one.
-    pub fn stack(&self, index: usize, t: usize) -> Vec<u32> {
-        (0..t)
+    /// frame replaced by the current one; an error when the segment has no position `index`.
+    pub fn stack(&self, index: usize, t: usize) -> Result<Vec<u32>> {
+        if index >= self.frames.len() {
+            return Err(Error::Input(format!(
+                "{}: no frame at position {index} (the segment has {} frames)",
+                self.dir.display(),
+                self.frames.len()
+            )));
+        }
+        Ok((0..t)
             .map(|k| {
                 let back = t - 1 - k;
                 let i = if back > index { index } else { index - back };
                 self.frames[i]
             })
-            .collect()
+            .collect())
     }
 
     /// Reads frame `frame` of the segment.
@@ -109,7 +116,7 @@ impl MmvrSegment {
     /// The raw heatmaps `[1, T, 256, 128]` of both views for position `index`.
     pub fn heatmaps(&self, index: usize, t: usize) -> Result<(Array4<f32>, Array4<f32>)> {
         let frames: Vec<MmvrFrame> = self
-            .stack(index, t)
+            .stack(index, t)?
             .into_iter()
             .map(|f| self.frame(f))
             .collect::<Result<_>>()?;
@@ -175,6 +182,14 @@ pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
                 return Err(bad(&bbox, key, &shape, "(n, 4)"));
             }
             *out = data.chunks(4).map(|b| [b[0], b[1], b[2], b[3]]).collect();
+        }
+        if bbox_hor.len() != bbox_ver.len() {
+            return Err(Error::Input(format!(
+                "{}: `bbox_hori` has {} boxes, `bbox_vert` {}: one per person in each",
+                bbox.display(),
+                bbox_hor.len(),
+                bbox_ver.len()
+            )));
         }
     }
     Ok(MmvrFrame {
@@ -310,19 +325,34 @@ impl HiberSequence {
     }
 
     /// The raw heatmaps `[1, T, rows, cols]` of both views for heatmap file position `index`:
-    /// the T radar frames ending with that file's second frame; a frame before the sequence's
-    /// start is replaced by that last frame.
+    /// the T radar frames ending with that file's second frame, by file number (file `n` holds
+    /// radar frames `2n` and `2n + 1`); a frame before the sequence's start, or in a file that
+    /// is missing, is replaced by that last frame.
     pub fn heatmaps(&self, index: usize, t: usize) -> Result<(Array4<f32>, Array4<f32>)> {
-        let last = 2 * index + 1;
+        let Some(&file) = self.files.get(index) else {
+            return Err(Error::Input(format!(
+                "{}: no heatmap file at position {index} (the sequence has {})",
+                self.name,
+                self.files.len()
+            )));
+        };
+        let last = 2 * file as usize + 1;
+        let present = |frame: usize| {
+            u32::try_from(frame / 2).is_ok_and(|f| self.files.binary_search(&f).is_ok())
+        };
         let frames: Vec<usize> = (0..t)
-            .map(|k| last.checked_sub(t - 1 - k).unwrap_or(last))
+            .map(|k| {
+                last.checked_sub(t - 1 - k)
+                    .filter(|&f| present(f))
+                    .unwrap_or(last)
+            })
             .collect();
         let mut out = Vec::with_capacity(2);
         for view in ["HORIZONTAL", "VERTICAL"] {
             let mut files = std::collections::BTreeMap::new();
             for &f in &frames {
                 if let std::collections::btree_map::Entry::Vacant(e) = files.entry(f / 2) {
-                    e.insert(self.view_frames(view, self.files[f / 2])?);
+                    e.insert(self.view_frames(view, (f / 2) as u32)?);
                 }
             }
             let mut maps: Option<Array4<f32>> = None;
@@ -338,7 +368,7 @@ impl HiberSequence {
                 }
                 m.slice_mut(ndarray::s![0, k, .., ..]).assign(frame);
             }
-            out.push(maps.expect("t >= 1 frames"));
+            out.push(maps.ok_or_else(|| Error::Input("no frames to stack (T = 0)".into()))?);
         }
         let ver = out.pop().expect("two views");
         Ok((out.pop().expect("two views"), ver))

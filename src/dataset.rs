@@ -444,29 +444,36 @@ impl Source {
             Source::Hiber(seqs) => {
                 let h = &seqs[s.part];
                 let (hor, ver) = h.sequence.heatmaps(s.position, t)?;
-                let rows = |a: &Annotation, c: usize| -> Vec<Vec<[f64; 3]>> {
+                // Annotation index i labels heatmap file number i, whatever files are missing.
+                let file = h.sequence.files[s.position] as usize;
+                let rows = |a: &Annotation, kind: &str, c: usize| -> Result<Vec<Vec<[f64; 3]>>> {
                     let per_frame = a.shape[1] * 14 * c;
-                    let start = s.position * per_frame;
-                    a.data
-                        .get(start..start + per_frame)
-                        .map_or_else(Vec::new, |d| {
-                            d.chunks(14 * c)
-                                .map(|p| {
-                                    p.chunks(c)
-                                        .map(|j| {
-                                            [
-                                                j[0] as f64,
-                                                j[1] as f64,
-                                                if c == 3 { j[2] as f64 } else { 1.0 },
-                                            ]
-                                        })
-                                        .collect()
+                    let start = file * per_frame;
+                    let d = a.data.get(start..start + per_frame).ok_or_else(|| {
+                        Error::Input(format!(
+                            "{}: {kind} of {} has {} frames, no label for heatmap file {file:04}",
+                            s.name, h.sequence.name, a.shape[0]
+                        ))
+                    })?;
+                    Ok(d.chunks(14 * c)
+                        .map(|p| {
+                            p.chunks(c)
+                                .map(|j| {
+                                    [
+                                        j[0] as f64,
+                                        j[1] as f64,
+                                        if c == 3 { j[2] as f64 } else { 1.0 },
+                                    ]
                                 })
                                 .collect()
                         })
+                        .collect())
                 };
-                let joints = rows(&h.poses_3d, 3);
-                let keypoints = h.poses_2d.as_ref().map(|a| rows(a, 2)).unwrap_or_default();
+                let joints = rows(&h.poses_3d, "3DPOSE", 3)?;
+                let keypoints = match &h.poses_2d {
+                    Some(a) => rows(a, "2DPOSE", 2)?,
+                    None => Vec::new(),
+                };
                 (
                     hor,
                     ver,

@@ -55,7 +55,7 @@ fn the_3d_box_follows_both_heatmap_boxes() {
 fn segments_stack_frames_like_retr() {
     let seg = MmvrSegment::open(&sample()).unwrap();
     assert_eq!(seg.frames, vec![383]);
-    assert_eq!(seg.stack(0, 4), vec![383; 4]);
+    assert_eq!(seg.stack(0, 4).unwrap(), vec![383; 4]);
     let (hor, ver) = seg.heatmaps(0, 4).unwrap();
     assert_eq!(hor.shape(), &[1, 4, 256, 128]);
     assert_eq!(ver.shape(), &[1, 4, 256, 128]);
@@ -63,9 +63,9 @@ fn segments_stack_frames_like_retr() {
         dir: sample(),
         frames: vec![0, 1, 2, 3, 4],
     };
-    assert_eq!(synthetic.stack(1, 4), vec![1, 1, 0, 1]);
-    assert_eq!(synthetic.stack(0, 4), vec![0, 0, 0, 0]);
-    assert_eq!(synthetic.stack(4, 4), vec![1, 2, 3, 4]);
+    assert_eq!(synthetic.stack(1, 4).unwrap(), vec![1, 1, 0, 1]);
+    assert_eq!(synthetic.stack(0, 4).unwrap(), vec![0, 0, 0, 0]);
+    assert_eq!(synthetic.stack(4, 4).unwrap(), vec![1, 2, 3, 4]);
 }
 
 #[test]
@@ -225,4 +225,118 @@ fn hiber_and_mmvr_sources_load_samples_with_labels() {
     assert!(err.contains("the model expects [8, 5]"), "{err}");
     let mmvr = Source::open(&sample(), None).unwrap();
     assert_eq!(mmvr.samples().len(), 1);
+}
+
+/// The small config of the HIBER fixture's 4 x 5 maps.
+fn hiber_config() -> raptr::Config {
+    let json = serde_json::json!({
+        "num_frames": 4, "hor_shape": [4, 5], "ver_shape": [4, 5], "num_joints": 14,
+        "backbone_width": 4, "d_model": 32, "ffn_dim": 64, "num_heads": 4, "num_levels": 3,
+        "enc_layers": 1, "pose_layers": 1, "joint_layers": 1, "num_queries": 2, "enc_points": 1,
+        "joint_points": 1, "view_selection": true, "joint_names": vec!["j"; 14],
+    });
+    raptr::Config::from_json(&json.to_string()).unwrap()
+}
+
+/// A missing heatmap file shifted every later label by one (labels were taken by position in
+/// the file list, the annotations are indexed by file number), and stacked the wrong frames.
+#[test]
+fn hiber_labels_and_frames_follow_file_numbers_when_a_file_is_missing() {
+    use raptr::dataset::Source;
+    let root = std::env::temp_dir().join(format!("raptr-hiber-gap-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    hiber_fixture(&root);
+    for view in ["HORIZONTAL", "VERTICAL"] {
+        std::fs::remove_file(root.join(format!("WALK/{view}_HEATMAPS/01_02/0001.npy"))).unwrap();
+    }
+    let source = Source::open(&root, None).unwrap();
+    let samples = source.samples();
+    assert_eq!(samples.len(), 2);
+    let (maps, labels) = source
+        .load(&samples[1], &hiber_config(), &calibration())
+        .unwrap();
+    // Annotation frame 2 (values 84..86 / 10), not frame 1.
+    assert_eq!(labels.joints[0][0], [8.4f32, 8.5, 8.6].map(f64::from));
+    // File 2 holds radar frames 4 and 5; frames 2 and 3 (file 1) are missing, so they are
+    // replaced by frame 5, as at a sequence start.
+    let firsts: Vec<f32> = (0..4).map(|k| maps.hor[[0, k, 0, 0]]).collect();
+    assert_eq!(firsts, vec![500.0, 500.0, 400.0, 500.0]);
+}
+
+#[test]
+fn hiber_frame_without_a_label_is_an_error_naming_it() {
+    use raptr::dataset::Source;
+    let root = std::env::temp_dir().join(format!("raptr-hiber-short-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    hiber_fixture(&root);
+    let pose: Vec<f64> = vec![0.0; 2 * 14 * 3];
+    write_npy(
+        &root.join("WALK/ANNOTATIONS/3DPOSE/01_02.npy"),
+        &[2, 1, 14, 3],
+        &pose,
+    );
+    let source = Source::open(&root, None).unwrap();
+    let samples = source.samples();
+    let err = source
+        .load(&samples[2], &hiber_config(), &calibration())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("3DPOSE") && err.contains("no label for heatmap file 0002"),
+        "{err}"
+    );
+}
+
+#[test]
+fn empty_segments_and_sequences_are_errors_not_panics() {
+    let empty = MmvrSegment {
+        dir: sample(),
+        frames: vec![],
+    };
+    assert!(empty
+        .stack(0, 4)
+        .unwrap_err()
+        .to_string()
+        .contains("no frame at position 0"));
+    assert!(empty.heatmaps(0, 4).is_err());
+    let seq = raptr::data::HiberSequence {
+        dir: sample(),
+        name: "00_00".into(),
+        files: vec![],
+    };
+    let err = seq.heatmaps(0, 4).unwrap_err().to_string();
+    assert!(err.contains("no heatmap file at position 0"), "{err}");
+}
+
+/// Box lists of different lengths were zipped, silently dropping people.
+#[test]
+fn mmvr_box_lists_of_unequal_length_are_an_error_naming_the_file() {
+    let dir = std::env::temp_dir().join(format!("raptr-mmvr-boxes-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(
+        sample().join("00383_radar.npz"),
+        dir.join("00383_radar.npz"),
+    )
+    .unwrap();
+    let file = std::fs::File::create(dir.join("00383_bbox.npz")).unwrap();
+    let mut zip = zip::ZipWriter::new(file);
+    for (key, boxes) in [("bbox_hori", 2u64), ("bbox_vert", 1u64)] {
+        zip.start_file(format!("{key}.npy"), zip::write::FileOptions::default())
+            .unwrap();
+        let mut w = npyz::WriteOptions::<f32>::new()
+            .default_dtype()
+            .shape(&[boxes, 4])
+            .writer(&mut zip)
+            .begin_nd()
+            .unwrap();
+        w.extend(vec![1.0f32; 4 * boxes as usize]).unwrap();
+        w.finish().unwrap();
+    }
+    zip.finish().unwrap();
+    let err = read_frame(&dir, 383).unwrap_err().to_string();
+    assert!(
+        err.contains("00383_bbox.npz") && err.contains("`bbox_hori` has 2 boxes, `bbox_vert` 1"),
+        "{err}"
+    );
 }
