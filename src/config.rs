@@ -107,6 +107,29 @@ struct FileConfig {
     preprocess_days: Option<BTreeMap<String, ViewPreprocess>>,
 }
 
+/// Most frames per sample a config may stack.
+pub const MAX_FRAMES: usize = 64;
+/// Most depth rows or lateral columns of a view.
+pub const MAX_MAP_SIDE: usize = 4096;
+/// Most joints per pose.
+pub const MAX_JOINTS: usize = 256;
+/// Widest backbone (torchvision's ResNet-18: 64).
+pub const MAX_BACKBONE_WIDTH: usize = 512;
+/// Widest transformer (the presets: 128).
+pub const MAX_D_MODEL: usize = 4096;
+/// Widest feed-forward hidden layer (the presets: 1024).
+pub const MAX_FFN_DIM: usize = 16384;
+/// Most attention heads.
+pub const MAX_HEADS: usize = 64;
+/// Most layers in each of the encoder, pose decoder and joint decoder.
+pub const MAX_LAYERS: usize = 32;
+/// Most pose queries.
+pub const MAX_QUERIES: usize = 1024;
+/// Most sampling points per head and level.
+pub const MAX_POINTS: usize = 64;
+/// Most parameters a config may describe (1 GiB of f32; the hiber preset has about 16M).
+pub const MAX_PARAMETERS: u64 = 1 << 28;
+
 /// Validated hyper-parameters; see contract section 1 for each key.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Config {
@@ -240,6 +263,44 @@ impl Config {
         if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return bad(format!("`{key}` must be positive"));
         }
+        // Sane upper bounds, checked before anything is allocated from the config: a hostile
+        // or mistyped config is refused here rather than allocating what it describes.
+        let at_most = [
+            ("num_frames", self.num_frames, MAX_FRAMES),
+            ("hor_shape[0]", self.hor_shape[0], MAX_MAP_SIDE),
+            ("hor_shape[1]", self.hor_shape[1], MAX_MAP_SIDE),
+            ("ver_shape[0]", self.ver_shape[0], MAX_MAP_SIDE),
+            ("ver_shape[1]", self.ver_shape[1], MAX_MAP_SIDE),
+            ("num_joints", self.num_joints, MAX_JOINTS),
+            ("backbone_width", self.backbone_width, MAX_BACKBONE_WIDTH),
+            ("d_model", self.d_model, MAX_D_MODEL),
+            ("ffn_dim", self.ffn_dim, MAX_FFN_DIM),
+            ("num_heads", self.num_heads, MAX_HEADS),
+            ("enc_layers", self.enc_layers, MAX_LAYERS),
+            ("pose_layers", self.pose_layers, MAX_LAYERS),
+            ("joint_layers", self.joint_layers, MAX_LAYERS),
+            ("num_queries", self.num_queries, MAX_QUERIES),
+            ("enc_points", self.enc_points, MAX_POINTS),
+            ("joint_points", self.joint_points, MAX_POINTS),
+        ];
+        if let Some((key, value, max)) = at_most.iter().find(|(_, v, max)| v > max) {
+            return bad(format!(
+                "`{key}` is {value}, more than the {max} raptr accepts"
+            ));
+        }
+        let params = self.parameter_bound();
+        if params > MAX_PARAMETERS {
+            return bad(format!(
+                "the config describes about {params} parameters, more than the {MAX_PARAMETERS} \
+                 raptr accepts (backbone_width {}, d_model {}, ffn_dim {}, layers {}/{}/{})",
+                self.backbone_width,
+                self.d_model,
+                self.ffn_dim,
+                self.enc_layers,
+                self.pose_layers,
+                self.joint_layers
+            ));
+        }
         if self.num_levels != 3 {
             return bad(format!(
                 "`num_levels` is {}; the backbone gives 3 (C3, C4, C5)",
@@ -277,6 +338,25 @@ impl Config {
                 .map_err(|e| Error::Config(format!("`preprocess_days.{day}`: {e}")))?;
         }
         Ok(())
+    }
+
+    /// An upper bound of the model's parameter count (every layer's weights, generously), from
+    /// the bounded keys alone (so it cannot overflow).
+    fn parameter_bound(&self) -> u64 {
+        let (w, d, f) = (
+            self.backbone_width as u64,
+            self.d_model as u64,
+            self.ffn_dim as u64,
+        );
+        let k = (self.num_joints * self.num_queries) as u64;
+        // ResNet-18's convolutions: (3x3 x c^2) summed over stages c = w..8w, ~4 per stage,
+        // and the stem; input projections 14 w d; each transformer layer's linears and
+        // attention projections, the FFN, and per-point heads.
+        let backbone = 9 * 4 * (1 + 4 + 16 + 64) * w * w + 49 * self.num_frames as u64 * w;
+        let points = (self.enc_points + self.joint_points) as u64 * self.num_heads as u64 * 3 * 6;
+        let layer = 8 * d * d + 2 * d * f + d * points + d * (k + 64);
+        let layers = (self.enc_layers + self.pose_layers + self.joint_layers) as u64;
+        backbone + 14 * w * d + layers * layer + k * d
     }
 
     /// Channels per attention head.

@@ -129,6 +129,23 @@ fn config_errors_name_the_key() {
             "unknown field `colour`",
         ),
         (
+            config_with(|c| c["num_queries"] = 1_000_000_000u64.into()),
+            "`num_queries` is 1000000000, more than the 1024 raptr accepts",
+        ),
+        (
+            config_with(|c| c["hor_shape"] = serde_json::json!([32, 100000])),
+            "`hor_shape[1]` is 100000, more than the 4096",
+        ),
+        (
+            config_with(|c| {
+                c["backbone_width"] = 512.into();
+                c["d_model"] = 4096.into();
+                c["ffn_dim"] = 16384.into();
+                c["enc_layers"] = 32.into();
+            }),
+            "parameters, more than the 268435456 raptr accepts",
+        ),
+        (
             config_with(|c| c["d_model"] = "wide".into()),
             "invalid JSON",
         ),

@@ -623,3 +623,40 @@ mod conv {
         }
     }
 }
+
+/// Degenerate shapes: 0 heads divided by zero in the view mask, head width 0 chunked by 0 in
+/// the sampling; both now give empty results, and empty maps and convolutions are refused.
+#[test]
+fn degenerate_shapes_are_results_or_errors_never_panics() {
+    use raptr_kernels::conv::{ConvGeometry, PackedConv};
+    let dev = Device::Cpu;
+    let zeros = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev).unwrap();
+    let out = apply_view_mask(&zeros(&[1, 2, 0, 3, 4, 2]), &zeros(&[1, 2, 4, 2])).unwrap();
+    assert_eq!(out.dims(), &[1, 2, 0, 3, 4, 2]);
+    for path in paths() {
+        let op = DeformSampling::new(vec![hor(), ver()], 3, path).unwrap();
+        let n = op.tokens();
+        for (heads, head_dim) in [(0, 4), (2, 0)] {
+            let value = zeros(&[1, n, heads, head_dim]);
+            let loc = zeros(&[1, 5, heads, 3, 2, 3]);
+            let weights = zeros(&[1, 5, heads, 3, 2, 2]);
+            let out = op.forward(&value, &loc, &weights).unwrap();
+            assert_eq!(out.dims(), &[1, 5, 0], "{path}: M={heads} Dh={head_dim}");
+        }
+        let empty_level = ViewLayout {
+            levels: vec![(0, 3)],
+            col_axis: 0,
+            row_axis: 1,
+        };
+        assert!(DeformSampling::new(vec![empty_level], 2, path).is_err());
+        let g = |cin, cout| ConvGeometry {
+            cin,
+            cout,
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+        };
+        assert!(PackedConv::new(g(0, 4), &[], &[0.0; 4], path).is_none());
+        assert!(PackedConv::new(g(4, 0), &[], &[], path).is_none());
+    }
+}
