@@ -666,3 +666,80 @@ fn kernel_paths_are_chosen_named_and_refused() {
         );
     }
 }
+
+/// Inputs are streamed batch by batch from the archive (stored or deflate): every batch size
+/// gives the samples of a whole-file read, a corrupted byte fails the CRC check, and a run in
+/// small batches reports what one big batch reports.
+#[test]
+fn inputs_stream_batch_by_batch() {
+    use raptr::input::{read_npz, HeatmapReader};
+    let dir = scratch("stream");
+    let cfg = raptr::Model::load(Path::new(&tiny_weights()))
+        .unwrap()
+        .config()
+        .clone();
+    for compressed in [false, true] {
+        let input = dir.join(format!("ten-{compressed}.npz"));
+        let n = |s: &[u64]| s.iter().product::<u64>() as usize;
+        let (hor, ver) = ([10, 4, 32, 48], [10, 4, 32, 40]);
+        write_npz(
+            &input,
+            &[
+                (
+                    "hor",
+                    &hor,
+                    Data::F64(values(n(&hor), 1).into_iter().map(f64::from).collect()),
+                ),
+                (
+                    "ver",
+                    &ver,
+                    Data::F16(
+                        values(n(&ver), 2)
+                            .into_iter()
+                            .map(half::f16::from_f32)
+                            .collect(),
+                    ),
+                ),
+            ],
+            compressed,
+        );
+        let whole = read_npz(&input, &cfg).unwrap();
+        assert_eq!(whole.len(), 10);
+        for batch in [1, 3, 10, 64] {
+            let mut reader = HeatmapReader::open(&input, &cfg).unwrap();
+            assert_eq!(reader.len(), 10);
+            let (mut sizes, mut start) = (Vec::new(), 0);
+            while let Some(b) = reader.next_batch(batch).unwrap() {
+                let end = start + b.len();
+                assert_eq!(b.hor, whole.hor.slice(ndarray::s![start..end, .., .., ..]));
+                assert_eq!(b.ver, whole.ver.slice(ndarray::s![start..end, .., .., ..]));
+                sizes.push(b.len());
+                start = end;
+            }
+            assert_eq!(sizes.iter().sum::<usize>(), 10, "batch {batch}: {sizes:?}");
+            assert!(sizes.iter().all(|&s| s <= batch));
+        }
+        let one = every_query_to_stdout(&input, &["--batch-size", "1"]);
+        let all = every_query_to_stdout(&input, &["--batch-size", "64"]);
+        assert_eq!(one, all, "batch sizes change the report");
+    }
+    // A flipped byte in a stored entry's data: the CRC-32 check refuses it.
+    let input = dir.join("ten-false.npz");
+    let mut bytes = std::fs::read(&input).unwrap();
+    let at = bytes.len() / 3;
+    bytes[at] ^= 0x40;
+    let corrupt = dir.join("corrupt.npz");
+    std::fs::write(&corrupt, bytes).unwrap();
+    let mut reader = HeatmapReader::open(&corrupt, &cfg).unwrap();
+    let err = loop {
+        match reader.next_batch(4) {
+            Ok(Some(_)) => continue,
+            Ok(None) => panic!("the corrupted file was read without an error"),
+            Err(e) => break e.to_string(),
+        }
+    };
+    assert!(
+        err.contains("corrupt.npz") && err.contains("CRC-32"),
+        "{err}"
+    );
+}

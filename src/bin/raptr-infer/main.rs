@@ -11,7 +11,8 @@ use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use args::{Cli, Command, Settings};
-use output::{Report, SampleResult};
+use output::{ReportWriter, SampleResult};
+use raptr::input::HeatmapReader;
 
 /// Exit code for bad usage or bad input (clap uses it for usage errors too).
 const EXIT_BAD_INPUT: u8 = 2;
@@ -70,38 +71,46 @@ fn run(cli: Cli) -> Result<(), Failure> {
 }
 
 fn infer(settings: Settings) -> Result<(), Failure> {
+    let header = output::Header::new(&settings);
+    output::write_atomic(&settings.output, |out| {
+        let mut report = ReportWriter::start(out, settings.format, &header)?;
+        infer_into(&settings, &mut report)?;
+        report.finish()
+    })
+    .map_err(|error| {
+        let internal = matches!(error.downcast_ref(), Some(raptr::Error::Tensor(_)));
+        Failure {
+            code: if internal {
+                EXIT_INTERNAL
+            } else {
+                EXIT_BAD_INPUT
+            },
+            error,
+        }
+    })
+}
+
+/// Runs every input file batch by batch (memory follows the batch, not the file) and writes
+/// each sample's poses as they come.
+fn infer_into(settings: &Settings, report: &mut ReportWriter) -> anyhow::Result<()> {
     let estimator = &settings.estimator;
     let progress = progress_bar(settings.inputs.len(), settings.quiet, "files");
-    let mut samples = Vec::new();
     for path in &settings.inputs {
-        let maps = raptr::input::read_npz(path, estimator.model().config())?;
-        let mut start = 0;
-        while start < maps.len() {
-            let end = (start + settings.batch_size).min(maps.len());
-            let hor = maps
-                .hor
-                .slice(ndarray::s![start..end, .., .., ..])
-                .to_owned();
-            let ver = maps
-                .ver
-                .slice(ndarray::s![start..end, .., .., ..])
-                .to_owned();
-            let poses = estimator.infer(&hor, &ver, &settings.options)?;
-            for (i, poses) in poses.into_iter().enumerate() {
-                samples.push(SampleResult {
+        let mut reader = HeatmapReader::open(path, estimator.model().config())?;
+        let mut index = 0;
+        while let Some(batch) = reader.next_batch(settings.batch_size)? {
+            let poses = estimator.infer(&batch.hor, &batch.ver, &settings.options)?;
+            for poses in poses {
+                report.sample(&SampleResult {
                     file: path.display().to_string(),
-                    index: start + i,
+                    index,
                     poses,
-                });
+                })?;
+                index += 1;
             }
-            start = end;
         }
         progress.inc(1);
     }
     progress.finish_and_clear();
-    let report = Report::new(&settings, samples);
-    output::write(&report, settings.format, &settings.output).map_err(|error| Failure {
-        code: EXIT_BAD_INPUT,
-        error,
-    })
+    Ok(())
 }

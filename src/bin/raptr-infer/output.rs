@@ -1,4 +1,5 @@
-//! The report (`poses.json` and its JSON-lines and CSV forms) and atomic writing.
+//! The report (`poses.json` and its JSON-lines and CSV forms), written as samples come, and
+//! atomic writing.
 //!
 //! The JSON schema of the report is `schema/poses.schema.json` in the repository.
 
@@ -38,17 +39,10 @@ pub struct Header {
     pub max_people: Option<usize>,
 }
 
-/// The whole report.
-#[derive(Debug, Serialize)]
-pub struct Report {
-    #[serde(flatten)]
-    pub header: Header,
-    pub samples: Vec<SampleResult>,
-}
-
-impl Report {
-    pub fn new(s: &Settings, samples: Vec<SampleResult>) -> Self {
-        let header = Header {
+impl Header {
+    /// What `s` runs with.
+    pub fn new(s: &Settings) -> Self {
+        Self {
             raptr_version: env!("CARGO_PKG_VERSION"),
             kernels: s.estimator.model().kernels().to_string(),
             weights: s.weights.clone(),
@@ -57,31 +51,58 @@ impl Report {
             calibration: s.estimator.calibration().clone(),
             threshold: s.options.threshold,
             max_people: s.options.max_people,
-        };
-        Self { header, samples }
+        }
     }
 }
 
-fn render(report: &Report, format: Format, out: &mut dyn Write) -> anyhow::Result<()> {
-    match format {
-        Format::Json => {
-            serde_json::to_writer_pretty(&mut *out, report)?;
-            writeln!(out)?;
-        }
-        Format::Jsonl => {
-            serde_json::to_writer(&mut *out, &serde_json::json!({"header": &report.header}))?;
-            writeln!(out)?;
-            for sample in &report.samples {
-                serde_json::to_writer(&mut *out, sample)?;
+/// Writes a report as its samples come: the header first, then each sample, so that memory
+/// does not grow with the number of samples. JSON is `{header fields, "samples": [...]}` (the
+/// schema's document), JSON lines `{"header": ...}` then one sample a line, CSV one row a joint.
+pub struct ReportWriter<'a> {
+    out: &'a mut dyn Write,
+    format: Format,
+    samples: usize,
+}
+
+impl<'a> ReportWriter<'a> {
+    /// Writes the header (or the CSV column names).
+    pub fn start(out: &'a mut dyn Write, format: Format, header: &Header) -> anyhow::Result<Self> {
+        match format {
+            Format::Json => {
+                let head = serde_json::to_string_pretty(header)?;
+                let open = head.strip_suffix("\n}").expect("a JSON object");
+                write!(out, "{open},\n  \"samples\": [")?;
+            }
+            Format::Jsonl => {
+                serde_json::to_writer(&mut *out, &serde_json::json!({ "header": header }))?;
                 writeln!(out)?;
             }
-        }
-        Format::Csv => {
-            writeln!(
+            Format::Csv => writeln!(
                 out,
                 "file,index,pose,score,joint,world_x,world_y,world_z,radar_x,radar_y,radar_z,pixel_u,pixel_v"
-            )?;
-            for s in &report.samples {
+            )?,
+        }
+        Ok(Self {
+            out,
+            format,
+            samples: 0,
+        })
+    }
+
+    /// Writes one sample.
+    pub fn sample(&mut self, s: &SampleResult) -> anyhow::Result<()> {
+        let out = &mut *self.out;
+        match self.format {
+            Format::Json => {
+                let separator = if self.samples == 0 { "" } else { "," };
+                let text = serde_json::to_string_pretty(s)?.replace('\n', "\n    ");
+                write!(out, "{separator}\n    {text}")?;
+            }
+            Format::Jsonl => {
+                serde_json::to_writer(&mut *out, s)?;
+                writeln!(out)?;
+            }
+            Format::Csv => {
                 for (p, pose) in s.poses.iter().enumerate() {
                     for j in &pose.joints {
                         let [wx, wy, wz] = j.world;
@@ -101,8 +122,18 @@ fn render(report: &Report, format: Format, out: &mut dyn Write) -> anyhow::Resul
                 }
             }
         }
+        self.samples += 1;
+        Ok(())
     }
-    Ok(())
+
+    /// Closes the document.
+    pub fn finish(self) -> anyhow::Result<()> {
+        if self.format == Format::Json {
+            let close = if self.samples == 0 { "]" } else { "\n  ]" };
+            writeln!(self.out, "{close}\n}}")?;
+        }
+        Ok(())
+    }
 }
 
 /// Quotes a CSV field when it holds a comma, quote or newline.
@@ -112,12 +143,6 @@ fn csv_field(s: &str) -> String {
     } else {
         s.to_string()
     }
-}
-
-/// Writes the report to `path` (`-`: standard output) atomically: a failed run leaves no
-/// partial file.
-pub fn write(report: &Report, format: Format, path: &Path) -> anyhow::Result<()> {
-    write_atomic(path, |out| render(report, format, out))
 }
 
 /// Writes what `render` produces to `path` (`-`: standard output) through a temporary file in
