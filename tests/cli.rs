@@ -743,3 +743,145 @@ fn inputs_stream_batch_by_batch() {
         "{err}"
     );
 }
+
+/// `-o /dev/full` (as root) exited 0 and replaced the device node with a regular file: the
+/// temporary file was renamed over it. Non-regular outputs are now written in place, symbolic
+/// links are followed (the rename happens beside the target), directories are refused.
+#[test]
+fn outputs_that_are_not_regular_files_are_written_in_place() {
+    use std::os::unix::fs::FileTypeExt;
+    let dir = scratch("outputs");
+    let input = dir.join("tiny.npz");
+    tiny_input(&input, None);
+    let w = tiny_weights();
+    let infer = |out: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"))
+            .args([
+                input.to_str().unwrap(),
+                "--weights",
+                &w,
+                "-o",
+                out.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap()
+    };
+    // A FIFO with a reader: the report arrives through it and the FIFO stays a FIFO.
+    let fifo = dir.join("fifo");
+    assert!(std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let reader = {
+        let fifo = fifo.clone();
+        std::thread::spawn(move || std::fs::read_to_string(fifo).unwrap())
+    };
+    let o = infer(&fifo);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json: serde_json::Value = serde_json::from_str(&reader.join().unwrap()).unwrap();
+    validate_schema(&json);
+    assert!(std::fs::symlink_metadata(&fifo)
+        .unwrap()
+        .file_type()
+        .is_fifo());
+    // Device nodes (root only): a null device takes the report, a full one is an error that
+    // says the output may be incomplete; both stay device nodes.
+    let null = dir.join("null");
+    let full = dir.join("full");
+    let mknod = |path: &Path, minor: &str| {
+        std::process::Command::new("mknod")
+            .arg(path)
+            .args(["c", "1", minor])
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if mknod(&null, "3") && mknod(&full, "7") {
+        let o = infer(&null);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let o = infer(&full);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(
+            stderr(&o).contains("full") && stderr(&o).contains("may be incomplete"),
+            "{}",
+            stderr(&o)
+        );
+        for node in [&null, &full] {
+            assert!(std::fs::symlink_metadata(node)
+                .unwrap()
+                .file_type()
+                .is_char_device());
+        }
+    } else {
+        eprintln!("mknod needs root: device nodes not tested");
+    }
+    // A symbolic link into another folder: the link stays, its target gets the report, and no
+    // temporary file is left beside either.
+    let elsewhere = dir.join("elsewhere");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    let target = elsewhere.join("poses.json");
+    std::fs::write(&target, "old").unwrap();
+    let link = dir.join("link.json");
+    std::os::unix::fs::symlink(&target, &link).unwrap();
+    let o = infer(&link);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&target).unwrap()).unwrap();
+    validate_schema(&json);
+    assert_eq!(std::fs::read_dir(&elsewhere).unwrap().count(), 1);
+    // A directory is refused, and left as it was.
+    let o = infer(&elsewhere);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("is a directory"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_dir(&elsewhere).unwrap().count(), 1);
+}
+
+/// `raptr-infer eval DIR | true` panicked (`failed printing to stdout: Broken pipe`), and so
+/// did a full disk on standard output.
+#[test]
+fn every_subcommand_handles_a_closed_or_full_stdout() {
+    let dir = scratch("stdout");
+    let data = dir.join("synth");
+    // synth draws COCO-17 people: the bundled model's joints.
+    let o = run(&["synth", "-n", "2", "-o", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let input = dir.join("tiny.npz");
+    tiny_input(&input, None);
+    let w = tiny_weights();
+    let commands: [Vec<&str>; 2] = [
+        vec!["eval", data.to_str().unwrap(), "-q"],
+        vec![input.to_str().unwrap(), "--weights", &w, "-o", "-"],
+    ];
+    for args in &commands {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"))
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let o = child.wait_with_output().unwrap();
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        assert!(!stderr(&o).contains("panicked"), "{args:?}: {}", stderr(&o));
+        let full = std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/full")
+            .unwrap();
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"))
+            .args(args)
+            .stdout(full)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("writing standard output"),
+            "{args:?}: {}",
+            stderr(&o)
+        );
+        assert!(!stderr(&o).contains("panicked"), "{args:?}: {}", stderr(&o));
+    }
+}

@@ -355,14 +355,18 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
     if let Some(path) = path {
         write_atomic(path, |w| Ok(serde_json::to_writer_pretty(w, out)?)).map_err(bad)?;
     }
-    print!("{}", out.report.markdown());
-    if !out.skipped.is_empty() {
-        println!(
-            "\n{} samples skipped as malformed (listed in the JSON report)",
-            out.skipped.len()
-        );
-    }
-    Ok(())
+    write_atomic(Path::new("-"), |w| {
+        write!(w, "{}", out.report.markdown())?;
+        if !out.skipped.is_empty() {
+            writeln!(
+                w,
+                "\n{} samples skipped as malformed (listed in the JSON report)",
+                out.skipped.len()
+            )?;
+        }
+        Ok(())
+    })
+    .map_err(bad)
 }
 
 /// `eval-merge`: sums the shard reports.

@@ -4,7 +4,7 @@
 //! The JSON schema of the report is `schema/poses.schema.json` in the repository.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use raptr::config::{Config, ViewPreprocess};
@@ -145,8 +145,14 @@ fn csv_field(s: &str) -> String {
     }
 }
 
-/// Writes what `render` produces to `path` (`-`: standard output) through a temporary file in
-/// the same folder, renamed into place only when complete.
+/// Writes what `render` produces to `path`:
+/// - `-`: standard output (a closed pipe ends the output quietly);
+/// - an existing file that is not a regular one (a device such as `/dev/null`, a FIFO): written
+///   in place, as atomicity is impossible there (a failure says the output may be incomplete);
+/// - a symbolic link: followed, and its target replaced as a regular file is;
+/// - a directory: an error;
+/// - a regular file, or a new one: through a temporary file in the same folder, renamed into
+///   place only when complete, so that a failed run leaves nothing.
 pub fn write_atomic(
     path: &Path,
     render: impl FnOnce(&mut dyn Write) -> anyhow::Result<()>,
@@ -156,18 +162,38 @@ pub fn write_atomic(
         let mut lock = stdout.lock();
         return match render(&mut lock).and_then(|_| Ok(lock.flush()?)) {
             Err(e) if is_broken_pipe(&e) => Ok(()),
-            other => other,
+            Err(e) => Err(name_output(e, "standard output".into())),
+            ok => ok,
         };
     }
-    let dir = match path.parent() {
+    let target = match destination(path)? {
+        Destination::InPlace(target) => {
+            let file = std::fs::OpenOptions::new()
+                .write(true)
+                .open(&target)
+                .with_context(|| format!("cannot write to {}", path.display()))?;
+            let mut buf = std::io::BufWriter::new(file);
+            let what = || {
+                format!(
+                    "{} (written in place, not atomically: it may be incomplete)",
+                    path.display()
+                )
+            };
+            render(&mut buf).map_err(|e| name_output(e, what()))?;
+            return buf.flush().with_context(|| format!("writing {}", what()));
+        }
+        Destination::Replace(target) => target,
+    };
+    let dir = match target.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
     let mut tmp = tempfile::NamedTempFile::new_in(dir)
         .with_context(|| format!("cannot write into {}", dir.display()))?;
     let mut buf = std::io::BufWriter::new(tmp.as_file_mut());
-    render(&mut buf).with_context(|| format!("writing {}", path.display()))?;
-    buf.flush()?;
+    render(&mut buf).map_err(|e| name_output(e, path.display().to_string()))?;
+    buf.flush()
+        .with_context(|| format!("writing {}", path.display()))?;
     drop(buf);
     #[cfg(unix)]
     {
@@ -176,9 +202,55 @@ pub fn write_atomic(
         tmp.as_file()
             .set_permissions(std::fs::Permissions::from_mode(0o644))?;
     }
-    tmp.persist(path)
+    tmp.persist(&target)
         .with_context(|| format!("cannot create {}", path.display()))?;
     Ok(())
+}
+
+/// Where an output path's bytes go.
+enum Destination {
+    /// An existing file that is not a regular one: written where it is.
+    InPlace(PathBuf),
+    /// A regular file or a new one (the final target of any symbolic links): replaced.
+    Replace(PathBuf),
+}
+
+/// Follows `path`'s symbolic links (at most 40, as Linux) to what it names.
+fn destination(path: &Path) -> anyhow::Result<Destination> {
+    let mut target = path.to_path_buf();
+    for _ in 0..40 {
+        match std::fs::symlink_metadata(&target) {
+            Ok(m) if m.file_type().is_symlink() => {
+                let link = std::fs::read_link(&target)
+                    .with_context(|| format!("cannot read the link {}", target.display()))?;
+                target = match target.parent() {
+                    Some(dir) => dir.join(link),
+                    None => link,
+                };
+            }
+            Ok(m) if m.is_dir() => anyhow::bail!("{} is a directory", path.display()),
+            Ok(m) if m.is_file() => return Ok(Destination::Replace(target)),
+            Ok(_) => return Ok(Destination::InPlace(target)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Ok(Destination::Replace(target))
+            }
+            Err(e) => return Err(e).with_context(|| format!("cannot inspect {}", path.display())),
+        }
+    }
+    anyhow::bail!("{}: too many levels of symbolic links", path.display())
+}
+
+/// An output error naming what was being written when it is an I/O error (a failed inference
+/// keeps its own message).
+fn name_output(e: anyhow::Error, what: String) -> anyhow::Error {
+    let io = e.downcast_ref::<std::io::Error>().is_some()
+        || e.downcast_ref::<serde_json::Error>()
+            .is_some_and(|j| j.io_error_kind().is_some());
+    if io {
+        e.context(format!("writing {what}"))
+    } else {
+        e
+    }
 }
 
 fn is_broken_pipe(e: &anyhow::Error) -> bool {
