@@ -264,7 +264,7 @@ impl<'g> Mapper<'g> {
                 }) => {
                     let cout = weight.dim(0).map_err(|e| e.to_string())?;
                     let bias = match bias {
-                        Some(b) => self.initializers[&b].clone(),
+                        Some(b) => self.initializer(&b, &scope)?,
                         None => zeros(cout),
                     };
                     for (key, t) in identity_batch_norm(bias).map_err(|e| e.to_string())? {
@@ -278,11 +278,8 @@ impl<'g> Mapper<'g> {
                     weight,
                     bias,
                 }) => {
-                    in_proj.entry(scope).or_default().push((
-                        part,
-                        weight,
-                        self.initializers[&bias].clone(),
-                    ));
+                    let bias = self.initializer(&bias, &scope)?;
+                    in_proj.entry(scope).or_default().push((part, weight, bias));
                 }
                 Some(Role::Partner) => {}
                 None => unmapped.push(format!("{name} {:?}", tensor.dims())),
@@ -381,6 +378,14 @@ impl<'g> Mapper<'g> {
                 Some(Role::Tensor(owner, tensor.squeeze(0).map_err(err)?))
             }
             _ => None,
+        })
+    }
+
+    /// The initializer `name` that a node at `scope` reads as its bias; an error when the graph
+    /// computes that value instead (a Constant node, another operator).
+    fn initializer(&self, name: &str, scope: &str) -> std::result::Result<Tensor, String> {
+        self.initializers.get(name).cloned().ok_or_else(|| {
+            format!("{scope}: its bias {name} is computed by the graph, not an initializer")
         })
     }
 
