@@ -284,17 +284,9 @@ impl DeformSampling {
     }
 
     fn run(&self, dims: SamplingShape, value: &[f32], points: Points) -> Vec<f32> {
-        let SamplingShape {
-            query_batch,
-            queries,
-            heads,
-            head_dim,
-            points: p,
-            loc_dim: c,
-            ..
-        } = dims;
-        let (s, v) = (self.levels(), self.views.len());
-        let mut out = vec![0f32; query_batch * queries * heads * head_dim];
+        let (s, v, p, c) = (self.levels(), self.views.len(), dims.points, dims.loc_dim);
+        let head_dim = dims.head_dim;
+        let mut out = vec![0f32; dims.query_batch * dims.queries * dims.heads * head_dim];
         if out.is_empty() {
             return out;
         }
