@@ -79,9 +79,10 @@ impl Pseudo3dAttn {
     fn load(vb: &Scope, cfg: &Config, points: usize) -> Result<Self> {
         let (d, m, s) = (cfg.d_model, cfg.num_heads, cfg.num_levels);
         let query_proj = Linear::stacked(
+            vb,
             &[
-                (vb.pp("sampling_offsets"), m * s * points * 3),
-                (vb.pp("attention_weights"), m * s * points * VIEWS),
+                ("sampling_offsets", m * s * points * 3),
+                ("attention_weights", m * s * points * VIEWS),
             ],
             d,
         )?;

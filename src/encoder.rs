@@ -43,9 +43,10 @@ impl MsDeformAttn {
     fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
         let (d, m, s, p) = (cfg.d_model, cfg.num_heads, cfg.num_levels, cfg.enc_points);
         let query_proj = Linear::stacked(
+            vb,
             &[
-                (vb.pp("sampling_offsets"), m * s * p * 2),
-                (vb.pp("attention_weights"), m * s * p),
+                ("sampling_offsets", m * s * p * 2),
+                ("attention_weights", m * s * p),
             ],
             d,
         )?;

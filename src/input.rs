@@ -421,7 +421,13 @@ pub(crate) fn decode_array<R: Read>(
 ) -> std::result::Result<(Vec<usize>, Vec<f32>), String> {
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
     check(&shape).map_err(|e| format!("key `{key}` {e}"))?;
-    let item = float_item(&npy, key, stored_size.min(MAX_ARRAY_BYTES))?;
+    let item = float_item(&npy, key, stored_size)?;
+    let bytes = shape.iter().fold(item, |acc, &d| acc * d as u64);
+    if bytes > MAX_ARRAY_BYTES {
+        return Err(format!(
+            "key `{key}` holds {bytes} bytes, more than the {MAX_ARRAY_BYTES} raptr reads whole"
+        ));
+    }
     let data = read_floats(npy, item)
         .map_err(|e| format!("key `{key}`: truncated or corrupt data: {e}"))?;
     Ok((shape, data))

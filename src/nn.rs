@@ -63,24 +63,21 @@ impl Linear {
         })?))
     }
 
-    /// The linears of `scopes`, all reading one input, as one product whose outputs are theirs
-    /// side by side.
-    pub(crate) fn stacked(scopes: &[(Scope<'_>, usize)], d_in: usize) -> Result<Self> {
-        let weights: Vec<Tensor> = scopes
+    /// The linears `vb.{name}` of `parts` (name, outputs), all reading one input, as one product
+    /// whose outputs are theirs side by side.
+    pub(crate) fn stacked(vb: &Scope, parts: &[(&str, usize)], d_in: usize) -> Result<Self> {
+        let weights: Vec<Tensor> = parts
             .iter()
-            .map(|(vb, d_out)| vb.get(&[*d_out, d_in], "weight"))
+            .map(|(name, d_out)| vb.pp(name).get(&[*d_out, d_in], "weight"))
             .collect();
-        let biases: Vec<Tensor> = scopes
+        let biases: Vec<Tensor> = parts
             .iter()
-            .map(|(vb, d_out)| vb.get(&[*d_out], "bias"))
+            .map(|(name, d_out)| vb.pp(name).get(&[*d_out], "bias"))
             .collect();
-        let kernels = scopes
-            .first()
-            .map_or_else(KernelPath::best, |(vb, _)| vb.kernels());
         Self::from_parts(
             &Tensor::cat(&weights, 0)?,
             &Tensor::cat(&biases, 0)?,
-            kernels,
+            vb.kernels(),
         )
     }
 
