@@ -25,8 +25,16 @@ fn main() -> anyhow::Result<()> {
     };
     let estimator = Estimator::load(&weights, &calib)?;
     let maps = raptr::input::read_npz(&input, estimator.model().config())?;
-    let poses = estimator.infer(&maps.hor, &maps.ver, &InferOptions::default())?;
-    for (sample, poses) in poses.iter().enumerate() {
+    let outcomes = estimator.infer(&maps.hor, &maps.ver, &InferOptions::default())?;
+    for (sample, outcome) in outcomes.iter().enumerate() {
+        // A sample fails alone (e.g. a map of NaN); the others keep their poses.
+        let poses = match outcome {
+            Ok(poses) => poses,
+            Err(e) => {
+                println!("sample {sample}: failed: {e}");
+                continue;
+            }
+        };
         println!("sample {sample}: {} people", poses.len());
         for pose in poses {
             let head = &pose.joints[0];

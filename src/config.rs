@@ -47,9 +47,11 @@ impl Preprocess {
         }
     }
 
-    /// Applies the preprocessing in place.
-    pub fn apply(&self, data: &mut [f32]) {
+    /// Applies the preprocessing in place; returns how many values were not finite after the
+    /// log (and so were replaced by the fill).
+    pub fn apply(&self, data: &mut [f32]) -> usize {
         let scale = 1.0 / self.std;
+        let mut non_finite = 0;
         for x in data {
             let mut v = *x;
             if self.log {
@@ -57,9 +59,11 @@ impl Preprocess {
             }
             if !v.is_finite() {
                 v = self.nan_fill;
+                non_finite += 1;
             }
             *x = (v - self.mean) * scale;
         }
+        non_finite
     }
 }
 

@@ -19,6 +19,9 @@ pub enum Error {
     /// An input tensor has the wrong shape or values.
     #[error("input: {0}")]
     Input(String),
+    /// An inference option is out of its range.
+    #[error("options: {0}")]
+    Options(String),
     /// A calibration file is missing a value or has an unusable one.
     #[error("calibration: {0}")]
     Calibration(String),
@@ -37,6 +40,42 @@ pub enum Error {
 
 /// `Result` with raptr's [`Error`].
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// Why one sample has no poses. A failed sample never fails its batch: the batch's other
+/// samples keep their results. Reports carry it as `{"kind": ..., "message": ...}` in place of
+/// the sample's poses (README.md, "Failed samples").
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, thiserror::Error)]
+#[error("{message}")]
+pub struct SampleError {
+    /// What kind of failure, for programs.
+    pub kind: SampleErrorKind,
+    /// What is wrong, for people: names the view, the file or the value.
+    pub message: String,
+}
+
+/// The kinds of [`SampleError`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum SampleErrorKind {
+    /// Too many of a view's values are not finite after the log
+    /// ([`crate::InferOptions::max_non_finite`]).
+    NonFiniteInput,
+    /// The model's output for the sample is not finite.
+    NonFiniteOutput,
+    /// The sample could not be read: a missing or malformed file or label.
+    Unreadable,
+}
+
+impl SampleError {
+    /// A failure of `kind` described by `message`.
+    pub fn new(kind: SampleErrorKind, message: impl Into<String>) -> Self {
+        Self {
+            kind,
+            message: message.into(),
+        }
+    }
+}
 
 /// `Ok` when `path` is a regular file; else the I/O error that names it.
 pub(crate) fn require_file(path: &std::path::Path) -> Result<()> {

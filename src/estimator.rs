@@ -6,9 +6,9 @@ use candle_core::{Device, Tensor};
 use ndarray::Array4;
 use serde::Serialize;
 
-use crate::config::ViewPreprocess;
+use crate::config::{Preprocess, ViewPreprocess};
 use crate::coords::Calibration;
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, SampleError, SampleErrorKind};
 use crate::model::{Model, ModelOutput};
 
 /// Per-call choices of [`Estimator::infer`].
@@ -20,6 +20,10 @@ pub struct InferOptions {
     pub max_people: Option<usize>,
     /// Also report the pose decoder's joints, before the joint decoder.
     pub initial_poses: bool,
+    /// A sample fails ([`SampleErrorKind::NonFiniteInput`]) when more than this fraction of a
+    /// view's values is not finite after the log (a log of 0 or of a negative value counts):
+    /// such a map would reach the model as a near-constant fill and give confident nonsense.
+    pub max_non_finite: f64,
 }
 
 impl Default for InferOptions {
@@ -28,9 +32,32 @@ impl Default for InferOptions {
             threshold: 0.5,
             max_people: None,
             initial_poses: false,
+            max_non_finite: 0.5,
         }
     }
 }
+
+impl InferOptions {
+    /// Checks that the threshold and the non-finite fraction are within [0, 1].
+    pub fn validate(&self) -> Result<()> {
+        if !(self.threshold.is_finite() && (0.0..=1.0).contains(&self.threshold)) {
+            return Err(Error::Options(format!(
+                "threshold {} must be within [0, 1]",
+                self.threshold
+            )));
+        }
+        if !(self.max_non_finite.is_finite() && (0.0..=1.0).contains(&self.max_non_finite)) {
+            return Err(Error::Options(format!(
+                "max_non_finite {} must be within [0, 1]",
+                self.max_non_finite
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One sample's result: its poses, or why it has none.
+pub type SampleOutcome = std::result::Result<Vec<Pose>, SampleError>;
 
 /// One joint in every coordinate system.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -112,14 +139,16 @@ impl Estimator {
     }
 
     /// Raw heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]` -> per sample, the poses above
-    /// the threshold, highest score first. NaN and infinities are replaced as the preprocessing
-    /// says before the model sees them.
+    /// the threshold, highest score first, or the sample's [`SampleError`]. NaN and infinities
+    /// are replaced as the preprocessing says before the model sees them; a view with more of
+    /// them than [`InferOptions::max_non_finite`] fails its sample. The outer error is for the
+    /// whole call (shapes, options, a tensor failure).
     pub fn infer(
         &self,
         hor: &Array4<f32>,
         ver: &Array4<f32>,
         opts: &InferOptions,
-    ) -> Result<Vec<Vec<Pose>>> {
+    ) -> Result<Vec<SampleOutcome>> {
         self.infer_with(hor, ver, &self.preprocess, opts)
     }
 
@@ -131,37 +160,49 @@ impl Estimator {
         ver: &Array4<f32>,
         preprocess: &ViewPreprocess,
         opts: &InferOptions,
-    ) -> Result<Vec<Vec<Pose>>> {
-        let out = self.model.forward(
-            &self.prepare(hor, &preprocess.hor)?,
-            &self.prepare(ver, &preprocess.ver)?,
-        )?;
-        self.poses(&out, opts)
+    ) -> Result<Vec<SampleOutcome>> {
+        opts.validate()?;
+        let (hor_tensor, hor_non_finite) = prepare(hor, &preprocess.hor)?;
+        let (ver_tensor, ver_non_finite) = prepare(ver, &preprocess.ver)?;
+        let out = self.model.forward(&hor_tensor, &ver_tensor)?;
+        let mut outcomes = self.poses(&out, opts)?;
+        let views = [("horizontal", hor_non_finite), ("vertical", ver_non_finite)];
+        for (b, outcome) in outcomes.iter_mut().enumerate() {
+            for (view, fractions) in &views {
+                if fractions[b] > opts.max_non_finite {
+                    *outcome = Err(SampleError::new(
+                        SampleErrorKind::NonFiniteInput,
+                        format!(
+                            "the {view} view has {:.1}% values that are not finite after the \
+                             log (at most {}% allowed)",
+                            100.0 * fractions[b],
+                            100.0 * opts.max_non_finite
+                        ),
+                    ));
+                    break;
+                }
+            }
+        }
+        Ok(outcomes)
     }
 
-    fn prepare(&self, x: &Array4<f32>, pre: &crate::config::Preprocess) -> Result<Tensor> {
-        let mut data: Vec<f32> = x.iter().copied().collect();
-        pre.apply(&mut data);
-        Ok(Tensor::from_vec(data, x.shape(), &Device::Cpu)?)
-    }
-
-    /// Turns model output into reported poses (selection, sorting, coordinates).
-    pub fn poses(&self, out: &ModelOutput, opts: &InferOptions) -> Result<Vec<Vec<Pose>>> {
+    /// Turns model output into reported poses (selection, sorting, coordinates); a sample
+    /// whose output is not finite gets a [`SampleErrorKind::NonFiniteOutput`] error.
+    pub fn poses(&self, out: &ModelOutput, opts: &InferOptions) -> Result<Vec<SampleOutcome>> {
         let joints = to_nested(&out.joints)?;
         let initial = to_nested(&out.initial_joints)?;
         let scores: Vec<Vec<f32>> = out.scores.to_vec2()?;
-        let coordinates = joints.iter().chain(&initial).flatten().flatten().flatten();
-        if !coordinates
-            .chain(scores.iter().flatten())
-            .all(|v| v.is_finite())
-        {
-            return Err(Error::Input(
-                "the model's output is not finite (are the input values far out of range?)".into(),
-            ));
-        }
         let names = &self.model.config().joint_names;
         let mut result = Vec::with_capacity(scores.len());
         for (b, sample_scores) in scores.iter().enumerate() {
+            let coordinates = joints[b].iter().chain(&initial[b]).flatten().flatten();
+            if !coordinates.chain(sample_scores).all(|v| v.is_finite()) {
+                result.push(Err(SampleError::new(
+                    SampleErrorKind::NonFiniteOutput,
+                    "the model's output is not finite (are the input values far out of range?)",
+                )));
+                continue;
+            }
             let mut order: Vec<usize> = (0..sample_scores.len())
                 .filter(|&n| sample_scores[n] >= opts.threshold)
                 .collect();
@@ -184,7 +225,7 @@ impl Estimator {
                         .then(|| self.joints(names, &initial[b][n])),
                 })
                 .collect();
-            result.push(poses);
+            result.push(Ok(poses));
         }
         Ok(result)
     }
@@ -206,6 +247,18 @@ impl Estimator {
             })
             .collect()
     }
+}
+
+/// Preprocesses raw maps `[B, ...]` into the model's input; also returns, per sample, the
+/// fraction of its values that were not finite after the log.
+fn prepare(x: &Array4<f32>, pre: &Preprocess) -> Result<(Tensor, Vec<f64>)> {
+    let mut data: Vec<f32> = x.iter().copied().collect();
+    let per_sample = (data.len() / x.shape()[0].max(1)).max(1);
+    let non_finite = data
+        .chunks_mut(per_sample)
+        .map(|sample| pre.apply(sample) as f64 / per_sample as f64)
+        .collect();
+    Ok((Tensor::from_vec(data, x.shape(), &Device::Cpu)?, non_finite))
 }
 
 /// `[B, N, K, 3]` as nested vectors.

@@ -285,19 +285,124 @@ fn several_files_formats_and_limits() {
     let o = run(&[&common[..], &["--format", "jsonl", "-o", "-"]].concat());
     let text = String::from_utf8(o.stdout).unwrap();
     let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(lines.len(), 5, "a header line and 4 samples");
+    assert_eq!(lines.len(), 6, "a header line, 4 samples and the summary");
+    assert_eq!(
+        serde_json::from_str::<serde_json::Value>(lines[5]).unwrap(),
+        serde_json::json!({"summary": {"samples": 4, "failed": 0}})
+    );
     assert!(
         serde_json::from_str::<serde_json::Value>(lines[0]).unwrap()["header"]["weights"]
             .is_object()
     );
     let o = run(&[&common[..], &["--format", "csv", "-o", "-"]].concat());
     let text = String::from_utf8(o.stdout).unwrap();
-    assert!(text.starts_with("file,index,pose,score,joint,world_x"));
+    assert!(text.starts_with("file,index,pose,query,score,stage,joint,world_x"));
     assert_eq!(
         text.lines().count(),
         1 + 4 * 4 * 5,
         "header + samples x queries x joints"
     );
+}
+
+/// An input of two samples for the tiny model whose second one has a horizontal view of NaN.
+fn input_with_a_nan_sample(path: &Path) {
+    let (hor_size, ver_size) = (4 * 32 * 48, 4 * 32 * 40);
+    let mut hor = values(2 * hor_size, 1);
+    hor[hor_size..].fill(f32::NAN);
+    write_npz(
+        path,
+        &[
+            ("hor", &[2, 4, 32, 48], Data::F32(hor)),
+            ("ver", &[2, 4, 32, 40], Data::F32(values(2 * ver_size, 2))),
+        ],
+        true,
+    );
+}
+
+#[test]
+fn a_failed_sample_stops_the_run_or_with_skip_bad_is_an_entry_with_its_error() {
+    let dir = scratch("failed-sample");
+    let input = dir.join("two.npz");
+    input_with_a_nan_sample(&input);
+    assert_bad(
+        &dir,
+        &input,
+        2,
+        &["two.npz sample 1", "horizontal view", "100.0%"],
+    );
+    let i = input.to_str().unwrap();
+    let skip = |extra: &[&str]| {
+        let w = tiny_weights();
+        let args = [
+            i,
+            "--weights",
+            &w,
+            "--threshold",
+            "0",
+            "--skip-bad",
+            "-o",
+            "-",
+        ];
+        let o = run(&[&args[..], extra].concat());
+        assert!(o.status.success(), "{extra:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains("1 samples failed"), "{}", stderr(&o));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let json: serde_json::Value = serde_json::from_str(&skip(&[])).unwrap();
+    validate_schema(&json);
+    let samples = json["samples"].as_array().unwrap();
+    assert_eq!(samples[0]["poses"].as_array().unwrap().len(), 4);
+    assert!(samples[0].get("error").is_none());
+    assert!(
+        samples[1].get("poses").is_none(),
+        "an error, not an empty list"
+    );
+    assert_eq!(samples[1]["index"], 1);
+    assert_eq!(samples[1]["error"]["kind"], "non_finite_input");
+    let message = samples[1]["error"]["message"].as_str().unwrap();
+    assert!(message.contains("horizontal view"), "{message}");
+    assert_eq!(
+        json["summary"],
+        serde_json::json!({"samples": 2, "failed": 1})
+    );
+
+    let jsonl = skip(&["--format", "jsonl"]);
+    let lines: Vec<serde_json::Value> = jsonl
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4, "header, 2 samples, summary");
+    assert_eq!(lines[2]["error"]["kind"], "non_finite_input");
+    assert_eq!(lines[3]["summary"]["failed"], 1);
+
+    let csv = skip(&["--format", "csv", "--initial-poses"]);
+    let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    let columns = rows[0].len();
+    assert_eq!(columns, 20, "{:?}", rows[0]);
+    assert!(
+        rows.iter().all(|r| r.len() == columns),
+        "every row has every column"
+    );
+    let (good, failed): (Vec<_>, Vec<_>) = rows[1..].iter().partition(|r| r[1] == "0");
+    assert_eq!(
+        good.len(),
+        4 * 5 * 2,
+        "queries x joints x (refined, initial)"
+    );
+    let stage = rows[0].iter().position(|c| *c == "stage").unwrap();
+    assert_eq!(good.iter().filter(|r| r[stage] == "initial").count(), 4 * 5);
+    let query = rows[0].iter().position(|c| *c == "query").unwrap();
+    assert!(good.iter().all(|r| r[query].parse::<usize>().unwrap() < 4));
+    let norm = rows[0].iter().position(|c| *c == "normalized_x").unwrap();
+    assert!(good.iter().all(|r| r[norm].parse::<f64>().is_ok()));
+    assert_eq!(failed.len(), 1);
+    assert_eq!(failed[0][columns - 2], "non_finite_input");
+    assert!(failed[0][columns - 1].contains("horizontal view"));
+
+    // With every value allowed to be non-finite, the NaN view becomes the fill and runs.
+    let json: serde_json::Value =
+        serde_json::from_str(&every_query_to_stdout(&input, &["--max-non-finite", "1"])).unwrap();
+    assert_eq!(json["summary"]["failed"], 0);
 }
 
 /// Runs a bad input and checks the exit code, the message, and that no output is left.
@@ -502,7 +607,12 @@ fn huge_values_are_an_error_not_nan_in_the_output() {
         ],
         true,
     );
-    assert_bad(&dir, &input, 2, &["not finite"]);
+    assert_bad(
+        &dir,
+        &input,
+        2,
+        &["huge.npz sample 0", "output is not finite"],
+    );
 }
 
 #[test]
@@ -518,6 +628,18 @@ fn bad_usage_and_bad_model_files_exit_2() {
         (
             vec![i, "-o", o, "--weights", &w, "--threshold", "1.5"],
             "--threshold 1.5",
+        ),
+        (
+            vec![i, "-o", o, "--weights", &w, "--threshold", "-0.1"],
+            "--threshold -0.1 must be within [0, 1]",
+        ),
+        (
+            vec![i, "-o", o, "--weights", &w, "--max-non-finite", "-0.1"],
+            "--max-non-finite -0.1 must be within [0, 1]",
+        ),
+        (
+            vec![i, "-o", o, "--weights", &w, "--max-non-finite", "NaN"],
+            "--max-non-finite NaN must be within [0, 1]",
         ),
         (
             vec![i, "-o", o, "--weights", &w, "--batch-size", "0"],

@@ -120,6 +120,18 @@ fn labels_as_predictions(dataset: &Path, out: &Path) {
     std::fs::write(out, serde_json::json!({"samples": samples}).to_string()).unwrap();
 }
 
+/// A JSON report rewritten as raptr-infer's JSON lines (`--format jsonl`): the header line, a
+/// line a sample, the summary line.
+fn as_json_lines(report: &Path, out: &Path) {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
+    let samples = json["samples"].as_array().unwrap();
+    let mut lines = vec![serde_json::json!({"header": {}}).to_string()];
+    lines.extend(samples.iter().map(|s| s.to_string()));
+    lines.push(serde_json::json!({"summary": {"samples": samples.len(), "failed": 0}}).to_string());
+    std::fs::write(out, lines.join("\n") + "\n").unwrap();
+}
+
 #[test]
 fn labels_fed_back_as_predictions_give_zero_error() {
     let dir = scratch("zero");
@@ -144,6 +156,41 @@ fn labels_fed_back_as_predictions_give_zero_error() {
     assert_eq!(r["pixel_error"]["sum"], 0.0);
     let oks = r["oks"]["sum"].as_f64().unwrap() / r["oks"]["count"].as_f64().unwrap();
     assert!((oks - 1.0).abs() < 1e-12, "OKS {oks}");
+
+    // The same predictions as JSON lines give the same report.
+    let lines = dir.join("preds.jsonl");
+    as_json_lines(&preds, &lines);
+    let from_lines = dir.join("r-lines.json");
+    let eval = |preds: &Path, out: &Path, extra: &[&str]| {
+        let args = [
+            "eval",
+            data.to_str().unwrap(),
+            "-q",
+            "--predictions",
+            preds.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ];
+        run(&[&args[..], extra].concat())
+    };
+    assert!(eval(&lines, &from_lines, &[]).status.success());
+    assert_eq!(report(&from_lines)["report"], report(&json)["report"]);
+
+    // A sample that failed at inference fails the evaluation, or is left out with --skip-bad.
+    let mut failed: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&preds).unwrap()).unwrap();
+    let entry = &mut failed["samples"][1];
+    entry.as_object_mut().unwrap().remove("poses");
+    entry["error"] = serde_json::json!({"kind": "non_finite_input", "message": "the horizontal view has 100.0% ..."});
+    std::fs::write(&preds, failed.to_string()).unwrap();
+    let o = eval(&preds, &dir.join("r-failed.json"), &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("00001.npz"));
+    let o = eval(&preds, &dir.join("r-failed.json"), &["--skip-bad"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&dir.join("r-failed.json"));
+    assert_eq!(r["report"]["frames"], SAMPLES - 1);
+    assert_eq!(r["failed"][0]["error"]["kind"], "non_finite_input");
 }
 
 #[test]
@@ -205,7 +252,11 @@ fn malformed_samples_are_reported_by_path() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("skipping"));
     let r = report(&json);
     assert_eq!(r["report"]["frames"], SAMPLES - 1);
-    assert!(r["skipped"][0].as_str().unwrap().contains("00002.npz"));
+    assert!(r["failed"][0]["sample"]
+        .as_str()
+        .unwrap()
+        .contains("00002.npz"));
+    assert_eq!(r["failed"][0]["error"]["kind"], "unreadable");
 }
 
 /// An MMVR-layout dataset holding the real frame, as `P1/d5s2/000/00383_*.npz`.

@@ -106,11 +106,13 @@ fn world_error(name: &str, model: Model) -> (f64, f64) {
         threshold: 0.0,
         max_people: None,
         initial_poses: true,
+        ..Default::default()
     };
     let want = &g["world_joints"];
     let want_px = &g["image_joints"];
     let (mut err, mut px_err): (f64, f64) = (0.0, 0.0);
-    for (b, poses) in est.poses(&out, &opts).unwrap().iter().enumerate() {
+    for (b, outcome) in est.poses(&out, &opts).unwrap().iter().enumerate() {
+        let poses = outcome.as_ref().expect("finite output for every sample");
         assert_eq!(
             poses.len(),
             want.shape()[1],

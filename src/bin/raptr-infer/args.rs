@@ -105,9 +105,27 @@ pub struct ModelArgs {
     /// model's, e.g. another recording day's statistics.
     #[arg(long, value_name = "FILE")]
     pub preprocess: Option<PathBuf>,
-    /// Report poses with score >= this.
-    #[arg(long, default_value_t = 0.5, value_name = "SCORE")]
+    /// Report poses with score >= this, within [0, 1].
+    #[arg(
+        long,
+        default_value_t = 0.5,
+        value_name = "SCORE",
+        allow_negative_numbers = true
+    )]
     pub threshold: f32,
+    /// A sample fails when more than this fraction of a view's values is not finite after the
+    /// log (NaN, infinity, a log of 0 or of a negative value), within [0, 1].
+    #[arg(
+        long,
+        default_value_t = 0.5,
+        value_name = "FRACTION",
+        allow_negative_numbers = true
+    )]
+    pub max_non_finite: f64,
+    /// Report a failed sample (unreadable, non-finite) with its error and go on; without it the
+    /// first failed sample stops the run (exit 2) and no output is written.
+    #[arg(long)]
+    pub skip_bad: bool,
     /// Report at most this many poses per sample (highest scores first).
     #[arg(long, value_name = "N")]
     pub max_people: Option<usize>,
@@ -165,9 +183,6 @@ pub struct EvalArgs {
     /// Write the JSON report here (sums and counts, mergeable with eval-merge).
     #[arg(short, long, value_name = "FILE")]
     pub output: Option<PathBuf>,
-    /// Report a malformed sample and go on (default: stop at the first one, exit 2).
-    #[arg(long)]
-    pub skip_bad: bool,
     /// Keep only the MMVR segments or HIBER sequences listed in this file (one path relative to
     /// DATASET per line; `#` starts a comment), e.g. an official split.
     #[arg(long, value_name = "FILE")]
@@ -206,6 +221,7 @@ pub struct Settings {
     pub format: Format,
     pub batch_size: usize,
     pub options: InferOptions,
+    pub skip_bad: bool,
     pub quiet: bool,
     pub estimator: Estimator,
     pub weights: WeightsInfo,
@@ -291,11 +307,22 @@ pub fn load_calibration(path: Option<&Path>) -> Result<Calibration, Failure> {
 impl ModelArgs {
     /// Checks the flags, sets the thread count, loads the model, calibration and preprocessing.
     pub fn load(&self) -> Result<(Estimator, InferOptions, WeightsInfo), Failure> {
-        if !(self.threshold.is_finite() && (0.0..=1.0).contains(&self.threshold)) {
-            return Err(usage(format!(
-                "--threshold {} must be within [0, 1]",
-                self.threshold
-            )));
+        let in_unit_range = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
+        for (flag, shown, ok) in [
+            (
+                "--threshold",
+                self.threshold.to_string(),
+                in_unit_range(self.threshold.into()),
+            ),
+            (
+                "--max-non-finite",
+                self.max_non_finite.to_string(),
+                in_unit_range(self.max_non_finite),
+            ),
+        ] {
+            if !ok {
+                return Err(usage(format!("{flag} {shown} must be within [0, 1]")));
+            }
         }
         if self.batch_size == 0 {
             return Err(usage("--batch-size must be at least 1".into()));
@@ -333,6 +360,7 @@ impl ModelArgs {
             threshold: self.threshold,
             max_people: self.max_people,
             initial_poses: false,
+            max_non_finite: self.max_non_finite,
         };
         Ok((estimator, options, weights))
     }
@@ -351,6 +379,7 @@ impl Settings {
             format: args.format,
             batch_size: args.model.batch_size,
             options,
+            skip_bad: args.model.skip_bad,
             quiet: args.model.quiet,
             estimator,
             weights,

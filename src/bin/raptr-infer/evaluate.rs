@@ -8,6 +8,7 @@ use raptr::dataset::{write_sample, DatasetInfo, SampleRef, Source, FORMAT};
 use raptr::eval::{EvalReport, Labels, Prediction};
 use raptr::input::Heatmaps;
 use raptr::synth::SceneSpec;
+use raptr::{SampleError, SampleErrorKind};
 use serde::{Deserialize, Serialize};
 
 use crate::args::{
@@ -27,10 +28,24 @@ pub struct EvalOutput {
     pub predictions: Option<String>,
     /// The shards covered (`"i/n"`), `["0/1"]` for a whole run.
     pub shards: Vec<String>,
-    /// Samples skipped as malformed (with --skip-bad), each `path: reason`.
-    pub skipped: Vec<String>,
+    /// Samples that failed and were left out (with --skip-bad).
+    pub failed: Vec<FailedSample>,
     /// The metrics, as sums and counts.
     pub report: EvalReport,
+}
+
+/// A dataset sample left out of the metrics, and why.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct FailedSample {
+    /// The sample's name in the dataset.
+    pub sample: String,
+    /// Its error, as in inference reports.
+    pub error: SampleError,
+}
+
+/// A sample that could not be read.
+fn unreadable(e: raptr::Error) -> SampleError {
+    SampleError::new(SampleErrorKind::Unreadable, e.to_string())
 }
 
 fn bad(error: impl Into<anyhow::Error>) -> Failure {
@@ -152,19 +167,45 @@ fn parse_shard(s: &str) -> Result<(usize, usize), Failure> {
     }
 }
 
+/// A saved sample's predictions, or the error it failed with.
+type SavedOutcome = Result<Vec<Prediction>, SampleError>;
+
+/// The sample entries of a raptr-infer report, JSON (`{..., "samples": [...]}`) or JSON lines
+/// (a `{"header": ...}` line, then one sample a line).
+fn report_samples(text: &str) -> Result<Vec<serde_json::Value>, String> {
+    if let Ok(json) = serde_json::from_str::<serde_json::Value>(text) {
+        return json["samples"]
+            .as_array()
+            .cloned()
+            .ok_or_else(|| "no `samples` array".into());
+    }
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let first: serde_json::Value = serde_json::from_str(lines.next().unwrap_or(""))
+        .map_err(|e| format!("neither a JSON report nor JSON lines: {e}"))?;
+    if first.get("header").is_none() {
+        return Err("a JSON-lines report starts with its `header` line".into());
+    }
+    let mut samples = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let value: serde_json::Value =
+            serde_json::from_str(line).map_err(|e| format!("line {}: {e}", n + 2))?;
+        if value.get("summary").is_none() {
+            samples.push(value);
+        }
+    }
+    Ok(samples)
+}
+
 /// Saved predictions by dataset sample index (from the sample file's name, `NNNNN.npz`).
-fn read_predictions(path: &Path) -> Result<HashMap<usize, Vec<Prediction>>, Failure> {
+fn read_predictions(path: &Path) -> Result<HashMap<usize, SavedOutcome>, Failure> {
     let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
         path: path.to_path_buf(),
         source,
     })?;
     let fail = |m: String| usage(format!("--predictions {}: {m}", path.display()));
-    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
-    let samples = json["samples"]
-        .as_array()
-        .ok_or_else(|| fail("no `samples` array".into()))?;
+    let samples = report_samples(&text).map_err(fail)?;
     let mut out = HashMap::new();
-    for s in samples {
+    for s in &samples {
         let file = s["file"]
             .as_str()
             .ok_or_else(|| fail("a sample without `file`".into()))?;
@@ -175,6 +216,12 @@ fn read_predictions(path: &Path) -> Result<HashMap<usize, Vec<Prediction>>, Fail
         let index: usize = stem
             .parse()
             .map_err(|_| fail(format!("{file}: not a dataset sample name (NNNNN.npz)")))?;
+        if let Some(error) = s.get("error") {
+            let error: SampleError = serde_json::from_value(error.clone())
+                .map_err(|e| fail(format!("{file}: a malformed `error`: {e}")))?;
+            out.insert(index, Err(error));
+            continue;
+        }
         let poses = s["poses"]
             .as_array()
             .ok_or_else(|| fail(format!("{file}: no `poses`")))?;
@@ -206,7 +253,7 @@ fn read_predictions(path: &Path) -> Result<HashMap<usize, Vec<Prediction>>, Fail
             })
             .collect::<Result<Vec<_>, &str>>()
             .map_err(|e| fail(format!("{file}: {e}")))?;
-        out.insert(index, preds);
+        out.insert(index, Ok(preds));
     }
     Ok(out)
 }
@@ -227,14 +274,17 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         .filter(|(i, _)| i % shards == shard)
         .map(|(_, s)| s)
         .collect();
-    let mut skipped = Vec::new();
-    let mut skip_or_fail = |name: &str, err: raptr::Error| -> Result<(), Failure> {
-        if args.skip_bad {
-            eprintln!("raptr-infer: skipping {name}: {err:#}");
-            skipped.push(format!("{name}: {err}"));
+    let mut failed = Vec::new();
+    let mut skip_or_fail = |name: &str, error: SampleError| -> Result<(), Failure> {
+        if args.model.skip_bad {
+            eprintln!("raptr-infer: skipping {name}: {error}");
+            failed.push(FailedSample {
+                sample: name.into(),
+                error,
+            });
             Ok(())
         } else {
-            Err(err.into())
+            Err(bad(anyhow::anyhow!("{name}: {error}")))
         }
     };
     let (weights, predictions) = match &args.predictions {
@@ -283,25 +333,24 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                         unreachable!("checked above")
                     };
                     let index = s.position();
-                    match d.labels(index) {
-                        Ok(labels) => {
-                            let preds = saved.get(&index).ok_or_else(|| {
-                                usage(format!("--predictions has no entry for {}", s.name))
-                            })?;
-                            report.add_frame(preds, &labels);
-                        }
-                        Err(e) => skip_or_fail(&s.name, e)?,
+                    let saved = saved.get(&index).ok_or_else(|| {
+                        usage(format!("--predictions has no entry for {}", s.name))
+                    })?;
+                    match (d.labels(index), saved) {
+                        (Ok(labels), Ok(preds)) => report.add_frame(preds, &labels),
+                        (Err(e), _) => skip_or_fail(&s.name, unreadable(e))?,
+                        (_, Err(e)) => skip_or_fail(&s.name, e.clone())?,
                     }
                 }
             }
             (Some((estimator, options, _)), None) => {
                 let cfg = estimator.model().config();
                 // Samples of one recording day share a forward pass (they share the preprocessing).
-                let mut loaded: Vec<(Option<u32>, Heatmaps, Labels)> = Vec::new();
+                let mut loaded: Vec<(Option<u32>, Heatmaps, Labels, &str)> = Vec::new();
                 for s in chunk {
                     match source.load(s, cfg, &calib) {
-                        Ok((maps, labels)) => loaded.push((s.day, maps, labels)),
-                        Err(e) => skip_or_fail(&s.name, e)?,
+                        Ok((maps, labels)) => loaded.push((s.day, maps, labels, &s.name)),
+                        Err(e) => skip_or_fail(&s.name, unreadable(e))?,
                     }
                 }
                 let mut start = 0;
@@ -319,9 +368,16 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                         &group.iter().map(|g| g.1.ver.view()).collect::<Vec<_>>(),
                     )
                     .map_err(bad)?;
-                    let poses =
+                    let outcomes =
                         estimator.infer_with(&hor, &ver, cfg.preprocess_for_day(day), options)?;
-                    for ((_, _, labels), poses) in group.iter().zip(poses) {
+                    for ((_, _, labels, name), outcome) in group.iter().zip(outcomes) {
+                        let poses = match outcome {
+                            Ok(poses) => poses,
+                            Err(e) => {
+                                skip_or_fail(name, e)?;
+                                continue;
+                            }
+                        };
                         let preds: Vec<Prediction> = poses
                             .into_iter()
                             .map(|p| Prediction {
@@ -344,7 +400,7 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         weights: weights.map(|w| w.2),
         predictions: args.predictions.map(|p| p.display().to_string()),
         shards: vec![format!("{shard}/{shards}")],
-        skipped,
+        failed,
         report,
     };
     finish(&out, args.output.as_deref())
@@ -357,11 +413,12 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
     }
     write_atomic(Path::new("-"), |w| {
         write!(w, "{}", out.report.markdown())?;
-        if !out.skipped.is_empty() {
+        if !out.failed.is_empty() {
             writeln!(
                 w,
-                "\n{} samples skipped as malformed (listed in the JSON report)",
-                out.skipped.len()
+                "\n{} samples failed and were left out (listed with their errors in the JSON \
+                 report)",
+                out.failed.len()
             )?;
         }
         Ok(())
@@ -401,7 +458,7 @@ pub fn merge(args: MergeArgs) -> Result<(), Failure> {
                     .merge(&part.report)
                     .map_err(|e| usage(format!("{}: {e}", path.display())))?;
                 m.shards.extend(part.shards);
-                m.skipped.extend(part.skipped);
+                m.failed.extend(part.failed);
             }
         }
     }

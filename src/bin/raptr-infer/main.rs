@@ -11,7 +11,7 @@ use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use args::{Cli, Command, Settings};
-use output::{ReportWriter, SampleResult};
+use output::ReportWriter;
 use raptr::input::HeatmapReader;
 
 /// Exit code for bad usage or bad input (clap uses it for usage errors too).
@@ -72,10 +72,12 @@ fn run(cli: Cli) -> Result<(), Failure> {
 
 fn infer(settings: Settings) -> Result<(), Failure> {
     let header = output::Header::new(&settings);
+    let mut failed = 0;
     output::write_atomic(&settings.output, |out| {
         let mut report = ReportWriter::start(out, settings.format, &header)?;
         infer_into(&settings, &mut report)?;
-        report.finish()
+        failed = report.finish()?;
+        Ok(())
     })
     .map_err(|error| {
         let internal = matches!(error.downcast_ref(), Some(raptr::Error::Tensor(_)));
@@ -87,11 +89,16 @@ fn infer(settings: Settings) -> Result<(), Failure> {
             },
             error,
         }
-    })
+    })?;
+    if failed > 0 {
+        eprintln!("raptr-infer: {failed} samples failed; the report gives each one's error");
+    }
+    Ok(())
 }
 
 /// Runs every input file batch by batch (memory follows the batch, not the file) and writes
-/// each sample's poses as they come.
+/// each sample's poses as they come. A failed sample stops the run, or with --skip-bad is
+/// written with its error.
 fn infer_into(settings: &Settings, report: &mut ReportWriter) -> anyhow::Result<()> {
     let estimator = &settings.estimator;
     let progress = progress_bar(settings.inputs.len(), settings.quiet, "files");
@@ -99,13 +106,12 @@ fn infer_into(settings: &Settings, report: &mut ReportWriter) -> anyhow::Result<
         let mut reader = HeatmapReader::open(path, estimator.model().config())?;
         let mut index = 0;
         while let Some(batch) = reader.next_batch(settings.batch_size)? {
-            let poses = estimator.infer(&batch.hor, &batch.ver, &settings.options)?;
-            for poses in poses {
-                report.sample(&SampleResult {
-                    file: path.display().to_string(),
-                    index,
-                    poses,
-                })?;
+            let file = path.display().to_string();
+            for outcome in estimator.infer(&batch.hor, &batch.ver, &settings.options)? {
+                if let Err(e) = &outcome {
+                    anyhow::ensure!(settings.skip_bad, "{file} sample {index}: {e}");
+                }
+                report.sample(&file, index, &outcome)?;
                 index += 1;
             }
         }

@@ -9,20 +9,31 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use raptr::config::{Config, ViewPreprocess};
 use raptr::coords::Calibration;
-use raptr::Pose;
+use raptr::{Joint, Pose, SampleError, SampleOutcome};
 use serde::Serialize;
 
 use crate::args::{Format, Settings, WeightsInfo};
 
-/// The poses of one input sample.
+/// One input sample's entry: its poses, or its error (never both).
 #[derive(Debug, Serialize)]
-pub struct SampleResult {
+struct SampleEntry<'a> {
     /// The input file.
-    pub file: String,
+    file: &'a str,
     /// Index of the sample inside the file.
-    pub index: usize,
+    index: usize,
     /// Poses above the threshold, highest score first.
-    pub poses: Vec<Pose>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    poses: Option<&'a [Pose]>,
+    /// Why the sample has no poses (with --skip-bad).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<&'a SampleError>,
+}
+
+/// How many samples a report holds, and how many of them failed.
+#[derive(Debug, Default, Serialize)]
+struct Summary {
+    samples: usize,
+    failed: usize,
 }
 
 /// What a run used: enough to reproduce it.
@@ -56,13 +67,18 @@ impl Header {
 }
 
 /// Writes a report as its samples come: the header first, then each sample, so that memory
-/// does not grow with the number of samples. JSON is `{header fields, "samples": [...]}` (the
-/// schema's document), JSON lines `{"header": ...}` then one sample a line, CSV one row a joint.
+/// does not grow with the number of samples. JSON is `{header fields, "samples": [...],
+/// "summary": {...}}` (the schema's document), JSON lines `{"header": ...}`, one sample a line,
+/// then `{"summary": ...}`; CSV one row a joint, and one row for a failed sample.
 pub struct ReportWriter<'a> {
     out: &'a mut dyn Write,
     format: Format,
-    samples: usize,
+    summary: Summary,
 }
+
+/// The CSV columns, in order.
+const CSV_COLUMNS: &str = "file,index,pose,query,score,stage,joint,world_x,world_y,world_z,\
+radar_x,radar_y,radar_z,normalized_x,normalized_y,normalized_z,pixel_u,pixel_v,error_kind,error";
 
 impl<'a> ReportWriter<'a> {
     /// Writes the header (or the CSV column names).
@@ -77,63 +93,100 @@ impl<'a> ReportWriter<'a> {
                 serde_json::to_writer(&mut *out, &serde_json::json!({ "header": header }))?;
                 writeln!(out)?;
             }
-            Format::Csv => writeln!(
-                out,
-                "file,index,pose,score,joint,world_x,world_y,world_z,radar_x,radar_y,radar_z,pixel_u,pixel_v"
-            )?,
+            Format::Csv => writeln!(out, "{CSV_COLUMNS}")?,
         }
         Ok(Self {
             out,
             format,
-            samples: 0,
+            summary: Summary::default(),
         })
     }
 
-    /// Writes one sample.
-    pub fn sample(&mut self, s: &SampleResult) -> anyhow::Result<()> {
+    /// Writes sample `index` of `file`: its poses or its error.
+    pub fn sample(
+        &mut self,
+        file: &str,
+        index: usize,
+        outcome: &SampleOutcome,
+    ) -> anyhow::Result<()> {
+        let entry = SampleEntry {
+            file,
+            index,
+            poses: outcome.as_deref().ok(),
+            error: outcome.as_ref().err(),
+        };
         let out = &mut *self.out;
         match self.format {
             Format::Json => {
-                let separator = if self.samples == 0 { "" } else { "," };
-                let text = serde_json::to_string_pretty(s)?.replace('\n', "\n    ");
+                let separator = if self.summary.samples == 0 { "" } else { "," };
+                let text = serde_json::to_string_pretty(&entry)?.replace('\n', "\n    ");
                 write!(out, "{separator}\n    {text}")?;
             }
             Format::Jsonl => {
-                serde_json::to_writer(&mut *out, s)?;
+                serde_json::to_writer(&mut *out, &entry)?;
                 writeln!(out)?;
             }
-            Format::Csv => {
-                for (p, pose) in s.poses.iter().enumerate() {
-                    for j in &pose.joints {
-                        let [wx, wy, wz] = j.world;
-                        let [rx, ry, rz] = j.radar;
-                        let (u, v) = j.pixel.map_or((String::new(), String::new()), |[u, v]| {
-                            (u.to_string(), v.to_string())
-                        });
-                        writeln!(
-                            out,
-                            "{},{},{p},{},{},{wx},{wy},{wz},{rx},{ry},{rz},{u},{v}",
-                            csv_field(&s.file),
-                            s.index,
-                            pose.score,
-                            j.name
-                        )?;
-                    }
-                }
-            }
+            Format::Csv => write_csv_rows(out, &entry)?,
         }
-        self.samples += 1;
+        self.summary.samples += 1;
+        self.summary.failed += usize::from(outcome.is_err());
         Ok(())
     }
 
-    /// Closes the document.
-    pub fn finish(self) -> anyhow::Result<()> {
-        if self.format == Format::Json {
-            let close = if self.samples == 0 { "]" } else { "\n  ]" };
-            writeln!(self.out, "{close}\n}}")?;
+    /// Closes the document with its summary; returns how many samples failed.
+    pub fn finish(self) -> anyhow::Result<usize> {
+        let summary = serde_json::to_string(&self.summary)?;
+        match self.format {
+            Format::Json => {
+                let close = if self.summary.samples == 0 {
+                    "]"
+                } else {
+                    "\n  ]"
+                };
+                writeln!(self.out, "{close},\n  \"summary\": {summary}\n}}")?;
+            }
+            Format::Jsonl => writeln!(self.out, "{{\"summary\":{summary}}}")?,
+            Format::Csv => {}
         }
-        Ok(())
+        Ok(self.summary.failed)
     }
+}
+
+/// A sample's CSV rows: one a joint of every pose (its refined joints, then its initial ones
+/// when asked for), or one row with the error.
+fn write_csv_rows(out: &mut dyn Write, entry: &SampleEntry) -> std::io::Result<()> {
+    let sample = format!("{},{}", csv_field(entry.file), entry.index);
+    if let Some(e) = entry.error {
+        let kind = serde_json::to_value(e.kind).expect("a kind serialises");
+        let kind = kind.as_str().unwrap_or_default();
+        let empty = ",".repeat(16);
+        return writeln!(out, "{sample}{empty},{kind},{}", csv_field(&e.message));
+    }
+    for (p, pose) in entry.poses.unwrap_or_default().iter().enumerate() {
+        let stages = [
+            ("refined", Some(&pose.joints)),
+            ("initial", pose.initial_joints.as_ref()),
+        ];
+        for (stage, joints) in stages {
+            for j in joints.into_iter().flatten() {
+                let pose_columns = format!("{p},{},{},{stage}", pose.query, pose.score);
+                writeln!(out, "{sample},{pose_columns},{},,", joint_columns(j))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A joint's CSV columns from `joint` to `pixel_v`.
+fn joint_columns(j: &Joint) -> String {
+    let [wx, wy, wz] = j.world;
+    let [rx, ry, rz] = j.radar;
+    let [nx, ny, nz] = j.normalized;
+    let (u, v) = j.pixel.map_or((String::new(), String::new()), |[u, v]| {
+        (u.to_string(), v.to_string())
+    });
+    let name = csv_field(&j.name);
+    format!("{name},{wx},{wy},{wz},{rx},{ry},{rz},{nx},{ny},{nz},{u},{v}")
 }
 
 /// Quotes a CSV field when it holds a comma, quote or newline.

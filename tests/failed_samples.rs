@@ -1,0 +1,179 @@
+//! A failed sample fails alone: the library's per-sample errors (`SampleError`), their limits,
+//! and the batch's other samples, which keep exactly the results they have without it.
+
+use std::path::Path;
+
+use ndarray::{s, Array4};
+use raptr::config::{Preprocess, ViewPreprocess};
+use raptr::{Error, Estimator, InferOptions, SampleErrorKind, SampleOutcome};
+
+fn estimator() -> Estimator {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    Estimator::load(
+        &root.join("weights/fixtures/tiny/model.safetensors"),
+        &root.join("weights/fixtures/calib.json"),
+    )
+    .unwrap()
+}
+
+/// The tiny model's estimator with a logarithm in both views' preprocessing.
+fn estimator_with_log() -> Estimator {
+    let log = Preprocess {
+        log: true,
+        nan_fill: 0.0,
+        mean: 0.5,
+        std: 0.3,
+    };
+    estimator().with_preprocess(ViewPreprocess {
+        hor: log.clone(),
+        ver: log,
+    })
+}
+
+/// `b` samples of positive, varied raw power for the tiny model (`[B, 4, 32, 48]`, `[B, 4, 32, 40]`).
+fn maps(b: usize) -> (Array4<f32>, Array4<f32>) {
+    let value = |(i, t, d, l): (usize, usize, usize, usize)| {
+        1.0 + ((i * 7 + t * 5 + d * 3 + l) % 13) as f32 / 10.0
+    };
+    (
+        Array4::from_shape_fn((b, 4, 32, 48), value),
+        Array4::from_shape_fn((b, 4, 32, 40), value),
+    )
+}
+
+fn every_query() -> InferOptions {
+    InferOptions {
+        threshold: 0.0,
+        ..Default::default()
+    }
+}
+
+fn error_kind(o: &SampleOutcome) -> Option<SampleErrorKind> {
+    o.as_ref().err().map(|e| e.kind)
+}
+
+#[test]
+fn a_non_finite_view_fails_its_sample_and_no_other() {
+    let est = estimator();
+    let (clean_hor, ver) = maps(3);
+    let clean = est.infer(&clean_hor, &ver, &every_query()).unwrap();
+    assert!(clean.iter().all(|o| o.as_ref().is_ok_and(|p| p.len() == 4)));
+
+    let mut hor = clean_hor.clone();
+    hor.slice_mut(s![1, .., .., ..]).fill(f32::NAN);
+    let outcomes = est.infer(&hor, &ver, &every_query()).unwrap();
+    let e = outcomes[1].as_ref().unwrap_err();
+    assert_eq!(e.kind, SampleErrorKind::NonFiniteInput);
+    assert!(
+        e.message.contains("horizontal") && e.message.contains("100.0%"),
+        "{e}"
+    );
+    // Bit-identical to the clean batch: the failed sample changes nothing in the others.
+    assert_eq!(outcomes[0], clean[0]);
+    assert_eq!(outcomes[2], clean[2]);
+
+    // A view whose values overflow the model (f32 max) fails its sample at the output.
+    let mut huge = clean_hor.clone();
+    huge.slice_mut(s![2, .., .., ..]).fill(3.0e38);
+    let outcomes = est.infer(&huge, &ver, &every_query()).unwrap();
+    assert_eq!(
+        error_kind(&outcomes[2]),
+        Some(SampleErrorKind::NonFiniteOutput)
+    );
+    assert_eq!(outcomes[0], clean[0]);
+    assert_eq!(outcomes[1], clean[1]);
+}
+
+#[test]
+fn zeros_negatives_and_infinities_count_after_the_log() {
+    let est = estimator_with_log();
+    let (hor, clean_ver) = maps(2);
+    let per_sample = 4 * 32 * 40;
+    // Sample 0: 40% of the vertical view is 0, -1 or +inf (every one non-finite after the log).
+    let mut ver = clean_ver.clone();
+    let bad = [0.0, -1.0, f32::INFINITY];
+    for (n, v) in ver
+        .slice_mut(s![0, .., .., ..])
+        .iter_mut()
+        .take(per_sample * 2 / 5)
+        .enumerate()
+    {
+        *v = bad[n % 3];
+    }
+    let lenient = est.infer(&hor, &ver, &every_query()).unwrap();
+    assert!(lenient[0].is_ok(), "40% is within the default 50%");
+    let strict = InferOptions {
+        max_non_finite: 0.3,
+        ..every_query()
+    };
+    let outcomes = est.infer(&hor, &ver, &strict).unwrap();
+    let e = outcomes[0].as_ref().unwrap_err();
+    assert_eq!(e.kind, SampleErrorKind::NonFiniteInput);
+    assert!(
+        e.message.contains("vertical") && e.message.contains("40.0%"),
+        "{e}"
+    );
+    assert!(e.message.contains("30%"), "names the limit: {e}");
+    assert!(outcomes[1].is_ok());
+    assert_eq!(
+        outcomes[1],
+        est.infer(&hor, &clean_ver, &strict).unwrap()[1]
+    );
+}
+
+#[test]
+fn exactly_the_limit_passes_and_one_more_value_fails() {
+    let est = estimator_with_log();
+    let (mut hor, ver) = maps(1);
+    let half = hor.len() / 2;
+    hor.iter_mut().take(half).for_each(|v| *v = 0.0);
+    let outcomes = est.infer(&hor, &ver, &every_query()).unwrap();
+    assert!(outcomes[0].is_ok(), "exactly 50% is allowed");
+    hor.iter_mut().nth(half).map(|v| *v = 0.0).unwrap();
+    let outcomes = est.infer(&hor, &ver, &every_query()).unwrap();
+    assert_eq!(
+        error_kind(&outcomes[0]),
+        Some(SampleErrorKind::NonFiniteInput)
+    );
+}
+
+#[test]
+fn options_out_of_range_fail_the_call() {
+    let est = estimator();
+    let (hor, ver) = maps(1);
+    for opts in [
+        InferOptions {
+            threshold: -0.1,
+            ..Default::default()
+        },
+        InferOptions {
+            threshold: f32::NAN,
+            ..Default::default()
+        },
+        InferOptions {
+            max_non_finite: 1.5,
+            ..Default::default()
+        },
+    ] {
+        let e = est.infer(&hor, &ver, &opts).unwrap_err();
+        assert!(matches!(e, Error::Options(_)), "{e}");
+        assert!(e.to_string().contains("within [0, 1]"), "{e}");
+    }
+}
+
+#[test]
+fn sample_errors_serialise_as_kind_and_message() {
+    let est = estimator();
+    let (mut hor, ver) = maps(1);
+    hor.fill(f32::NAN);
+    let e = est
+        .infer(&hor, &ver, &every_query())
+        .unwrap()
+        .remove(0)
+        .unwrap_err();
+    let json = serde_json::to_value(&e).unwrap();
+    assert_eq!(json["kind"], "non_finite_input");
+    assert_eq!(json["message"], e.message);
+    let back: raptr::SampleError = serde_json::from_value(json).unwrap();
+    assert_eq!(back, e);
+}
