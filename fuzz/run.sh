@@ -17,8 +17,9 @@ declare -A seeds=(
     [onnx]="$repo/weights/fixtures/tiny/model-folded.onnx"
     [json_files]="$repo/weights/fixtures/calib.json"
     [datasets]="$repo/weights/fixtures/mmvr-sample/00383_bbox.npz $repo/weights/fixtures/mmvr-sample/00383_pose.npz"
+    [radar]="$repo/weights/radar/iwr1843.json $repo/weights/fixtures/radar/two-lane.json"
 )
-for target in ${TARGETS:-npz_input safetensors raptr_config onnx json_files datasets}; do
+for target in ${TARGETS:-npz_input safetensors raptr_config onnx json_files datasets radar}; do
     mkdir -p "corpus/$target"
     for seed in ${seeds[$target]}; do
         if [ -d "$seed" ]; then cp "$seed"/* "corpus/$target/" 2>/dev/null || true; else cp "$seed" "corpus/$target/"; fi

@@ -117,6 +117,33 @@ pub struct Axes {
     pub z: AxisRange,
 }
 
+impl Axes {
+    /// MMVR's heatmaps: depth rows from 8 m (row 0) to 0, azimuth x in [-1, 4] m, elevation y
+    /// in [-2, 3] m.
+    pub const MMVR: Axes = Axes {
+        x: AxisRange(-1.0, 4.0),
+        y: AxisRange(-2.0, 3.0),
+        z: AxisRange(8.0, 0.0),
+    };
+    /// HIBER's heatmaps: cells of 5 cm, 160 depth rows with the radar at row 160 (depth 8 m at
+    /// row 0 down to 0), 200 lateral columns centred on the radar (x and y in [-5, 5] m).
+    pub const HIBER: Axes = Axes {
+        x: AxisRange(-5.0, 5.0),
+        y: AxisRange(-5.0, 5.0),
+        z: AxisRange(8.0, 0.0),
+    };
+
+    /// A dataset's axes and its maps' `[rows, columns]` (both views alike): `mmvr` (256 x 128)
+    /// or `hiber` (160 x 200).
+    pub fn preset(name: &str) -> Option<(Axes, [usize; 2])> {
+        match name {
+            "mmvr" => Some((Self::MMVR, [256, 128])),
+            "hiber" => Some((Self::HIBER, [160, 200])),
+            _ => None,
+        }
+    }
+}
+
 /// Everything needed to turn normalised joints into world metres and image pixels.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Calibration {

@@ -28,6 +28,15 @@ use npyz::npz::NpzArchive;
 use crate::coords::Calibration;
 use crate::error::{require_file, Error, Result};
 
+/// The positions stacked into the sample of position `index`: the `t` positions ending at it,
+/// each one before the start of the recording replaced by `index` itself (RETR's rule: with
+/// `t = 4`, position 1 stacks `[1, 1, 0, 1]`).
+pub fn stacked_positions(index: usize, t: usize) -> Vec<usize> {
+    (0..t)
+        .map(|k| index.checked_sub(t - 1 - k).unwrap_or(index))
+        .collect()
+}
+
 /// The labels and heatmaps of one MMVR frame.
 #[derive(Clone, Debug)]
 pub struct MmvrFrame {
@@ -99,12 +108,9 @@ impl MmvrSegment {
                 self.frames.len()
             )));
         }
-        Ok((0..t)
-            .map(|k| {
-                let back = t - 1 - k;
-                let i = if back > index { index } else { index - back };
-                self.frames[i]
-            })
+        Ok(stacked_positions(index, t)
+            .into_iter()
+            .map(|i| self.frames[i])
             .collect())
     }
 

@@ -20,6 +20,8 @@ mod nn;
 #[cfg(feature = "onnx")]
 pub mod onnx;
 pub mod position;
+#[cfg(feature = "radar")]
+pub mod radar;
 pub mod synth;
 pub mod weights;
 

@@ -29,6 +29,13 @@ const BONES: [(usize, usize); 16] = [
     (2, 4),
 ];
 
+/// The middle of every bone of a COCO-17 skeleton (the reflectors between its joints).
+pub fn bone_middles(joints: &[[f64; 3]; 17]) -> impl Iterator<Item = [f64; 3]> + '_ {
+    BONES
+        .iter()
+        .map(|&(a, b)| std::array::from_fn(|i| (joints[a][i] + joints[b][i]) / 2.0))
+}
+
 /// A standing COCO-17 skeleton, 1.7 m tall: (lateral, height) in metres, facing the radar.
 const STANDING: [(f64, f64); 17] = [
     (0.0, 1.62),
@@ -271,8 +278,7 @@ impl SceneSpec {
                 for &j in joints {
                     reflect(j, 2.0);
                 }
-                for &(a, b) in &BONES {
-                    let mid = std::array::from_fn(|i| (joints[a][i] + joints[b][i]) / 2.0);
+                for mid in bone_middles(joints) {
                     reflect(mid, 2.5);
                 }
             }

@@ -124,3 +124,19 @@ fn calibration_without_camera_has_no_pixels() {
     };
     assert_eq!(c.to_image([0.5, 0.5, 0.5]), None);
 }
+
+#[test]
+fn dataset_axes_are_written_once_and_the_bundled_calibration_uses_mmvrs() {
+    assert_eq!(calibration().axes, Axes::MMVR);
+    let (mmvr, shape) = Axes::preset("mmvr").unwrap();
+    assert_eq!((mmvr, shape), (Axes::MMVR, [256, 128]));
+    // HIBER: 160 x 200 cells of 5 cm, the radar at row 160 (the last row's outer edge).
+    let (hiber, [rows, columns]) = Axes::preset("hiber").unwrap();
+    let cell = |r: AxisRange, n: usize| (r.1 - r.0).abs() / n as f64;
+    assert_eq!((rows, columns), (160, 200));
+    for (range, n) in [(hiber.z, rows), (hiber.x, columns), (hiber.y, columns)] {
+        assert!((cell(range, n) - 0.05).abs() < 1e-12);
+    }
+    assert_eq!(hiber.z.1, 0.0, "depth 0 at row 160");
+    assert!(Axes::preset("nope").is_none());
+}

@@ -1,6 +1,8 @@
 //! ONNX weight import: both export styles give the safetensors model's outputs; broken files
 //! give errors that name the problem.
 
+#![cfg(feature = "onnx")]
+
 mod common;
 
 use std::path::{Path, PathBuf};

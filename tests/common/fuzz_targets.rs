@@ -9,13 +9,14 @@ use raptr::config::ViewPreprocess;
 use raptr::{Calibration, Config};
 
 /// The fuzz targets, by name.
-pub const TARGETS: [&str; 6] = [
+pub const TARGETS: [&str; 7] = [
     "npz_input",
     "safetensors",
     "raptr_config",
     "onnx",
     "json_files",
     "datasets",
+    "radar",
 ];
 
 /// The tiny preset: small maps, so that valid inputs stay small.
@@ -95,6 +96,41 @@ pub fn run(target: &str, data: &[u8]) {
                 let _ = seq.annotation("3DPOSE");
             }
         }
+        "radar" => {
+            #[cfg(feature = "radar")]
+            radar(&text, data);
+        }
         other => panic!("no fuzz target {other}"),
+    }
+}
+
+/// The radar front end: the bytes as a radar description (planned and run on a small grid when
+/// valid and small), then as a DCA1000 capture and a UDP packet dump of the fixture radar.
+#[cfg(feature = "radar")]
+fn radar(text: &str, data: &[u8]) {
+    use raptr::coords::AxisRange;
+    use raptr::radar::{Dca1000Reader, Grid, HeatmapChain, RadarDescription, RawFrame, UdpReader};
+    let grid = Grid {
+        depth: AxisRange(4.0, 0.0),
+        lateral: AxisRange(-2.0, 2.0),
+        rows: 8,
+        columns: 8,
+    };
+    if let Ok(radar) = RadarDescription::from_json(text) {
+        if radar.samples_per_frame() <= 1 << 16 {
+            if let Ok(chain) = HeatmapChain::new(&radar, &grid) {
+                let samples = vec![Default::default(); radar.samples_per_frame()];
+                let _ = chain.heatmap(&RawFrame { samples });
+            }
+        }
+    }
+    let spec: serde_json::Value =
+        serde_json::from_str(include_str!("../../weights/fixtures/radar/two-lane.json"))
+            .expect("the radar fixture");
+    let radar = RadarDescription::from_json(&spec["radar"].to_string()).expect("its radar");
+    let mut capture = Dca1000Reader::new(data, "fuzz.bin", &radar);
+    while let Ok(Some(_)) = capture.next_frame() {}
+    if let Ok(mut dump) = UdpReader::new(data, "fuzz.udp", &radar, 64) {
+        while let Ok(Some(_)) = dump.next_frame() {}
     }
 }

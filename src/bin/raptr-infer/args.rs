@@ -37,7 +37,9 @@ pub enum Format {
 /// meaningless; export your trained model with weights/export.py and pass it with --weights.
 ///
 /// `raptr-infer synth` writes a labelled synthetic dataset, `raptr-infer eval` evaluates a model
-/// (or saved predictions) on one, and `raptr-infer eval-merge` combines shard reports.
+/// (or saved predictions) on one, and `raptr-infer eval-merge` combines shard reports;
+/// `raptr-infer heatmaps` turns raw radar captures into input heatmaps and
+/// `raptr-infer simulate-raw` writes simulated captures.
 #[derive(Debug, Parser)]
 #[command(
     name = "raptr-infer",
@@ -65,6 +67,12 @@ pub enum Command {
     Eval(EvalArgs),
     /// Combine shard reports of `eval --shard` into the report of the whole.
     EvalMerge(MergeArgs),
+    /// Turn raw radar captures (TI DCA1000) into the model's input heatmaps (.npz).
+    #[cfg(feature = "radar")]
+    Heatmaps(crate::radar::HeatmapsArgs),
+    /// Write simulated raw captures (DCA1000 .bin) of moving point reflectors.
+    #[cfg(feature = "radar")]
+    SimulateRaw(crate::radar::SimulateRawArgs),
 }
 
 /// Inference on heatmap files.

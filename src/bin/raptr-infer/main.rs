@@ -3,6 +3,8 @@
 mod args;
 mod evaluate;
 mod output;
+#[cfg(feature = "radar")]
+mod radar;
 
 use std::io::IsTerminal;
 use std::process::ExitCode;
@@ -66,6 +68,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Some(Command::Synth(args)) => evaluate::synth(args),
         Some(Command::Eval(args)) => evaluate::eval(args),
         Some(Command::EvalMerge(args)) => evaluate::merge(args),
+        #[cfg(feature = "radar")]
+        Some(Command::Heatmaps(args)) => radar::heatmaps(args),
+        #[cfg(feature = "radar")]
+        Some(Command::SimulateRaw(args)) => radar::simulate_raw(args),
         None => infer(Settings::resolve(cli.infer)?),
     }
 }

@@ -237,17 +237,42 @@ pub fn write_atomic(
         }
         Destination::Replace(target) => target,
     };
+    replace_file(path, &target, |file| {
+        let mut buf = std::io::BufWriter::new(file);
+        render(&mut buf)?;
+        Ok(buf.flush()?)
+    })
+}
+
+/// Writes a file that must be a regular one (a seekable format such as `.npz`): through a
+/// temporary file beside `path`'s final target, renamed into place only when complete.
+#[cfg(feature = "radar")]
+pub fn write_regular(
+    path: &Path,
+    render: impl FnOnce(&mut std::fs::File) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    match destination(path)? {
+        Destination::Replace(target) => replace_file(path, &target, render),
+        Destination::InPlace(_) => {
+            anyhow::bail!("{} is not a regular file", path.display())
+        }
+    }
+}
+
+/// Renders into a temporary file in `target`'s folder and renames it over `target`; `path`
+/// (what the user named) names the output in errors.
+fn replace_file(
+    path: &Path,
+    target: &Path,
+    render: impl FnOnce(&mut std::fs::File) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let dir = match target.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
     let mut tmp = tempfile::NamedTempFile::new_in(dir)
         .with_context(|| format!("cannot write into {}", dir.display()))?;
-    let mut buf = std::io::BufWriter::new(tmp.as_file_mut());
-    render(&mut buf).map_err(|e| name_output(e, path.display().to_string()))?;
-    buf.flush()
-        .with_context(|| format!("writing {}", path.display()))?;
-    drop(buf);
+    render(tmp.as_file_mut()).map_err(|e| name_output(e, path.display().to_string()))?;
     #[cfg(unix)]
     {
         // NamedTempFile is private (0600); a report is an ordinary file.
@@ -255,7 +280,7 @@ pub fn write_atomic(
         tmp.as_file()
             .set_permissions(std::fs::Permissions::from_mode(0o644))?;
     }
-    tmp.persist(&target)
+    tmp.persist(target)
         .with_context(|| format!("cannot create {}", path.display()))?;
     Ok(())
 }

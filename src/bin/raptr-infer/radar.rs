@@ -1,0 +1,330 @@
+//! The radar commands: `heatmaps` (raw DCA1000 captures to the model's input) and
+//! `simulate-raw` (simulated captures of moving point reflectors).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use raptr::data::stacked_positions;
+use raptr::radar::capture::{encode_frame, UDP_PACKET_BYTES};
+use raptr::radar::{
+    simulate_frame, Dca1000Reader, Grid, HeatmapChain, RadarDescription, RawFrame, Reflector,
+    UdpFrame, UdpReader, View,
+};
+use raptr::synth::{bone_middles, Rng, SceneSpec};
+
+use crate::args::{load_calibration, load_weights, usage};
+use crate::output::{write_atomic, write_regular};
+use crate::{Failure, EXIT_BAD_INPUT};
+
+/// How a capture file stores its frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CaptureFormat {
+    /// The DCA1000's `.bin` file: frames of int16 I/Q back to back.
+    Bin,
+    /// Raw UDP packets as the DCA1000 sends them (sequence number, byte count, data), back to back.
+    Udp,
+}
+
+/// `heatmaps`: raw captures of both radars to an `.npz` the main command reads.
+#[derive(Debug, Args)]
+pub struct HeatmapsArgs {
+    /// The horizontal radar's capture (depth x lateral-x).
+    #[arg(long, value_name = "FILE")]
+    pub hor: PathBuf,
+    /// The vertical radar's capture (depth x lateral-y).
+    #[arg(long, value_name = "FILE")]
+    pub ver: PathBuf,
+    /// Radar description JSON (both radars, unless --ver-radar).
+    #[arg(long, value_name = "FILE")]
+    pub radar: PathBuf,
+    /// The vertical radar's description, when it differs.
+    #[arg(long, value_name = "FILE")]
+    pub ver_radar: Option<PathBuf>,
+    /// How the captures store their frames.
+    #[arg(long, value_enum, default_value_t = CaptureFormat::Bin)]
+    pub capture: CaptureFormat,
+    /// Bytes of one UDP packet, header included (with --capture udp).
+    #[arg(long, default_value_t = UDP_PACKET_BYTES, value_name = "N")]
+    pub packet_bytes: usize,
+    /// The grid: `mmvr` or `hiber` (default: the calibration's axes at the model's map shapes).
+    #[arg(long, value_name = "NAME")]
+    pub grid: Option<String>,
+    /// Weight file whose map shapes and frame count the output takes (default: the bundled model).
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Calibration whose axes give the grid (default: the bundled one).
+    #[arg(long, value_name = "FILE")]
+    pub calib: Option<PathBuf>,
+    /// Frames stacked into each sample (default: the model's T).
+    #[arg(long, value_name = "T")]
+    pub frames: Option<usize>,
+    /// Output `.npz` (`hor` [B, T, D, W] and `ver` [B, T, D, H], raw power, one sample a frame).
+    #[arg(short, long, value_name = "FILE")]
+    pub output: PathBuf,
+}
+
+/// `simulate-raw`: DCA1000 captures of moving point reflectors.
+#[derive(Debug, Args)]
+pub struct SimulateRawArgs {
+    /// Radar description JSON (both radars, unless --ver-radar).
+    #[arg(long, value_name = "FILE")]
+    pub radar: PathBuf,
+    /// The vertical radar's description, when it differs.
+    #[arg(long, value_name = "FILE")]
+    pub ver_radar: Option<PathBuf>,
+    /// Reflectors JSON: `[{"position": [x, y, z], "velocity": [vx, vy, vz], "amplitude": A}]`
+    /// in metric radar coordinates (m, m/s, ADC counts).
+    #[arg(
+        long,
+        value_name = "FILE",
+        conflicts_with = "person",
+        required_unless_present = "person"
+    )]
+    pub targets: Option<PathBuf>,
+    /// Instead of --targets: one synthetic person of `raptr-infer synth` (scene SEED), its
+    /// joints and bone middles walking towards the radar at 0.5 m/s.
+    #[arg(long, value_name = "SEED")]
+    pub person: Option<u64>,
+    /// Frames to write.
+    #[arg(long, default_value_t = 8)]
+    pub frames: usize,
+    /// Frames per second.
+    #[arg(long, default_value_t = 15.0)]
+    pub fps: f64,
+    /// Standard deviation of the complex Gaussian noise per I and Q value, ADC counts.
+    #[arg(long, default_value_t = 2.0, value_name = "COUNTS")]
+    pub noise: f64,
+    /// Seed of the noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output capture of the horizontal radar.
+    #[arg(long, value_name = "FILE")]
+    pub hor: PathBuf,
+    /// Output capture of the vertical radar.
+    #[arg(long, value_name = "FILE")]
+    pub ver: PathBuf,
+}
+
+/// The two radars' descriptions.
+fn descriptions(radar: &Path, ver: Option<&Path>) -> Result<[RadarDescription; 2], Failure> {
+    let hor = RadarDescription::load(radar)?;
+    let ver = match ver {
+        Some(path) => RadarDescription::load(path)?,
+        None => hor.clone(),
+    };
+    Ok([hor, ver])
+}
+
+/// Every frame of one capture, as heatmaps on `chain`'s grid.
+fn capture_heatmaps(
+    path: &Path,
+    radar: &RadarDescription,
+    chain: &HeatmapChain,
+    args: &HeatmapsArgs,
+) -> Result<Vec<Vec<f32>>, Failure> {
+    let mut maps = Vec::new();
+    let mut push = |frame: &RawFrame| -> Result<(), Failure> {
+        maps.push(chain.heatmap(frame)?);
+        Ok(())
+    };
+    match args.capture {
+        CaptureFormat::Bin => {
+            let mut reader = Dca1000Reader::open(path, radar)?;
+            while let Some(frame) = reader.next_frame()? {
+                push(&frame)?;
+            }
+        }
+        CaptureFormat::Udp => {
+            let mut reader = UdpReader::open(path, radar, args.packet_bytes)?;
+            while let Some(frame) = reader.next_frame()? {
+                match frame {
+                    UdpFrame::Complete(frame) => push(&frame)?,
+                    UdpFrame::Incomplete {
+                        index, lost_bytes, ..
+                    } => {
+                        let gaps: Vec<String> = reader
+                            .gaps()
+                            .iter()
+                            .map(|g| {
+                                format!(
+                                    "{} packets after sequence {}",
+                                    g.missing_packets, g.after_sequence
+                                )
+                            })
+                            .collect();
+                        return Err(usage(format!(
+                            "{}: frame {index} lost {lost_bytes} bytes (lost: {})",
+                            path.display(),
+                            gaps.join(", ")
+                        )));
+                    }
+                }
+            }
+        }
+    }
+    Ok(maps)
+}
+
+/// `heatmaps`: both captures through the chain, stacked T frames a sample by the readers'
+/// rule (the first frames padded with the current one).
+pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
+    let [hor_radar, ver_radar] = descriptions(&args.radar, args.ver_radar.as_deref())?;
+    let (weights, _) = load_weights(args.weights.as_deref(), None)?;
+    let cfg = weights.config;
+    let t = args.frames.unwrap_or(cfg.num_frames);
+    if t == 0 {
+        return Err(usage("--frames must be at least 1".into()));
+    }
+    let grids = match &args.grid {
+        Some(name) => [
+            Grid::preset(name, View::Horizontal)?,
+            Grid::preset(name, View::Vertical)?,
+        ],
+        None => {
+            let calib = load_calibration(args.calib.as_deref())?;
+            [
+                Grid::of_view(&calib.axes, View::Horizontal, cfg.hor_shape)?,
+                Grid::of_view(&calib.axes, View::Vertical, cfg.ver_shape)?,
+            ]
+        }
+    };
+    let mut views = Vec::new();
+    for ((path, radar), grid) in [(&args.hor, &hor_radar), (&args.ver, &ver_radar)]
+        .into_iter()
+        .zip(&grids)
+    {
+        let chain = HeatmapChain::new(radar, grid)?;
+        views.push(capture_heatmaps(path, radar, &chain, &args)?);
+    }
+    let (hor, ver) = (&views[0], &views[1]);
+    if hor.len() != ver.len() || hor.is_empty() {
+        return Err(usage(format!(
+            "{} has {} frames and {} has {}: the captures must hold the same frames",
+            args.hor.display(),
+            hor.len(),
+            args.ver.display(),
+            ver.len()
+        )));
+    }
+    write_regular(&args.output, |file| {
+        let mut npz = npyz::npz::NpzWriter::new(std::io::BufWriter::new(file));
+        for (name, maps, grid) in [("hor", hor, &grids[0]), ("ver", ver, &grids[1])] {
+            let shape = [maps.len(), t, grid.rows, grid.columns].map(|d| d as u64);
+            let options = zip::write::FileOptions::default()
+                .compression_method(zip::CompressionMethod::Deflated);
+            let mut w = npyz::WriterBuilder::begin_nd(npyz::WriterBuilder::shape(
+                npyz::WriterBuilder::default_dtype(npz.array::<f32>(name, options)?),
+                &shape,
+            ))?;
+            for b in 0..maps.len() {
+                for f in stacked_positions(b, t) {
+                    w.extend(maps[f].iter().copied())?;
+                }
+            }
+            w.finish()?;
+        }
+        npz.zip_writer().finish()?.flush()?;
+        Ok(())
+    })
+    .map_err(|error| Failure {
+        code: EXIT_BAD_INPUT,
+        error,
+    })?;
+    for (name, maps) in [("horizontal", hor), ("vertical", ver)] {
+        let (sum, n) = maps
+            .iter()
+            .flatten()
+            .filter(|&&v| v > 0.0)
+            .fold((0.0f64, 0usize), |(s, n), &v| (s + (v as f64).ln(), n + 1));
+        eprintln!(
+            "raptr-infer: {name}: {} frames, mean log power {:.2} (MMVR's is about 17)",
+            maps.len(),
+            sum / n.max(1) as f64
+        );
+    }
+    Ok(())
+}
+
+/// The reflectors of one synthetic person: joints and bone middles walking towards the radar.
+fn person(seed: u64) -> Result<Vec<Reflector>, Failure> {
+    let calib = load_calibration(None)?;
+    let spec = SceneSpec {
+        frames: 1,
+        hor_shape: [8, 8],
+        ver_shape: [8, 8],
+        max_people: 1,
+        fps: 15.0,
+    };
+    let scene = spec.render(seed, 0, &calib);
+    let joints = scene
+        .joints
+        .first()
+        .expect("a scene holds at least one person");
+    let points = joints.iter().copied().chain(bone_middles(joints));
+    Ok(points
+        .map(|position| Reflector {
+            position,
+            velocity: [0.0, 0.0, -0.5],
+            amplitude: 300.0,
+        })
+        .collect())
+}
+
+/// `simulate-raw`: writes both radars' captures frame by frame.
+pub fn simulate_raw(args: SimulateRawArgs) -> Result<(), Failure> {
+    let radars = descriptions(&args.radar, args.ver_radar.as_deref())?;
+    let reflectors = match (&args.targets, args.person) {
+        (Some(path), _) => {
+            let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
+                path: path.clone(),
+                source,
+            })?;
+            serde_json::from_str::<Vec<Reflector>>(&text)
+                .map_err(|e| usage(format!("--targets {}: {e}", path.display())))?
+        }
+        (None, Some(seed)) => person(seed)?,
+        (None, None) => unreachable!("clap requires --targets or --person"),
+    };
+    let fps_ok = args.fps.is_finite() && args.fps > 0.0;
+    if !(fps_ok && args.noise.is_finite() && args.noise >= 0.0) {
+        return Err(usage(
+            "--fps must be positive and --noise non-negative".into(),
+        ));
+    }
+    let values = reflectors
+        .iter()
+        .flat_map(|r| r.position.iter().chain(&r.velocity).chain([&r.amplitude]));
+    if !values.clone().all(|v| v.is_finite()) {
+        return Err(usage(
+            "--targets: every position, velocity and amplitude must be finite".into(),
+        ));
+    }
+    for (view, (path, radar)) in [View::Horizontal, View::Vertical]
+        .into_iter()
+        .zip([(&args.hor, &radars[0]), (&args.ver, &radars[1])])
+    {
+        let mut rng = Rng::new(args.seed ^ (view as u64 + 1));
+        write_atomic(path, |out| {
+            for f in 0..args.frames {
+                let frame = simulate_frame(
+                    radar,
+                    view,
+                    &reflectors,
+                    f as f64 / args.fps,
+                    args.noise,
+                    &mut rng,
+                );
+                out.write_all(&encode_frame(&frame, radar))
+                    .with_context(|| format!("writing frame {f}"))?;
+            }
+            Ok(())
+        })
+        .map_err(|error| Failure {
+            code: EXIT_BAD_INPUT,
+            error,
+        })?;
+    }
+    Ok(())
+}

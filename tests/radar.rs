@@ -1,0 +1,742 @@
+//! The radar front end: point targets land where they are, resolutions are c/2B and the
+//! array's aperture, captures decode in both lane layouts, lost UDP packets are reported, and
+//! the chain and simulator equal the NumPy reference (`weights/radar_ref.py`).
+
+#![cfg(feature = "radar")]
+
+use std::path::{Path, PathBuf};
+
+use raptr::coords::AxisRange;
+use raptr::radar::capture::{decode_frame, encode_frame, UDP_HEADER_BYTES};
+use raptr::radar::description::SPEED_OF_LIGHT;
+use raptr::radar::Complex32;
+use raptr::radar::{
+    simulate_frame, Dca1000Reader, Grid, HeatmapChain, LaneLayout, PacketGap, RadarDescription,
+    RawFrame, Reflector, UdpFrame, UdpReader, View, Window,
+};
+use raptr::synth::Rng;
+
+mod common;
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("weights/fixtures/radar")
+        .join(name)
+}
+
+/// The IWR1843-like description of `weights/radar/iwr1843.json`.
+fn iwr1843() -> RadarDescription {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/radar/iwr1843.json");
+    RadarDescription::load(&path).unwrap()
+}
+
+fn moving(position: [f64; 3], amplitude: f64) -> Reflector {
+    Reflector {
+        position,
+        velocity: [0.0, 0.0, -0.6],
+        amplitude,
+    }
+}
+
+/// The heatmap's brightest cell.
+fn peak(map: &[f32], columns: usize) -> (usize, usize) {
+    let k = map
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .unwrap()
+        .0;
+    (k / columns, k % columns)
+}
+
+#[test]
+fn point_targets_land_in_their_cell_in_both_views() {
+    let radar = iwr1843();
+    let range_cell = radar.range_resolution_m();
+    let angle_cell = radar.angle_resolution().unwrap();
+    let mut rng = Rng::new(1);
+    for view in [View::Horizontal, View::Vertical] {
+        let grid = Grid::preset("mmvr", view).unwrap();
+        let chain = HeatmapChain::new(&radar, &grid).unwrap();
+        for position in [
+            [0.0, 0.0, 2.0],
+            [1.2, 0.4, 3.5],
+            [-0.6, 1.5, 5.0],
+            [2.5, -1.0, 6.5],
+            [0.5, 0.8, 1.2],
+        ] {
+            let frame =
+                simulate_frame(&radar, view, &[moving(position, 500.0)], 0.0, 5.0, &mut rng);
+            let map = chain.heatmap(&frame).unwrap();
+            let (row, column) = peak(&map, grid.columns);
+            // Where the target is in this view's plane: its along-array coordinate, and its
+            // distance from the array's axis as depth; a resolution cell is c/2B in range by
+            // the aperture's 2/N in sin θ.
+            let [along, across, depth] = view.array_axes(position);
+            let want = polar_of(depth.hypot(across), along);
+            let got = polar_of(grid.row_depth(row), grid.column_lateral(column));
+            let cell_diagonal =
+                grid_cell(grid.depth, grid.rows).hypot(grid_cell(grid.lateral, grid.columns));
+            assert!(
+                (got.0 - want.0).abs() <= range_cell + cell_diagonal,
+                "{view} {position:?}: range {:.3} vs {:.3}",
+                got.0,
+                want.0
+            );
+            assert!(
+                (got.1 - want.1).abs() <= angle_cell / 2.0,
+                "{view} {position:?}: sin θ {:.3} vs {:.3}",
+                got.1,
+                want.1
+            );
+        }
+    }
+}
+
+/// `(range, sin θ)` of a `(depth, lateral)` point.
+fn polar_of(depth: f64, lateral: f64) -> (f64, f64) {
+    let range = depth.hypot(lateral);
+    (range, lateral / range)
+}
+
+fn grid_cell(range: AxisRange, n: usize) -> f64 {
+    (range.1 - range.0).abs() / n as f64
+}
+
+/// A description with rectangular windows and no clutter removal: the bare transforms.
+fn bare(mut radar: RadarDescription) -> RadarDescription {
+    radar.processing.range_window = Window::None;
+    radar.processing.angle_window = Window::None;
+    radar.processing.clutter_removal = false;
+    radar
+}
+
+#[test]
+fn range_and_angle_resolutions_are_c_over_2b_and_the_aperture() {
+    let radar = bare(iwr1843());
+    let bandwidth = radar.chirp_slope_hz_per_s * radar.adc_samples as f64 / radar.sample_rate_hz;
+    assert!((radar.range_resolution_m() - SPEED_OF_LIGHT / (2.0 * bandwidth)).abs() < 1e-12);
+    assert_eq!(
+        radar.angle_resolution().unwrap(),
+        2.0 / 8.0,
+        "8 azimuth antennas"
+    );
+    let grid = Grid::preset("mmvr", View::Horizontal).unwrap();
+    let chain = HeatmapChain::new(&radar, &grid).unwrap();
+    // A static target on bin 60's range at broadside: its first nulls lie one range bin
+    // (c / 2B) away, and 2 / 8 in sin θ (64 / 8 = 8 angle columns) away.
+    let bin = 60;
+    let target = Reflector {
+        position: [0.0, 0.0, bin as f64 * radar.range_resolution_m()],
+        velocity: [0.0; 3],
+        amplitude: 1000.0,
+    };
+    let frame = simulate_frame(
+        &radar,
+        View::Horizontal,
+        &[target],
+        0.0,
+        0.0,
+        &mut Rng::new(0),
+    );
+    let polar = chain.polar(&frame).unwrap();
+    let centre = polar.angles / 2;
+    assert_eq!(polar.sin_theta(centre), 0.0);
+    let top = polar.at(bin, centre);
+    let mut best = (0, 0);
+    for m in 0..polar.ranges {
+        for j in 0..polar.angles {
+            if polar.at(m, j) > polar.at(best.0, best.1) {
+                best = (m, j);
+            }
+        }
+    }
+    assert_eq!(best, (bin, centre), "the peak is the target's bin");
+    for (m, j) in [
+        (bin - 1, centre),
+        (bin + 1, centre),
+        (bin, centre - 8),
+        (bin, centre + 8),
+    ] {
+        let ratio = polar.at(m, j) / top;
+        assert!(
+            ratio < 1e-5,
+            "({m}, {j}) holds {ratio:e} of the peak: not a null"
+        );
+    }
+    // Halfway to the nulls the main lobe is still there.
+    assert!(polar.at(bin, centre + 4) / top > 0.1);
+}
+
+/// The local maxima of `values` above `fraction` of the largest.
+fn peaks(values: &[f32], fraction: f32) -> Vec<usize> {
+    let top = values.iter().cloned().fold(0.0, f32::max);
+    (1..values.len() - 1)
+        .filter(|&i| {
+            values[i] > values[i - 1] && values[i] >= values[i + 1] && values[i] > fraction * top
+        })
+        .collect()
+}
+
+#[test]
+fn two_targets_farther_apart_than_the_resolution_give_two_peaks() {
+    let radar = iwr1843();
+    let grid = Grid::preset("mmvr", View::Horizontal).unwrap();
+    let chain = HeatmapChain::new(&radar, &grid).unwrap();
+    let dr = radar.range_resolution_m();
+    let mut rng = Rng::new(2);
+    // In range: 3 resolutions apart (the Hann window doubles the main lobe) at broadside.
+    let frame = simulate_frame(
+        &radar,
+        View::Horizontal,
+        &[
+            moving([0.0, 0.0, 3.0], 500.0),
+            moving([0.0, 0.0, 3.0 + 3.0 * dr], 500.0),
+        ],
+        0.0,
+        1.0,
+        &mut rng,
+    );
+    let polar = chain.polar(&frame).unwrap();
+    let centre = polar.angles / 2;
+    let profile: Vec<f32> = (0..polar.ranges).map(|m| polar.at(m, centre)).collect();
+    assert_eq!(peaks(&profile, 0.3).len(), 2, "range profile {profile:?}");
+    // One target alone gives one.
+    let alone = simulate_frame(
+        &radar,
+        View::Horizontal,
+        &[moving([0.0, 0.0, 3.0], 500.0)],
+        0.0,
+        1.0,
+        &mut rng,
+    );
+    let polar = chain.polar(&alone).unwrap();
+    let profile: Vec<f32> = (0..polar.ranges).map(|m| polar.at(m, centre)).collect();
+    assert_eq!(peaks(&profile, 0.3).len(), 1);
+    // In angle: sin θ 0.6 apart, more than 2 / 8, at the same range.
+    let r = 4.0;
+    let at = |s: f64| moving([r * s, 0.0, r * (1.0 - s * s).sqrt()], 500.0);
+    let frame = simulate_frame(
+        &radar,
+        View::Horizontal,
+        &[at(-0.3), at(0.3)],
+        0.0,
+        1.0,
+        &mut rng,
+    );
+    let polar = chain.polar(&frame).unwrap();
+    let bin = (r / dr).round() as usize;
+    let cut: Vec<f32> = (0..polar.angles).map(|j| polar.at(bin, j)).collect();
+    let found = peaks(&cut, 0.3);
+    assert_eq!(found.len(), 2, "angle cut {cut:?}");
+    for (j, want) in found.iter().zip([-0.3, 0.3]) {
+        assert!((polar.sin_theta(*j) - want).abs() <= 2.0 / polar.angles as f64 * 1.5);
+    }
+}
+
+#[test]
+fn clutter_removal_and_the_zero_doppler_bin_drop_static_reflectors() {
+    let grid = Grid::preset("mmvr", View::Horizontal).unwrap();
+    let still = Reflector {
+        position: [0.5, 0.0, 2.5],
+        velocity: [0.0; 3],
+        amplitude: 800.0,
+    };
+    let walking = moving([-0.5, 0.0, 4.5], 800.0);
+    let frame = simulate_frame(
+        &iwr1843(),
+        View::Horizontal,
+        &[still.clone(), walking.clone()],
+        0.0,
+        0.0,
+        &mut Rng::new(3),
+    );
+    let cell_power = |radar: &RadarDescription, r: &Reflector| {
+        let chain = HeatmapChain::new(radar, &grid).unwrap();
+        let map = chain.heatmap(&frame).unwrap();
+        let (i, j) = grid
+            .cell_of(r.position[2].hypot(r.position[1]), r.position[0])
+            .unwrap();
+        // The brightest of the 5 x 5 cells around the target.
+        let mut best = 0.0f32;
+        for a in i.saturating_sub(2)..(i + 3).min(grid.rows) {
+            for b in j.saturating_sub(2)..(j + 3).min(grid.columns) {
+                best = best.max(map[a * grid.columns + b]);
+            }
+        }
+        best
+    };
+    let mut kept = iwr1843();
+    kept.processing.clutter_removal = false;
+    let (still_kept, walking_kept) = (cell_power(&kept, &still), cell_power(&kept, &walking));
+    let removed = iwr1843();
+    assert!(removed.processing.clutter_removal);
+    assert!(cell_power(&removed, &still) < 1e-4 * still_kept);
+    assert!(cell_power(&removed, &walking) > 0.5 * walking_kept);
+    // Without clutter removal, a Doppler FFT that leaves out the zero bin does the same.
+    let mut doppler = kept.clone();
+    doppler.processing.doppler = Some(raptr::radar::description::DopplerProcessing {
+        window: Window::None,
+        exclude_bins: 1,
+    });
+    assert!(cell_power(&doppler, &still) < 1e-4 * still_kept);
+    assert!(cell_power(&doppler, &walking) > 0.5 * walking_kept);
+}
+
+#[test]
+fn keeping_every_doppler_bin_is_the_power_summed_over_chirps() {
+    let radar = iwr1843();
+    let grid = Grid::preset("mmvr", View::Vertical).unwrap();
+    let frame = simulate_frame(
+        &radar,
+        View::Vertical,
+        &[
+            moving([0.3, 0.2, 3.0], 600.0),
+            moving([-0.4, -0.5, 5.0], 300.0),
+        ],
+        0.0,
+        20.0,
+        &mut Rng::new(4),
+    );
+    let summed = HeatmapChain::new(&radar, &grid)
+        .unwrap()
+        .polar(&frame)
+        .unwrap();
+    let mut with_doppler = radar.clone();
+    with_doppler.processing.doppler = Some(raptr::radar::description::DopplerProcessing {
+        window: Window::None,
+        exclude_bins: 0,
+    });
+    let fft = HeatmapChain::new(&with_doppler, &grid)
+        .unwrap()
+        .polar(&frame)
+        .unwrap();
+    let top = summed.power.iter().cloned().fold(0.0, f32::max);
+    let worst = summed
+        .power
+        .iter()
+        .zip(&fft.power)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(worst <= 1e-4 * top, "Parseval: {worst:e} of {top:e}");
+}
+
+/// A description for the layout tests: 4 samples, 2 chirps, 4 receivers.
+fn small(lanes: LaneLayout) -> RadarDescription {
+    let mut r = iwr1843();
+    r.adc_samples = 4;
+    r.chirps_per_frame = 3;
+    r.lanes = lanes;
+    r.processing.doppler = None;
+    r
+}
+
+#[test]
+fn captures_decode_in_both_lane_layouts() {
+    // Two-lane: per chirp and receiver, [I0, I1, Q0, Q1] groups.
+    let radar = small(LaneLayout::TwoLane);
+    let values: Vec<i16> = (0..radar.frame_bytes() as i16 / 2).collect();
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let frame = decode_frame(&bytes, &radar).unwrap();
+    assert_eq!(frame.samples[0], Complex32::new(0.0, 2.0));
+    assert_eq!(frame.samples[1], Complex32::new(1.0, 3.0));
+    assert_eq!(frame.samples[2], Complex32::new(4.0, 6.0));
+    // Sample 0 of RX1 of chirp 0 starts after RX0's 4 samples (8 values).
+    assert_eq!(frame.samples[4], Complex32::new(8.0, 10.0));
+    assert_eq!(encode_frame(&frame, &radar), bytes);
+    // Four-lane: per chirp and sample, [I_rx0..I_rx3, Q_rx0..Q_rx3].
+    let radar = small(LaneLayout::FourLane);
+    let frame = decode_frame(&bytes, &radar).unwrap();
+    let at = |rx: usize, s: usize| frame.samples[rx * radar.adc_samples + s];
+    assert_eq!(at(0, 0), Complex32::new(0.0, 4.0));
+    assert_eq!(at(3, 0), Complex32::new(3.0, 7.0));
+    assert_eq!(at(1, 1), Complex32::new(9.0, 13.0));
+    assert_eq!(encode_frame(&frame, &radar), bytes);
+}
+
+#[test]
+fn a_truncated_last_frame_is_reported_not_guessed() {
+    let radar = small(LaneLayout::TwoLane);
+    let mut bytes = vec![0u8; 2 * radar.frame_bytes() + 10];
+    bytes[0] = 1;
+    let mut reader = Dca1000Reader::new(bytes.as_slice(), "cut.bin", &radar);
+    assert_eq!(reader.next_frame().unwrap().unwrap().samples[0].re, 1.0);
+    assert!(reader.next_frame().unwrap().is_some());
+    let e = reader.next_frame().unwrap_err().to_string();
+    assert!(
+        e.contains("cut.bin") && e.contains("frame 2") && e.contains("10 of"),
+        "{e}"
+    );
+    let mut empty = Dca1000Reader::new(&[][..], "empty.bin", &radar);
+    assert!(empty.next_frame().unwrap().is_none());
+}
+
+/// A capture's bytes as UDP packets of `data` bytes each: (sequence from 1, byte count).
+fn packets(stream: &[u8], data: usize) -> Vec<Vec<u8>> {
+    stream
+        .chunks(data)
+        .enumerate()
+        .map(|(i, chunk)| {
+            let mut p = ((i + 1) as u32).to_le_bytes().to_vec();
+            p.extend(&((i * data) as u64).to_le_bytes()[..6]);
+            p.extend(chunk);
+            p
+        })
+        .collect()
+}
+
+#[test]
+fn lost_udp_packets_are_reported_and_spoil_only_their_frames() {
+    let radar = small(LaneLayout::TwoLane);
+    let frame_bytes = radar.frame_bytes();
+    let stream: Vec<u8> = (0..4 * frame_bytes).map(|i| (i * 7 % 251) as u8).collect();
+    let data = 40;
+    let mut all = packets(&stream, data);
+    let read = |packets: &[Vec<u8>]| {
+        let bytes = packets.concat();
+        let mut reader =
+            UdpReader::new(bytes.as_slice(), "dump", &radar, UDP_HEADER_BYTES + data).unwrap();
+        let mut frames = Vec::new();
+        while let Some(f) = reader.next_frame().unwrap() {
+            frames.push(f);
+        }
+        (frames, reader.gaps().to_vec())
+    };
+    let whole = |i: usize| {
+        UdpFrame::Complete(
+            decode_frame(&stream[i * frame_bytes..(i + 1) * frame_bytes], &radar).unwrap(),
+        )
+    };
+    let (frames, gaps) = read(&all);
+    assert!(gaps.is_empty());
+    assert_eq!(frames, (0..4).map(whole).collect::<Vec<_>>());
+    // Lose the packet holding bytes 200..240: inside frame 1.
+    let lost = 200 / data;
+    all.remove(lost);
+    let (frames, gaps) = read(&all);
+    assert_eq!(
+        gaps,
+        vec![PacketGap {
+            after_sequence: lost as u32,
+            missing_packets: 1,
+            missing_bytes: data as u64
+        }]
+    );
+    assert_eq!(frames.len(), 4);
+    let spoiled: Vec<usize> = (0..4)
+        .filter(|&i| matches!(frames[i], UdpFrame::Incomplete { .. }))
+        .collect();
+    let first = lost * data / frame_bytes;
+    let last = ((lost + 1) * data - 1) / frame_bytes;
+    assert_eq!(spoiled, (first..=last).collect::<Vec<_>>());
+    for i in (0..4).filter(|i| !spoiled.contains(i)) {
+        assert_eq!(frames[i], whole(i));
+    }
+    // Losing whole frames gives one entry for them, between the partly lost ones.
+    let mut many = packets(&stream, data);
+    assert_eq!(frame_bytes, 192);
+    many.drain(1..11); // bytes 40..440: frames 0 to 2, frame 1 whole
+    let (frames, gaps) = read(&many);
+    assert_eq!(gaps.len(), 1);
+    assert_eq!((gaps[0].missing_packets, gaps[0].missing_bytes), (10, 400));
+    let covered: Vec<(usize, usize)> = frames
+        .iter()
+        .map(|f| match f {
+            UdpFrame::Incomplete { index, frames, .. } => (*index, *frames),
+            UdpFrame::Complete(_) => (usize::MAX, 1),
+        })
+        .collect();
+    assert_eq!(covered, [(0, 1), (1, 1), (2, 1), (usize::MAX, 1)]);
+    // A byte count that jumps further than its missing packets can hold is an error.
+    let mut jump = packets(&stream, data);
+    jump.remove(2);
+    jump[2][4..10].copy_from_slice(&(10_000u64).to_le_bytes()[..6]);
+    let err = first_error(&jump.concat(), &radar, data);
+    assert!(
+        err.contains("more than its 1 missing packets can hold"),
+        "{err}"
+    );
+    // A repeated packet is an error naming it.
+    let mut repeated = packets(&stream, data);
+    repeated.insert(3, repeated[2].clone());
+    let err = first_error(&repeated.concat(), &radar, data);
+    assert!(err.contains("out of order or repeated"), "{err}");
+}
+
+/// The error that reading a UDP dump of `data`-byte packets ends with.
+fn first_error(dump: &[u8], radar: &RadarDescription, data: usize) -> String {
+    let mut reader = UdpReader::new(dump, "dump", radar, UDP_HEADER_BYTES + data).unwrap();
+    loop {
+        match reader.next_frame() {
+            Ok(Some(_)) => continue,
+            Ok(None) => panic!("the dump was read without an error"),
+            Err(e) => return e.to_string(),
+        }
+    }
+}
+
+/// The `name` array of an `.npz` file, with its shape.
+fn expected<T: npyz::Deserialize>(npz: &Path, name: &str) -> (Vec<u64>, Vec<T>) {
+    let mut archive = npyz::npz::NpzArchive::open(npz).unwrap();
+    let array = archive.by_name(name).unwrap().unwrap();
+    (array.shape().to_vec(), array.into_vec().unwrap())
+}
+
+#[test]
+fn the_chain_and_the_simulator_equal_the_numpy_reference() {
+    for case in ["two-lane", "four-lane"] {
+        let spec: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(fixture(&format!("{case}.json"))).unwrap(),
+        )
+        .unwrap();
+        let radar = RadarDescription::from_json(&spec["radar"].to_string()).unwrap();
+        let grid: Grid = serde_json::from_value(spec["grid"].clone()).unwrap();
+        let view: View = serde_json::from_value(spec["view"].clone()).unwrap();
+        let chain = HeatmapChain::new(&radar, &grid).unwrap();
+        let capture = fixture(&format!("{case}.bin"));
+        let mut reader = Dca1000Reader::open(&capture, &radar).unwrap();
+        let npz = fixture(&format!("{case}-expected.npz"));
+        let (polar_shape, want_polar) = expected::<f64>(&npz, "polar");
+        let (_, want_map) = expected::<f64>(&npz, "heatmap");
+        let frames = polar_shape[0] as usize;
+        let polar_size = want_polar.len() / frames;
+        let map_size = want_map.len() / frames;
+        let reflectors: Vec<Reflector> =
+            serde_json::from_value(spec["reflectors"].clone()).unwrap();
+        let bytes = std::fs::read(&capture).unwrap();
+        for f in 0..frames {
+            let frame = reader.next_frame().unwrap().unwrap();
+            let polar = chain.polar(&frame).unwrap();
+            let map = chain.resample(&polar);
+            for (got, want, what) in [
+                (
+                    &polar.power,
+                    &want_polar[f * polar_size..][..polar_size],
+                    "polar",
+                ),
+                (&map, &want_map[f * map_size..][..map_size], "heatmap"),
+            ] {
+                let top = want.iter().cloned().fold(0.0, f64::max);
+                let worst = got
+                    .iter()
+                    .zip(want)
+                    .map(|(&g, &w)| (g as f64 - w).abs())
+                    .fold(0.0, f64::max);
+                // Relative to the map's peak (f32 FFTs against float64).
+                assert!(
+                    worst <= 1e-4 * top,
+                    "{case} frame {f} {what}: {:e} of the peak",
+                    worst / top
+                );
+            }
+            // The simulator: the same reflectors, noise-free, within one LSB of NumPy's.
+            let start = spec["frame_starts"][f].as_f64().unwrap();
+            let simulated = simulate_frame(&radar, view, &reflectors, start, 0.0, &mut Rng::new(0));
+            let reference = decode_frame(
+                &bytes[f * radar.frame_bytes()..][..radar.frame_bytes()],
+                &radar,
+            )
+            .unwrap();
+            let worst = max_component_difference(&simulated, &reference);
+            assert!(
+                worst <= 1.0,
+                "{case} frame {f}: simulation off by {worst} counts"
+            );
+        }
+        assert!(reader.next_frame().unwrap().is_none());
+    }
+}
+
+fn max_component_difference(a: &RawFrame, b: &RawFrame) -> f32 {
+    a.samples
+        .iter()
+        .zip(&b.samples)
+        .map(|(x, y)| (x.re.round() - y.re).abs().max((x.im.round() - y.im).abs()))
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn bad_descriptions_name_the_key() {
+    let good = serde_json::to_value(iwr1843()).unwrap();
+    let cases: Vec<(serde_json::Value, &str)> = vec![
+        (serde_json::json!({"tx": 0}), "`tx` 0"),
+        (serde_json::json!({"tdm_order": [0, 0, 1]}), "tdm_order"),
+        (
+            serde_json::json!({"chirps_per_frame": 100}),
+            "multiple of `tx`",
+        ),
+        (
+            serde_json::json!({"virtual_antennas": [[0, 0]]}),
+            "virtual_antennas",
+        ),
+        (
+            serde_json::json!({"sample_rate_hz": -1.0}),
+            "sample_rate_hz",
+        ),
+        (serde_json::json!({"adc_samples": 100000}), "adc_samples"),
+        (
+            serde_json::json!({"chirp_period_s": 1e-6}),
+            "chirp_period_s",
+        ),
+        (
+            serde_json::json!({"lanes": "four_lane", "rx": 2, "virtual_antennas": [[0,0],[1,0],[2,0],[3,0],[4,0],[5,0]]}),
+            "four-lane",
+        ),
+        (serde_json::json!({"colour": 1}), "colour"),
+        (
+            serde_json::json!({"processing": {"angle_bins": 4}}),
+            "does not fit",
+        ),
+        (
+            serde_json::json!({"processing": {"angle_bins": 64, "doppler": {"exclude_bins": 40}}}),
+            "exclude_bins",
+        ),
+    ];
+    for (patch, want) in cases {
+        let mut json = good.clone();
+        for (k, v) in patch.as_object().unwrap() {
+            json[k] = v.clone();
+        }
+        let e = RadarDescription::from_json(&json.to_string())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(want), "{patch}: expected {want:?} in {e}");
+    }
+}
+
+#[test]
+fn simulated_captures_become_the_main_commands_input() {
+    let dir = common::scratch("radar", "cli");
+    let path = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let radar = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/radar/iwr1843.json");
+    let radar = radar.to_str().unwrap();
+    let target: [f64; 3] = [0.8, 0.3, 3.0];
+    std::fs::write(
+        path("targets.json"),
+        serde_json::json!([{"position": target, "velocity": [0.0, 0.0, -0.5], "amplitude": 400.0}])
+            .to_string(),
+    )
+    .unwrap();
+    let ok = |args: &[&str]| {
+        let o = common::run(args);
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        o
+    };
+    let (h, v) = (path("h.bin"), path("v.bin"));
+    let simulate = [
+        "simulate-raw",
+        "--radar",
+        radar,
+        "--frames",
+        "3",
+        "--hor",
+        &h,
+        "--ver",
+        &v,
+    ];
+    ok(&[&simulate[..], &["--targets", &path("targets.json")]].concat());
+    assert_eq!(
+        std::fs::metadata(&h).unwrap().len(),
+        3 * iwr1843().frame_bytes() as u64
+    );
+    let maps = path("maps.npz");
+    let o = ok(&[
+        "heatmaps", "--hor", &h, "--ver", &v, "--radar", radar, "-o", &maps,
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("mean log power"));
+    let (shape, hor) = expected::<f32>(Path::new(&maps), "hor");
+    assert_eq!(
+        shape,
+        [3, 4, 256, 128],
+        "a sample a frame, T = 4 of the bundled model"
+    );
+    let frame = 256 * 128;
+    let map = |sample: usize, t: usize| &hor[(sample * 4 + t) * frame..][..frame];
+    // Sample 1 stacks frames [1, 1, 0, 1].
+    assert_eq!(map(1, 0), map(1, 3));
+    assert_eq!(map(1, 2), map(0, 3));
+    assert_ne!(map(1, 3), map(0, 3));
+    let peak_at = peak(map(2, 3), 128);
+    let grid = Grid::preset("mmvr", View::Horizontal).unwrap();
+    let (got_depth, got_lateral) = (grid.row_depth(peak_at.0), grid.column_lateral(peak_at.1));
+    assert!(
+        (got_depth - target[2].hypot(target[1])).abs() < 0.15,
+        "depth {got_depth}"
+    );
+    assert!(
+        (got_lateral - target[0]).abs() < 0.3,
+        "lateral {got_lateral}"
+    );
+    let o = ok(&[&maps, "-o", "-", "--threshold", "0"]);
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["summary"]["samples"], 3);
+    // A synthetic person works as targets too.
+    let (ph, pv) = (path("person-h.bin"), path("person-v.bin"));
+    let person = [
+        "simulate-raw",
+        "--radar",
+        radar,
+        "--person",
+        "3",
+        "--hor",
+        &ph,
+        "--ver",
+        &pv,
+    ];
+    ok(&person);
+    assert_eq!(
+        std::fs::metadata(&pv).unwrap().len(),
+        8 * iwr1843().frame_bytes() as u64
+    );
+
+    // A capture cut inside its last frame is refused, naming the frame.
+    let bytes = std::fs::read(&v).unwrap();
+    std::fs::write(&v, &bytes[..bytes.len() - 100]).unwrap();
+    let o = common::run(&[
+        "heatmaps", "--hor", &h, "--ver", &v, "--radar", radar, "-o", &maps,
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("v.bin") && err.contains("frame 2 is truncated"),
+        "{err}"
+    );
+    // Captures of different lengths are refused.
+    std::fs::write(&v, &bytes[..2 * iwr1843().frame_bytes()]).unwrap();
+    let o = common::run(&[
+        "heatmaps", "--hor", &h, "--ver", &v, "--radar", radar, "-o", &maps,
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("same frames"));
+
+    // As UDP packets: the same heatmaps; a lost packet is an error naming it.
+    let packets_of = |bytes: &[u8]| packets(bytes, 1456);
+    let hor_bytes = std::fs::read(&h).unwrap();
+    std::fs::write(path("h.udp"), packets_of(&hor_bytes).concat()).unwrap();
+    std::fs::write(path("v.udp"), packets_of(&hor_bytes).concat()).unwrap();
+    let udp = [
+        "heatmaps",
+        "--capture",
+        "udp",
+        "--hor",
+        &path("h.udp"),
+        "--radar",
+        radar,
+    ];
+    ok(&[&udp[..], &["--ver", &path("v.udp"), "-o", &path("udp.npz")]].concat());
+    let (_, from_udp) = expected::<f32>(Path::new(&path("udp.npz")), "hor");
+    assert_eq!(from_udp, hor);
+    let mut lossy = packets_of(&hor_bytes);
+    lossy.remove(10);
+    std::fs::write(path("v.udp"), lossy.concat()).unwrap();
+    let o = common::run(&[&udp[..], &["--ver", &path("v.udp"), "-o", &path("udp.npz")]].concat());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("frame 0 lost 1456 bytes") && err.contains("after sequence 10"),
+        "{err}"
+    );
+}
