@@ -384,10 +384,24 @@ impl Config {
         levels
     }
 
-    /// The preprocessing of recording day `day`, or the default one.
-    pub fn preprocess_for_day(&self, day: Option<u32>) -> &ViewPreprocess {
-        day.and_then(|d| self.preprocess_days.get(&d))
-            .unwrap_or(&self.preprocess)
+    /// The preprocessing of recording day `day`: its own statistics, the default one when the
+    /// config has no per-day statistics (or no day is known), and an error naming the day when
+    /// the config has per-day statistics but not for this day.
+    pub fn preprocess_for_day(&self, day: Option<u32>) -> Result<&ViewPreprocess> {
+        match day {
+            Some(d) if !self.preprocess_days.is_empty() => {
+                self.preprocess_days.get(&d).ok_or_else(|| {
+                    let known: Vec<String> =
+                        self.preprocess_days.keys().map(u32::to_string).collect();
+                    Error::Config(format!(
+                        "no preprocessing statistics for recording day {d} (`preprocess_days` has \
+                         days {}); export the model with them or pass --preprocess",
+                        known.join(", ")
+                    ))
+                })
+            }
+            _ => Ok(&self.preprocess),
+        }
     }
 
     /// The config as the JSON that weight files carry.

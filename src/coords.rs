@@ -22,6 +22,7 @@ use crate::error::{Error, Result};
 
 /// A rigid (or at least affine) transform `p' = R p + t`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Transform {
     /// Rotation, row-major.
     #[serde(rename = "R")]
@@ -50,6 +51,7 @@ impl Transform {
 
 /// Pinhole camera intrinsics with Brown-Conrady distortion `[k1, k2, p1, p2, k3]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Camera {
     /// Focal length along x, pixels.
     pub fx: f64,
@@ -108,6 +110,7 @@ pub struct AxisRange(pub f64, pub f64);
 
 /// Axis ranges of the three normalised radar axes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Axes {
     /// Lateral x (horizontal view's columns).
     pub x: AxisRange,
@@ -146,6 +149,7 @@ impl Axes {
 
 /// Everything needed to turn normalised joints into world metres and image pixels.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Calibration {
     /// Metric ranges of the normalised axes.
     pub axes: Axes,

@@ -229,6 +229,65 @@ pub struct HiberSource {
     pub poses_2d: Option<Annotation>,
 }
 
+/// A split file: paths relative to the dataset folder, one a line (`#` starts a comment), each
+/// naming a segment or sequence or a folder above some (a day, a participant, a category).
+struct Split {
+    file: PathBuf,
+    entries: Vec<(String, PathBuf)>,
+}
+
+impl Split {
+    fn read(file: &Path, dir: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(file).map_err(|source| Error::Io {
+            path: file.to_path_buf(),
+            source,
+        })?;
+        let entries = text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty() && !l.starts_with('#'))
+            .map(|l| (l.to_string(), dir.join(l)))
+            .collect();
+        Ok(Self {
+            file: file.to_path_buf(),
+            entries,
+        })
+    }
+
+    /// The items (segments or sequences, at `path`) that some entry names or lies above; an
+    /// error listing the entries that match none. Without a split, every item.
+    fn select<T>(
+        split: Option<&Self>,
+        items: Vec<T>,
+        path: impl Fn(&T) -> PathBuf,
+    ) -> Result<Vec<T>> {
+        let Some(split) = split else {
+            return Ok(items);
+        };
+        let unmatched: Vec<&str> = split
+            .entries
+            .iter()
+            .filter(|(_, entry)| !items.iter().any(|i| path(i).starts_with(entry)))
+            .map(|(line, _)| line.as_str())
+            .collect();
+        if !unmatched.is_empty() || split.entries.is_empty() {
+            return Err(Error::Input(format!(
+                "--split {}: entries that match no segment or sequence: {}",
+                split.file.display(),
+                if unmatched.is_empty() {
+                    "(the file lists none)".to_string()
+                } else {
+                    unmatched.join(", ")
+                }
+            )));
+        }
+        Ok(items
+            .into_iter()
+            .filter(|i| split.entries.iter().any(|(_, e)| path(i).starts_with(e)))
+            .collect())
+    }
+}
+
 /// One sample of a [`Source`].
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SampleRef {
@@ -273,38 +332,30 @@ impl Source {
     /// relative to `dir` per line.
     pub fn open(dir: &Path, split: Option<&Path>) -> Result<Self> {
         if dir.join("dataset.json").is_file() {
+            if let Some(split) = split {
+                return Err(Error::Input(format!(
+                    "--split {}: {} is in raptr's layout, which has no segments to split",
+                    split.display(),
+                    dir.display()
+                )));
+            }
             return Ok(Source::Raptr(Box::new(Dataset::open(dir)?)));
         }
         require_dir(dir)?;
-        let keep = match split {
-            Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-                    path: path.to_path_buf(),
-                    source,
-                })?;
-                Some(
-                    text.lines()
-                        .map(str::trim)
-                        .filter(|l| !l.is_empty() && !l.starts_with('#'))
-                        .map(|l| dir.join(l))
-                        .collect::<Vec<_>>(),
-                )
-            }
-            None => None,
-        };
-        let kept = |p: &Path| keep.as_ref().is_none_or(|k| k.iter().any(|s| s == p));
+        let split = split.map(|path| Split::read(path, dir)).transpose()?;
         let all = folders(dir, 4);
         let mut segments = Vec::new();
         for folder in &all {
             let segment = MmvrSegment::open(folder)?;
-            if !segment.frames.is_empty() && kept(folder) {
+            if !segment.frames.is_empty() {
                 segments.push(segment);
             }
         }
         if !segments.is_empty() {
+            let segments = Split::select(split.as_ref(), segments, |s| s.dir.clone())?;
             return Ok(Source::Mmvr(segments));
         }
-        let mut sequences = Vec::new();
+        let mut found = Vec::new();
         for category in all
             .iter()
             .filter(|f| f.join("HORIZONTAL_HEATMAPS").is_dir())
@@ -318,10 +369,14 @@ impl Source {
                     .and_then(|n| n.to_str())
                     .unwrap_or_default()
                     .to_string();
-                if !kept(&category.join(&name)) {
-                    continue;
-                }
-                let sequence = HiberSequence::open(category, &name)?;
+                found.push((category.clone(), name));
+            }
+        }
+        if !found.is_empty() {
+            let kept = Split::select(split.as_ref(), found, |(c, name)| c.join(name))?;
+            let mut sequences = Vec::new();
+            for (category, name) in kept {
+                let sequence = HiberSequence::open(&category, &name)?;
                 let poses_3d = sequence.annotation("3DPOSE")?;
                 let poses_2d = sequence.annotation("2DPOSE").ok();
                 sequences.push(HiberSource {
@@ -330,14 +385,21 @@ impl Source {
                     poses_2d,
                 });
             }
-        }
-        if !sequences.is_empty() {
             return Ok(Source::Hiber(sequences));
         }
         Err(Error::Input(format!(
             "{}: no dataset.json, no MMVR frames (*_radar.npz) and no HIBER category (HORIZONTAL_HEATMAPS) below it",
             dir.display()
         )))
+    }
+
+    /// The layout's name: `raptr`, `mmvr` or `hiber`.
+    pub fn layout(&self) -> &'static str {
+        match self {
+            Source::Raptr(_) => "raptr",
+            Source::Mmvr(_) => "mmvr",
+            Source::Hiber(_) => "hiber",
+        }
     }
 
     /// Every sample, in a fixed order (sharding slices this list).

@@ -77,6 +77,14 @@ impl SampleError {
     }
 }
 
+/// A config error that names the file the config came from (other errors unchanged).
+pub(crate) fn config_of(path: &std::path::Path) -> impl Fn(Error) -> Error + '_ {
+    move |e| match e {
+        Error::Config(m) => Error::Config(format!("in {}: {m}", path.display())),
+        other => other,
+    }
+}
+
 /// `Ok` when `path` is a regular file; else the I/O error that names it.
 pub(crate) fn require_file(path: &std::path::Path) -> Result<()> {
     if path.is_file() {

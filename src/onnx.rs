@@ -23,7 +23,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_onnx::onnx::{GraphProto, NodeProto, TensorProto};
 
 use crate::config::Config;
-use crate::error::{require_file, Error, Result};
+use crate::error::{config_of, require_file, Error, Result};
 use crate::weights::{WeightFile, CONFIG_KEY};
 
 /// BatchNorm eps (PyTorch's default), used for the identity BatchNorm of folded convolutions.
@@ -84,14 +84,14 @@ fn read_config(
         })
     };
     if let Some(p) = explicit {
-        return Config::from_json(&read(p)?);
+        return Config::from_json(&read(p)?).map_err(config_of(p));
     }
     if let Some(entry) = meta.iter().find(|e| e.key == CONFIG_KEY) {
-        return Config::from_json(&entry.value);
+        return Config::from_json(&entry.value).map_err(config_of(path));
     }
     let sidecar = path.with_extension("json");
     if sidecar.is_file() {
-        return Config::from_json(&read(&sidecar)?);
+        return Config::from_json(&read(&sidecar)?).map_err(config_of(&sidecar));
     }
     Err(Error::Weights {
         path: path.to_path_buf(),

@@ -11,7 +11,7 @@ use raptr_kernels::KernelPath;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::config::Config;
-use crate::error::{require_file, Error, Result};
+use crate::error::{config_of, require_file, Error, Result};
 
 /// The header metadata key that holds the config JSON.
 pub const CONFIG_KEY: &str = "raptr_config";
@@ -62,7 +62,7 @@ impl WeightFile {
             .as_ref()
             .and_then(|m| m.get(CONFIG_KEY))
             .ok_or_else(|| fail(format!("the header metadata has no `{CONFIG_KEY}`")))?;
-        let config = Config::from_json(json)?;
+        let config = Config::from_json(json).map_err(config_of(path))?;
         let st = SafeTensors::deserialize(bytes)
             .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
         let mut tensors = HashMap::new();

@@ -286,6 +286,23 @@ fn several_files_formats_and_limits() {
     let text = String::from_utf8(o.stdout).unwrap();
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), 6, "a header line, 4 samples and the summary");
+    // The header's numbers print as in the JSON report (f32 0.1 stays 0.1).
+    let w = tiny_weights();
+    let args = [
+        common[0],
+        "--weights",
+        &w,
+        "--threshold",
+        "0.1",
+        "--format",
+        "jsonl",
+        "-o",
+        "-",
+    ];
+    let header = String::from_utf8(run(&args).stdout).unwrap();
+    let header = header.lines().next().unwrap();
+    assert!(header.contains("\"threshold\":0.1,"), "{header}");
+    assert!(!header.contains("0.10000000149"), "{header}");
     assert_eq!(
         serde_json::from_str::<serde_json::Value>(lines[5]).unwrap(),
         serde_json::json!({"summary": {"samples": 4, "failed": 0}})
@@ -624,6 +641,14 @@ fn bad_usage_and_bad_model_files_exit_2() {
     let i = input.to_str().unwrap();
     let o = out.to_str().unwrap();
     let w = tiny_weights();
+    let zero_std = dir.join("zero-std.json").display().to_string();
+    std::fs::write(
+        &zero_std,
+        r#"{"hor": {"log": false, "nan_fill": 0, "mean": 0, "std": 0},
+            "ver": {"log": false, "nan_fill": 0, "mean": 0, "std": 1}}"#,
+    )
+    .unwrap();
+    let zero_std_message = format!("--preprocess {zero_std}: config: `preprocess.hor`");
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (
             vec![i, "-o", o, "--weights", &w, "--threshold", "1.5"],
@@ -640,6 +665,10 @@ fn bad_usage_and_bad_model_files_exit_2() {
         (
             vec![i, "-o", o, "--weights", &w, "--max-non-finite", "NaN"],
             "--max-non-finite NaN must be within [0, 1]",
+        ),
+        (
+            vec![i, "-o", o, "--weights", &w, "--preprocess", &zero_std],
+            &zero_std_message,
         ),
         (
             vec![i, "-o", o, "--weights", &w, "--batch-size", "0"],
@@ -671,6 +700,15 @@ fn bad_usage_and_bad_model_files_exit_2() {
         assert!(!out.exists());
     }
     assert!(run(&["--help"]).status.success());
+    // Each cause once: the message of an I/O error already quotes what the system said.
+    for args in [
+        vec!["/nonexistent/in.npz", "-o", o],
+        vec!["eval", "/nonexistent/dataset"],
+        vec!["eval-merge", "/nonexistent/report.json"],
+    ] {
+        let err = stderr(&run(&args));
+        assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+    }
 }
 
 /// Every joint of every query (threshold 0) of one run, in world metres.

@@ -140,3 +140,27 @@ fn dataset_axes_are_written_once_and_the_bundled_calibration_uses_mmvrs() {
     assert_eq!(hiber.z.1, 0.0, "depth 0 at row 160");
     assert!(Axes::preset("nope").is_none());
 }
+
+#[test]
+fn unknown_calibration_keys_are_errors_that_name_them() {
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/fixtures/calib.json");
+    let good: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture).unwrap()).unwrap();
+    for (edit, key) in [
+        (&["extra"][..], "extra"),
+        (&["camera", "focal"][..], "focal"),
+        (&["radar_to_world", "T"][..], "T"),
+        (&["axes", "w"][..], "w"),
+    ] {
+        let mut json = good.clone();
+        let mut at = &mut json;
+        for k in &edit[..edit.len() - 1] {
+            at = &mut at[*k];
+        }
+        at[edit[edit.len() - 1]] = 1.into();
+        let err = Calibration::from_json(&json.to_string())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(&format!("unknown field `{key}`")), "{err}");
+    }
+}

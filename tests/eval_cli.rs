@@ -234,6 +234,50 @@ fn merged_shards_equal_the_whole() {
     // The same shard twice is refused.
     let twice = run(&["eval-merge", &path("a.json"), &path("a.json")]);
     assert_eq!(twice.status.code(), Some(2));
+    let refused = |args: &[&str], want: &str| {
+        let o = run(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: expected {want:?} in {err}");
+    };
+    // A whole report with one of its shards, and an incomplete set without --partial.
+    refused(
+        &["eval-merge", &path("whole.json"), &path("a.json")],
+        "shards of 1 and of 2 parts",
+    );
+    refused(
+        &["eval-merge", &path("b.json")],
+        "1 of 2 shards given (1/2)",
+    );
+    let partial = ok(&["eval-merge", &path("b.json"), "--partial"]);
+    assert!(partial.contains("partial: 1 of 2 shards"), "{partial}");
+    // Shards of another dataset (here: another sample count).
+    let other = dir.join("other");
+    ok(&[
+        "synth",
+        "-n",
+        "3",
+        "--seed",
+        "6",
+        "-o",
+        other.to_str().unwrap(),
+    ]);
+    ok(&[
+        "eval",
+        other.to_str().unwrap(),
+        "-q",
+        "--shard",
+        "1/2",
+        "-o",
+        &path("c.json"),
+    ]);
+    refused(
+        &["eval-merge", &path("a.json"), &path("c.json")],
+        "another dataset (3 samples",
+    );
+    assert_eq!(whole["identity"]["layout"], "raptr");
+    assert_eq!(whole["identity"]["samples"], SAMPLES);
+    assert_eq!(whole["identity"], merged["identity"]);
     assert!(run(&["eval", d, "--shard", "2/2"]).status.code() == Some(2));
 }
 
@@ -300,6 +344,59 @@ fn eval_reads_mmvr_in_its_own_layout() {
     std::fs::write(&split, "# test split\nP2/d1s1/000\n").unwrap();
     let o = run(&["eval", d, "-q", "--split", split.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("match no segment or sequence: P2/d1s1/000"),
+        "{err}"
+    );
     std::fs::write(&split, "P1/d5s2/000\n").unwrap();
     ok(&["eval", d, "-q", "--split", split.to_str().unwrap()]);
+    // A day selects its segments; every unmatched entry is listed, even beside matched ones.
+    std::fs::write(&split, "P1/d5s2\n").unwrap();
+    let table = ok(&[
+        "eval",
+        d,
+        "-q",
+        "--threshold",
+        "0",
+        "--split",
+        split.to_str().unwrap(),
+    ]);
+    assert!(table.contains("| 1 | 1 | 0 | 9 |"), "{table}");
+    std::fs::write(&split, "P1/d5s2\nP1/d6s1/000\nP3\n").unwrap();
+    let o = run(&["eval", d, "-q", "--split", split.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("P1/d6s1/000, P3"), "{err}");
+    // raptr's layout has no segments: --split there is an error.
+    let synthetic = synth(&dir, "3");
+    let o = run(&[
+        "eval",
+        synthetic.to_str().unwrap(),
+        "-q",
+        "--split",
+        split.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no segments to split"));
+}
+
+#[test]
+fn a_recording_day_without_statistics_is_an_error_unless_preprocess_replaces_them() {
+    let dir = scratch("mmvr-day");
+    let data = mmvr_dataset(&dir);
+    // The same frame filed under day 12, which MMVR (and the bundled model) has no statistics for.
+    std::fs::rename(data.join("P1/d5s2"), data.join("P1/d12s2")).unwrap();
+    let d = data.to_str().unwrap();
+    let o = run(&["eval", d, "-q"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("recording day 12"), "{err}");
+    let pre = dir.join("pre.json");
+    std::fs::write(
+        &pre,
+        r#"{"hor": {"log": true, "nan_fill": 17.0, "mean": 17.0, "std": 0.7},
+            "ver": {"log": true, "nan_fill": 16.0, "mean": 16.0, "std": 0.4}}"#,
+    )
+    .unwrap();
+    ok(&["eval", d, "-q", "--preprocess", pre.to_str().unwrap()]);
 }

@@ -155,6 +155,11 @@ fn config_errors_name_the_key() {
         write_safetensors(&path, &tensors, DType::F32, Some(&json));
         let err = load_err(&path);
         assert!(err.contains(want), "case {i}: {err}");
+        let named = format!("config: in {}", path.display());
+        assert!(
+            err.contains(&named),
+            "case {i}: the weight file is not named: {err}"
+        );
     }
 }
 
@@ -164,9 +169,20 @@ fn recording_days_select_their_preprocessing() {
                                   "ver": {"log": true, "nan_fill": 16.162, "mean": 16.2571, "std": 0.3502}});
     let json = config_with(|c| c["preprocess_days"] = serde_json::json!({ "5": day5 }));
     let cfg = raptr::Config::from_json(&json).unwrap();
-    assert_eq!(cfg.preprocess_for_day(Some(5)).hor.mean, 17.2371);
-    assert_eq!(cfg.preprocess_for_day(Some(3)), &cfg.preprocess);
-    assert_eq!(cfg.preprocess_for_day(None), &cfg.preprocess);
+    assert_eq!(cfg.preprocess_for_day(Some(5)).unwrap().hor.mean, 17.2371);
+    assert_eq!(cfg.preprocess_for_day(None).unwrap(), &cfg.preprocess);
+    // A day the config has no statistics for is an error naming it, not another day's.
+    let err = cfg.preprocess_for_day(Some(7)).unwrap_err().to_string();
+    assert!(
+        err.contains("recording day 7") && err.contains("days 5"),
+        "{err}"
+    );
+    // Without per-day statistics every day takes the default.
+    let plain = raptr::Config::from_json(&config_with(|_| {})).unwrap();
+    assert_eq!(
+        plain.preprocess_for_day(Some(7)).unwrap(),
+        &plain.preprocess
+    );
     let bad_key = config_with(|c| c["preprocess_days"] = serde_json::json!({ "five": day5 }));
     let err = raptr::Config::from_json(&bad_key).unwrap_err().to_string();
     assert!(err.contains("\"five\" is not a day number"), "{err}");

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -22,7 +23,7 @@ import torch
 from safetensors.torch import save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from raptr_ref import Raptr, RaptrConfig, preset  # noqa: E402
+from raptr_ref import Raptr, RaptrConfig, mmvr_preprocess_days, preset  # noqa: E402
 
 DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
 
@@ -114,6 +115,7 @@ def save_safetensors(model: Raptr, path: Path, dtype: str = "f32") -> None:
                for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
     meta = {"raptr_config": json.dumps(model.cfg.to_json_dict()), "format": "raptr"}
     save_file(tensors, str(path), metadata=meta)
+    os.chmod(path, 0o644)  # an ordinary file, whatever the umask
 
 
 def save_onnx(model: Raptr, path: Path, batch: int = 1, folded: bool = False) -> None:
@@ -139,6 +141,7 @@ def save_onnx(model: Raptr, path: Path, batch: int = 1, folded: bool = False) ->
     entry = proto.metadata_props.add()
     entry.key, entry.value = "raptr_config", json.dumps(cfg.to_json_dict())
     onnx.save(proto, str(path))
+    os.chmod(path, 0o644)
 
 
 def parse_args(argv=None):
@@ -157,6 +160,10 @@ def parse_args(argv=None):
     p.add_argument("--no-onnx", action="store_true", help="write only model.safetensors")
     p.add_argument("--onnx-folded", action="store_true",
                    help="constant-folded eval-mode ONNX (BatchNorm folded, renamed initializers)")
+    p.add_argument("--preprocess-days", metavar="mmvr|none|FILE",
+                   help="per-recording-day preprocessing: `mmvr` (RETR's statistics of MMVR's days "
+                        "1-9), `none`, or a JSON file {\"DAY\": {\"hor\": {...}, \"ver\": {...}}} "
+                        "(default: the preset's or config's)")
     p.add_argument("-o", "--out", required=True, help="output folder")
     return p.parse_args(argv)
 
@@ -165,6 +172,12 @@ def main(argv=None):
     args = parse_args(argv)
     cfg = preset(args.preset) if args.preset else RaptrConfig.from_json_dict(
         json.loads(Path(args.config).read_text()))
+    if args.preprocess_days == "mmvr":
+        cfg.preprocess_days = mmvr_preprocess_days()
+    elif args.preprocess_days == "none":
+        cfg.preprocess_days = {}
+    elif args.preprocess_days:
+        cfg.preprocess_days = json.loads(Path(args.preprocess_days).read_text())
     model = Raptr(cfg).eval()
     if args.random_init:
         random_init(model, args.seed)

@@ -74,6 +74,33 @@ class RaptrConfig:
         return RaptrConfig(**d)
 
 
+# MMVR's per-recording-day statistics of log power, `[mean, std, fill]` per view, as RETR
+# publishes them (merlresearch/radar-detection-transformer, src/data/parameters_mmvr.py, "log").
+MMVR_DAY_STATS = {
+    1: ([16.960394, 0.692299, 16.7724015], [16.32582, 0.349976, 16.2401325]),
+    2: ([16.817587, 0.6483415, 16.648621], [16.2357635, 0.3443265, 16.1518635]),
+    3: ([17.0186955, 0.659736, 16.869542], [16.2680575, 0.3542815, 16.1811535]),
+    4: ([16.988422, 0.662135, 16.854984], [16.319226, 0.347051, 16.232049]),
+    5: ([17.23707433, 0.6941855, 17.20214033], [16.25712, 0.3501785, 16.16201783]),
+    6: ([17.44662217, 0.728421167, 17.35113917], [16.48744817, 0.470643167, 16.38629933]),
+    7: ([17.400411, 0.7200304, 17.2721078], [16.4136032, 0.3834116, 16.3314904]),
+    8: ([17.20884433, 0.65117, 17.12116167], [16.36920583, 0.454043667, 16.2478865]),
+    9: ([17.32051283, 0.6972665, 17.23463217], [16.28867517, 0.398043333, 16.193245]),
+}
+
+
+def mmvr_preprocess(day: int) -> dict:
+    """RETR's preprocessing of recording day `day`: log, NaN fill, then (x - mean) / std."""
+    view = lambda m, s, fill: {"log": True, "nan_fill": fill, "mean": m, "std": s}
+    hor, ver = MMVR_DAY_STATS[day]
+    return {"hor": view(*hor), "ver": view(*ver)}
+
+
+def mmvr_preprocess_days() -> dict:
+    """Every MMVR day's preprocessing, keyed as the config's `preprocess_days`."""
+    return {str(day): mmvr_preprocess(day) for day in MMVR_DAY_STATS}
+
+
 def preset(name: str) -> RaptrConfig:
     """The presets of contract section 1, plus two small ones for fixtures."""
     common = dict(num_frames=4, backbone_width=64, d_model=128, ffn_dim=1024, num_heads=8,
@@ -85,17 +112,17 @@ def preset(name: str) -> RaptrConfig:
         return RaptrConfig(hor_shape=[160, 200], ver_shape=[160, 200], num_joints=14,
                            joint_names=HIBER14, **common)
     if name == "mmvr":
-        # MMVR day-5 statistics (RETR's table): log, then NaN fill, then (x - mean) / std.
-        pre = {"hor": {"log": True, "nan_fill": 17.2021, "mean": 17.2371, "std": 0.6942},
-               "ver": {"log": True, "nan_fill": 16.1620, "mean": 16.2571, "std": 0.3502}}
+        # MMVR: each recording day normalised with its own statistics (RETR's table); day 5's
+        # for inputs without a day.
         return RaptrConfig(hor_shape=[256, 128], ver_shape=[256, 128], num_joints=17,
-                           joint_names=COCO17, preprocess=pre, **common)
+                           joint_names=COCO17, preprocess=mmvr_preprocess(5),
+                           preprocess_days=mmvr_preprocess_days(), **common)
     if name == "mmvr-demo":
         # The bundled demo model: MMVR's maps, joints and preprocessing, tiny widths.
-        pre = preset("mmvr").preprocess
         return RaptrConfig(hor_shape=[256, 128], ver_shape=[256, 128], num_joints=17,
                            joint_names=COCO17, enc_layers=1, pose_layers=2, joint_layers=2,
-                           preprocess=pre, **{**small, "num_queries": 10})
+                           preprocess=mmvr_preprocess(5), preprocess_days=mmvr_preprocess_days(),
+                           **{**small, "num_queries": 10})
     if name == "tiny":
         return RaptrConfig(hor_shape=[32, 48], ver_shape=[32, 40], num_joints=5,
                            joint_names=["head", "left_hand", "right_hand", "left_foot", "right_foot"],

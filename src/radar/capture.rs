@@ -206,6 +206,8 @@ pub struct UdpReader<R> {
     /// Missing stream bytes still to account for before the pending data.
     missing: u64,
     gaps: Vec<PacketGap>,
+    /// Packets read so far.
+    packets: u64,
     frames: usize,
     ended: bool,
 }
@@ -249,6 +251,7 @@ impl<R: Read> UdpReader<R> {
             last_sequence: 0,
             missing: 0,
             gaps: Vec::new(),
+            packets: 0,
             frames: 0,
             ended: false,
         })
@@ -266,11 +269,11 @@ impl<R: Read> UdpReader<R> {
         if got == 0 {
             return Ok(false);
         }
+        self.packets += 1;
         let what = |m: String| {
             Error::Input(format!(
-                "{}: packet {}: {m}",
-                self.name,
-                self.last_sequence + 1
+                "{}: packet {} of the dump: {m}",
+                self.name, self.packets
             ))
         };
         if got <= UDP_HEADER_BYTES {

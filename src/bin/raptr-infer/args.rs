@@ -113,7 +113,7 @@ pub struct ModelArgs {
     /// model's, e.g. another recording day's statistics.
     #[arg(long, value_name = "FILE")]
     pub preprocess: Option<PathBuf>,
-    /// Report poses with score >= this, within [0, 1].
+    /// Report poses whose confidence σ(score) is >= SCORE, within [0, 1].
     #[arg(
         long,
         default_value_t = 0.5,
@@ -209,6 +209,9 @@ pub struct MergeArgs {
     /// Write the merged JSON report here.
     #[arg(short, long, value_name = "FILE")]
     pub output: Option<PathBuf>,
+    /// Merge an incomplete set of shards; the table then says "k of n shards".
+    #[arg(long)]
+    pub partial: bool,
 }
 
 /// Where the weights came from, for report headers.
@@ -361,7 +364,8 @@ impl ModelArgs {
             })?;
             let pre: ViewPreprocess = serde_json::from_str(&text)
                 .map_err(|e| usage(format!("--preprocess {}: {e}", path.display())))?;
-            pre.check()?;
+            pre.check()
+                .map_err(|e| usage(format!("--preprocess {}: {e}", path.display())))?;
             estimator = estimator.with_preprocess(pre);
         }
         let options = InferOptions {

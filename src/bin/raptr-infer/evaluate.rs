@@ -10,6 +10,7 @@ use raptr::input::Heatmaps;
 use raptr::synth::SceneSpec;
 use raptr::{SampleError, SampleErrorKind};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use crate::args::{
     load_calibration, load_weights, usage, EvalArgs, MergeArgs, SynthArgs, WeightsInfo,
@@ -22,6 +23,8 @@ use crate::{progress_bar, Failure, EXIT_BAD_INPUT};
 pub struct EvalOutput {
     /// The dataset folder.
     pub dataset: String,
+    /// Which dataset: shards merge only with shards of the same one.
+    pub identity: DatasetIdentity,
     /// The model, when one ran (absent with --predictions).
     pub weights: Option<WeightsInfo>,
     /// The predictions file, with --predictions.
@@ -32,6 +35,39 @@ pub struct EvalOutput {
     pub failed: Vec<FailedSample>,
     /// The metrics, as sums and counts.
     pub report: EvalReport,
+}
+
+/// What identifies a dataset wherever it lies: its layout, sample count and a digest of its
+/// sample names (relative to the dataset folder, in the evaluation's order).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DatasetIdentity {
+    /// `raptr`, `mmvr` or `hiber`.
+    pub layout: String,
+    /// Samples in the whole dataset (all shards).
+    pub samples: usize,
+    /// SHA-256 of the sample names, one a line.
+    pub sha256: String,
+}
+
+impl DatasetIdentity {
+    fn of(source: &Source, samples: &[SampleRef], dir: &Path) -> Self {
+        let mut digest = Sha256::new();
+        for s in samples {
+            let name = Path::new(&s.name);
+            let relative = name.strip_prefix(dir).unwrap_or(name);
+            digest.update(relative.to_string_lossy().as_bytes());
+            digest.update(b"\n");
+        }
+        Self {
+            layout: source.layout().into(),
+            samples: samples.len(),
+            sha256: digest
+                .finalize()
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect(),
+        }
+    }
 }
 
 /// A dataset sample left out of the metrics, and why.
@@ -267,8 +303,9 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         .map(parse_shard)
         .transpose()?
         .unwrap_or((0, 1));
-    let samples: Vec<SampleRef> = source
-        .samples()
+    let all_samples = source.samples();
+    let identity = DatasetIdentity::of(&source, &all_samples, &args.dataset);
+    let samples: Vec<SampleRef> = all_samples
         .into_iter()
         .enumerate()
         .filter(|(i, _)| i % shards == shard)
@@ -368,8 +405,12 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                         &group.iter().map(|g| g.1.ver.view()).collect::<Vec<_>>(),
                     )
                     .map_err(bad)?;
-                    let outcomes =
-                        estimator.infer_with(&hor, &ver, cfg.preprocess_for_day(day), options)?;
+                    // --preprocess replaces the model's preprocessing, per-day statistics too.
+                    let preprocess = match args.model.preprocess {
+                        Some(_) => estimator.preprocess(),
+                        None => cfg.preprocess_for_day(day)?,
+                    };
+                    let outcomes = estimator.infer_with(&hor, &ver, preprocess, options)?;
                     for ((_, _, labels, name), outcome) in group.iter().zip(outcomes) {
                         let poses = match outcome {
                             Ok(poses) => poses,
@@ -397,6 +438,7 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
     progress.finish_and_clear();
     let out = EvalOutput {
         dataset: args.dataset.display().to_string(),
+        identity,
         weights: weights.map(|w| w.2),
         predictions: args.predictions.map(|p| p.display().to_string()),
         shards: vec![format!("{shard}/{shards}")],
@@ -411,7 +453,11 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
     if let Some(path) = path {
         write_atomic(path, |w| Ok(serde_json::to_writer_pretty(w, out)?)).map_err(bad)?;
     }
+    let (covered, of) = shard_coverage(&out.shards).map_err(usage)?;
     write_atomic(Path::new("-"), |w| {
+        if covered < of {
+            writeln!(w, "**partial: {covered} of {of} shards**\n")?;
+        }
         write!(w, "{}", out.report.markdown())?;
         if !out.failed.is_empty() {
             writeln!(
@@ -424,6 +470,26 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
         Ok(())
     })
     .map_err(bad)
+}
+
+/// How many shards the list covers, and of how many; an error for mixed shard counts.
+fn shard_coverage(shards: &[String]) -> Result<(usize, usize), String> {
+    let mut of = None;
+    for shard in shards {
+        let (_, n) = shard
+            .split_once('/')
+            .and_then(|(i, n)| Some((i.parse::<usize>().ok()?, n.parse::<usize>().ok()?)))
+            .ok_or_else(|| format!("shard {shard:?} is not I/N"))?;
+        match of {
+            Some(m) if m != n => {
+                return Err(format!(
+                    "shards of {m} and of {n} parts cannot be merged (a whole report is shard 0/1)"
+                ))
+            }
+            _ => of = Some(n),
+        }
+    }
+    Ok((shards.len(), of.unwrap_or(1)))
 }
 
 /// `eval-merge`: sums the shard reports.
@@ -439,12 +505,22 @@ pub fn merge(args: MergeArgs) -> Result<(), Failure> {
         match &mut merged {
             None => merged = Some(part),
             Some(m) => {
-                if m.dataset != part.dataset
-                    || m.weights != part.weights
-                    || m.predictions != part.predictions
-                {
+                if m.identity != part.identity {
                     return Err(usage(format!(
-                        "{}: another dataset, model or predictions",
+                        "{}: another dataset ({} samples of {} layout, digest {}; the first \
+                         report has {} of {}, digest {})",
+                        path.display(),
+                        part.identity.samples,
+                        part.identity.layout,
+                        &part.identity.sha256[..12],
+                        m.identity.samples,
+                        m.identity.layout,
+                        &m.identity.sha256[..12]
+                    )));
+                }
+                if m.weights != part.weights || m.predictions != part.predictions {
+                    return Err(usage(format!(
+                        "{}: another model or predictions",
                         path.display()
                     )));
                 }
@@ -459,9 +535,17 @@ pub fn merge(args: MergeArgs) -> Result<(), Failure> {
                     .map_err(|e| usage(format!("{}: {e}", path.display())))?;
                 m.shards.extend(part.shards);
                 m.failed.extend(part.failed);
+                shard_coverage(&m.shards).map_err(|e| usage(format!("{}: {e}", path.display())))?;
             }
         }
     }
     let merged = merged.expect("clap requires at least one report");
+    let (covered, of) = shard_coverage(&merged.shards).map_err(usage)?;
+    if covered < of && !args.partial {
+        return Err(usage(format!(
+            "{covered} of {of} shards given ({}): pass --partial to merge an incomplete set",
+            merged.shards.join(", ")
+        )));
+    }
     finish(&merged, args.output.as_deref())
 }

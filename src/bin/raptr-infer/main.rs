@@ -45,10 +45,23 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {
-            eprintln!("raptr-infer: error: {:#}", f.error);
+            eprintln!("raptr-infer: error: {}", message(&f.error));
             ExitCode::from(f.code)
         }
     }
+}
+
+/// An error and its causes on one line, each cause once (an error whose message already
+/// quotes its cause, as raptr's I/O errors do, does not get it twice).
+fn message(error: &anyhow::Error) -> String {
+    let mut text = error.to_string();
+    for cause in error.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.contains(&cause) {
+            text = format!("{text}: {cause}");
+        }
+    }
+    text
 }
 
 /// A progress bar on stderr, hidden when `quiet` or when stderr is not a terminal.

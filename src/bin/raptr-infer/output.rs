@@ -90,8 +90,8 @@ impl<'a> ReportWriter<'a> {
                 write!(out, "{open},\n  \"samples\": [")?;
             }
             Format::Jsonl => {
-                serde_json::to_writer(&mut *out, &serde_json::json!({ "header": header }))?;
-                writeln!(out)?;
+                // Written directly, not through a JSON value (which would widen f32 to f64).
+                writeln!(out, "{{\"header\":{}}}", serde_json::to_string(header)?)?;
             }
             Format::Csv => writeln!(out, "{CSV_COLUMNS}")?,
         }
