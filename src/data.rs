@@ -44,12 +44,14 @@ pub struct MmvrFrame {
     pub hor: Array2<f32>,
     /// Vertical heatmap `[256, 128]`, raw power.
     pub ver: Array2<f32>,
-    /// Per person, 17 keypoints `(u, v, confidence)` in image pixels (empty without a pose file).
+    /// Per person, 17 keypoints `(u, v, confidence)` in image pixels.
     pub keypoints: Vec<[[f32; 3]; 17]>,
     /// Per person, the horizontal-heatmap box `[col0, row0, col1, row1]`.
     pub bbox_hor: Vec<[f32; 4]>,
     /// Per person, the vertical-heatmap box `[col0, row0, col1, row1]`.
     pub bbox_ver: Vec<[f32; 4]>,
+    /// Per person, the image box `[u0, v0, u1, v1]` (`bbox_i`), when the file has it.
+    pub bbox_image: Vec<[f32; 4]>,
 }
 
 /// A 3D box in metric radar coordinates.
@@ -121,23 +123,23 @@ impl MmvrSegment {
 
     /// The raw heatmaps `[1, T, 256, 128]` of both views for position `index`.
     pub fn heatmaps(&self, index: usize, t: usize) -> Result<(Array4<f32>, Array4<f32>)> {
-        let frames: Vec<MmvrFrame> = self
+        let frames: Vec<(Array2<f32>, Array2<f32>)> = self
             .stack(index, t)?
             .into_iter()
-            .map(|f| self.frame(f))
+            .map(|f| read_frame_maps(&self.dir, f))
             .collect::<Result<_>>()?;
-        let (rows, cols) = frames[0].hor.dim();
+        let (rows, cols) = frames[0].0.dim();
         let mut hor = Array4::zeros((1, t, rows, cols));
         let mut ver = Array4::zeros((1, t, rows, cols));
-        for (k, f) in frames.iter().enumerate() {
-            if f.hor.dim() != (rows, cols) || f.ver.dim() != (rows, cols) {
+        for (k, (h, v)) in frames.iter().enumerate() {
+            if h.dim() != (rows, cols) || v.dim() != (rows, cols) {
                 return Err(Error::Input(format!(
                     "{}: frames of one segment differ in shape",
                     self.dir.display()
                 )));
             }
-            hor.slice_mut(ndarray::s![0, k, .., ..]).assign(&f.hor);
-            ver.slice_mut(ndarray::s![0, k, .., ..]).assign(&f.ver);
+            hor.slice_mut(ndarray::s![0, k, .., ..]).assign(h);
+            ver.slice_mut(ndarray::s![0, k, .., ..]).assign(v);
         }
         Ok((hor, ver))
     }
@@ -154,49 +156,77 @@ pub fn recording_day(path: &Path) -> Option<u32> {
     })
 }
 
-/// Reads frame `frame` (`FFFFF`) of a segment folder; the pose and box files are optional.
-pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
-    let file = |kind: &str| dir.join(format!("{frame:05}_{kind}.npz"));
-    let radar = file("radar");
+/// Reads the two heatmaps of frame `frame` (`FFFFF_radar.npz`) of a segment folder.
+pub fn read_frame_maps(dir: &Path, frame: u32) -> Result<(Array2<f32>, Array2<f32>)> {
+    let radar = dir.join(format!("{frame:05}_radar.npz"));
     require_file(&radar)?;
     let mut npz = open(&radar)?;
     let hor = read_f32(&mut npz, &radar, "hm_hori")?;
     let ver = read_f32(&mut npz, &radar, "hm_vert")?;
-    let (hor, ver) = (
+    Ok((
         to_2d(&radar, "hm_hori", hor)?,
         to_2d(&radar, "hm_vert", ver)?,
-    );
-    let mut keypoints = Vec::new();
-    let pose = file("pose");
-    if pose.is_file() {
-        let (shape, data) = read_f32(&mut open(&pose)?, &pose, "kp")?;
-        if shape.len() != 3 || shape[1] != 17 || shape[2] != 3 {
-            return Err(bad(&pose, "kp", &shape, "(n, 17, 3)"));
-        }
-        keypoints = data
-            .chunks(51)
-            .map(|p| std::array::from_fn(|k| [p[3 * k], p[3 * k + 1], p[3 * k + 2]]))
-            .collect();
-    }
-    let (mut bbox_hor, mut bbox_ver) = (Vec::new(), Vec::new());
-    let bbox = file("bbox");
-    if bbox.is_file() {
-        let mut npz = open(&bbox)?;
-        for (key, out) in [("bbox_hori", &mut bbox_hor), ("bbox_vert", &mut bbox_ver)] {
-            let (shape, data) = read_f32(&mut npz, &bbox, key)?;
-            if shape.len() != 2 || shape[1] != 4 {
-                return Err(bad(&bbox, key, &shape, "(n, 4)"));
-            }
-            *out = data.chunks(4).map(|b| [b[0], b[1], b[2], b[3]]).collect();
-        }
-        if bbox_hor.len() != bbox_ver.len() {
+    ))
+}
+
+/// Reads labelled frame `frame` (`FFFFF`) of a segment folder: its heatmaps, keypoints
+/// (`_pose.npz`) and boxes (`_bbox.npz`). A missing label file is an error naming it: a frame
+/// without one would otherwise be scored as a frame with nobody in it.
+pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
+    let file = |kind: &str| dir.join(format!("{frame:05}_{kind}.npz"));
+    let (hor, ver) = read_frame_maps(dir, frame)?;
+    for kind in ["pose", "bbox"] {
+        let path = file(kind);
+        if !path.is_file() {
             return Err(Error::Input(format!(
-                "{}: `bbox_hori` has {} boxes, `bbox_vert` {}: one per person in each",
-                bbox.display(),
-                bbox_hor.len(),
-                bbox_ver.len()
+                "{}: missing: an MMVR frame's labels are its _pose.npz and _bbox.npz",
+                path.display()
             )));
         }
+    }
+    let pose = file("pose");
+    let (shape, data) = read_f32(&mut open(&pose)?, &pose, "kp")?;
+    if shape.len() != 3 || shape[1] != 17 || shape[2] != 3 {
+        return Err(bad(&pose, "kp", &shape, "(n, 17, 3)"));
+    }
+    let keypoints = data
+        .chunks(51)
+        .map(|p| std::array::from_fn(|k| [p[3 * k], p[3 * k + 1], p[3 * k + 2]]))
+        .collect();
+    let (mut bbox_hor, mut bbox_ver) = (Vec::new(), Vec::new());
+    let bbox = file("bbox");
+    let mut npz = open(&bbox)?;
+    for (key, out) in [("bbox_hori", &mut bbox_hor), ("bbox_vert", &mut bbox_ver)] {
+        let (shape, data) = read_f32(&mut npz, &bbox, key)?;
+        if shape.len() != 2 || shape[1] != 4 {
+            return Err(bad(&bbox, key, &shape, "(n, 4)"));
+        }
+        *out = data.chunks(4).map(|b| [b[0], b[1], b[2], b[3]]).collect();
+    }
+    if bbox_hor.len() != bbox_ver.len() {
+        return Err(Error::Input(format!(
+            "{}: `bbox_hori` has {} boxes, `bbox_vert` {}: one per person in each",
+            bbox.display(),
+            bbox_hor.len(),
+            bbox_ver.len()
+        )));
+    }
+    let mut bbox_image = Vec::new();
+    if npz.array_names().any(|name| name == "bbox_i") {
+        let (shape, data) = read_f32(&mut npz, &bbox, "bbox_i")?;
+        if shape.len() != 2 || shape[1] < 4 || shape[0] != bbox_hor.len() {
+            return Err(bad(
+                &bbox,
+                "bbox_i",
+                &shape,
+                "(n, 4 or 5), n as `bbox_hori`",
+            ));
+        }
+        let width = shape[1];
+        bbox_image = data
+            .chunks(width)
+            .map(|b| [b[0], b[1], b[2], b[3]])
+            .collect();
     }
     Ok(MmvrFrame {
         hor,
@@ -204,6 +234,7 @@ pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
         keypoints,
         bbox_hor,
         bbox_ver,
+        bbox_image,
     })
 }
 

@@ -141,6 +141,7 @@ impl Dataset {
             joints,
             keypoints,
             boxes,
+            image_boxes: Vec::new(),
         })
     }
 }
@@ -500,6 +501,7 @@ impl Source {
                         joints: Vec::new(),
                         keypoints,
                         boxes,
+                        image_boxes: frame.bbox_image.iter().map(|b| b.map(f64::from)).collect(),
                     },
                 )
             }
@@ -543,6 +545,7 @@ impl Source {
                         joints,
                         keypoints,
                         boxes: Vec::new(),
+                        image_boxes: Vec::new(),
                     },
                 )
             }

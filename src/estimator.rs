@@ -123,6 +123,12 @@ impl Estimator {
         self
     }
 
+    /// Replaces the calibration (e.g. a dataset's own).
+    pub fn with_calibration(mut self, calibration: Calibration) -> Self {
+        self.calibration = calibration;
+        self
+    }
+
     /// The model.
     pub fn model(&self) -> &Model {
         &self.model

@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::coords::Calibration;
 use crate::data::Box3;
 
 /// Optimal assignment of rows to columns minimising the total cost (Hungarian algorithm,
@@ -194,6 +195,8 @@ pub struct Labels {
     pub keypoints: Vec<Vec<[f64; 3]>>,
     /// Per person, a 3D box in metric radar coordinates (MMVR); empty without them.
     pub boxes: Vec<Box3>,
+    /// Per person, the image box `[u0, v0, u1, v1]` in pixels (MMVR's `bbox_i`); empty without.
+    pub image_boxes: Vec<[f64; 4]>,
 }
 
 impl Labels {
@@ -249,6 +252,11 @@ pub struct EvalReport {
     pub pixel_error: Mean,
     /// Mean OKS of matched pairs (COCO-17 only).
     pub oks: Mean,
+    /// How far, in pixels, the labelled 3D boxes project from the labelled image boxes (the
+    /// calibration's misfit; MMVR only): the distance between the image box's centre and the
+    /// centre of the box around the 3D box's projected corners.
+    #[serde(default)]
+    pub calibration_misfit: Mean,
 }
 
 impl EvalReport {
@@ -264,6 +272,32 @@ impl EvalReport {
 
     /// Adds one frame. Predictions are matched to labelled people by the mean joint distance
     /// (or, for labels without joints, the distance between box centres).
+    /// Adds a frame's calibration check: each labelled person with both a 3D box and an image
+    /// box, the pixel distance between the image box's centre and that of the 3D box projected.
+    pub fn add_calibration_check(&mut self, labels: &Labels, calib: &Calibration) {
+        for (b, image) in labels.boxes.iter().zip(&labels.image_boxes) {
+            let corners: Option<Vec<[f64; 2]>> = (0..8)
+                .map(|k| {
+                    let corner = std::array::from_fn(|a| {
+                        let sign = if k >> a & 1 == 1 { 0.5 } else { -0.5 };
+                        b.centre[a] + sign * b.size[a]
+                    });
+                    calib.to_image(corner)
+                })
+                .collect();
+            let Some(corners) = corners else { continue };
+            let span = |i: usize| {
+                let (lo, hi) = corners.iter().fold((f64::MAX, f64::MIN), |(lo, hi), c| {
+                    (lo.min(c[i]), hi.max(c[i]))
+                });
+                (lo + hi) / 2.0
+            };
+            let centre = [(image[0] + image[2]) / 2.0, (image[1] + image[3]) / 2.0];
+            self.calibration_misfit
+                .add((span(0) - centre[0]).hypot(span(1) - centre[1]));
+        }
+    }
+
     pub fn add_frame(&mut self, preds: &[Prediction], labels: &Labels) {
         self.frames += 1;
         self.labelled += labels.people() as u64;
@@ -348,6 +382,7 @@ impl EvalReport {
         self.box_centre.merge(&other.box_centre);
         self.pixel_error.merge(&other.pixel_error);
         self.oks.merge(&other.oks);
+        self.calibration_misfit.merge(&other.calibration_misfit);
         for (a, b) in self.per_joint.iter_mut().zip(&other.per_joint) {
             a.merge(b);
         }
@@ -388,6 +423,18 @@ impl EvalReport {
             plain(&self.pixel_error, 1),
             plain(&self.oks, 3),
         );
+        if let Some(px) = self.calibration_misfit.value() {
+            s += &format!(
+                "\nCalibration check: the labelled radar boxes project {px:.1} px (mean over {} people) from the labelled image boxes; the 2D columns carry that misfit.\n",
+                self.calibration_misfit.count
+            );
+        }
+        if self.matched > 0 && self.mpjpe.count == 0 {
+            s += "\nNo 3D joint labels (MMVR labels people with boxes and 2D keypoints): the MPJPE columns are empty.\n";
+        }
+        if self.matched > 0 && self.pixel_error.count == 0 {
+            s += "\nNo 2D labels to score (no visible keypoints, or a calibration without a camera): the 2D px and OKS columns are empty.\n";
+        }
         s += "\n| joint | MPJPE (cm) |\n|---|---|\n";
         for (name, m) in self.joint_names.iter().zip(&self.per_joint) {
             s += &format!("| {name} | {} |\n", cm(m));

@@ -52,8 +52,9 @@ fn round_trips() {
 #[test]
 fn world_transform_by_hand() {
     let c = calibration();
-    // R maps (x, y, z) to (x, z, -y), then t = (0, 0, 1.2).
-    close(&c.to_world([1.0, 2.0, 3.0]), &[1.0, 3.0, -0.8], 1e-12);
+    // The radar frame is x right, y up, z forward (depth); the world's x right, y forward, z up
+    // with the floor at 0: R maps (x, y, z) to (x, z, y), then t = (0, 0, 1.05).
+    close(&c.to_world([1.0, 2.0, 3.0]), &[1.0, 3.0, 3.05], 1e-12);
 }
 
 #[test]
@@ -139,6 +140,9 @@ fn dataset_axes_are_written_once_and_the_bundled_calibration_uses_mmvrs() {
     }
     assert_eq!(hiber.z.1, 0.0, "depth 0 at row 160");
     assert!(Axes::preset("nope").is_none());
+    let hiber_file = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/fixtures/calib-hiber.json");
+    let bundled = Calibration::load(std::path::Path::new(hiber_file)).unwrap();
+    assert_eq!(bundled.axes, Axes::HIBER, "the bundled HIBER calibration");
 }
 
 #[test]

@@ -314,11 +314,10 @@ fn mmvr_box_lists_of_unequal_length_are_an_error_naming_the_file() {
     let dir = std::env::temp_dir().join(format!("raptr-mmvr-boxes-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    std::fs::copy(
-        sample().join("00383_radar.npz"),
-        dir.join("00383_radar.npz"),
-    )
-    .unwrap();
+    for kind in ["radar", "pose"] {
+        let name = format!("00383_{kind}.npz");
+        std::fs::copy(sample().join(&name), dir.join(&name)).unwrap();
+    }
     let file = std::fs::File::create(dir.join("00383_bbox.npz")).unwrap();
     let mut zip = zip::ZipWriter::new(file);
     for (key, boxes) in [("bbox_hori", 2u64), ("bbox_vert", 1u64)] {

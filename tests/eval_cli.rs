@@ -400,3 +400,62 @@ fn a_recording_day_without_statistics_is_an_error_unless_preprocess_replaces_the
     .unwrap();
     ok(&["eval", d, "-q", "--preprocess", pre.to_str().unwrap()]);
 }
+
+#[test]
+fn labels_are_never_guessed() {
+    let dir = scratch("mmvr-labels");
+    let data = mmvr_dataset(&dir);
+    let d = data.to_str().unwrap();
+    let frame = data.join("P1/d5s2/000");
+    for kind in ["bbox", "pose"] {
+        let file = frame.join(format!("00383_{kind}.npz"));
+        let kept = std::fs::read(&file).unwrap();
+        std::fs::remove_file(&file).unwrap();
+        let o = run(&["eval", d, "-q"]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(&format!("00383_{kind}.npz: missing")), "{err}");
+        let json = dir.join("r.json");
+        ok(&["eval", d, "-q", "--skip-bad", "-o", json.to_str().unwrap()]);
+        let r = report(&json);
+        assert_eq!(r["report"]["frames"], 0, "the frame is not scored as empty");
+        assert_eq!(r["failed"][0]["error"]["kind"], "unreadable");
+        std::fs::write(&file, kept).unwrap();
+    }
+    // The table says which labels a dataset lacks instead of leaving bare dashes.
+    let table = ok(&["eval", d, "-q", "--threshold", "0"]);
+    assert!(table.contains("No 3D joint labels"), "{table}");
+    let mut calib: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/calib.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let fields = calib.as_object_mut().unwrap();
+    fields.remove("camera");
+    fields.remove("radar_to_camera");
+    let no_camera = dir.join("no-camera.json");
+    std::fs::write(&no_camera, calib.to_string()).unwrap();
+    let synthetic = dir.join("synthetic");
+    let c = no_camera.to_str().unwrap();
+    ok(&[
+        "synth",
+        "-n",
+        "2",
+        "-o",
+        synthetic.to_str().unwrap(),
+        "--calib",
+        c,
+    ]);
+    let table = ok(&[
+        "eval",
+        synthetic.to_str().unwrap(),
+        "-q",
+        "--threshold",
+        "0",
+        "--calib",
+        c,
+    ]);
+    assert!(table.contains("No 2D labels to score"), "{table}");
+}

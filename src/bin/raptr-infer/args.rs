@@ -13,8 +13,10 @@ use crate::Failure;
 
 /// The bundled demo model (random weights: its poses mean nothing).
 const BUNDLED_MODEL: &[u8] = include_bytes!("../../../weights/bundled/model.safetensors");
-/// The bundled calibration: MMVR's axis ranges and camera intrinsics, illustrative extrinsics.
+/// The bundled calibration: MMVR's axes, camera intrinsics and RETR's extrinsics (R79, t79).
 const BUNDLED_CALIBRATION: &str = include_str!("../../../weights/fixtures/calib.json");
+/// HIBER's axes (5 cm cells, the radar at row 160); no camera.
+const HIBER_CALIBRATION: &str = include_str!("../../../weights/fixtures/calib-hiber.json");
 
 /// Output formats.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -313,6 +315,15 @@ pub fn load_calibration(path: Option<&Path>) -> Result<Calibration, Failure> {
         Some(path) => Calibration::load(path)?,
         None => Calibration::from_json(BUNDLED_CALIBRATION)?,
     })
+}
+
+/// The bundled calibration of a dataset layout: HIBER's for `hiber`, MMVR's otherwise.
+pub fn bundled_calibration(layout: &str) -> Result<Calibration, Failure> {
+    let json = match layout {
+        "hiber" => HIBER_CALIBRATION,
+        _ => BUNDLED_CALIBRATION,
+    };
+    Ok(Calibration::from_json(json)?)
 }
 
 impl ModelArgs {

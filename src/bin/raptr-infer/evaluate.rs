@@ -8,12 +8,13 @@ use raptr::dataset::{write_sample, DatasetInfo, SampleRef, Source, FORMAT};
 use raptr::eval::{EvalReport, Labels, Prediction};
 use raptr::input::Heatmaps;
 use raptr::synth::SceneSpec;
-use raptr::{SampleError, SampleErrorKind};
+use raptr::{Calibration, SampleError, SampleErrorKind};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::args::{
-    load_calibration, load_weights, usage, EvalArgs, MergeArgs, SynthArgs, WeightsInfo,
+    bundled_calibration, load_calibration, load_weights, usage, EvalArgs, MergeArgs, SynthArgs,
+    WeightsInfo,
 };
 use crate::output::write_atomic;
 use crate::{progress_bar, Failure, EXIT_BAD_INPUT};
@@ -159,6 +160,7 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
                 boxes: joints.iter().map(|p| box_of(p)).collect(),
                 joints,
                 keypoints,
+                image_boxes: Vec::new(),
             },
             k,
         )?;
@@ -333,10 +335,16 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         }
         None => (Some(args.model.load()?), None),
     };
-    let calib = match &weights {
-        Some((estimator, _, _)) => estimator.calibration().clone(),
-        None => load_calibration(args.model.calib.as_deref())?,
+    // The layout's own calibration unless --calib names one: raptr's layout records it in
+    // dataset.json, MMVR and HIBER have bundled ones.
+    let calib = match (&args.model.calib, &source) {
+        (Some(path), _) => Calibration::load(path)?,
+        (None, Source::Raptr(d)) => d.info.calibration.clone(),
+        (None, _) => bundled_calibration(source.layout())?,
     };
+    let weights = weights.map(|(estimator, options, info)| {
+        (estimator.with_calibration(calib.clone()), options, info)
+    });
     let joint_names = match (&weights, source.joint_names()) {
         (Some((estimator, _, _)), names) => {
             let cfg = estimator.model().config();
@@ -374,7 +382,10 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                         usage(format!("--predictions has no entry for {}", s.name))
                     })?;
                     match (d.labels(index), saved) {
-                        (Ok(labels), Ok(preds)) => report.add_frame(preds, &labels),
+                        (Ok(labels), Ok(preds)) => {
+                            report.add_frame(preds, &labels);
+                            report.add_calibration_check(&labels, &calib);
+                        }
                         (Err(e), _) => skip_or_fail(&s.name, unreadable(e))?,
                         (_, Err(e)) => skip_or_fail(&s.name, e.clone())?,
                     }
@@ -427,6 +438,7 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                             })
                             .collect();
                         report.add_frame(&preds, labels);
+                        report.add_calibration_check(labels, &calib);
                     }
                     start = end;
                 }
