@@ -140,7 +140,10 @@ fn dataset_axes_are_written_once_and_the_bundled_calibration_uses_mmvrs() {
     }
     assert_eq!(hiber.z.1, 0.0, "depth 0 at row 160");
     assert!(Axes::preset("nope").is_none());
-    let hiber_file = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/fixtures/calib-hiber.json");
+    let hiber_file = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/weights/fixtures/calib-hiber.json"
+    );
     let bundled = Calibration::load(std::path::Path::new(hiber_file)).unwrap();
     assert_eq!(bundled.axes, Axes::HIBER, "the bundled HIBER calibration");
 }
