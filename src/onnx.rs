@@ -67,7 +67,7 @@ pub fn read_onnx(path: &Path, config: Option<&Path>) -> Result<WeightFile> {
         path: path.to_path_buf(),
         config,
         tensors,
-        dtype: DType::F32,
+        dtypes: vec![DType::F32],
         unmapped_initializers: unmapped,
     })
 }

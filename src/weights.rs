@@ -25,8 +25,9 @@ pub struct WeightFile {
     pub config: Config,
     /// Every tensor by contract name, converted to f32.
     pub tensors: HashMap<String, Tensor>,
-    /// The storage dtype of the file's tensors (f32, f16 or bf16).
-    pub dtype: DType,
+    /// The storage dtypes of the file's tensors (f32, f16, bf16), each once, f32 first: a
+    /// half-precision file may keep some tensors in f32 (`weights/export.py --keep-f32`).
+    pub dtypes: Vec<DType>,
     /// Initializers of an ONNX file that mapped to no contract name (listed when a tensor is
     /// missing); empty for safetensors.
     pub unmapped_initializers: Vec<String>,
@@ -66,7 +67,7 @@ impl WeightFile {
         let st = SafeTensors::deserialize(bytes)
             .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
         let mut tensors = HashMap::new();
-        let mut dtypes = BTreeSet::new();
+        let mut dtypes = Vec::new();
         let mut problems = Vec::new();
         for (name, view) in st.tensors() {
             let dtype = match view.dtype() {
@@ -80,14 +81,13 @@ impl WeightFile {
                     continue;
                 }
             };
-            dtypes.insert(dtype.as_str());
+            if !dtypes.contains(&dtype) {
+                dtypes.push(dtype);
+            }
             let tensor = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)
                 .and_then(|t| t.to_dtype(DType::F32))
                 .map_err(|e| fail(format!("{name}: {e}")))?;
             tensors.insert(name, tensor);
-        }
-        if dtypes.len() > 1 {
-            problems.push(format!("mixed dtypes {dtypes:?}"));
         }
         if !problems.is_empty() {
             return Err(Error::Weights {
@@ -95,16 +95,13 @@ impl WeightFile {
                 problems,
             });
         }
-        let dtype = match dtypes.first().copied() {
-            Some("f16") => DType::F16,
-            Some("bf16") => DType::BF16,
-            _ => DType::F32,
-        };
+        // f32 first, then the narrower ones.
+        dtypes.sort_by_key(|d| std::cmp::Reverse(d.size_in_bytes()));
         Ok(Self {
             path: path.to_path_buf(),
             config,
             tensors,
-            dtype,
+            dtypes,
             unmapped_initializers: Vec::new(),
         })
     }

@@ -1045,3 +1045,32 @@ fn every_subcommand_handles_a_closed_or_full_stdout() {
         assert!(!stderr(&o).contains("panicked"), "{args:?}: {}", stderr(&o));
     }
 }
+
+#[test]
+fn a_file_of_mixed_dtypes_loads_and_the_header_lists_them() {
+    let dir = scratch("mixed-dtypes");
+    let input = dir.join("in.npz");
+    tiny_input(&input, None);
+    let (tensors, config) = common::fixture_tensors("tiny");
+    let weights = dir.join("mixed.safetensors");
+    let dtype_of = |name: &str| {
+        if name.contains("sampling_offsets") {
+            candle_core::DType::F32
+        } else {
+            candle_core::DType::F16
+        }
+    };
+    common::write_safetensors_with(&weights, &tensors, dtype_of, Some(&config.to_json()));
+    let args = [
+        input.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+        "-o",
+        "-",
+    ];
+    let o = run(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    validate_schema(&json);
+    assert_eq!(json["weights"]["dtypes"], serde_json::json!(["f32", "f16"]));
+}

@@ -169,11 +169,40 @@ fn half_precision_files_stay_close_to_reference() {
             let path = dir.join(format!("{name}-{dtype:?}.safetensors"));
             common::write_safetensors(&path, &tensors, dtype, Some(&config.to_json()));
             let wf = raptr::weights::WeightFile::read_safetensors(&path).unwrap();
-            assert_eq!(wf.dtype, dtype);
+            assert_eq!(wf.dtypes, [dtype]);
             let (err, _) = world_error(name, Model::from_weights(wf).unwrap());
             assert!(
                 err <= tol,
                 "{name} {dtype:?}: world joints off by {err:.4} m > {tol} m"
+            );
+            // The same with the tensors that set locations kept in f32 (a file of mixed dtypes,
+            // as `export.py --keep-f32` writes): measured, it does not bound the error on these
+            // random weights (mmvr-small bf16: 6.9 cm all half, 7.8 cm so; the backbone alone
+            // in bf16 gives 6.1 cm); README.md, "Half precision".
+            let mixed = dir.join(format!("{name}-{dtype:?}-mixed.safetensors"));
+            let locations = [
+                "sampling_offsets",
+                "ref_pose_head",
+                "pose_head",
+                "joint_head",
+                "query_embed",
+            ];
+            let keeps = |n: &str| locations.iter().any(|k| n.contains(k));
+            let dtype_of = |n: &str| {
+                if keeps(n) {
+                    candle_core::DType::F32
+                } else {
+                    dtype
+                }
+            };
+            common::write_safetensors_with(&mixed, &tensors, dtype_of, Some(&config.to_json()));
+            let wf = raptr::weights::WeightFile::read_safetensors(&mixed).unwrap();
+            assert_eq!(wf.dtypes, [candle_core::DType::F32, dtype]);
+            let (mixed_err, _) = world_error(name, Model::from_weights(wf).unwrap());
+            println!("{name} {dtype:?}: all half {err:.4} m, locations in f32 {mixed_err:.4} m");
+            assert!(
+                mixed_err <= tol,
+                "{name} {dtype:?} (locations in f32): world joints off by {mixed_err:.4} m"
             );
         }
     }

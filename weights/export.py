@@ -16,6 +16,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -110,8 +111,10 @@ def load_checkpoint(model: Raptr, path: str, rules: list[tuple[str, str]],
     model.load_state_dict(ckpt, strict=False)
 
 
-def save_safetensors(model: Raptr, path: Path, dtype: str = "f32") -> None:
-    tensors = {k: v.detach().to(DTYPES[dtype]).contiguous()
+def save_safetensors(model: Raptr, path: Path, dtype: str = "f32", keep_f32: str | None = None) -> None:
+    """Every tensor in `dtype`, except those whose name matches the regex `keep_f32` (kept f32)."""
+    keep = re.compile(keep_f32) if keep_f32 else None
+    tensors = {k: v.detach().to(torch.float32 if keep and keep.search(k) else DTYPES[dtype]).contiguous()
                for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
     meta = {"raptr_config": json.dumps(model.cfg.to_json_dict()), "format": "raptr"}
     save_file(tensors, str(path), metadata=meta)
@@ -157,6 +160,9 @@ def parse_args(argv=None):
                    help="prefix rewrite applied to checkpoint names (repeatable)")
     p.add_argument("--mapping", help="JSON file {checkpoint name: contract name}")
     p.add_argument("--dtype", choices=sorted(DTYPES), default="f32")
+    p.add_argument("--keep-f32", metavar="REGEX",
+                   help="with --dtype f16/bf16: keep the tensors whose name matches in f32 "
+                        "(e.g. 'sampling_offsets|pose_head|joint_head'); the file then holds both dtypes")
     p.add_argument("--no-onnx", action="store_true", help="write only model.safetensors")
     p.add_argument("--onnx-folded", action="store_true",
                    help="constant-folded eval-mode ONNX (BatchNorm folded, renamed initializers)")
@@ -187,7 +193,7 @@ def main(argv=None):
         load_checkpoint(model, args.checkpoint, rules, mapping)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_safetensors(model, out / "model.safetensors", args.dtype)
+    save_safetensors(model, out / "model.safetensors", args.dtype, args.keep_f32)
     if not args.no_onnx:
         save_onnx(model, out / "model.onnx", folded=args.onnx_folded)
     print(f"wrote {out}")

@@ -87,17 +87,28 @@ pub fn write_safetensors(
     dtype: candle_core::DType,
     config: Option<&str>,
 ) {
+    write_safetensors_with(path, tensors, |_| dtype, config);
+}
+
+/// Writes `tensors`, each converted to `dtype_of(name)`, as a safetensors file with `config`.
+pub fn write_safetensors_with(
+    path: &std::path::Path,
+    tensors: &[(String, candle_core::Tensor)],
+    dtype_of: impl Fn(&str) -> candle_core::DType,
+    config: Option<&str>,
+) {
     use safetensors::tensor::TensorView;
-    let st_dtype = match dtype {
+    let st_dtype = |dtype| match dtype {
         candle_core::DType::F32 => safetensors::Dtype::F32,
         candle_core::DType::F16 => safetensors::Dtype::F16,
         candle_core::DType::BF16 => safetensors::Dtype::BF16,
         candle_core::DType::F64 => safetensors::Dtype::F64,
         other => panic!("unsupported {other:?}"),
     };
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>, safetensors::Dtype)> = tensors
         .iter()
         .map(|(name, t)| {
+            let dtype = dtype_of(name);
             let t = t.to_dtype(dtype).unwrap().flatten_all().unwrap();
             let raw = match dtype {
                 candle_core::DType::F32 => t
@@ -125,15 +136,20 @@ pub fn write_safetensors(
                     .flat_map(|v| v.to_le_bytes())
                     .collect(),
             };
-            (name.clone(), tensor_dims(tensors, name), raw)
+            (
+                name.clone(),
+                tensor_dims(tensors, name),
+                raw,
+                st_dtype(dtype),
+            )
         })
         .collect();
     let views: Vec<(String, TensorView)> = bytes
         .iter()
-        .map(|(n, shape, raw)| {
+        .map(|(n, shape, raw, dtype)| {
             (
                 n.clone(),
-                TensorView::new(st_dtype, shape.clone(), raw).unwrap(),
+                TensorView::new(*dtype, shape.clone(), raw).unwrap(),
             )
         })
         .collect();

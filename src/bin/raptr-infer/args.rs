@@ -223,8 +223,8 @@ pub struct WeightsInfo {
     pub path: String,
     /// SHA-256 of the file's bytes.
     pub sha256: String,
-    /// Storage dtype.
-    pub dtype: String,
+    /// Every storage dtype of its tensors (f32, f16, bf16).
+    pub dtypes: Vec<String>,
 }
 
 /// Validated settings of one inference run.
@@ -287,13 +287,13 @@ pub fn load_weights(
             } else {
                 WeightFile::from_bytes(&bytes, path)?
             };
-            let dtype = format!("{:?}", wf.dtype).to_lowercase();
+            let dtypes = wf.dtypes.iter().map(|d| d.as_str().to_string()).collect();
             Ok((
                 wf,
                 WeightsInfo {
                     path: path.display().to_string(),
                     sha256: sha256(&bytes),
-                    dtype,
+                    dtypes,
                 },
             ))
         }
@@ -302,7 +302,7 @@ pub fn load_weights(
             let info = WeightsInfo {
                 path: "<bundled demo model>".into(),
                 sha256: sha256(BUNDLED_MODEL),
-                dtype: "f32".into(),
+                dtypes: vec!["f32".into()],
             };
             Ok((wf, info))
         }
