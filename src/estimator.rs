@@ -170,9 +170,26 @@ impl Estimator {
         opts.validate()?;
         let (hor_tensor, hor_non_finite) = prepare(hor, &preprocess.hor)?;
         let (ver_tensor, ver_non_finite) = prepare(ver, &preprocess.ver)?;
-        let out = self.model.forward(&hor_tensor, &ver_tensor)?;
+        self.infer_prepared(
+            &hor_tensor,
+            &ver_tensor,
+            [&hor_non_finite, &ver_non_finite],
+            opts,
+        )
+    }
+
+    /// Preprocessed inputs `[B, T, D, L]` -> per sample its outcome; `non_finite` holds, per
+    /// view and sample, the fraction of values that were not finite after the log.
+    pub(crate) fn infer_prepared(
+        &self,
+        hor: &Tensor,
+        ver: &Tensor,
+        non_finite: [&[f64]; 2],
+        opts: &InferOptions,
+    ) -> Result<Vec<SampleOutcome>> {
+        let out = self.model.forward(hor, ver)?;
         let mut outcomes = self.poses(&out, opts)?;
-        let views = [("horizontal", hor_non_finite), ("vertical", ver_non_finite)];
+        let views = [("horizontal", non_finite[0]), ("vertical", non_finite[1])];
         for (b, outcome) in outcomes.iter_mut().enumerate() {
             for (view, fractions) in &views {
                 if fractions[b] > opts.max_non_finite {

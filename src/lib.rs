@@ -22,6 +22,7 @@ pub mod onnx;
 pub mod position;
 #[cfg(feature = "radar")]
 pub mod radar;
+pub mod stream;
 pub mod synth;
 pub mod weights;
 
@@ -31,3 +32,4 @@ pub use error::{Error, Result, SampleError, SampleErrorKind};
 pub use estimator::{Estimator, InferOptions, Joint, Pose, SampleOutcome};
 pub use model::{LoadOptions, Model, ModelOutput, Stages};
 pub use raptr_kernels::{Isa, KernelPath, PathError, KERNELS_VAR};
+pub use stream::{PoseStream, WindowPoses};

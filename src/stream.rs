@@ -1,0 +1,154 @@
+//! Streaming: a gateway pushes one frame pair at a time and gets the poses of the window of T
+//! frames that ends there. Each frame is preprocessed once, when pushed, and kept in a window
+//! of the last T; the first frames of a recording are padded by the readers' rule
+//! ([`crate::data::stacked_positions`]), so a stream gives exactly what a file of the same
+//! frames stacked by that rule gives.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use ndarray::ArrayView2;
+
+use crate::data::stacked_positions;
+use crate::error::{Error, Result};
+use crate::estimator::{Estimator, InferOptions, SampleOutcome};
+
+/// One preprocessed frame pair of the window.
+struct Frame {
+    id: u64,
+    hor: Vec<f32>,
+    ver: Vec<f32>,
+    /// Per view, the fraction of values that were not finite after the log.
+    non_finite: [f64; 2],
+}
+
+/// The poses of the window that ends at a pushed frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WindowPoses {
+    /// The frame the window ends at.
+    pub frame_id: u64,
+    /// Its poses, or why it has none.
+    pub outcome: SampleOutcome,
+}
+
+/// A stream of frame pairs from one pair of radars, bound to a shared estimator. Streams are
+/// independent: many may share one estimator from many threads.
+pub struct PoseStream {
+    estimator: Arc<Estimator>,
+    options: InferOptions,
+    window: VecDeque<Frame>,
+}
+
+impl PoseStream {
+    /// A stream on `estimator` with `options` (checked here).
+    pub fn new(estimator: Arc<Estimator>, options: InferOptions) -> Result<Self> {
+        options.validate()?;
+        Ok(Self {
+            estimator,
+            options,
+            window: VecDeque::new(),
+        })
+    }
+
+    /// Forgets the window: the next frame starts a new recording.
+    pub fn reset(&mut self) {
+        self.window.clear();
+    }
+
+    /// Adds frame `frame_id` (raw heatmaps `hor` `[D, W]`, `ver` `[D, H]`) and returns the poses
+    /// of the window ending at it. Frame ids increase: a repeated or older id is an error, a gap
+    /// starts a new window (as a new recording does). An error leaves the stream as it was.
+    pub fn push(
+        &mut self,
+        frame_id: u64,
+        hor: ArrayView2<f32>,
+        ver: ArrayView2<f32>,
+    ) -> Result<WindowPoses> {
+        let cfg = self.estimator.model().config();
+        for (view, got, want) in [
+            ("horizontal", hor.dim(), cfg.hor_shape),
+            ("vertical", ver.dim(), cfg.ver_shape),
+        ] {
+            if [got.0, got.1] != want {
+                return Err(Error::Input(format!(
+                    "frame {frame_id}: the {view} view is {got:?}, the model expects {want:?}"
+                )));
+            }
+        }
+        let mut gap = false;
+        if let Some(last) = self.window.back().map(|f| f.id) {
+            if frame_id <= last {
+                return Err(Error::Input(format!(
+                    "frame {frame_id} comes after frame {last}: frame ids must increase"
+                )));
+            }
+            gap = frame_id > last + 1;
+        }
+        let pre = self.estimator.preprocess();
+        let prepare = |view: ArrayView2<f32>, p: &crate::config::Preprocess| {
+            let mut data: Vec<f32> = view.iter().copied().collect();
+            let bad = p.apply(&mut data) as f64 / data.len().max(1) as f64;
+            (data, bad)
+        };
+        let (hor, hor_bad) = prepare(hor, &pre.hor);
+        let (ver, ver_bad) = prepare(ver, &pre.ver);
+        let t = cfg.num_frames;
+        // A gap starts a new window; a full window drops its oldest frame. Both are undone if
+        // the inference fails, so that an error leaves the stream as it was.
+        let before = if gap {
+            std::mem::take(&mut self.window)
+        } else {
+            VecDeque::new()
+        };
+        let dropped = (self.window.len() == t)
+            .then(|| self.window.pop_front())
+            .flatten();
+        self.window.push_back(Frame {
+            id: frame_id,
+            hor,
+            ver,
+            non_finite: [hor_bad, ver_bad],
+        });
+        match self.infer_window(t) {
+            Ok(outcome) => Ok(WindowPoses { frame_id, outcome }),
+            Err(e) => {
+                self.window.pop_back();
+                if let Some(frame) = dropped {
+                    self.window.push_front(frame);
+                }
+                if gap {
+                    self.window = before;
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Runs the model on the window, its frames stacked by the readers' rule.
+    fn infer_window(&self, t: usize) -> Result<SampleOutcome> {
+        let cfg = self.estimator.model().config();
+        let positions = stacked_positions(self.window.len() - 1, t);
+        let stack = |view: usize| -> Result<(Tensor, f64)> {
+            let mut data = Vec::new();
+            let mut bad = 0.0;
+            for &p in &positions {
+                let frame = &self.window[p];
+                data.extend_from_slice(if view == 0 { &frame.hor } else { &frame.ver });
+                bad += frame.non_finite[view] / t as f64;
+            }
+            let [d, l] = if view == 0 {
+                cfg.hor_shape
+            } else {
+                cfg.ver_shape
+            };
+            Ok((Tensor::from_vec(data, (1, t, d, l), &Device::Cpu)?, bad))
+        };
+        let (hor, hor_bad) = stack(0)?;
+        let (ver, ver_bad) = stack(1)?;
+        let mut outcomes =
+            self.estimator
+                .infer_prepared(&hor, &ver, [&[hor_bad], &[ver_bad]], &self.options)?;
+        Ok(outcomes.remove(0))
+    }
+}
