@@ -65,6 +65,37 @@ impl PoseStream {
         hor: ArrayView2<f32>,
         ver: ArrayView2<f32>,
     ) -> Result<WindowPoses> {
+        self.push_inner(frame_id, hor, ver, true)
+            .map(|outcome| WindowPoses {
+                frame_id,
+                outcome: outcome.expect("asked for the poses"),
+            })
+    }
+
+    /// Adds a frame to the window without inferring it (for a caller that skips stale windows
+    /// when inference falls behind); the same checks as [`PoseStream::push`].
+    pub fn add(&mut self, frame_id: u64, hor: ArrayView2<f32>, ver: ArrayView2<f32>) -> Result<()> {
+        self.push_inner(frame_id, hor, ver, false).map(|_| ())
+    }
+
+    /// The poses of the window ending at the last frame added, `None` before any frame.
+    pub fn poses(&self) -> Result<Option<WindowPoses>> {
+        let Some(frame_id) = self.window.back().map(|f| f.id) else {
+            return Ok(None);
+        };
+        let t = self.estimator.model().config().num_frames;
+        let outcome = self.infer_window(t)?;
+        Ok(Some(WindowPoses { frame_id, outcome }))
+    }
+
+    /// Adds a frame and, when `infer`, returns its window's outcome; undone on any error.
+    fn push_inner(
+        &mut self,
+        frame_id: u64,
+        hor: ArrayView2<f32>,
+        ver: ArrayView2<f32>,
+        infer: bool,
+    ) -> Result<Option<SampleOutcome>> {
         let cfg = self.estimator.model().config();
         for (view, got, want) in [
             ("horizontal", hor.dim(), cfg.hor_shape),
@@ -110,8 +141,13 @@ impl PoseStream {
             ver,
             non_finite: [hor_bad, ver_bad],
         });
-        match self.infer_window(t) {
-            Ok(outcome) => Ok(WindowPoses { frame_id, outcome }),
+        let outcome = if infer {
+            self.infer_window(t).map(Some)
+        } else {
+            Ok(None)
+        };
+        match outcome {
+            Ok(outcome) => Ok(outcome),
             Err(e) => {
                 self.window.pop_back();
                 if let Some(frame) = dropped {

@@ -133,3 +133,112 @@ fn many_streams_share_one_estimator_across_threads() {
         }
     });
 }
+
+/// Frames `ids` in `raptr-infer stream`'s framing.
+fn framed(ids: &[usize], hor_shape: [u32; 2]) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    for &i in ids {
+        let (h, v) = frame(i);
+        bytes.extend(b"RPF1");
+        bytes.extend((i as u64).to_le_bytes());
+        bytes.extend((1_000_000 * i as u64).to_le_bytes());
+        for d in [hor_shape[0], hor_shape[1], 32, 40] {
+            bytes.extend(d.to_le_bytes());
+        }
+        for x in h.iter().chain(v.iter()) {
+            bytes.extend(x.to_le_bytes());
+        }
+    }
+    bytes
+}
+
+fn stream_command(extra: &[&str]) -> std::process::Command {
+    let weights =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/tiny/model.safetensors");
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"));
+    c.args([
+        "stream",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--threshold",
+        "0",
+    ])
+    .args(extra)
+    .stdin(std::process::Stdio::piped())
+    .stdout(std::process::Stdio::piped())
+    .stderr(std::process::Stdio::piped());
+    c
+}
+
+#[test]
+fn the_stream_command_prints_a_line_per_frame_and_skips_stale_windows() {
+    use std::io::{BufRead, Write};
+    let mut child = stream_command(&[]).spawn().unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(&framed(&[0, 1, 2, 3, 4, 5], [32, 48]))
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("6 frames") && err.contains("frames/s") && err.contains("p99"),
+        "{err}"
+    );
+    let lines: Vec<serde_json::Value> = out
+        .stdout
+        .lines()
+        .map(|l| serde_json::from_str(&l.unwrap()).unwrap())
+        .collect();
+    let ids: Vec<u64> = lines
+        .iter()
+        .map(|l| l["frame_id"].as_u64().unwrap())
+        .collect();
+    assert_eq!(ids, [0, 1, 2, 3, 4, 5], "a line per frame, in order");
+    for l in &lines {
+        assert!(l["skipped"] == true || l["poses"].is_array(), "{l}");
+    }
+    // The newest frame is always inferred, and as the library's stream infers it.
+    let last = lines.last().unwrap();
+    assert!(last["poses"].is_array() && last["latency_ms"].as_f64().unwrap() >= 0.0);
+    let mut stream = PoseStream::new(estimator(), every_query()).unwrap();
+    for i in 0..6 {
+        let (h, v) = frame(i);
+        stream.add(i as u64, h.view(), v.view()).unwrap();
+    }
+    let want = stream.poses().unwrap().unwrap().outcome.unwrap();
+    assert_eq!(last["poses"], serde_json::to_value(want).unwrap());
+
+    // A frame of another shape ends the stream with an error naming it.
+    let mut child = stream_command(&[]).spawn().unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(&framed(&[0], [32, 50]))
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("horizontal view is [32, 50]"), "{err}");
+
+    // Over TCP, on loopback; other addresses need --listen-any.
+    let mut child = stream_command(&["--listen", "127.0.0.1:0"])
+        .spawn()
+        .unwrap();
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    stderr.read_line(&mut line).unwrap();
+    let addr = line.trim().rsplit(' ').next().unwrap().to_string();
+    let mut socket = std::net::TcpStream::connect(&addr).unwrap();
+    socket.write_all(&framed(&[0, 1], [32, 48])).unwrap();
+    drop(socket);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(out.stdout.lines().count(), 2);
+    let out = stream_command(&["--listen", "0.0.0.0:0"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--listen-any"));
+}

@@ -69,6 +69,9 @@ pub enum Command {
     Eval(EvalArgs),
     /// Combine shard reports of `eval --shard` into the report of the whole.
     EvalMerge(MergeArgs),
+    /// Estimate poses of live frame pairs from standard input or a TCP connection, a JSON line
+    /// per frame.
+    Stream(crate::stream::StreamArgs),
     /// Turn raw radar captures (TI DCA1000) into the model's input heatmaps (.npz).
     #[cfg(feature = "radar")]
     Heatmaps(crate::radar::HeatmapsArgs),

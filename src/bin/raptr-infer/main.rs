@@ -5,6 +5,7 @@ mod evaluate;
 mod output;
 #[cfg(feature = "radar")]
 mod radar;
+mod stream;
 
 use std::io::IsTerminal;
 use std::process::ExitCode;
@@ -81,6 +82,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Some(Command::Synth(args)) => evaluate::synth(args),
         Some(Command::Eval(args)) => evaluate::eval(args),
         Some(Command::EvalMerge(args)) => evaluate::merge(args),
+        Some(Command::Stream(args)) => stream::stream(args),
         #[cfg(feature = "radar")]
         Some(Command::Heatmaps(args)) => radar::heatmaps(args),
         #[cfg(feature = "radar")]
