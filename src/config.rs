@@ -47,12 +47,12 @@ impl Preprocess {
         }
     }
 
-    /// Applies the preprocessing in place; returns how many values were not finite after the
-    /// log (and so were replaced by the fill).
-    pub fn apply(&self, data: &mut [f32]) -> usize {
+    /// Applies the preprocessing in place; returns the fraction of the values that were not
+    /// finite after the log (and so were replaced by the fill), 0 for no values.
+    pub fn apply(&self, data: &mut [f32]) -> f64 {
         let scale = 1.0 / self.std;
         let mut non_finite = 0;
-        for x in data {
+        for x in data.iter_mut() {
             let mut v = *x;
             if self.log {
                 v = v.ln();
@@ -63,7 +63,7 @@ impl Preprocess {
             }
             *x = (v - self.mean) * scale;
         }
-        non_finite
+        non_finite as f64 / data.len().max(1) as f64
     }
 }
 

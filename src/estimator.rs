@@ -279,7 +279,7 @@ fn prepare(x: &Array4<f32>, pre: &Preprocess) -> Result<(Tensor, Vec<f64>)> {
     let per_sample = (data.len() / x.shape()[0].max(1)).max(1);
     let non_finite = data
         .chunks_mut(per_sample)
-        .map(|sample| pre.apply(sample) as f64 / per_sample as f64)
+        .map(|sample| pre.apply(sample))
         .collect();
     Ok((Tensor::from_vec(data, x.shape(), &Device::Cpu)?, non_finite))
 }

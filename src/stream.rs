@@ -17,8 +17,8 @@ use crate::estimator::{Estimator, InferOptions, SampleOutcome};
 /// One preprocessed frame pair of the window.
 struct Frame {
     id: u64,
-    hor: Vec<f32>,
-    ver: Vec<f32>,
+    /// The horizontal and the vertical view, preprocessed.
+    views: [Vec<f32>; 2],
     /// Per view, the fraction of values that were not finite after the log.
     non_finite: [f64; 2],
 }
@@ -83,12 +83,12 @@ impl PoseStream {
         let Some(frame_id) = self.window.back().map(|f| f.id) else {
             return Ok(None);
         };
-        let t = self.estimator.model().config().num_frames;
-        let outcome = self.infer_window(t)?;
+        let outcome = self.infer(&self.window.iter().collect::<Vec<_>>())?;
         Ok(Some(WindowPoses { frame_id, outcome }))
     }
 
-    /// Adds a frame and, when `infer`, returns its window's outcome; undone on any error.
+    /// Adds a frame and, when `infer`, returns its window's outcome. The window changes only
+    /// once everything succeeded, so that an error leaves the stream as it was.
     fn push_inner(
         &mut self,
         frame_id: u64,
@@ -119,69 +119,51 @@ impl PoseStream {
         let pre = self.estimator.preprocess();
         let prepare = |view: ArrayView2<f32>, p: &crate::config::Preprocess| {
             let mut data: Vec<f32> = view.iter().copied().collect();
-            let bad = p.apply(&mut data) as f64 / data.len().max(1) as f64;
-            (data, bad)
+            let non_finite = p.apply(&mut data);
+            (data, non_finite)
         };
         let (hor, hor_bad) = prepare(hor, &pre.hor);
         let (ver, ver_bad) = prepare(ver, &pre.ver);
-        let t = cfg.num_frames;
-        // A gap starts a new window; a full window drops its oldest frame. Both are undone if
-        // the inference fails, so that an error leaves the stream as it was.
-        let before = if gap {
-            std::mem::take(&mut self.window)
-        } else {
-            VecDeque::new()
-        };
-        let dropped = (self.window.len() == t)
-            .then(|| self.window.pop_front())
-            .flatten();
-        self.window.push_back(Frame {
+        let frame = Frame {
             id: frame_id,
-            hor,
-            ver,
+            views: [hor, ver],
             non_finite: [hor_bad, ver_bad],
-        });
-        let outcome = if infer {
-            self.infer_window(t).map(Some)
-        } else {
-            Ok(None)
         };
-        match outcome {
-            Ok(outcome) => Ok(outcome),
-            Err(e) => {
-                self.window.pop_back();
-                if let Some(frame) = dropped {
-                    self.window.push_front(frame);
-                }
-                if gap {
-                    self.window = before;
-                }
-                Err(e)
-            }
-        }
+        // The window ending at the new frame: a gap starts a new one; a full one drops its
+        // oldest frame.
+        let t = cfg.num_frames;
+        let kept = if gap { 0 } else { self.window.len().min(t - 1) };
+        let outcome = if infer {
+            let earlier = self.window.iter().skip(self.window.len() - kept);
+            Some(self.infer(&earlier.chain([&frame]).collect::<Vec<_>>())?)
+        } else {
+            None
+        };
+        self.window.drain(..self.window.len() - kept);
+        self.window.push_back(frame);
+        Ok(outcome)
     }
 
-    /// Runs the model on the window, its frames stacked by the readers' rule.
-    fn infer_window(&self, t: usize) -> Result<SampleOutcome> {
+    /// Runs the model on a window (its frames in order, the newest last), stacked by the
+    /// readers' rule.
+    fn infer(&self, window: &[&Frame]) -> Result<SampleOutcome> {
         let cfg = self.estimator.model().config();
-        let positions = stacked_positions(self.window.len() - 1, t);
-        let stack = |view: usize| -> Result<(Tensor, f64)> {
-            let mut data = Vec::new();
-            let mut bad = 0.0;
+        let t = cfg.num_frames;
+        let positions = stacked_positions(window.len() - 1, t);
+        let stack = |view: usize, [d, l]: [usize; 2]| -> Result<(Tensor, f64)> {
+            let mut data = Vec::with_capacity(t * d * l);
+            let mut non_finite = 0.0;
             for &p in &positions {
-                let frame = &self.window[p];
-                data.extend_from_slice(if view == 0 { &frame.hor } else { &frame.ver });
-                bad += frame.non_finite[view] / t as f64;
+                data.extend_from_slice(&window[p].views[view]);
+                non_finite += window[p].non_finite[view] / t as f64;
             }
-            let [d, l] = if view == 0 {
-                cfg.hor_shape
-            } else {
-                cfg.ver_shape
-            };
-            Ok((Tensor::from_vec(data, (1, t, d, l), &Device::Cpu)?, bad))
+            Ok((
+                Tensor::from_vec(data, (1, t, d, l), &Device::Cpu)?,
+                non_finite,
+            ))
         };
-        let (hor, hor_bad) = stack(0)?;
-        let (ver, ver_bad) = stack(1)?;
+        let (hor, hor_bad) = stack(0, cfg.hor_shape)?;
+        let (ver, ver_bad) = stack(1, cfg.ver_shape)?;
         let mut outcomes =
             self.estimator
                 .infer_prepared(&hor, &ver, [&[hor_bad], &[ver_bad]], &self.options)?;
