@@ -13,8 +13,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::args::{
-    bundled_calibration, load_calibration, load_weights, usage, EvalArgs, MergeArgs, SynthArgs,
-    WeightsInfo,
+    bundled_calibration, hex, load_calibration, load_weights, usage, EvalArgs, MergeArgs,
+    SynthArgs, WeightsInfo,
 };
 use crate::output::write_atomic;
 use crate::{progress_bar, Failure, EXIT_BAD_INPUT};
@@ -62,11 +62,7 @@ impl DatasetIdentity {
         Self {
             layout: source.layout().into(),
             samples: samples.len(),
-            sha256: digest
-                .finalize()
-                .iter()
-                .map(|b| format!("{b:02x}"))
-                .collect(),
+            sha256: hex(&digest.finalize()),
         }
     }
 }
@@ -192,13 +188,17 @@ fn box_of(joints: &[[f64; 3]]) -> raptr::data::Box3 {
     raptr::data::Box3 { centre, size }
 }
 
-/// `i/n` -> (i, n).
+/// `i/n` -> (i, n), when `0 <= i < n`.
+fn shard_parts(s: &str) -> Option<(usize, usize)> {
+    let (i, n) = s.split_once('/')?;
+    let (i, n) = (i.trim().parse().ok()?, n.trim().parse().ok()?);
+    (i < n).then_some((i, n))
+}
+
+/// `--shard i/n` -> (i, n).
 fn parse_shard(s: &str) -> Result<(usize, usize), Failure> {
-    let parsed = s
-        .split_once('/')
-        .and_then(|(i, n)| Some((i.trim().parse().ok()?, n.trim().parse().ok()?)));
-    match parsed {
-        Some((i, n)) if n > 0 && i < n => Ok((i, n)),
+    match shard_parts(s) {
+        Some(parts) => Ok(parts),
         _ => Err(usage(format!(
             "--shard {s:?}: expected I/N with 0 <= I < N"
         ))),
@@ -488,10 +488,7 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
 fn shard_coverage(shards: &[String]) -> Result<(usize, usize), String> {
     let mut of = None;
     for shard in shards {
-        let (_, n) = shard
-            .split_once('/')
-            .and_then(|(i, n)| Some((i.parse::<usize>().ok()?, n.parse::<usize>().ok()?)))
-            .ok_or_else(|| format!("shard {shard:?} is not I/N"))?;
+        let (_, n) = shard_parts(shard).ok_or_else(|| format!("shard {shard:?} is not I/N"))?;
         match of {
             Some(m) if m != n => {
                 return Err(format!(
