@@ -7,22 +7,12 @@
 //! Without arguments it uses the bundled demo model (random weights: the poses mean nothing),
 //! the bundled calibration and the bundled MMVR sample.
 
-use std::path::PathBuf;
-
 use raptr::{Estimator, InferOptions};
 
+mod common;
+
 fn main() -> anyhow::Result<()> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let args: Vec<PathBuf> = std::env::args_os().skip(1).map(PathBuf::from).collect();
-    let (weights, calib, input) = match args.as_slice() {
-        [w, c, i] => (w.clone(), c.clone(), i.clone()),
-        [] => (
-            root.join("weights/bundled/model.safetensors"),
-            root.join("weights/fixtures/calib.json"),
-            root.join("weights/bundled/sample-mmvr-00383.npz"),
-        ),
-        _ => anyhow::bail!("usage: estimate [WEIGHTS CALIB INPUT]"),
-    };
+    let (weights, calib, input) = common::inputs("estimate")?;
     let estimator = Estimator::load(&weights, &calib)?;
     let maps = raptr::input::read_npz(&input, estimator.model().config())?;
     let outcomes = estimator.infer(&maps.hor, &maps.ver, &InferOptions::default())?;

@@ -9,25 +9,16 @@
 //! the bundled calibration and the bundled MMVR sample, whose frames each stream replays with a
 //! small gain of its own.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
 use ndarray::s;
 use raptr::{Estimator, InferOptions, PoseStream};
 
+mod common;
+
 fn main() -> anyhow::Result<()> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let args: Vec<PathBuf> = std::env::args_os().skip(1).map(PathBuf::from).collect();
-    let (weights, calib, input) = match args.as_slice() {
-        [w, c, i] => (w.clone(), c.clone(), i.clone()),
-        [] => (
-            root.join("weights/bundled/model.safetensors"),
-            root.join("weights/fixtures/calib.json"),
-            root.join("weights/bundled/sample-mmvr-00383.npz"),
-        ),
-        _ => anyhow::bail!("usage: stream [WEIGHTS CALIB INPUT]"),
-    };
+    let (weights, calib, input) = common::inputs("stream")?;
     let estimator = Arc::new(Estimator::load(&weights, &calib)?);
     let maps = raptr::input::read_npz(&input, estimator.model().config())?;
     let frames = maps.hor.shape()[1];
