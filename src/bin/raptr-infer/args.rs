@@ -245,10 +245,7 @@ pub struct Settings {
 
 /// A bad-usage failure (exit 2) with this message.
 pub fn usage(msg: String) -> Failure {
-    Failure {
-        code: crate::EXIT_BAD_INPUT,
-        error: anyhow::anyhow!(msg),
-    }
+    Failure::bad_input(anyhow::anyhow!(msg))
 }
 
 fn sha256(bytes: &[u8]) -> String {

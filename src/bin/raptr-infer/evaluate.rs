@@ -17,7 +17,7 @@ use crate::args::{
     SynthArgs, WeightsInfo,
 };
 use crate::output::write_atomic;
-use crate::{progress_bar, Failure, EXIT_BAD_INPUT};
+use crate::{progress_bar, Failure};
 
 /// What `eval -o` writes and `eval-merge` reads.
 #[derive(Debug, Serialize, Deserialize)]
@@ -79,13 +79,6 @@ pub struct FailedSample {
 /// A sample that could not be read.
 fn unreadable(e: raptr::Error) -> SampleError {
     SampleError::new(SampleErrorKind::Unreadable, e.to_string())
-}
-
-fn bad(error: impl Into<anyhow::Error>) -> Failure {
-    Failure {
-        code: EXIT_BAD_INPUT,
-        error: error.into(),
-    }
 }
 
 /// `synth`: renders `count` labelled scenes into raptr's dataset layout. `dataset.json` is
@@ -173,7 +166,7 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
     write_atomic(&args.output.join("dataset.json"), |out| {
         Ok(serde_json::to_writer_pretty(out, &info)?)
     })
-    .map_err(bad)?;
+    .map_err(Failure::bad_input)?;
     eprintln!(
         "raptr-infer: wrote {} samples to {}",
         args.count,
@@ -323,7 +316,7 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
             });
             Ok(())
         } else {
-            Err(bad(anyhow::anyhow!("{name}: {error}")))
+            Err(Failure::bad_input(anyhow::anyhow!("{name}: {error}")))
         }
     };
     let (weights, predictions) = match &args.predictions {
@@ -410,12 +403,12 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                         Axis(0),
                         &group.iter().map(|g| g.1.hor.view()).collect::<Vec<_>>(),
                     )
-                    .map_err(bad)?;
+                    .map_err(Failure::bad_input)?;
                     let ver = concatenate(
                         Axis(0),
                         &group.iter().map(|g| g.1.ver.view()).collect::<Vec<_>>(),
                     )
-                    .map_err(bad)?;
+                    .map_err(Failure::bad_input)?;
                     // --preprocess replaces the model's preprocessing, per-day statistics too.
                     let preprocess = match args.model.preprocess {
                         Some(_) => estimator.preprocess(),
@@ -463,7 +456,8 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
 /// Prints the table and writes the JSON report when asked.
 fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
     if let Some(path) = path {
-        write_atomic(path, |w| Ok(serde_json::to_writer_pretty(w, out)?)).map_err(bad)?;
+        write_atomic(path, |w| Ok(serde_json::to_writer_pretty(w, out)?))
+            .map_err(Failure::bad_input)?;
     }
     let (covered, of) = shard_coverage(&out.shards).map_err(usage)?;
     write_atomic(Path::new("-"), |w| {
@@ -481,7 +475,7 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
         }
         Ok(())
     })
-    .map_err(bad)
+    .map_err(Failure::bad_input)
 }
 
 /// How many shards the list covers, and of how many; an error for mixed shard counts.

@@ -28,6 +28,16 @@ pub(crate) struct Failure {
     error: anyhow::Error,
 }
 
+impl Failure {
+    /// Bad usage or bad input (exit 2) with this error.
+    pub(crate) fn bad_input(error: impl Into<anyhow::Error>) -> Self {
+        Failure {
+            code: EXIT_BAD_INPUT,
+            error: error.into(),
+        }
+    }
+}
+
 impl From<raptr::Error> for Failure {
     fn from(e: raptr::Error) -> Self {
         let code = match e {

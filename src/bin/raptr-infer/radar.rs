@@ -16,7 +16,7 @@ use raptr::synth::{bone_middles, Rng, SceneSpec};
 
 use crate::args::{load_calibration, load_weights, usage};
 use crate::output::{write_atomic, write_regular};
-use crate::{Failure, EXIT_BAD_INPUT};
+use crate::Failure;
 
 /// How a capture file stores its frames.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -228,10 +228,7 @@ pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
         npz.zip_writer().finish()?.flush()?;
         Ok(())
     })
-    .map_err(|error| Failure {
-        code: EXIT_BAD_INPUT,
-        error,
-    })?;
+    .map_err(Failure::bad_input)?;
     for (name, maps) in [("horizontal", hor), ("vertical", ver)] {
         let (sum, n) = maps
             .iter()
@@ -321,10 +318,7 @@ pub fn simulate_raw(args: SimulateRawArgs) -> Result<(), Failure> {
             }
             Ok(())
         })
-        .map_err(|error| Failure {
-            code: EXIT_BAD_INPUT,
-            error,
-        })?;
+        .map_err(Failure::bad_input)?;
     }
     Ok(())
 }

@@ -19,7 +19,7 @@ use raptr::PoseStream;
 
 use crate::args::{usage, ModelArgs};
 use crate::output::write_atomic;
-use crate::{Failure, EXIT_BAD_INPUT};
+use crate::Failure;
 
 /// The first four bytes of every frame.
 const MAGIC: &[u8; 4] = b"RPF1";
@@ -137,21 +137,14 @@ fn open_input(args: &StreamArgs) -> Result<Box<dyn Read + Send>, Failure> {
     let listener = TcpListener::bind(addr).map_err(|e| usage(format!("--listen {addr}: {e}")))?;
     eprintln!(
         "raptr-infer: listening on {}",
-        listener.local_addr().map_err(bad)?
+        listener.local_addr().map_err(Failure::bad_input)?
     );
-    let (connection, peer) = listener.accept().map_err(bad)?;
+    let (connection, peer) = listener.accept().map_err(Failure::bad_input)?;
     connection
         .set_read_timeout(Some(Duration::from_secs_f64(args.read_timeout)))
-        .map_err(bad)?;
+        .map_err(Failure::bad_input)?;
     eprintln!("raptr-infer: streaming from {peer}");
     Ok(Box::new(connection))
-}
-
-fn bad(error: impl Into<anyhow::Error>) -> Failure {
-    Failure {
-        code: EXIT_BAD_INPUT,
-        error: error.into(),
-    }
 }
 
 /// The `p`-th percentile of sorted values.
@@ -203,7 +196,7 @@ pub fn stream(args: StreamArgs) -> Result<(), Failure> {
         }
         Ok(())
     })
-    .map_err(bad)?;
+    .map_err(Failure::bad_input)?;
     latencies.sort_by(f64::total_cmp);
     let seconds = started.elapsed().as_secs_f64();
     eprintln!(
