@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::coords::Calibration;
-use crate::data::{box_3d, recording_day, Annotation, Box3, HiberSequence, MmvrSegment};
+use crate::data::{box_3d, recording_day, Annotation, Box3, HiberSequence, MmvrFrame, MmvrSegment};
 use crate::error::{require_file, Error, Result};
 use crate::eval::Labels;
 use crate::input::read_float_array;
@@ -88,62 +88,65 @@ impl Dataset {
 
     /// The labels of sample `index`.
     pub fn labels(&self, index: usize) -> Result<Labels> {
-        let path = self.sample_path(index);
-        require_file(&path)?;
-        let fail = |m: String| Error::Input(format!("{}: {m}", path.display()));
-        let mut npz = npyz::npz::NpzArchive::open(&path)
-            .map_err(|e| fail(format!("not a readable .npz: {e}")))?;
-        let k = self.info.joint_names.len();
-        let people = |shape: &[usize]| match *shape {
-            [_, kk, 3] if kk == k => Ok(()),
-            _ => Err(format!("has shape {shape:?}, expected [n, {k}, 3]")),
-        };
-        let (shape, joints) = read_float_array(&mut npz, "joints", people).map_err(fail)?;
-        let group = |data: &[f32]| -> Vec<Vec<[f64; 3]>> {
-            data.chunks(3 * k)
-                .map(|p| {
-                    p.chunks(3)
-                        .map(|j| [j[0] as f64, j[1] as f64, j[2] as f64])
-                        .collect()
-                })
-                .collect()
-        };
-        let joints = group(&joints);
-        let keypoints = if npz.array_names().any(|n| n == "keypoints") {
-            let (kshape, kp) = read_float_array(&mut npz, "keypoints", people).map_err(fail)?;
-            if kshape[0] != shape[0] {
-                return Err(fail(format!(
-                    "{} keypoint sets for {} people",
-                    kshape[0], shape[0]
-                )));
-            }
-            group(&kp)
-        } else {
-            Vec::new()
-        };
-        let boxes = if npz.array_names().any(|n| n == "boxes") {
-            let n = shape[0];
-            let check = |b: &[usize]| match *b {
-                [m, 6] if m == n => Ok(()),
-                _ => Err(format!("has shape {b:?}, expected [{n}, 6]")),
-            };
-            let (_, b) = read_float_array(&mut npz, "boxes", check).map_err(fail)?;
-            b.chunks(6)
-                .map(|b| Box3 {
-                    centre: [b[0] as f64, b[1] as f64, b[2] as f64],
-                    size: [b[3] as f64, b[4] as f64, b[5] as f64],
-                })
-                .collect()
-        } else {
-            Vec::new()
-        };
-        Ok(Labels {
-            joints,
-            keypoints,
-            boxes,
-            image_boxes: Vec::new(),
-        })
+        read_labels(&self.sample_path(index), self.info.joint_names.len())
     }
+}
+
+/// The labels of one sample file of raptr's layout, people of `k` joints.
+pub fn read_labels(path: &Path, k: usize) -> Result<Labels> {
+    require_file(path)?;
+    let fail = |m: String| Error::Input(format!("{}: {m}", path.display()));
+    let mut npz =
+        npyz::npz::NpzArchive::open(path).map_err(|e| fail(format!("not a readable .npz: {e}")))?;
+    let people = |shape: &[usize]| match *shape {
+        [_, kk, 3] if kk == k => Ok(()),
+        _ => Err(format!("has shape {shape:?}, expected [n, {k}, 3]")),
+    };
+    let (shape, joints) = read_float_array(&mut npz, "joints", people).map_err(fail)?;
+    let group = |data: &[f32]| -> Vec<Vec<[f64; 3]>> {
+        data.chunks(3 * k)
+            .map(|p| {
+                p.chunks(3)
+                    .map(|j| [j[0] as f64, j[1] as f64, j[2] as f64])
+                    .collect()
+            })
+            .collect()
+    };
+    let joints = group(&joints);
+    let keypoints = if npz.array_names().any(|n| n == "keypoints") {
+        let (kshape, kp) = read_float_array(&mut npz, "keypoints", people).map_err(fail)?;
+        if kshape[0] != shape[0] {
+            return Err(fail(format!(
+                "{} keypoint sets for {} people",
+                kshape[0], shape[0]
+            )));
+        }
+        group(&kp)
+    } else {
+        Vec::new()
+    };
+    let boxes = if npz.array_names().any(|n| n == "boxes") {
+        let n = shape[0];
+        let check = |b: &[usize]| match *b {
+            [m, 6] if m == n => Ok(()),
+            _ => Err(format!("has shape {b:?}, expected [{n}, 6]")),
+        };
+        let (_, b) = read_float_array(&mut npz, "boxes", check).map_err(fail)?;
+        b.chunks(6)
+            .map(|b| Box3 {
+                centre: [b[0] as f64, b[1] as f64, b[2] as f64],
+                size: [b[3] as f64, b[4] as f64, b[5] as f64],
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    Ok(Labels {
+        joints,
+        keypoints,
+        boxes,
+        image_boxes: Vec::new(),
+    })
 }
 
 /// Writes one sample file (the heatmaps and labels) of a dataset.
@@ -478,32 +481,7 @@ impl Source {
                 let seg = &segments[s.part];
                 let (hor, ver) = seg.heatmaps(s.position, t)?;
                 let frame = seg.frame(seg.frames[s.position])?;
-                let lateral = [cfg.hor_shape[1], cfg.ver_shape[1]];
-                let boxes = frame
-                    .bbox_hor
-                    .iter()
-                    .zip(&frame.bbox_ver)
-                    .map(|(h, v)| box_3d(*h, *v, cfg.hor_shape, lateral, calib))
-                    .collect();
-                let keypoints = frame
-                    .keypoints
-                    .iter()
-                    .map(|p| {
-                        p.iter()
-                            .map(|k| [k[0] as f64, k[1] as f64, if k[2] > 0.0 { 1.0 } else { 0.0 }])
-                            .collect()
-                    })
-                    .collect();
-                (
-                    hor,
-                    ver,
-                    Labels {
-                        joints: Vec::new(),
-                        keypoints,
-                        boxes,
-                        image_boxes: frame.bbox_image.iter().map(|b| b.map(f64::from)).collect(),
-                    },
-                )
+                (hor, ver, mmvr_labels(&frame, cfg, calib))
             }
             Source::Hiber(seqs) => {
                 let h = &seqs[s.part];
@@ -563,6 +541,33 @@ impl Source {
         expect("horizontal", hor.shape(), cfg.hor_shape)?;
         expect("vertical", ver.shape(), cfg.ver_shape)?;
         Ok((Heatmaps { hor, ver }, labels))
+    }
+}
+
+/// The labels of an MMVR frame: its keypoints, and 3D boxes from its two heatmap boxes through
+/// `calib`.
+pub fn mmvr_labels(frame: &MmvrFrame, cfg: &Config, calib: &Calibration) -> Labels {
+    let lateral = [cfg.hor_shape[1], cfg.ver_shape[1]];
+    let boxes = frame
+        .bbox_hor
+        .iter()
+        .zip(&frame.bbox_ver)
+        .map(|(h, v)| box_3d(*h, *v, cfg.hor_shape, lateral, calib))
+        .collect();
+    let keypoints = frame
+        .keypoints
+        .iter()
+        .map(|p| {
+            p.iter()
+                .map(|k| [k[0] as f64, k[1] as f64, if k[2] > 0.0 { 1.0 } else { 0.0 }])
+                .collect()
+        })
+        .collect();
+    Labels {
+        joints: Vec::new(),
+        keypoints,
+        boxes,
+        image_boxes: frame.bbox_image.iter().map(|b| b.map(f64::from)).collect(),
     }
 }
 

@@ -33,6 +33,9 @@ pub enum Error {
         /// What the operating system said.
         source: std::io::Error,
     },
+    /// A figure could not be drawn.
+    #[error("render: {0}")]
+    Render(String),
     /// A tensor operation failed (a bug, or an input that slipped past the checks).
     #[error("tensor operation: {0}")]
     Tensor(#[from] candle_core::Error),

@@ -257,6 +257,18 @@ pub struct EvalReport {
     /// centre of the box around the 3D box's projected corners.
     #[serde(default)]
     pub calibration_misfit: Mean,
+    /// Every matched person, for plots; not part of the report file.
+    #[serde(skip)]
+    pub matches: Vec<MatchedPerson>,
+}
+
+/// One matched person: how deep it stands and how far off its prediction is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MatchedPerson {
+    /// Depth (radar z) of the labelled person's box centre, metres.
+    pub depth: f64,
+    /// Mean joint distance with joint labels, else the box-centre distance, metres.
+    pub error: f64,
 }
 
 impl EvalReport {
@@ -317,6 +329,16 @@ impl EvalReport {
             let Some(pi) = pi else { continue };
             let pred = &preds[pi];
             self.matched += 1;
+            let (pc, pe) = enclosing_box(&pred.joints);
+            let (lc, le) = labels.person_box(li);
+            let error = match labels.joints.get(li) {
+                Some(label) => mean_joint_distance(&pred.joints, label),
+                None => distance(&pc, &lc),
+            };
+            self.matches.push(MatchedPerson {
+                depth: lc[2],
+                error,
+            });
             if let Some(label) = labels.joints.get(li) {
                 for (k, (p, l)) in pred.joints.iter().zip(label).enumerate() {
                     let d = distance(p, l);
@@ -327,8 +349,6 @@ impl EvalReport {
                     }
                 }
             }
-            let (pc, pe) = enclosing_box(&pred.joints);
-            let (lc, le) = labels.person_box(li);
             self.box_centre.add(distance(&pc, &lc));
             for a in 0..3 {
                 self.box_edges[a].add((pe[a] - le[a]).abs());
@@ -390,6 +410,7 @@ impl EvalReport {
             self.per_axis[a].merge(&other.per_axis[a]);
             self.box_edges[a].merge(&other.box_edges[a]);
         }
+        self.matches.extend_from_slice(&other.matches);
         Ok(())
     }
 

@@ -22,6 +22,8 @@ pub mod onnx;
 pub mod position;
 #[cfg(feature = "radar")]
 pub mod radar;
+#[cfg(feature = "render")]
+pub mod render;
 pub mod stream;
 pub mod synth;
 pub mod weights;

@@ -51,6 +51,11 @@ impl PoseStream {
         })
     }
 
+    /// The config of the stream's model (its frame shapes).
+    pub fn config(&self) -> &crate::Config {
+        self.estimator.model().config()
+    }
+
     /// Forgets the window: the next frame starts a new recording.
     pub fn reset(&mut self) {
         self.window.clear();

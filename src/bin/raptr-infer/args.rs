@@ -11,7 +11,7 @@ use sha2::{Digest, Sha256};
 
 use crate::Failure;
 
-/// The bundled demo model (random weights: its poses mean nothing).
+/// The bundled demo model: trained on synthetic scenes only (README, "The bundled demo model").
 const BUNDLED_MODEL: &[u8] = include_bytes!("../../../weights/bundled/model.safetensors");
 /// The bundled calibration: MMVR's axes, camera intrinsics and RETR's extrinsics (R79, t79).
 const BUNDLED_CALIBRATION: &str = include_str!("../../../weights/fixtures/calib.json");
@@ -35,13 +35,15 @@ pub enum Format {
 /// each [T, D, L] for one sample or [B, T, D, L] for several, in f32, f64 or f16. Values are
 /// raw radar power: the model's preprocessing (log, NaN fill, mean/std) is applied here.
 ///
-/// Without --weights the bundled demo model is used: it has random weights, so its poses are
-/// meaningless; export your trained model with weights/export.py and pass it with --weights.
+/// Without --weights the bundled demo model is used: it was trained on synthetic scenes only
+/// (`raptr-infer synth`), for demonstration, not for real radar data; export your trained model
+/// with weights/export.py and pass it with --weights.
 ///
 /// `raptr-infer synth` writes a labelled synthetic dataset, `raptr-infer eval` evaluates a model
 /// (or saved predictions) on one, and `raptr-infer eval-merge` combines shard reports;
 /// `raptr-infer heatmaps` turns raw radar captures into input heatmaps and
-/// `raptr-infer simulate-raw` writes simulated captures.
+/// `raptr-infer simulate-raw` writes simulated captures; `raptr-infer render` draws a sample
+/// with its poses.
 #[derive(Debug, Parser)]
 #[command(
     name = "raptr-infer",
@@ -78,6 +80,10 @@ pub enum Command {
     /// Write simulated raw captures (DCA1000 .bin) of moving point reflectors.
     #[cfg(feature = "radar")]
     SimulateRaw(crate::radar::SimulateRawArgs),
+    /// Draw one sample: its heatmaps with the predicted (and labelled) skeletons, a 3D view and
+    /// the camera's image plane, as PNG or SVG.
+    #[cfg(feature = "render")]
+    Render(crate::render::RenderArgs),
 }
 
 /// Inference on heatmap files.
@@ -200,6 +206,11 @@ pub struct EvalArgs {
     /// DATASET per line; `#` starts a comment), e.g. an official split.
     #[arg(long, value_name = "FILE")]
     pub split: Option<PathBuf>,
+    /// Also draw the per-joint MPJPE, the error against depth and the error's cumulative
+    /// distribution into this folder (created), each as PNG and SVG.
+    #[cfg(feature = "render")]
+    #[arg(long, value_name = "DIR")]
+    pub plots: Option<PathBuf>,
     /// The model and how to run it.
     #[command(flatten)]
     pub model: ModelArgs,
@@ -230,9 +241,59 @@ pub struct WeightsInfo {
     pub dtypes: Vec<String>,
 }
 
+/// One input file, for report headers: a figure of it is checked against these.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InputInfo {
+    /// The path as given (the samples' `file`).
+    pub file: String,
+    /// SHA-256 of the file's bytes.
+    pub sha256: String,
+    /// Samples in the file.
+    pub samples: usize,
+    /// `[T, D, W]` of one sample.
+    pub hor_shape: [usize; 3],
+    /// `[T, D, H]` of one sample.
+    pub ver_shape: [usize; 3],
+}
+
+impl InputInfo {
+    /// Checks `path` against `cfg` and hashes it (read once more, streaming).
+    pub fn of(path: &Path, cfg: &raptr::Config) -> Result<Self, Failure> {
+        let reader = raptr::input::HeatmapReader::open(path, cfg)?;
+        Ok(Self {
+            file: path.display().to_string(),
+            sha256: file_sha256(path)?,
+            samples: reader.len(),
+            hor_shape: [cfg.num_frames, cfg.hor_shape[0], cfg.hor_shape[1]],
+            ver_shape: [cfg.num_frames, cfg.ver_shape[0], cfg.ver_shape[1]],
+        })
+    }
+}
+
+/// SHA-256 of a file's bytes, read in blocks.
+pub fn file_sha256(path: &Path) -> Result<String, Failure> {
+    use std::io::Read;
+    let io = |source| raptr::Error::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut digest = Sha256::new();
+    let mut block = vec![0u8; 1 << 16];
+    loop {
+        match file.read(&mut block).map_err(io)? {
+            0 => return Ok(hex(&digest.finalize())),
+            n => digest.update(&block[..n]),
+        }
+    }
+}
+
 /// Validated settings of one inference run.
 pub struct Settings {
     pub inputs: Vec<PathBuf>,
+    /// What the header says of each input.
+    pub input_infos: Vec<InputInfo>,
     pub output: PathBuf,
     pub format: Format,
     pub batch_size: usize,
@@ -396,8 +457,15 @@ impl Settings {
     pub fn resolve(args: InferArgs) -> Result<Self, Failure> {
         let (estimator, mut options, weights) = args.model.load()?;
         options.initial_poses = args.initial_poses;
+        let cfg = estimator.model().config();
+        let input_infos = args
+            .inputs
+            .iter()
+            .map(|p| InputInfo::of(p, cfg))
+            .collect::<Result<_, _>>()?;
         Ok(Self {
             inputs: args.inputs,
+            input_infos,
             output: args
                 .output
                 .expect("clap requires --output without a subcommand"),

@@ -441,6 +441,10 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         progress.inc(chunk.len() as u64);
     }
     progress.finish_and_clear();
+    #[cfg(feature = "render")]
+    if let Some(dir) = &args.plots {
+        write_plots(&report, dir)?;
+    }
     let out = EvalOutput {
         dataset: args.dataset.display().to_string(),
         identity,
@@ -451,6 +455,20 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         report,
     };
     finish(&out, args.output.as_deref())
+}
+
+/// Writes the evaluation's plots into `dir` (created), each file atomically.
+#[cfg(feature = "render")]
+fn write_plots(report: &EvalReport, dir: &Path) -> Result<(), Failure> {
+    let files = raptr::render::plots::eval_plots(report)?;
+    std::fs::create_dir_all(dir).map_err(|source| raptr::Error::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    for (name, bytes) in files {
+        write_atomic(&dir.join(name), |w| Ok(w.write_all(&bytes)?)).map_err(Failure::bad_input)?;
+    }
+    Ok(())
 }
 
 /// Prints the table and writes the JSON report when asked.

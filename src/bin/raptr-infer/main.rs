@@ -5,6 +5,8 @@ mod evaluate;
 mod output;
 #[cfg(feature = "radar")]
 mod radar;
+#[cfg(feature = "render")]
+mod render;
 mod stream;
 
 use std::io::IsTerminal;
@@ -97,6 +99,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Some(Command::Heatmaps(args)) => radar::heatmaps(args),
         #[cfg(feature = "radar")]
         Some(Command::SimulateRaw(args)) => radar::simulate_raw(args),
+        #[cfg(feature = "render")]
+        Some(Command::Render(args)) => render::render(args),
         None => infer(Settings::resolve(cli.infer)?),
     }
 }

@@ -12,7 +12,7 @@ use raptr::coords::Calibration;
 use raptr::{Joint, Pose, SampleError, SampleOutcome};
 use serde::Serialize;
 
-use crate::args::{Format, Settings, WeightsInfo};
+use crate::args::{Format, InputInfo, Settings, WeightsInfo};
 
 /// One input sample's entry: its poses, or its error (never both).
 #[derive(Debug, Serialize)]
@@ -43,6 +43,7 @@ pub struct Header {
     /// The kernel path that ran the model (`avx512`, `avx2`, `neon`, `portable`).
     pub kernels: String,
     pub weights: WeightsInfo,
+    pub inputs: Vec<InputInfo>,
     pub config: Config,
     pub preprocess: ViewPreprocess,
     pub calibration: Calibration,
@@ -57,6 +58,7 @@ impl Header {
             raptr_version: env!("CARGO_PKG_VERSION"),
             kernels: s.estimator.model().kernels().to_string(),
             weights: s.weights.clone(),
+            inputs: s.input_infos.clone(),
             config: s.estimator.model().config().clone(),
             preprocess: s.estimator.preprocess().clone(),
             calibration: s.estimator.calibration().clone(),

@@ -1,0 +1,261 @@
+//! `render`: a picture of one input sample with its poses (and labels).
+
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use ndarray::s;
+use raptr::coords::Calibration;
+use raptr::eval::Labels;
+use raptr::input::HeatmapReader;
+use raptr::render::{render_png, render_svg, Person, Scene};
+use raptr::{Config, SampleError};
+use serde::Deserialize;
+
+use crate::args::{file_sha256, usage, InputInfo};
+use crate::output::write_atomic;
+use crate::Failure;
+
+/// `render`: the figure of one sample.
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    /// The input .npz the poses were estimated from.
+    #[arg(value_name = "INPUT")]
+    pub input: PathBuf,
+    /// The poses: a raptr-infer report (--format json or jsonl) of INPUT.
+    #[arg(long, value_name = "FILE")]
+    pub poses: PathBuf,
+    /// The figure: .png or .svg.
+    #[arg(short, long, value_name = "FILE")]
+    pub output: PathBuf,
+    /// Which sample of INPUT to draw.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub sample: usize,
+    /// Labels to draw: a sample of raptr's layout, or an MMVR frame (`FFFFF_radar.npz`, with
+    /// its `_pose.npz` and `_bbox.npz` beside it). Default: INPUT's own labels, if it has any.
+    #[arg(long, value_name = "FILE")]
+    pub labels: Option<PathBuf>,
+}
+
+/// Refuse poses files larger than this (they are read whole).
+const MAX_REPORT_BYTES: u64 = 1 << 30;
+
+/// The parts of a report's header a figure needs.
+#[derive(Debug, Deserialize)]
+struct Head {
+    inputs: Option<Vec<InputInfo>>,
+    config: serde_json::Value,
+    calibration: serde_json::Value,
+}
+
+/// One sample entry of a report.
+#[derive(Debug, Deserialize)]
+struct Entry {
+    file: String,
+    index: usize,
+    #[serde(default)]
+    poses: Option<Vec<PoseEntry>>,
+    #[serde(default)]
+    error: Option<SampleError>,
+}
+
+#[derive(Debug, Deserialize)]
+struct PoseEntry {
+    score: f32,
+    joints: Vec<JointEntry>,
+}
+
+#[derive(Debug, Deserialize)]
+struct JointEntry {
+    radar: [f64; 3],
+}
+
+/// A JSON report: the header fields and the samples.
+#[derive(Debug, Deserialize)]
+struct JsonReport {
+    #[serde(flatten)]
+    head: Head,
+    samples: Vec<Entry>,
+}
+
+/// Reads a JSON or JSON-lines report.
+fn read_report(path: &Path) -> Result<(Head, Vec<Entry>), Failure> {
+    let io = |source| raptr::Error::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let size = std::fs::metadata(path).map_err(io)?.len();
+    if size > MAX_REPORT_BYTES {
+        return Err(usage(format!(
+            "--poses {}: {size} bytes, more than the {MAX_REPORT_BYTES} a report may have",
+            path.display()
+        )));
+    }
+    let text = std::fs::read_to_string(path).map_err(io)?;
+    let bad = |e: serde_json::Error| {
+        usage(format!(
+            "--poses {}: not a raptr-infer report (--format json or jsonl): {e}",
+            path.display()
+        ))
+    };
+    if let Ok(report) = serde_json::from_str::<JsonReport>(&text) {
+        return Ok((report.head, report.samples));
+    }
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    #[derive(Deserialize)]
+    struct HeaderLine {
+        header: Head,
+    }
+    let first = lines.next().unwrap_or_default();
+    let head = serde_json::from_str::<HeaderLine>(first)
+        .map_err(bad)?
+        .header;
+    let mut entries = Vec::new();
+    for line in lines {
+        if line.starts_with("{\"summary\"") {
+            break;
+        }
+        entries.push(serde_json::from_str(line).map_err(bad)?);
+    }
+    Ok((head, entries))
+}
+
+pub fn render(args: RenderArgs) -> Result<(), Failure> {
+    let ext = args
+        .output
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    let svg = match ext.as_deref() {
+        Some("png") => false,
+        Some("svg") => true,
+        _ => {
+            return Err(usage(format!(
+                "-o {}: the figure's name must end in .png or .svg",
+                args.output.display()
+            )))
+        }
+    };
+    let (head, entries) = read_report(&args.poses)?;
+    let poses_name = args.poses.display();
+    let config = Config::from_json(&head.config.to_string())
+        .map_err(|e| usage(format!("--poses {poses_name}: its header's {e}")))?;
+    let calibration = Calibration::from_json(&head.calibration.to_string())
+        .map_err(|e| usage(format!("--poses {poses_name}: its header's {e}")))?;
+    let inputs = head.inputs.ok_or_else(|| {
+        usage(format!(
+            "--poses {poses_name}: its header lists no inputs (written by an older raptr-infer?): \
+             it cannot be checked against {}",
+            args.input.display()
+        ))
+    })?;
+    let sha = file_sha256(&args.input)?;
+    let info = inputs.iter().find(|i| i.sha256 == sha).ok_or_else(|| {
+        let listed: Vec<String> = inputs.iter().map(|i| i.file.clone()).collect();
+        usage(format!(
+            "--poses {poses_name} holds the poses of other inputs ({}), not of {} (SHA-256 {sha})",
+            listed.join(", "),
+            args.input.display()
+        ))
+    })?;
+    if args.sample >= info.samples {
+        return Err(usage(format!(
+            "--sample {}: {} has {} samples (0 to {})",
+            args.sample,
+            args.input.display(),
+            info.samples,
+            info.samples - 1
+        )));
+    }
+    let mut reader = HeatmapReader::open(&args.input, &config)?;
+    let mut skipped = 0;
+    let maps = loop {
+        let batch = reader
+            .next_batch(1)?
+            .expect("the file holds more than --sample samples");
+        if skipped == args.sample {
+            break batch;
+        }
+        skipped += 1;
+    };
+    let entry = entries
+        .iter()
+        .find(|e| e.file == info.file && e.index == args.sample)
+        .ok_or_else(|| {
+            usage(format!(
+                "--poses {poses_name} has no entry for sample {} of {}",
+                args.sample, info.file
+            ))
+        })?;
+    let predicted: Vec<Person> = entry
+        .poses
+        .iter()
+        .flatten()
+        .map(|p| Person {
+            joints: p.joints.iter().map(|j| j.radar).collect(),
+            score: p.score,
+        })
+        .collect();
+    let labels = read_labels(&args, &config, &calibration)?;
+    let last = config.num_frames - 1;
+    let title = match &entry.error {
+        Some(e) => format!("{} sample {}: failed ({e})", info.file, args.sample),
+        None => format!(
+            "{} sample {}: {} people (white: labels)",
+            info.file,
+            args.sample,
+            predicted.len()
+        ),
+    };
+    let scene = Scene {
+        hor: maps.hor.slice(s![0, last, .., ..]),
+        ver: maps.ver.slice(s![0, last, .., ..]),
+        calibration: &calibration,
+        predicted: &predicted,
+        labels: labels.as_ref(),
+        title,
+    };
+    let bytes = if svg {
+        render_svg(&scene)?.0.into_bytes()
+    } else {
+        render_png(&scene)?.0
+    };
+    write_atomic(&args.output, |out| Ok(out.write_all(&bytes)?)).map_err(Failure::bad_input)?;
+    Ok(())
+}
+
+/// The labels of `--labels`, or INPUT's own when it holds raptr's label arrays.
+fn read_labels(
+    args: &RenderArgs,
+    config: &Config,
+    calibration: &Calibration,
+) -> Result<Option<Labels>, Failure> {
+    let k = config.num_joints;
+    let Some(path) = &args.labels else {
+        let has_joints = npyz::npz::NpzArchive::open(&args.input)
+            .map(|npz| npz.array_names().any(|n| n == "joints"))
+            .unwrap_or(false);
+        return Ok(if has_joints {
+            Some(raptr::dataset::read_labels(&args.input, k)?)
+        } else {
+            None
+        });
+    };
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or_default();
+    if let Some(frame) = name
+        .strip_suffix("_radar.npz")
+        .and_then(|f| f.parse::<u32>().ok())
+    {
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let segment = raptr::data::MmvrSegment::open(dir)?;
+        let frame = segment.frame(frame)?;
+        return Ok(Some(raptr::dataset::mmvr_labels(
+            &frame,
+            config,
+            calibration,
+        )));
+    }
+    Ok(Some(raptr::dataset::read_labels(path, k)?))
+}
