@@ -1,0 +1,98 @@
+/* The C ABI's error paths: every failure is a status with a message, and leaves what it was
+ * given usable. Built and run by .ci/run like examples/c/stream.c; exits non-zero on the first
+ * check that does not hold. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "raptr.h"
+
+static int checks = 0;
+
+#define CHECK(cond)                                                                         \
+    do {                                                                                    \
+        checks++;                                                                           \
+        if (!(cond)) {                                                                      \
+            fprintf(stderr, "%s:%d: check failed: %s (last error: %s)\n", __FILE__, __LINE__, \
+                    #cond, raptr_last_error());                                             \
+            return 1;                                                                       \
+        }                                                                                   \
+    } while (0)
+
+int main(void) {
+    const char *weights = "weights/bundled/model.safetensors";
+    const char *calibration = "weights/fixtures/calib.json";
+    RaptrModel *model = (RaptrModel *)&checks; /* set to NULL by a failed load */
+
+    CHECK(raptr_model_load("no/such/model.safetensors", calibration, &model) == RAPTR_IO);
+    CHECK(model == NULL);
+    CHECK(strstr(raptr_last_error(), "no/such/model.safetensors") != NULL);
+    CHECK(raptr_model_load(NULL, calibration, &model) == RAPTR_NULL_ARGUMENT);
+    CHECK(raptr_model_load(calibration, calibration, &model) == RAPTR_BAD_WEIGHTS);
+    CHECK(raptr_model_load(weights, weights, &model) == RAPTR_BAD_CALIBRATION);
+    CHECK(raptr_model_load(weights, calibration, NULL) == RAPTR_NULL_ARGUMENT);
+
+    CHECK(raptr_model_load(weights, calibration, &model) == RAPTR_OK);
+    RaptrModelInfo info;
+    CHECK(raptr_model_info(NULL, &info) == RAPTR_NULL_ARGUMENT);
+    CHECK(raptr_model_info(model, &info) == RAPTR_OK);
+    size_t hor_len = info.hor_rows * info.hor_cols, ver_len = info.ver_rows * info.ver_cols;
+    float *hor = calloc(hor_len, sizeof(float)), *ver = calloc(ver_len, sizeof(float));
+    for (size_t i = 0; i < hor_len; i++) hor[i] = 1e7f;
+    for (size_t i = 0; i < ver_len; i++) ver[i] = 1e7f;
+
+    RaptrStream *stream = NULL;
+    CHECK(raptr_stream_new(model, 2.0f, &stream) == RAPTR_INVALID_ARGUMENT);
+    CHECK(stream == NULL);
+    CHECK(raptr_stream_new(NULL, 0.5f, &stream) == RAPTR_NULL_ARGUMENT);
+    CHECK(raptr_stream_new(model, 0.5f, &stream) == RAPTR_OK);
+
+    RaptrResult *result = NULL;
+    CHECK(raptr_stream_push(NULL, 0, hor, hor_len, ver, ver_len, &result) == RAPTR_NULL_ARGUMENT);
+    CHECK(raptr_stream_push(stream, 0, hor, hor_len - 1, ver, ver_len, &result) ==
+          RAPTR_INVALID_ARGUMENT);
+    CHECK(strstr(raptr_last_error(), "hor has") != NULL);
+    CHECK(raptr_stream_push(stream, 0, hor, hor_len, NULL, ver_len, &result) == RAPTR_NULL_ARGUMENT);
+    CHECK(result == NULL);
+
+    CHECK(raptr_stream_push(stream, 5, hor, hor_len, ver, ver_len, &result) == RAPTR_OK);
+    CHECK(raptr_result_frame_id(result) == 5);
+    float score;
+    double world[3];
+    CHECK(raptr_result_pose(result, raptr_result_count(result), &score, world, 3) ==
+          RAPTR_INVALID_ARGUMENT);
+    CHECK(raptr_result_json(result) != NULL && strstr(raptr_result_json(result), "\"frame_id\":5"));
+    raptr_result_free(result);
+
+    /* An older frame id is refused and leaves the stream as it was: the next id works. */
+    CHECK(raptr_stream_push(stream, 3, hor, hor_len, ver, ver_len, &result) == RAPTR_BAD_INPUT);
+    CHECK(strstr(raptr_last_error(), "must increase") != NULL);
+    CHECK(raptr_stream_push(stream, 6, hor, hor_len, ver, ver_len, &result) == RAPTR_OK);
+    raptr_result_free(result);
+
+    /* A window of NaN maps (a new recording's first frame fills all T) fails that window, not
+     * the stream. */
+    CHECK(raptr_stream_reset(stream) == RAPTR_OK);
+    CHECK(raptr_stream_reset(NULL) == RAPTR_NULL_ARGUMENT);
+    for (size_t i = 0; i < hor_len; i++) hor[i] = NAN;
+    CHECK(raptr_stream_push(stream, 7, hor, hor_len, ver, ver_len, &result) ==
+          RAPTR_NON_FINITE_INPUT);
+    CHECK(result == NULL);
+    CHECK(strstr(raptr_last_error(), "frame 7") != NULL);
+    for (size_t i = 0; i < hor_len; i++) hor[i] = 1e7f;
+    CHECK(raptr_stream_push(stream, 8, hor, hor_len, ver, ver_len, &result) == RAPTR_OK);
+    raptr_result_free(result);
+
+    CHECK(raptr_result_count(NULL) == 0);
+    CHECK(raptr_result_json(NULL) == NULL);
+    raptr_result_free(NULL);
+    raptr_stream_free(NULL);
+    raptr_model_free(NULL);
+    raptr_stream_free(stream);
+    raptr_model_free(model);
+    free(hor);
+    free(ver);
+    printf("C ABI error paths: all %d checks hold\n", checks);
+    return 0;
+}
