@@ -459,3 +459,59 @@ fn labels_are_never_guessed() {
     ]);
     assert!(table.contains("No 2D labels to score"), "{table}");
 }
+
+#[test]
+fn saved_predictions_score_mmvr_again_without_the_model() {
+    let dir = scratch("mmvr-predictions");
+    let data = mmvr_dataset(&dir);
+    let d = data.to_str().unwrap();
+    let saved = dir.join("predictions.jsonl");
+    let (first, again) = (dir.join("first.json"), dir.join("again.json"));
+    let table = ok(&[
+        "eval",
+        d,
+        "-q",
+        "--threshold",
+        "0",
+        "--save-predictions",
+        saved.to_str().unwrap(),
+        "-o",
+        first.to_str().unwrap(),
+    ]);
+    let text = std::fs::read_to_string(&saved).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 2, "a header and the one frame");
+    let entry: serde_json::Value = serde_json::from_str(lines[1]).unwrap();
+    assert_eq!(
+        entry["file"], "P1/d5s2/000/00383_radar.npz",
+        "named relative to the dataset"
+    );
+    assert_eq!(
+        entry["poses"].as_array().unwrap().len(),
+        10,
+        "threshold 0: every query"
+    );
+    let rescored = ok(&[
+        "eval",
+        d,
+        "-q",
+        "--predictions",
+        saved.to_str().unwrap(),
+        "-o",
+        again.to_str().unwrap(),
+    ]);
+    assert_eq!(rescored, table, "the same table from the saved predictions");
+    assert_eq!(report(&first)["report"], report(&again)["report"]);
+    // Without the model's config, MMVR labels cannot be read: a raptr-infer report of other
+    // inputs is refused with the reason.
+    let other = dir.join("other.jsonl");
+    let entry = r#"{"file": "P1/d5s2/000/00383_radar.npz", "index": 0, "poses": []}"#;
+    std::fs::write(&other, format!("{{\"header\": {{}}}}\n{entry}\n")).unwrap();
+    let o = run(&["eval", d, "-q", "--predictions", other.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no model config"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

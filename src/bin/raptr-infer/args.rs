@@ -193,9 +193,14 @@ pub struct EvalArgs {
     /// (`P1|P2/dXsY/NNN/FFFFF_*.npz`) or HIBER's (`CATEGORY/{HORIZONTAL,VERTICAL}_HEATMAPS/...`).
     #[arg(value_name = "DATASET")]
     pub dataset: PathBuf,
-    /// Evaluate these saved predictions (a raptr-infer JSON report) instead of running a model.
-    #[arg(long, value_name = "FILE")]
+    /// Evaluate these saved predictions instead of running a model: a raptr-infer report (JSON
+    /// or JSON lines) for raptr's layout, or what `--save-predictions` wrote for any layout.
+    #[arg(long, value_name = "FILE", conflicts_with = "save_predictions")]
     pub predictions: Option<PathBuf>,
+    /// Also write every sample's poses (or error) as JSON lines, keyed by the sample's name
+    /// relative to DATASET: `--predictions` scores them again without the model.
+    #[arg(long, value_name = "FILE")]
+    pub save_predictions: Option<PathBuf>,
     /// Evaluate only shard i of n (samples whose index is i modulo n), e.g. `--shard 0/4`.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<String>,

@@ -1,6 +1,7 @@
 //! The dataset commands: `synth`, `eval` and `eval-merge`.
 
 use std::collections::HashMap;
+use std::io::Write;
 use std::path::Path;
 
 use ndarray::{concatenate, Axis};
@@ -201,21 +202,22 @@ fn parse_shard(s: &str) -> Result<(usize, usize), Failure> {
 /// A saved sample's predictions, or the error it failed with.
 type SavedOutcome = Result<Vec<Prediction>, SampleError>;
 
-/// The sample entries of a raptr-infer report, JSON (`{..., "samples": [...]}`) or JSON lines
-/// (a `{"header": ...}` line, then one sample a line).
-fn report_samples(text: &str) -> Result<Vec<serde_json::Value>, String> {
+/// The header and sample entries of a raptr-infer report, JSON (`{header fields...,
+/// "samples": [...]}`) or JSON lines (a `{"header": ...}` line, then one sample a line).
+fn report_samples(text: &str) -> Result<(serde_json::Value, Vec<serde_json::Value>), String> {
     if let Ok(json) = serde_json::from_str::<serde_json::Value>(text) {
-        return json["samples"]
+        let samples = json["samples"]
             .as_array()
             .cloned()
-            .ok_or_else(|| "no `samples` array".into());
+            .ok_or("no `samples` array")?;
+        return Ok((json, samples));
     }
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
     let first: serde_json::Value = serde_json::from_str(lines.next().unwrap_or(""))
         .map_err(|e| format!("neither a JSON report nor JSON lines: {e}"))?;
-    if first.get("header").is_none() {
+    let Some(header) = first.get("header").cloned() else {
         return Err("a JSON-lines report starts with its `header` line".into());
-    }
+    };
     let mut samples = Vec::new();
     for (n, line) in lines.enumerate() {
         let value: serde_json::Value =
@@ -224,29 +226,57 @@ fn report_samples(text: &str) -> Result<Vec<serde_json::Value>, String> {
             samples.push(value);
         }
     }
-    Ok(samples)
+    Ok((header, samples))
 }
 
-/// Saved predictions by dataset sample index (from the sample file's name, `NNNNN.npz`).
-fn read_predictions(path: &Path) -> Result<HashMap<usize, SavedOutcome>, Failure> {
+/// Saved predictions by sample key ([`sample_key`]), with the config of the model that made
+/// them when the file's header has it.
+struct SavedPredictions {
+    config: Option<raptr::Config>,
+    by_key: HashMap<String, SavedOutcome>,
+}
+
+/// How saved predictions name a dataset sample: in raptr's layout its number (`NNNNN`, from
+/// the file name, wherever the dataset lies); in MMVR's and HIBER's its path relative to the
+/// dataset folder (`P1/d5s2/000/00383_radar.npz`).
+fn sample_key(source: &Source, dir: &Path, name: &str) -> Option<String> {
+    let path = Path::new(name);
+    match source {
+        Source::Raptr(_) => {
+            let stem = path.file_stem()?.to_str()?;
+            stem.parse::<usize>().ok().map(|i| format!("{i:05}"))
+        }
+        _ => Some(
+            path.strip_prefix(dir)
+                .unwrap_or(path)
+                .to_string_lossy()
+                .into_owned(),
+        ),
+    }
+}
+
+/// Reads saved predictions for the samples of `source` (in folder `dir`).
+fn read_predictions(path: &Path, source: &Source, dir: &Path) -> Result<SavedPredictions, Failure> {
     let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
         path: path.to_path_buf(),
         source,
     })?;
     let fail = |m: String| usage(format!("--predictions {}: {m}", path.display()));
-    let samples = report_samples(&text).map_err(fail)?;
+    let (header, samples) = report_samples(&text).map_err(fail)?;
+    let config = match header.get("config") {
+        Some(c) => Some(
+            raptr::Config::from_json(&c.to_string())
+                .map_err(|e| fail(format!("its header's {e}")))?,
+        ),
+        None => None,
+    };
     let mut out = HashMap::new();
     for s in &samples {
         let file = s["file"]
             .as_str()
             .ok_or_else(|| fail("a sample without `file`".into()))?;
-        let stem = Path::new(file)
-            .file_stem()
-            .and_then(|f| f.to_str())
-            .unwrap_or("");
-        let index: usize = stem
-            .parse()
-            .map_err(|_| fail(format!("{file}: not a dataset sample name (NNNNN.npz)")))?;
+        let index = sample_key(source, dir, file)
+            .ok_or_else(|| fail(format!("{file}: not a dataset sample name (NNNNN.npz)")))?;
         if let Some(error) = s.get("error") {
             let error: SampleError = serde_json::from_value(error.clone())
                 .map_err(|e| fail(format!("{file}: a malformed `error`: {e}")))?;
@@ -286,7 +316,10 @@ fn read_predictions(path: &Path) -> Result<HashMap<usize, SavedOutcome>, Failure
             .map_err(|e| fail(format!("{file}: {e}")))?;
         out.insert(index, Ok(preds));
     }
-    Ok(out)
+    Ok(SavedPredictions {
+        config,
+        by_key: out,
+    })
 }
 
 /// `eval`: batched inference (or saved predictions) over a dataset shard, then the metrics.
@@ -320,13 +353,21 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         }
     };
     let (weights, predictions) = match &args.predictions {
-        Some(p) if matches!(source, Source::Raptr(_)) => (None, Some(read_predictions(p)?)),
-        Some(_) => {
-            return Err(usage(
-                "--predictions needs a dataset in raptr's layout".into(),
-            ))
-        }
+        Some(p) => (None, Some(read_predictions(p, &source, &args.dataset)?)),
         None => (Some(args.model.load()?), None),
+    };
+    // MMVR's and HIBER's labels are read with the config of the model that made the predictions.
+    let saved_config = match (&predictions, &source) {
+        (Some(saved), Source::Mmvr(_) | Source::Hiber(_)) => {
+            Some(saved.config.clone().ok_or_else(|| {
+                usage(format!(
+                    "--predictions: its header has no model config, which reading {} labels needs \
+                 (write the predictions with eval --save-predictions)",
+                    source.layout()
+                ))
+            })?)
+        }
+        _ => None,
     };
     // The layout's own calibration unless --calib names one: raptr's layout records it in
     // dataset.json, MMVR and HIBER have bundled ones.
@@ -359,86 +400,139 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
             }
             cfg.joint_names.clone()
         }
-        (None, names) => names.expect("--predictions is refused for other layouts"),
+        (None, names) => match (names, &saved_config) {
+            (Some(names), _) => names,
+            (None, Some(cfg)) => cfg.joint_names.clone(),
+            (None, None) => unreachable!("a config for MMVR and HIBER predictions"),
+        },
     };
     let mut report = EvalReport::new(joint_names);
     let progress = progress_bar(samples.len(), args.model.quiet, "samples");
-    for chunk in samples.chunks(args.model.batch_size.max(1)) {
-        match (&weights, &predictions) {
-            (_, Some(saved)) => {
-                for s in chunk {
-                    let Source::Raptr(d) = &source else {
-                        unreachable!("checked above")
-                    };
-                    let index = s.position();
-                    let saved = saved.get(&index).ok_or_else(|| {
-                        usage(format!("--predictions has no entry for {}", s.name))
-                    })?;
-                    match (d.labels(index), saved) {
-                        (Ok(labels), Ok(preds)) => {
-                            report.add_frame(preds, &labels);
-                            report.add_calibration_check(&labels, &calib);
-                        }
-                        (Err(e), _) => skip_or_fail(&s.name, unreadable(e))?,
-                        (_, Err(e)) => skip_or_fail(&s.name, e.clone())?,
-                    }
-                }
-            }
-            (Some((estimator, options, _)), None) => {
-                let cfg = estimator.model().config();
-                // Samples of one recording day share a forward pass (they share the preprocessing).
-                let mut loaded: Vec<(Option<u32>, Heatmaps, Labels, &str)> = Vec::new();
-                for s in chunk {
-                    match source.load(s, cfg, &calib) {
-                        Ok((maps, labels)) => loaded.push((s.day, maps, labels, &s.name)),
-                        Err(e) => skip_or_fail(&s.name, unreadable(e))?,
-                    }
-                }
-                let mut start = 0;
-                while start < loaded.len() {
-                    let day = loaded[start].0;
-                    let end = start + loaded[start..].iter().take_while(|l| l.0 == day).count();
-                    let group = &loaded[start..end];
-                    let hor = concatenate(
-                        Axis(0),
-                        &group.iter().map(|g| g.1.hor.view()).collect::<Vec<_>>(),
-                    )
-                    .map_err(Failure::bad_input)?;
-                    let ver = concatenate(
-                        Axis(0),
-                        &group.iter().map(|g| g.1.ver.view()).collect::<Vec<_>>(),
-                    )
-                    .map_err(Failure::bad_input)?;
-                    // --preprocess replaces the model's preprocessing, per-day statistics too.
-                    let preprocess = match args.model.preprocess {
-                        Some(_) => estimator.preprocess(),
-                        None => cfg.preprocess_for_day(day)?,
-                    };
-                    let outcomes = estimator.infer_with(&hor, &ver, preprocess, options)?;
-                    for ((_, _, labels, name), outcome) in group.iter().zip(outcomes) {
-                        let poses = match outcome {
-                            Ok(poses) => poses,
-                            Err(e) => {
-                                skip_or_fail(name, e)?;
-                                continue;
-                            }
+    // With --save-predictions, each sample's entry: its key, and its poses or error.
+    let save = |sink: &mut Option<&mut dyn Write>,
+                name: &str,
+                outcome: std::result::Result<&[raptr::Pose], &SampleError>|
+     -> Result<(), Failure> {
+        let Some(out) = sink.as_mut() else {
+            return Ok(());
+        };
+        let file = sample_key(&source, &args.dataset, name).unwrap_or_else(|| name.into());
+        let entry = match outcome {
+            Ok(poses) => serde_json::json!({"file": file, "index": 0, "poses": poses}),
+            Err(e) => serde_json::json!({"file": file, "index": 0, "error": e}),
+        };
+        writeln!(out, "{entry}").map_err(Failure::bad_input)
+    };
+    let mut run = |mut sink: Option<&mut dyn Write>| -> Result<(), Failure> {
+        for chunk in samples.chunks(args.model.batch_size.max(1)) {
+            match (&weights, &predictions) {
+                (_, Some(saved)) => {
+                    for s in chunk {
+                        let key = sample_key(&source, &args.dataset, &s.name).unwrap_or_default();
+                        let saved = saved.by_key.get(&key).ok_or_else(|| {
+                            usage(format!("--predictions has no entry for {} ({key})", s.name))
+                        })?;
+                        let labels = match (&source, &saved_config) {
+                            (Source::Raptr(d), _) => d.labels(s.position()),
+                            (_, Some(cfg)) => source.load(s, cfg, &calib).map(|(_, labels)| labels),
+                            (_, None) => unreachable!("a config for MMVR and HIBER predictions"),
                         };
-                        let preds: Vec<Prediction> = poses
-                            .into_iter()
-                            .map(|p| Prediction {
-                                joints: p.joints.iter().map(|j| j.radar).collect(),
-                                pixels: p.joints.iter().map(|j| j.pixel).collect(),
-                            })
-                            .collect();
-                        report.add_frame(&preds, labels);
-                        report.add_calibration_check(labels, &calib);
+                        match (labels, saved) {
+                            (Ok(labels), Ok(preds)) => {
+                                report.add_frame(preds, &labels);
+                                report.add_calibration_check(&labels, &calib);
+                            }
+                            (Err(e), _) => skip_or_fail(&s.name, unreadable(e))?,
+                            (_, Err(e)) => skip_or_fail(&s.name, e.clone())?,
+                        }
                     }
-                    start = end;
                 }
+                (Some((estimator, options, _)), None) => {
+                    let cfg = estimator.model().config();
+                    // Samples of one recording day share a forward pass (they share the preprocessing).
+                    let mut loaded: Vec<(Option<u32>, Heatmaps, Labels, &str)> = Vec::new();
+                    for s in chunk {
+                        match source.load(s, cfg, &calib) {
+                            Ok((maps, labels)) => loaded.push((s.day, maps, labels, &s.name)),
+                            Err(e) => {
+                                let error = unreadable(e);
+                                save(&mut sink, &s.name, Err(&error))?;
+                                skip_or_fail(&s.name, error)?
+                            }
+                        }
+                    }
+                    let mut start = 0;
+                    while start < loaded.len() {
+                        let day = loaded[start].0;
+                        let end = start + loaded[start..].iter().take_while(|l| l.0 == day).count();
+                        let group = &loaded[start..end];
+                        let hor = concatenate(
+                            Axis(0),
+                            &group.iter().map(|g| g.1.hor.view()).collect::<Vec<_>>(),
+                        )
+                        .map_err(Failure::bad_input)?;
+                        let ver = concatenate(
+                            Axis(0),
+                            &group.iter().map(|g| g.1.ver.view()).collect::<Vec<_>>(),
+                        )
+                        .map_err(Failure::bad_input)?;
+                        // --preprocess replaces the model's preprocessing, per-day statistics too.
+                        let preprocess = match args.model.preprocess {
+                            Some(_) => estimator.preprocess(),
+                            None => cfg.preprocess_for_day(day)?,
+                        };
+                        let outcomes = estimator.infer_with(&hor, &ver, preprocess, options)?;
+                        for ((_, _, labels, name), outcome) in group.iter().zip(outcomes) {
+                            let poses = match outcome {
+                                Ok(poses) => poses,
+                                Err(e) => {
+                                    save(&mut sink, name, Err(&e))?;
+                                    skip_or_fail(name, e)?;
+                                    continue;
+                                }
+                            };
+                            save(&mut sink, name, Ok(&poses))?;
+                            let preds: Vec<Prediction> = poses
+                                .into_iter()
+                                .map(|p| Prediction {
+                                    joints: p.joints.iter().map(|j| j.radar).collect(),
+                                    pixels: p.joints.iter().map(|j| j.pixel).collect(),
+                                })
+                                .collect();
+                            report.add_frame(&preds, labels);
+                            report.add_calibration_check(labels, &calib);
+                        }
+                        start = end;
+                    }
+                }
+                (None, None) => unreachable!("a model or predictions"),
             }
-            (None, None) => unreachable!("a model or predictions"),
+            progress.inc(chunk.len() as u64);
         }
-        progress.inc(chunk.len() as u64);
+        Ok(())
+    };
+    match (&args.save_predictions, &weights) {
+        (Some(path), Some((estimator, _, info))) => {
+            let header = serde_json::json!({"header": {
+                "raptr_version": env!("CARGO_PKG_VERSION"),
+                "dataset": identity,
+                "weights": info,
+                "config": estimator.model().config(),
+                "calibration": calib,
+            }});
+            let mut outcome = Ok(());
+            let written = write_atomic(path, |out| {
+                writeln!(out, "{header}")?;
+                outcome = run(Some(out));
+                match &outcome {
+                    Ok(()) => Ok(()),
+                    Err(f) => Err(anyhow::anyhow!("stopped: {}", f.error)),
+                }
+            });
+            outcome?;
+            written.map_err(Failure::bad_input)?;
+        }
+        _ => run(None)?,
     }
     progress.finish_and_clear();
     #[cfg(feature = "render")]
