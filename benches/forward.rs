@@ -62,7 +62,15 @@ fn backbone_flops(cfg: &Config, shape: [usize; 2]) -> f64 {
 fn bench_preset(c: &mut Criterion, name: &str) {
     let cfg = preset(name);
     let kernels = KernelPath::from_env().unwrap_or_else(|e| panic!("{e}"));
-    let model = Model::random(cfg.clone(), 0, &LoadOptions { kernels }).unwrap();
+    let model = Model::random(
+        cfg.clone(),
+        0,
+        &LoadOptions {
+            kernels,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let mut group = c.benchmark_group(format!("{name} {kernels}"));
     group
         .sample_size(10)

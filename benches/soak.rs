@@ -17,7 +17,14 @@ mod soak;
 fn main() {
     let kernels = KernelPath::from_env().unwrap_or_else(|e| panic!("{e}"));
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/mmvr-small");
-    let model = Model::load_with(&dir.join("model.safetensors"), &LoadOptions { kernels }).unwrap();
+    let model = Model::load_with(
+        &dir.join("model.safetensors"),
+        &LoadOptions {
+            kernels,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let g = common::golden("mmvr-small");
     let inputs = soak::inputs(
         &common::tensor(&g["pre.hor"]),

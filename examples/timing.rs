@@ -51,7 +51,13 @@ fn main() -> anyhow::Result<()> {
     let iterations: usize = rest.first().map(|s| s.parse()).transpose()?.unwrap_or(20);
     let t0 = Instant::now();
     let kernels = KernelPath::from_env()?;
-    let model = Model::load_with(&PathBuf::from(weights), &LoadOptions { kernels })?;
+    let model = Model::load_with(
+        &PathBuf::from(weights),
+        &LoadOptions {
+            kernels,
+            ..Default::default()
+        },
+    )?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let maps = raptr::input::read_npz(input.as_ref(), model.config())?;
     let to_tensor = |a: &ndarray::Array4<f32>| -> anyhow::Result<Tensor> {

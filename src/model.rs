@@ -1,6 +1,7 @@
 //! The whole RAPTR forward pass: heatmaps in, normalised joints and scores out.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use candle_core::{DType, Tensor};
 use candle_nn::ops::sigmoid;
@@ -36,21 +37,27 @@ pub struct LoadOptions {
     /// The kernel path the weights are packed for and every layer runs
     /// ([`KernelPath::best`] by default; [`KernelPath::from_name`] picks another).
     pub kernels: KernelPath,
+    /// Worker threads of the model's own pool, which every forward pass runs on; `None`
+    /// (the default) runs on rayon's global pool.
+    pub threads: Option<usize>,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
         Self {
             kernels: KernelPath::best(),
+            threads: None,
         }
     }
 }
 
 /// A loaded RAPTR model. Immutable after loading: `Send + Sync`, shareable across threads.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Model {
     config: Config,
     kernels: KernelPath,
+    /// The model's own worker pool (`LoadOptions::threads`), shared by its clones.
+    pool: Option<Arc<rayon::ThreadPool>>,
     backbone: Backbone,
     input_proj: Vec<InputProj>,
     hor: ViewGeometry,
@@ -59,6 +66,17 @@ pub struct Model {
     decoder_geometry: DecoderGeometry,
     pose_decoder: PoseDecoder,
     joint_decoder: JointDecoder,
+}
+
+/// The config and how the model runs, never the weights.
+impl std::fmt::Debug for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Model")
+            .field("config", &self.config)
+            .field("kernels", &self.kernels)
+            .field("threads", &self.threads())
+            .finish_non_exhaustive()
+    }
 }
 
 impl Model {
@@ -78,7 +96,7 @@ impl Model {
             ..
         } = weights;
         let store = Store::new(tensors, opts.kernels);
-        Self::build(cfg, store, &path, &unmapped_initializers)
+        Self::build(cfg, store, &path, &unmapped_initializers, opts)
     }
 
     /// A model of `config` with seeded random weights, for benchmarks and demos: its poses are
@@ -89,6 +107,7 @@ impl Model {
             Store::random(seed, opts.kernels),
             std::path::Path::new("<random weights>"),
             &[],
+            opts,
         )
     }
 
@@ -97,7 +116,18 @@ impl Model {
         store: Store,
         path: &std::path::Path,
         unmapped_initializers: &[String],
+        opts: &LoadOptions,
     ) -> Result<Self> {
+        let pool = match opts.threads {
+            Some(0) => return Err(Error::Options("threads must be at least 1".into())),
+            Some(n) => Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build()
+                    .map_err(|e| Error::Options(format!("a pool of {n} threads: {e}")))?,
+            )),
+            None => None,
+        };
         let root = store.root();
         let kernels = root.kernels();
         let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
@@ -127,6 +157,7 @@ impl Model {
         Ok(Self {
             config: cfg,
             kernels,
+            pool,
             backbone,
             input_proj,
             hor,
@@ -158,15 +189,30 @@ impl Model {
         self.kernels
     }
 
+    /// Worker threads the model runs on: its own pool's, else rayon's global pool's.
+    pub fn threads(&self) -> usize {
+        self.pool
+            .as_ref()
+            .map_or_else(rayon::current_num_threads, |p| p.current_num_threads())
+    }
+
+    /// Runs `work` on the model's own pool, when it has one.
+    fn in_pool<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
+        match &self.pool {
+            Some(pool) => pool.install(work),
+            None => work(),
+        }
+    }
+
     /// Runs the model on preprocessed heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]`.
     pub fn forward(&self, hor: &Tensor, ver: &Tensor) -> Result<ModelOutput> {
-        self.run(hor, ver, &mut None)
+        self.in_pool(|| self.run(hor, ver, &mut None))
     }
 
     /// Like [`Model::forward`], also returning every intermediate result.
     pub fn forward_with_stages(&self, hor: &Tensor, ver: &Tensor) -> Result<(ModelOutput, Stages)> {
         let mut stages = Some(Stages::new());
-        let out = self.run(hor, ver, &mut stages)?;
+        let out = self.in_pool(|| self.run(hor, ver, &mut stages))?;
         Ok((out, stages.unwrap_or_default()))
     }
 
@@ -187,6 +233,10 @@ impl Model {
     /// (preprocessed, shape-checked inputs; one pass over both views when their maps have one
     /// shape).
     pub fn backbone_levels(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
+        self.in_pool(|| self.backbone_both(hor, ver))
+    }
+
+    fn backbone_both(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
         if hor.dims() != ver.dims() {
             return Ok([self.backbone.forward(hor)?, self.backbone.forward(ver)?]);
         }
@@ -203,21 +253,24 @@ impl Model {
     /// Stage 2: input projection and the cross-view encoder; returns the memory
     /// `[B, n_hor + n_ver, d]` of both views.
     pub fn encode(&self, levels: &[Vec<Tensor>; 2]) -> Result<Tensor> {
-        self.encode_recorded(levels, &mut |_, _| {})
+        self.in_pool(|| self.encode_recorded(levels, &mut |_, _| {}))
     }
 
     /// Stage 3: the pose decoder on the memory; returns `(joints [B, N, K, 3], score logits [B, N])`.
     pub fn decode_poses(&self, memory: &Tensor) -> Result<(Tensor, Tensor)> {
-        let poses = self
-            .pose_decoder
-            .forward(memory, &self.decoder_geometry, |_| {})?;
+        let poses = self.in_pool(|| {
+            self.pose_decoder
+                .forward(memory, &self.decoder_geometry, |_| {})
+        })?;
         Ok((poses.joints, poses.score_logits))
     }
 
     /// Stage 4: the joint decoder refines `poses` `[B, N, K, 3]` against the memory.
     pub fn refine_joints(&self, poses: &Tensor, memory: &Tensor) -> Result<Tensor> {
-        self.joint_decoder
-            .forward(poses, memory, &self.decoder_geometry, |_| {})
+        self.in_pool(|| {
+            self.joint_decoder
+                .forward(poses, memory, &self.decoder_geometry, |_| {})
+        })
     }
 
     fn encode_recorded(

@@ -279,3 +279,37 @@ fn one_model_serves_many_threads() {
         }
     });
 }
+
+#[test]
+fn a_model_runs_on_its_own_pool_and_its_debug_has_no_weights() {
+    let path = fixture_dir("mmvr-small").join("model.safetensors");
+    let g = golden("mmvr-small");
+    let (hor, ver) = (tensor(&g["pre.hor"]), tensor(&g["pre.ver"]));
+    let joints = |model: &Model| -> Vec<f32> {
+        let out = model.forward(&hor, &ver).unwrap();
+        out.joints.flatten_all().unwrap().to_vec1().unwrap()
+    };
+    let global = Model::load(&path).unwrap();
+    let own = |threads| raptr::LoadOptions {
+        threads: Some(threads),
+        ..Default::default()
+    };
+    let one = Model::load_with(&path, &own(1)).unwrap();
+    let three = Model::load_with(&path, &own(3)).unwrap();
+    assert_eq!(one.threads(), 1);
+    assert_eq!(three.threads(), 3, "its own pool, whatever the process's");
+    assert_eq!(joints(&one), joints(&global));
+    assert_eq!(joints(&three), joints(&global));
+    assert_eq!(one.clone().threads(), 1, "clones share the pool");
+    match Model::load_with(&path, &own(0)) {
+        Err(Error::Options(m)) => assert!(m.contains("at least 1"), "{m}"),
+        other => panic!("{:?}", other.map(|_| ())),
+    }
+    let debug = format!("{one:?}");
+    assert!(
+        debug.len() < 4000,
+        "Debug prints the config, not the weights: {} bytes",
+        debug.len()
+    );
+    assert!(debug.contains("threads: 1"), "{debug}");
+}

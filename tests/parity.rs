@@ -17,7 +17,14 @@ fn fixtures_on_every_path() -> Vec<(&'static str, KernelPath)> {
 /// A fixture's model, packed for `kernels`.
 fn fixture_model(name: &str, kernels: KernelPath) -> Model {
     let path = fixture_dir(name).join("model.safetensors");
-    Model::load_with(&path, &LoadOptions { kernels }).unwrap()
+    Model::load_with(
+        &path,
+        &LoadOptions {
+            kernels,
+            ..Default::default()
+        },
+    )
+    .unwrap()
 }
 
 /// Allowed absolute error per stage, relative to the stage's scale when that exceeds 1

@@ -434,7 +434,13 @@ impl ModelArgs {
             Some(name) => KernelPath::from_name(name).map_err(|e| usage(format!("--kernels: {e}"))),
             None => KernelPath::from_env().map_err(|e| usage(format!("{KERNELS_VAR}: {e}"))),
         }?;
-        let model = Model::from_weights_with(weight_file, &LoadOptions { kernels })?;
+        let model = Model::from_weights_with(
+            weight_file,
+            &LoadOptions {
+                kernels,
+                ..Default::default()
+            },
+        )?;
         let mut estimator = Estimator::new(model, load_calibration(self.calib.as_deref())?);
         if let Some(path) = &self.preprocess {
             let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
