@@ -87,6 +87,9 @@ pub struct Pose {
     /// The pose decoder's joints, when asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub initial_joints: Option<Vec<Joint>>,
+    /// The person's id across the frames of a [`crate::PoseStream`] (none outside a stream).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub track: Option<u64>,
 }
 
 /// A model with its calibration and preprocessing: load once, infer many times, from any number
@@ -246,6 +249,7 @@ impl Estimator {
                     initial_joints: opts
                         .initial_poses
                         .then(|| self.joints(names, &initial[b][n])),
+                    track: None,
                 })
                 .collect();
             result.push(Ok(poses));

@@ -32,12 +32,62 @@ pub struct WindowPoses {
     pub outcome: SampleOutcome,
 }
 
+/// A pose further than this (mean joint distance, metres) from every pose of the previous
+/// window starts a new track.
+pub const TRACK_GATE_M: f64 = 0.5;
+
 /// A stream of frame pairs from one pair of radars, bound to a shared estimator. Streams are
 /// independent: many may share one estimator from many threads.
 pub struct PoseStream {
     estimator: Arc<Estimator>,
     options: InferOptions,
     window: VecDeque<Frame>,
+    tracks: Tracks,
+}
+
+/// Track ids: each pose of a window takes the id of the previous window's pose it matches
+/// (Hungarian on the mean joint distance, within [`TRACK_GATE_M`]), or a new one.
+#[derive(Default)]
+struct Tracks {
+    /// The previous inferred window's poses: their ids and metric radar joints.
+    last: Vec<(u64, Vec<[f64; 3]>)>,
+    next: u64,
+}
+
+impl Tracks {
+    fn label(&mut self, poses: &mut [crate::Pose]) {
+        let joints =
+            |p: &crate::Pose| -> Vec<[f64; 3]> { p.joints.iter().map(|j| j.radar).collect() };
+        let cost: Vec<Vec<f64>> = poses
+            .iter()
+            .map(|p| {
+                let now = joints(p);
+                self.last
+                    .iter()
+                    .map(|(_, before)| crate::eval::mean_joint_distance(&now, before))
+                    .collect()
+            })
+            .collect();
+        let matched = if self.last.is_empty() {
+            vec![None; poses.len()]
+        } else {
+            crate::eval::assign(&cost)
+        };
+        for (i, (pose, m)) in poses.iter_mut().zip(matched).enumerate() {
+            let id = match m {
+                Some(j) if cost[i][j] <= TRACK_GATE_M => self.last[j].0,
+                _ => {
+                    self.next += 1;
+                    self.next
+                }
+            };
+            pose.track = Some(id);
+        }
+        self.last = poses
+            .iter()
+            .map(|p| (p.track.unwrap_or_default(), joints(p)))
+            .collect();
+    }
 }
 
 impl PoseStream {
@@ -48,6 +98,7 @@ impl PoseStream {
             estimator,
             options,
             window: VecDeque::new(),
+            tracks: Tracks::default(),
         })
     }
 
@@ -59,6 +110,7 @@ impl PoseStream {
     /// Forgets the window: the next frame starts a new recording.
     pub fn reset(&mut self) {
         self.window.clear();
+        self.tracks.last.clear();
     }
 
     /// Adds frame `frame_id` (raw heatmaps `hor` `[D, W]`, `ver` `[D, H]`) and returns the poses
@@ -70,11 +122,13 @@ impl PoseStream {
         hor: ArrayView2<f32>,
         ver: ArrayView2<f32>,
     ) -> Result<WindowPoses> {
-        self.push_inner(frame_id, hor, ver, true)
-            .map(|outcome| WindowPoses {
-                frame_id,
-                outcome: outcome.expect("asked for the poses"),
-            })
+        let mut outcome = self
+            .push_inner(frame_id, hor, ver, true)?
+            .expect("asked for the poses");
+        if let Ok(poses) = &mut outcome {
+            self.tracks.label(poses);
+        }
+        Ok(WindowPoses { frame_id, outcome })
     }
 
     /// Adds a frame to the window without inferring it (for a caller that skips stale windows
@@ -83,12 +137,16 @@ impl PoseStream {
         self.push_inner(frame_id, hor, ver, false).map(|_| ())
     }
 
-    /// The poses of the window ending at the last frame added, `None` before any frame.
-    pub fn poses(&self) -> Result<Option<WindowPoses>> {
+    /// The poses of the window ending at the last frame added, `None` before any frame; their
+    /// tracks continue from the last window inferred.
+    pub fn poses(&mut self) -> Result<Option<WindowPoses>> {
         let Some(frame_id) = self.window.back().map(|f| f.id) else {
             return Ok(None);
         };
-        let outcome = self.infer(&self.window.iter().collect::<Vec<_>>())?;
+        let mut outcome = self.infer(&self.window.iter().collect::<Vec<_>>())?;
+        if let Ok(poses) = &mut outcome {
+            self.tracks.label(poses);
+        }
         Ok(Some(WindowPoses { frame_id, outcome }))
     }
 
@@ -146,6 +204,10 @@ impl PoseStream {
         };
         self.window.drain(..self.window.len() - kept);
         self.window.push_back(frame);
+        if gap {
+            // A new recording: its people are new tracks.
+            self.tracks.last.clear();
+        }
         Ok(outcome)
     }
 

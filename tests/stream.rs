@@ -56,8 +56,57 @@ fn a_stream_gives_what_the_stacked_file_gives() {
         let got = stream.push(i as u64, h.view(), v.view()).unwrap();
         assert_eq!(got.frame_id, i as u64);
         assert!(got.outcome.is_ok());
-        assert_eq!(got.outcome, from_file(&est, 0, i), "frame {i}");
+        assert_eq!(untracked(got.outcome), from_file(&est, 0, i), "frame {i}");
     }
+}
+
+/// The poses without their track ids (which only a stream gives).
+fn untracked(outcome: raptr::SampleOutcome) -> raptr::SampleOutcome {
+    outcome.map(|poses| {
+        poses
+            .into_iter()
+            .map(|p| raptr::Pose { track: None, ..p })
+            .collect()
+    })
+}
+
+#[test]
+fn tracks_follow_people_across_frames_and_restart_with_a_recording() {
+    let mut stream = PoseStream::new(estimator(), every_query()).unwrap();
+    let (h, v) = frame(0);
+    let mut push = |id: u64| -> Vec<u64> {
+        let poses = stream
+            .push(id, h.view(), v.view())
+            .unwrap()
+            .outcome
+            .unwrap();
+        poses
+            .iter()
+            .map(|p| p.track.expect("a stream tracks"))
+            .collect()
+    };
+    let first = push(0);
+    let n = first.len() as u64;
+    assert_eq!(
+        first,
+        (1..=n).collect::<Vec<_>>(),
+        "a first window's people are new tracks"
+    );
+    // The same maps again: the same people keep their tracks.
+    assert_eq!(push(1), first);
+    // A gap starts a new recording: new tracks.
+    assert!(push(5).iter().all(|&id| id > n));
+    stream.reset();
+    let (h, v) = frame(0);
+    let after_reset: Vec<u64> = stream
+        .push(6, h.view(), v.view())
+        .unwrap()
+        .outcome
+        .unwrap()
+        .iter()
+        .map(|p| p.track.unwrap())
+        .collect();
+    assert!(after_reset.iter().all(|&id| id > 2 * n), "{after_reset:?}");
 }
 
 #[test]
@@ -80,21 +129,21 @@ fn ids_gaps_and_bad_frames_leave_the_stream_usable() {
         .to_string();
     assert!(err.contains("horizontal view is (32, 50)"), "{err}");
     let got = stream.push(3, h.view(), v.view()).unwrap();
-    assert_eq!(got.outcome, from_file(&est, 0, 3));
+    assert_eq!(untracked(got.outcome), from_file(&est, 0, 3));
     // A gap starts a new window: frame 10 stacked as the first of a recording.
     let (h, v) = frame(10);
     let got = stream.push(10, h.view(), v.view()).unwrap();
-    assert_eq!(got.outcome, from_file(&est, 10, 10));
+    assert_eq!(untracked(got.outcome), from_file(&est, 10, 10));
     let (h, v) = frame(11);
     assert_eq!(
-        stream.push(11, h.view(), v.view()).unwrap().outcome,
+        untracked(stream.push(11, h.view(), v.view()).unwrap().outcome),
         from_file(&est, 10, 11)
     );
     // reset() does the same.
     stream.reset();
     let (h, v) = frame(12);
     assert_eq!(
-        stream.push(12, h.view(), v.view()).unwrap().outcome,
+        untracked(stream.push(12, h.view(), v.view()).unwrap().outcome),
         from_file(&est, 12, 12)
     );
 }
@@ -124,10 +173,8 @@ fn many_streams_share_one_estimator_across_threads() {
                 let mut stream = PoseStream::new(est, every_query()).unwrap();
                 for (i, want) in expected.iter().enumerate() {
                     let (h, v) = frame(i);
-                    assert_eq!(
-                        &stream.push(i as u64, h.view(), v.view()).unwrap().outcome,
-                        want
-                    );
+                    let got = stream.push(i as u64, h.view(), v.view()).unwrap();
+                    assert_eq!(&untracked(got.outcome), want);
                 }
             });
         }
@@ -209,7 +256,18 @@ fn the_stream_command_prints_a_line_per_frame_and_skips_stale_windows() {
         stream.add(i as u64, h.view(), v.view()).unwrap();
     }
     let want = stream.poses().unwrap().unwrap().outcome.unwrap();
-    assert_eq!(last["poses"], serde_json::to_value(want).unwrap());
+    // Track ids depend on which earlier windows were inferred (stale ones are skipped).
+    let strip = |v: &serde_json::Value| -> serde_json::Value {
+        let mut v = v.clone();
+        for p in v.as_array_mut().unwrap() {
+            p.as_object_mut().unwrap().remove("track");
+        }
+        v
+    };
+    assert_eq!(
+        strip(&last["poses"]),
+        strip(&serde_json::to_value(want).unwrap())
+    );
 
     // A frame of another shape ends the stream with an error naming it.
     let mut child = stream_command(&[]).spawn().unwrap();
