@@ -18,7 +18,7 @@ fn main() {
     let kernels = KernelPath::from_env().unwrap_or_else(|e| panic!("{e}"));
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/mmvr-small");
     let model = Model::load_with(
-        &dir.join("model.safetensors"),
+        dir.join("model.safetensors"),
         &LoadOptions {
             kernels,
             ..Default::default()

@@ -6,8 +6,8 @@ fn main() -> Result<(), raptr::Error> {
     // README: begin
     use raptr::{Estimator, InferOptions};
 
-    let estimator = Estimator::load("model.safetensors".as_ref(), "calib.json".as_ref())?; // once
-    let maps = raptr::input::read_npz("frames.npz".as_ref(), estimator.model().config())?;
+    let estimator = Estimator::load("model.safetensors", "calib.json")?; // once
+    let maps = raptr::input::read_npz("frames.npz", estimator.model().config())?;
     let outcomes = estimator.infer(&maps.hor, &maps.ver, &InferOptions::default())?; // many times
     match &outcomes[0] {
         Ok(poses) => {

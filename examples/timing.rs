@@ -52,14 +52,14 @@ fn main() -> anyhow::Result<()> {
     let t0 = Instant::now();
     let kernels = KernelPath::from_env()?;
     let model = Model::load_with(
-        &PathBuf::from(weights),
+        PathBuf::from(weights),
         &LoadOptions {
             kernels,
             ..Default::default()
         },
     )?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let maps = raptr::input::read_npz(input.as_ref(), model.config())?;
+    let maps = raptr::input::read_npz(input, model.config())?;
     let to_tensor = |a: &ndarray::Array4<f32>| -> anyhow::Result<Tensor> {
         Ok(Tensor::from_vec(
             a.iter().copied().collect::<Vec<f32>>(),

@@ -173,7 +173,8 @@ impl Calibration {
     }
 
     /// Reads a calibration file.
-    pub fn load(path: &Path) -> Result<Self> {
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
         let text = std::fs::read_to_string(path)
             .map_err(|e| Error::Calibration(format!("{}: cannot read: {e}", path.display())))?;
         Self::from_json(&text).map_err(|e| Error::Calibration(format!("{}: {e}", path.display())))

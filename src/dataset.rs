@@ -474,7 +474,7 @@ impl Source {
         let t = cfg.num_frames;
         let (hor, ver, labels) = match self {
             Source::Raptr(d) => {
-                let maps = crate::input::read_npz(&d.sample_path(s.position), cfg)?;
+                let maps = crate::input::read_npz(d.sample_path(s.position), cfg)?;
                 return Ok((maps, d.labels(s.position)?));
             }
             Source::Mmvr(segments) => {

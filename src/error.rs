@@ -2,8 +2,10 @@
 
 use std::path::PathBuf;
 
-/// Everything that can go wrong in raptr; each variant says what and where.
+/// Everything that can go wrong in raptr; each variant says what and where. New variants may
+/// come: match with a wildcard arm.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
     /// A config key is missing, mistyped or inconsistent with another.
     #[error("config: {0}")]
@@ -36,9 +38,16 @@ pub enum Error {
     /// A figure could not be drawn.
     #[error("render: {0}")]
     Render(String),
-    /// A tensor operation failed (a bug, or an input that slipped past the checks).
+    /// A tensor operation failed (a bug, or an input that slipped past the checks): the
+    /// tensor library's message.
     #[error("tensor operation: {0}")]
-    Tensor(#[from] candle_core::Error),
+    Tensor(String),
+}
+
+impl From<candle_core::Error> for Error {
+    fn from(e: candle_core::Error) -> Self {
+        Error::Tensor(e.to_string())
+    }
 }
 
 /// `Result` with raptr's [`Error`].

@@ -38,6 +38,12 @@ impl Default for InferOptions {
 }
 
 impl InferOptions {
+    /// A builder starting from the defaults, checked by [`InferOptionsBuilder::build`]:
+    /// `InferOptions::builder().threshold(0.7).max_people(3).build()?`.
+    pub fn builder() -> InferOptionsBuilder {
+        InferOptionsBuilder(Self::default())
+    }
+
     /// Checks that the threshold and the non-finite fraction are within [0, 1].
     pub fn validate(&self) -> Result<()> {
         if !(self.threshold.is_finite() && (0.0..=1.0).contains(&self.threshold)) {
@@ -53,6 +59,42 @@ impl InferOptions {
             )));
         }
         Ok(())
+    }
+}
+
+/// Builds [`InferOptions`] that are checked once, by [`InferOptionsBuilder::build`].
+#[derive(Clone, Debug)]
+pub struct InferOptionsBuilder(InferOptions);
+
+impl InferOptionsBuilder {
+    /// Report poses whose `σ(score)` is at least this, within [0, 1].
+    pub fn threshold(mut self, threshold: f32) -> Self {
+        self.0.threshold = threshold;
+        self
+    }
+
+    /// Report at most this many poses per sample.
+    pub fn max_people(mut self, max: usize) -> Self {
+        self.0.max_people = Some(max);
+        self
+    }
+
+    /// Also report the pose decoder's joints.
+    pub fn initial_poses(mut self, yes: bool) -> Self {
+        self.0.initial_poses = yes;
+        self
+    }
+
+    /// Fail a sample when more than this fraction of a view is not finite, within [0, 1].
+    pub fn max_non_finite(mut self, fraction: f64) -> Self {
+        self.0.max_non_finite = fraction;
+        self
+    }
+
+    /// The options, or [`Error::Options`] naming the value out of its range.
+    pub fn build(self) -> Result<InferOptions> {
+        self.0.validate()?;
+        Ok(self.0)
     }
 }
 
@@ -113,7 +155,9 @@ impl Estimator {
     }
 
     /// Loads a weight file and a calibration file.
-    pub fn load(weights: &Path, calibration: &Path) -> Result<Self> {
+    pub fn load(weights: impl AsRef<Path>, calibration: impl AsRef<Path>) -> Result<Self> {
+        let weights = weights.as_ref();
+        let calibration = calibration.as_ref();
         Ok(Self::new(
             Model::load(weights)?,
             Calibration::load(calibration)?,

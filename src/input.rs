@@ -48,7 +48,8 @@ pub const VIEW_KEYS: [(&str, &str); 2] = [("hor", "ver"), ("hm_hori", "hm_vert")
 const MAX_ARRAY_BYTES: u64 = 2 << 30;
 
 /// Reads a whole `.npz` input file and checks both views against the model's config.
-pub fn read_npz(path: &Path, cfg: &Config) -> Result<Heatmaps> {
+pub fn read_npz(path: impl AsRef<Path>, cfg: &Config) -> Result<Heatmaps> {
+    let path = path.as_ref();
     let mut reader = HeatmapReader::open(path, cfg)?;
     let all = reader.len();
     Ok(reader
@@ -81,7 +82,8 @@ impl std::fmt::Debug for HeatmapReader {
 
 impl HeatmapReader {
     /// Opens `path` and checks both views (keys, shapes, dtypes, sizes) against `cfg`.
-    pub fn open(path: &Path, cfg: &Config) -> Result<Self> {
+    pub fn open(path: impl AsRef<Path>, cfg: &Config) -> Result<Self> {
+        let path = path.as_ref();
         let fail = |msg: String| Error::Input(format!("{}: {msg}", path.display()));
         require_file(path)?;
         let npz = NpzArchive::open(path)

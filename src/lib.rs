@@ -31,7 +31,7 @@ pub mod weights;
 pub use config::{Config, Preprocess};
 pub use coords::Calibration;
 pub use error::{Error, Result, SampleError, SampleErrorKind};
-pub use estimator::{Estimator, InferOptions, Joint, Pose, SampleOutcome};
+pub use estimator::{Estimator, InferOptions, InferOptionsBuilder, Joint, Pose, SampleOutcome};
 pub use model::{LoadOptions, Model, ModelOutput, Stages};
 pub use raptr_kernels::{Isa, KernelPath, PathError, KERNELS_VAR};
 pub use stream::{PoseStream, WindowPoses};

@@ -170,12 +170,12 @@ impl Model {
     }
 
     /// Reads a safetensors weight file and builds the model.
-    pub fn load(path: &std::path::Path) -> Result<Self> {
+    pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {
         Self::load_with(path, &LoadOptions::default())
     }
 
     /// [`Model::load`] with the given options.
-    pub fn load_with(path: &std::path::Path, opts: &LoadOptions) -> Result<Self> {
+    pub fn load_with(path: impl AsRef<std::path::Path>, opts: &LoadOptions) -> Result<Self> {
         Self::from_weights_with(WeightFile::read_safetensors(path)?, opts)
     }
 

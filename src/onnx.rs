@@ -32,7 +32,8 @@ const BN_EPS: f32 = 1e-5;
 /// Reads the weights and config of an ONNX model. The config comes from `config` when given,
 /// else from the model's `metadata_props` (`raptr_config`), else from a sidecar `.json` next to
 /// the file.
-pub fn read_onnx(path: &Path, config: Option<&Path>) -> Result<WeightFile> {
+pub fn read_onnx(path: impl AsRef<Path>, config: Option<&Path>) -> Result<WeightFile> {
+    let path = path.as_ref();
     let fail = |problem: String| Error::Weights {
         path: path.to_path_buf(),
         problems: vec![problem],

@@ -35,7 +35,8 @@ pub struct WeightFile {
 
 impl WeightFile {
     /// Reads a safetensors file (memory-mapped) with the config in its header metadata.
-    pub fn read_safetensors(path: &Path) -> Result<Self> {
+    pub fn read_safetensors(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
         require_file(path)?;
         let file = File::open(path).map_err(|source| Error::Io {
             path: path.to_path_buf(),

@@ -11,7 +11,7 @@ fn sample() -> PathBuf {
 }
 
 fn calibration() -> Calibration {
-    Calibration::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/calib.json"))
+    Calibration::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/calib.json"))
         .unwrap()
 }
 

@@ -10,8 +10,8 @@ use raptr::{Error, Estimator, InferOptions, SampleErrorKind, SampleOutcome};
 fn estimator() -> Estimator {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     Estimator::load(
-        &root.join("weights/fixtures/tiny/model.safetensors"),
-        &root.join("weights/fixtures/calib.json"),
+        root.join("weights/fixtures/tiny/model.safetensors"),
+        root.join("weights/fixtures/calib.json"),
     )
     .unwrap()
 }
@@ -176,4 +176,43 @@ fn sample_errors_serialise_as_kind_and_message() {
     assert_eq!(json["message"], e.message);
     let back: raptr::SampleError = serde_json::from_value(json).unwrap();
     assert_eq!(back, e);
+}
+
+#[test]
+fn the_options_builder_checks_ranges() {
+    let opts = raptr::InferOptions::builder()
+        .threshold(0.7)
+        .max_people(2)
+        .initial_poses(true)
+        .max_non_finite(0.25)
+        .build()
+        .unwrap();
+    assert_eq!(
+        (
+            opts.threshold,
+            opts.max_people,
+            opts.initial_poses,
+            opts.max_non_finite
+        ),
+        (0.7, Some(2), true, 0.25)
+    );
+    for (builder, what) in [
+        (
+            raptr::InferOptions::builder().threshold(-0.1),
+            "threshold -0.1",
+        ),
+        (
+            raptr::InferOptions::builder().threshold(f32::NAN),
+            "threshold NaN",
+        ),
+        (
+            raptr::InferOptions::builder().max_non_finite(1.5),
+            "max_non_finite 1.5",
+        ),
+    ] {
+        match builder.build() {
+            Err(raptr::Error::Options(m)) => assert!(m.contains(what), "{m}"),
+            other => panic!("{what}: {other:?}"),
+        }
+    }
 }

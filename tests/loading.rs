@@ -228,7 +228,7 @@ fn broken_files_are_errors() {
 
 #[test]
 fn wrong_input_shapes_are_errors() {
-    let model = Model::load(&fixture_dir("tiny").join("model.safetensors")).unwrap();
+    let model = Model::load(fixture_dir("tiny").join("model.safetensors")).unwrap();
     let good = Tensor::zeros((1, 4, 32, 48), DType::F32, &Device::Cpu).unwrap();
     let ver = Tensor::zeros((1, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
     let bad = Tensor::zeros((1, 3, 32, 48), DType::F32, &Device::Cpu).unwrap();
@@ -248,7 +248,7 @@ fn one_model_serves_many_threads() {
     fn assert_send_sync<T: Send + Sync>() {}
     assert_send_sync::<Model>();
     assert_send_sync::<raptr::Estimator>();
-    let model = Model::load(&fixture_dir("mmvr-small").join("model.safetensors")).unwrap();
+    let model = Model::load(fixture_dir("mmvr-small").join("model.safetensors")).unwrap();
     let g = golden("mmvr-small");
     let (hor, ver) = (tensor(&g["pre.hor"]), tensor(&g["pre.ver"]));
     let want: Vec<f32> = model

@@ -29,7 +29,7 @@ fn load(path: &Path) -> raptr::Result<Model> {
 
 #[test]
 fn both_export_styles_match_the_safetensors_model() {
-    let reference = Model::load(&fixture_dir("tiny").join("model.safetensors")).unwrap();
+    let reference = Model::load(fixture_dir("tiny").join("model.safetensors")).unwrap();
     let (want_joints, want_scores) = outputs(&reference);
     for file in ["model.onnx", "model-folded.onnx"] {
         let model = load(&fixture_dir("tiny").join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
@@ -134,7 +134,7 @@ fn broken_onnx_files_are_errors() {
     let no_config = edited("no-config.onnx", |m| m.metadata_props.clear());
     assert!(err(&no_config).contains("no config"), "{}", err(&no_config));
     // ... unless a sidecar JSON sits next to the file.
-    let cfg = Model::load(&fixture_dir("tiny").join("model.safetensors"))
+    let cfg = Model::load(fixture_dir("tiny").join("model.safetensors"))
         .unwrap()
         .config()
         .to_json();

@@ -50,7 +50,7 @@ fn is_model_stage(key: &str) -> bool {
 fn preprocessing_matches_reference() {
     for name in FIXTURES {
         let g = golden(name);
-        let model = Model::load(&fixture_dir(name).join("model.safetensors")).unwrap();
+        let model = Model::load(fixture_dir(name).join("model.safetensors")).unwrap();
         for view in ["hor", "ver"] {
             let pre = if view == "hor" {
                 &model.config().preprocess.hor
@@ -103,7 +103,7 @@ fn every_stage_matches_reference() {
 /// the largest world error in metres, and the largest pixel error relative to max(|pixel|, 100).
 fn world_error(name: &str, model: Model) -> (f64, f64) {
     let g = golden(name);
-    let calib = raptr::Calibration::load(&fixture_dir("calib.json")).unwrap();
+    let calib = raptr::Calibration::load(fixture_dir("calib.json")).unwrap();
     let est = raptr::Estimator::new(model, calib);
     let out = est
         .model()

@@ -16,11 +16,11 @@ fn repo(p: &str) -> PathBuf {
 }
 
 fn mmvr_calibration() -> Calibration {
-    Calibration::load(&repo("weights/fixtures/calib.json")).unwrap()
+    Calibration::load(repo("weights/fixtures/calib.json")).unwrap()
 }
 
 fn hiber_calibration() -> Calibration {
-    Calibration::load(&repo("weights/fixtures/calib-hiber.json")).unwrap()
+    Calibration::load(repo("weights/fixtures/calib-hiber.json")).unwrap()
 }
 
 /// Seeded background noise of raw power around 1e7, `[rows, cols]`.

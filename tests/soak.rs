@@ -15,7 +15,7 @@ const WORKER_SPREAD_TOL: f32 = 1e-5;
 
 #[test]
 fn one_model_shared_by_eight_threads_gives_single_threaded_results() {
-    let model = Model::load(&fixture_dir("tiny").join("model.safetensors")).unwrap();
+    let model = Model::load(fixture_dir("tiny").join("model.safetensors")).unwrap();
     let g = golden("tiny");
     let inputs = soak::inputs(&tensor(&g["pre.hor"]), &tensor(&g["pre.ver"]), 12);
     let distinct = soak::outputs(&model, &inputs[0]) != soak::outputs(&model, &inputs[5]);

@@ -12,8 +12,8 @@ fn estimator() -> Arc<Estimator> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     Arc::new(
         Estimator::load(
-            &root.join("weights/fixtures/tiny/model.safetensors"),
-            &root.join("weights/fixtures/calib.json"),
+            root.join("weights/fixtures/tiny/model.safetensors"),
+            root.join("weights/fixtures/calib.json"),
         )
         .unwrap(),
     )

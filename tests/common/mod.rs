@@ -171,7 +171,7 @@ fn tensor_dims(tensors: &[(String, candle_core::Tensor)], name: &str) -> Vec<usi
 /// The tensors and config of a fixture's f32 weight file, sorted by name.
 pub fn fixture_tensors(name: &str) -> (Vec<(String, candle_core::Tensor)>, raptr::Config) {
     let wf =
-        raptr::weights::WeightFile::read_safetensors(&fixture_dir(name).join("model.safetensors"))
+        raptr::weights::WeightFile::read_safetensors(fixture_dir(name).join("model.safetensors"))
             .unwrap();
     let mut tensors: Vec<_> = wf.tensors.into_iter().collect();
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
