@@ -1,25 +1,22 @@
 //! raptr: an inference engine for RAPTR, radar-based 3D human pose estimation.
 //!
-//! The modules follow the paper top-down: [`config`], the backbone, positions, encoder and
-//! decoders (internal), [`model`] (the forward pass), [`coords`] (normalised, metric, world,
-//! camera and image coordinates), then weight loading ([`weights`]).
+//! [`config`] is the model's contract in types; [`model`] the forward pass, with one module per
+//! block of the paper (backbone, input projection, positions, encoder, pseudo-3D attention, the
+//! decoder layer, pose and joint decoders); [`weights`] the weight sources (safetensors, ONNX,
+//! the store that checks them); [`estimator`] and [`stream`] the embedding API; [`coords`]
+//! normalised, metric, world, camera and image coordinates. Apart from the model: input files
+//! ([`input`]), datasets ([`data`], [`dataset`], [`synth`]), metrics ([`eval`]), the radar front
+//! end ([`radar`]) and figures ([`render`]).
 
-mod backbone;
 pub mod config;
 pub mod coords;
 pub mod data;
 pub mod dataset;
-mod decoder;
-mod encoder;
 pub mod error;
 pub mod estimator;
 pub mod eval;
 pub mod input;
 pub mod model;
-mod nn;
-#[cfg(feature = "onnx")]
-pub mod onnx;
-pub mod position;
 #[cfg(feature = "radar")]
 pub mod radar;
 #[cfg(feature = "render")]
@@ -27,6 +24,10 @@ pub mod render;
 pub mod stream;
 pub mod synth;
 pub mod weights;
+
+pub use model::position;
+#[cfg(feature = "onnx")]
+pub use weights::onnx;
 
 pub use config::{Config, Preprocess};
 pub use coords::Calibration;

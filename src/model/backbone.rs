@@ -4,9 +4,10 @@ use candle_core::{Device, Tensor};
 use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
 use raptr_kernels::KernelPath;
 
+use super::nn::load_conv_bn;
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::nn::{load_conv_bn, with_host_f32};
+use crate::weights::with_host_f32;
 use crate::weights::Scope;
 
 /// A torchvision `BasicBlock`: two 3x3 convolutions and a residual, optionally downsampled.

@@ -3,10 +3,10 @@
 use candle_core::Tensor;
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
+use super::nn::{LayerNorm, Linear};
+use super::position::ViewGeometry;
 use crate::config::Config;
 use crate::error::Result;
-use crate::nn::{LayerNorm, Linear};
-use crate::position::ViewGeometry;
 use crate::weights::Scope;
 
 /// Deformable DETR's multi-scale deformable attention.

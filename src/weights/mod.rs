@@ -1,12 +1,15 @@
 //! Weight files: reading safetensors through memmap2, and a store that checks every tensor.
 
+#[cfg(feature = "onnx")]
+pub mod onnx;
+
 use std::cell::RefCell;
 use std::collections::{BTreeSet, HashMap};
 use std::fmt::Display;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{CpuStorage, DType, Device, Storage, Tensor};
 use raptr_kernels::KernelPath;
 use safetensors::{Dtype, SafeTensors};
 
@@ -273,9 +276,26 @@ fn all_finite(t: &Tensor) -> bool {
         v.chunks(4096)
             .all(|c| c.iter().fold(true, |all, x| all & x.is_finite()))
     };
-    crate::nn::with_host_f32(t, finite).unwrap_or(false)
+    with_host_f32(t, finite).unwrap_or(false)
 }
 
 fn zeros(shape: &[usize]) -> Tensor {
     Tensor::zeros(shape, DType::F32, &Device::Cpu).expect("zeros on the CPU cannot fail")
+}
+
+/// Runs `f` on the f32 data of `t`, borrowed when `t` is a contiguous f32 tensor on the CPU
+/// (no copy), copied otherwise.
+pub(crate) fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            return Ok(f(&data[start..end]));
+        }
+    }
+    Ok(f(&t
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?))
 }

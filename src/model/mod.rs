@@ -7,13 +7,27 @@ use candle_core::{DType, Tensor};
 use candle_nn::ops::sigmoid;
 use raptr_kernels::KernelPath;
 
-use crate::backbone::Backbone;
+mod backbone;
+mod decoder_layer;
+mod encoder;
+mod input_proj;
+mod joint_decoder;
+mod nn;
+mod pose_decoder;
+pub mod position;
+mod pseudo3d;
+
+use backbone::Backbone;
+use decoder_layer::LayerOutput;
+use encoder::Encoder;
+use input_proj::InputProj;
+use joint_decoder::JointDecoder;
+use pose_decoder::PoseDecoder;
+use position::ViewGeometry;
+use pseudo3d::DecoderGeometry;
+
 use crate::config::Config;
-use crate::decoder::{DecoderGeometry, JointDecoder, LayerOutput, PoseDecoder};
-use crate::encoder::Encoder;
 use crate::error::{Error, Result};
-use crate::nn::InputProj;
-use crate::position::ViewGeometry;
 use crate::weights::{Store, WeightFile};
 
 /// What the model computes for a batch, in normalised radar coordinates.

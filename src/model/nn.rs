@@ -1,33 +1,16 @@
 //! The small layers the blocks are built from, each loaded from its weight scope.
 
-use candle_core::{CpuStorage, DType, Module, Storage, Tensor, D};
+use candle_core::{Module, Tensor, D};
 use candle_nn::ops::softmax_last_dim;
 
 use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
 use raptr_kernels::KernelPath;
 
 use crate::error::{Error, Result};
-use crate::weights::Scope;
+use crate::weights::{with_host_f32, Scope};
 
 /// PyTorch's LayerNorm, GroupNorm and BatchNorm default epsilon.
-const NORM_EPS: f64 = 1e-5;
-
-/// Runs `f` on the f32 data of `t`, borrowed when `t` is a contiguous f32 tensor on the CPU
-/// (no copy), copied otherwise.
-pub(crate) fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
-    {
-        let (storage, layout) = t.storage_and_layout();
-        if let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
-            (&*storage, layout.contiguous_offsets())
-        {
-            return Ok(f(&data[start..end]));
-        }
-    }
-    Ok(f(&t
-        .to_dtype(DType::F32)?
-        .flatten_all()?
-        .to_vec1::<f32>()?))
-}
+pub(super) const NORM_EPS: f64 = 1e-5;
 
 /// `nn.Linear(d_in, d_out)` with bias, packed as a 1x1 convolution over the tokens so that
 /// bias, residual and ReLU fuse into the product (the kernels' [`PackedConv`]).
@@ -206,63 +189,6 @@ pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<
         bias.push(beta[co] - mean[co] * scale);
     }
     Ok(PackedConv::new(g, &weight, &bias, conv.kernels()).expect("shapes checked by the store"))
-}
-
-/// Groups of `nn.GroupNorm` in the input projections.
-const GROUPS: usize = 32;
-
-/// `nn.Conv2d(cin, d, 1)` then `nn.GroupNorm(32, d)`: the input projection of one level.
-#[derive(Clone, Debug)]
-pub(crate) struct InputProj {
-    conv: Linear,
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
-}
-
-impl InputProj {
-    pub(crate) fn load(vb: &Scope, cin: usize, d: usize) -> Result<Self> {
-        let (conv, norm) = (vb.pp(0), vb.pp(1));
-        Ok(Self {
-            conv: Linear::from_parts(
-                &conv.get(&[d, cin, 1, 1], "weight").reshape((d, cin))?,
-                &conv.get(&[d], "bias"),
-                conv.kernels(),
-            )?,
-            gamma: norm.get(&[d], "weight").to_vec1()?,
-            beta: norm.get(&[d], "bias").to_vec1()?,
-        })
-    }
-
-    /// A level `[B, D_s, L_s, C_s]` (channels last) -> its tokens `[B, D_s * L_s, d]`.
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, rows, cols, c) = x.dims4()?;
-        let y = self.conv.forward(&x.reshape((b, rows * cols, c))?)?;
-        let d = y.dim(2)?;
-        let mut data = y.flatten_all()?.to_vec1::<f32>()?;
-        data.chunks_mut(rows * cols * d)
-            .for_each(|sample| group_norm(sample, d, &self.gamma, &self.beta));
-        Ok(Tensor::from_vec(data, (b, rows * cols, d), x.device())?)
-    }
-}
-
-/// GroupNorm of one sample's tokens `[n, d]` in place: each group of `d / 32` channels is
-/// normalised over all tokens (statistics in f64), then scaled and shifted per channel.
-fn group_norm(tokens: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) {
-    let width = d / GROUPS;
-    let count = (tokens.len() / d * width) as f64;
-    for g in 0..GROUPS {
-        let channels = g * width..(g + 1) * width;
-        let group = || tokens.chunks(d).flat_map(|t| &t[channels.clone()]);
-        let mean = group().map(|&v| v as f64).sum::<f64>() / count;
-        let var = group().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / count;
-        let inv = 1.0 / (var + NORM_EPS).sqrt();
-        for token in tokens.chunks_mut(d) {
-            for c in channels.clone() {
-                let v = (token[c] as f64 - mean) * inv;
-                token[c] = v as f32 * gamma[c] + beta[c];
-            }
-        }
-    }
 }
 
 /// `nn.MultiheadAttention(d, M, batch_first=True)` without masks or dropout.

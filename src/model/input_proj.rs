@@ -1,0 +1,65 @@
+//! The input projection (contract section 3): a 1x1 convolution and GroupNorm(32) per
+//! backbone level, to d channels.
+
+use candle_core::Tensor;
+
+use super::nn::{Linear, NORM_EPS};
+use crate::error::Result;
+use crate::weights::Scope;
+
+/// Groups of `nn.GroupNorm` in the input projections.
+const GROUPS: usize = 32;
+
+/// `nn.Conv2d(cin, d, 1)` then `nn.GroupNorm(32, d)`: the input projection of one level.
+#[derive(Clone, Debug)]
+pub(crate) struct InputProj {
+    conv: Linear,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+impl InputProj {
+    pub(crate) fn load(vb: &Scope, cin: usize, d: usize) -> Result<Self> {
+        let (conv, norm) = (vb.pp(0), vb.pp(1));
+        Ok(Self {
+            conv: Linear::from_parts(
+                &conv.get(&[d, cin, 1, 1], "weight").reshape((d, cin))?,
+                &conv.get(&[d], "bias"),
+                conv.kernels(),
+            )?,
+            gamma: norm.get(&[d], "weight").to_vec1()?,
+            beta: norm.get(&[d], "bias").to_vec1()?,
+        })
+    }
+
+    /// A level `[B, D_s, L_s, C_s]` (channels last) -> its tokens `[B, D_s * L_s, d]`.
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, rows, cols, c) = x.dims4()?;
+        let y = self.conv.forward(&x.reshape((b, rows * cols, c))?)?;
+        let d = y.dim(2)?;
+        let mut data = y.flatten_all()?.to_vec1::<f32>()?;
+        data.chunks_mut(rows * cols * d)
+            .for_each(|sample| group_norm(sample, d, &self.gamma, &self.beta));
+        Ok(Tensor::from_vec(data, (b, rows * cols, d), x.device())?)
+    }
+}
+
+/// GroupNorm of one sample's tokens `[n, d]` in place: each group of `d / 32` channels is
+/// normalised over all tokens (statistics in f64), then scaled and shifted per channel.
+fn group_norm(tokens: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) {
+    let width = d / GROUPS;
+    let count = (tokens.len() / d * width) as f64;
+    for g in 0..GROUPS {
+        let channels = g * width..(g + 1) * width;
+        let group = || tokens.chunks(d).flat_map(|t| &t[channels.clone()]);
+        let mean = group().map(|&v| v as f64).sum::<f64>() / count;
+        let var = group().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / count;
+        let inv = 1.0 / (var + NORM_EPS).sqrt();
+        for token in tokens.chunks_mut(d) {
+            for c in channels.clone() {
+                let v = (token[c] as f64 - mean) * inv;
+                token[c] = v as f32 * gamma[c] + beta[c];
+            }
+        }
+    }
+}

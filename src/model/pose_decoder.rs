@@ -1,0 +1,97 @@
+//! The pose decoder (contract section 7): N pose queries refining an initial pose each, with
+//! their scores.
+
+use candle_core::{Device, Tensor};
+use candle_nn::ops::sigmoid;
+
+use super::decoder_layer::{refine, split_queries, DecoderLayer, LayerOutput};
+use super::nn::{Linear, Mlp};
+use super::pseudo3d::DecoderGeometry;
+use crate::config::Config;
+use crate::error::Result;
+use crate::weights::Scope;
+
+/// The pose decoder: N pose queries, one sampling point per joint.
+#[derive(Clone, Debug)]
+pub(crate) struct PoseDecoder {
+    query_pos: Tensor,
+    query_tgt: Tensor,
+    ref_pose_head: Linear,
+    pose_head: Mlp,
+    class_head: Linear,
+    layers: Vec<DecoderLayer>,
+    joints: usize,
+}
+
+/// Result of the pose decoder.
+pub(crate) struct Poses {
+    /// Initial references `σ(ref_pose_head(pos))`, `[B, N, K, 3]`.
+    pub reference0: Tensor,
+    /// Final joints, `[B, N, K, 3]` normalised.
+    pub joints: Tensor,
+    /// Final classification logits, `[B, N]`.
+    pub score_logits: Tensor,
+}
+
+impl PoseDecoder {
+    pub(crate) fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
+        let (d, k) = (cfg.d_model, cfg.num_joints);
+        let (query_pos, query_tgt) = split_queries(vb, cfg.num_queries, d)?;
+        let layers = (0..cfg.pose_layers)
+            .map(|i| DecoderLayer::load(&vb.pp("layers").pp(i), cfg, k))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            query_pos,
+            query_tgt,
+            ref_pose_head: Linear::load(&vb.pp("ref_pose_head"), d, 3 * k)?,
+            pose_head: Mlp::load(&vb.pp("pose_head"), &[d, d, d, 3 * k])?,
+            class_head: Linear::load(&vb.pp("class_head"), d, 1)?,
+            layers,
+            joints: k,
+        })
+    }
+
+    pub(crate) fn forward(
+        &self,
+        memory: &Tensor,
+        geom: &DecoderGeometry,
+        mut record: impl FnMut(LayerOutput),
+    ) -> Result<Poses> {
+        let b = memory.dim(0)?;
+        let (n, d) = self.query_pos.dims2()?;
+        let k = self.joints;
+        let pos = self
+            .query_pos
+            .unsqueeze(0)?
+            .broadcast_as((b, n, d))?
+            .contiguous()?;
+        let mut tgt = self
+            .query_tgt
+            .unsqueeze(0)?
+            .broadcast_as((b, n, d))?
+            .contiguous()?;
+        let reference0 = sigmoid(&self.ref_pose_head.forward(&pos)?)?.reshape((b, n, k, 3))?;
+        let mut reference = reference0.clone();
+        let mut score_logits = Tensor::zeros((b, n), candle_core::DType::F32, &Device::Cpu)?;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (t, mask_logits) = layer.forward(&tgt, &pos, &reference, memory, geom)?;
+            tgt = t;
+            reference = refine(
+                &reference,
+                &self.pose_head.forward(&tgt)?.reshape((b, n, k, 3))?,
+            )?;
+            score_logits = self.class_head.forward(&tgt)?.squeeze(2)?;
+            record(LayerOutput {
+                layer: i,
+                reference: &reference,
+                score: Some(&score_logits),
+                mask_logits: mask_logits.as_ref(),
+            });
+        }
+        Ok(Poses {
+            reference0,
+            joints: reference,
+            score_logits,
+        })
+    }
+}

@@ -1,0 +1,139 @@
+//! The pseudo-3D deformable attention (contract sections 5 and 6): 3D reference points and
+//! offsets projected onto both views and sampled there, with the optional view-selection mask.
+
+use candle_core::{Device, Tensor};
+use candle_nn::ops::softmax_last_dim;
+use raptr_kernels::{apply_view_mask, DeformSampling, KernelPath, ViewLayout};
+
+use super::nn::{Linear, Mlp};
+use super::position::ViewGeometry;
+use crate::config::Config;
+use crate::error::Result;
+use crate::weights::Scope;
+
+/// The two views as the pseudo-3D attention sees them: horizontal maps span (u_x, u_z), vertical
+/// maps (u_y, u_z); offsets are divided per level by `(W_s, H_s, D_s)`.
+#[derive(Clone, Debug)]
+pub(crate) struct DecoderGeometry {
+    sampler: DeformSampling,
+    normalizer: Tensor,
+}
+
+impl DecoderGeometry {
+    pub(crate) fn new(hor: &ViewGeometry, ver: &ViewGeometry, kernels: KernelPath) -> Result<Self> {
+        let views = vec![
+            ViewLayout {
+                levels: hor.levels.clone(),
+                col_axis: 0,
+                row_axis: 2,
+            },
+            ViewLayout {
+                levels: ver.levels.clone(),
+                col_axis: 1,
+                row_axis: 2,
+            },
+        ];
+        let norm: Vec<f32> = hor
+            .levels
+            .iter()
+            .zip(&ver.levels)
+            .flat_map(|(&(d, w), &(_, h))| [w as f32, h as f32, d as f32])
+            .collect();
+        let levels = hor.levels.len();
+        Ok(Self {
+            sampler: DeformSampling::new(views, 3, kernels)?,
+            normalizer: Tensor::from_vec(norm, (1, 1, 1, levels, 1, 3), &Device::Cpu)?,
+        })
+    }
+}
+
+/// Pseudo-3D deformable attention with the optional view-selection mask.
+#[derive(Clone, Debug)]
+pub(super) struct Pseudo3dAttn {
+    /// `sampling_offsets` and `attention_weights` as one product on the query.
+    query_proj: Linear,
+    value_proj: Linear,
+    output_proj: Linear,
+    view_mask: Option<Mlp>,
+    heads: usize,
+    levels: usize,
+    points: usize,
+}
+
+const VIEWS: usize = 2;
+
+impl Pseudo3dAttn {
+    pub(super) fn load(vb: &Scope, cfg: &Config, points: usize) -> Result<Self> {
+        let (d, m, s) = (cfg.d_model, cfg.num_heads, cfg.num_levels);
+        let query_proj = Linear::stacked(
+            vb,
+            &[
+                ("sampling_offsets", m * s * points * 3),
+                ("attention_weights", m * s * points * VIEWS),
+            ],
+            d,
+        )?;
+        Ok(Self {
+            query_proj,
+            value_proj: Linear::load(&vb.pp("value_proj"), d, d)?,
+            output_proj: Linear::load(&vb.pp("output_proj"), d, d)?,
+            view_mask: cfg
+                .view_selection
+                .then(|| Mlp::load(&vb.pp("view_mask"), &[d, d, points * VIEWS]))
+                .transpose()?,
+            heads: m,
+            levels: s,
+            points,
+        })
+    }
+
+    /// `memory` `[B, n_hor + n_ver, d]` -> values `[B, n, M, Dh]`.
+    pub(super) fn project_values(&self, memory: &Tensor) -> Result<Tensor> {
+        let (b, n, d) = memory.dims3()?;
+        Ok(self
+            .value_proj
+            .forward(memory)?
+            .reshape((b, n, self.heads, d / self.heads))?)
+    }
+
+    /// `query` `[Bq, Q, d]`, `reference` `[Bq, Q, J, 3]` (point p uses reference `p / (P/J)`),
+    /// `values` from [`Self::project_values`]. Returns the output and the view-mask logits.
+    pub(super) fn forward(
+        &self,
+        query: &Tensor,
+        reference: &Tensor,
+        values: &Tensor,
+        geom: &DecoderGeometry,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let (bq, q, _) = query.dims3()?;
+        let (m, s, p) = (self.heads, self.levels, self.points);
+        let j = reference.dim(2)?;
+        let per_ref = p / j;
+        let reference = reference
+            .unsqueeze(3)?
+            .broadcast_as((bq, q, j, per_ref, 3))?
+            .contiguous()?
+            .reshape((bq, q, 1, 1, p, 3))?;
+        let projected = self.query_proj.forward(query)?;
+        let offsets = projected
+            .narrow(2, 0, m * s * p * 3)?
+            .reshape((bq, q, m, s, p, 3))?;
+        let loc = offsets
+            .broadcast_div(&geom.normalizer)?
+            .broadcast_add(&reference)?;
+        let logits = projected
+            .narrow(2, m * s * p * 3, m * s * p * VIEWS)?
+            .reshape((bq, q, m, s * p * VIEWS))?;
+        let mut weights = softmax_last_dim(&logits)?.reshape((bq, q, m, s, p, VIEWS))?;
+        let mask_logits = match &self.view_mask {
+            Some(mlp) => {
+                let lg = mlp.forward(query)?.reshape((bq, q, p, VIEWS))?;
+                weights = apply_view_mask(&weights, &lg)?;
+                Some(lg)
+            }
+            None => None,
+        };
+        let out = geom.sampler.forward(values, &loc, &weights)?;
+        Ok((self.output_proj.forward(&out)?, mask_logits))
+    }
+}
