@@ -339,3 +339,53 @@ fn mmvr_box_lists_of_unequal_length_are_an_error_naming_the_file() {
         "{err}"
     );
 }
+
+/// HIBER predictions saved by name (relative to the dataset) are scored against HIBER's labels
+/// with the config in their header: the labels fed back give zero error.
+#[test]
+fn saved_predictions_score_a_hiber_dataset() {
+    use raptr::dataset::Source;
+    let root = std::env::temp_dir().join(format!("raptr-hiber-preds-{}", std::process::id()));
+    hiber_fixture(&root);
+    let cfg = hiber_config();
+    let source = Source::open(&root, None).unwrap();
+    let mut lines = vec![serde_json::json!({"header": {"config": cfg}}).to_string()];
+    for s in source.samples() {
+        let (_, labels) = source.load(&s, &cfg, &calibration()).unwrap();
+        let poses: Vec<serde_json::Value> = labels
+            .joints
+            .iter()
+            .map(|p| {
+                let joints: Vec<_> = p
+                    .iter()
+                    .map(|j| serde_json::json!({"name": "j", "radar": j}))
+                    .collect();
+                serde_json::json!({"query": 0, "score": 1.0, "joints": joints})
+            })
+            .collect();
+        let file = Path::new(&s.name)
+            .strip_prefix(&root)
+            .unwrap()
+            .display()
+            .to_string();
+        lines.push(serde_json::json!({"file": file, "index": 0, "poses": poses}).to_string());
+    }
+    let saved = root.join("predictions.jsonl");
+    std::fs::write(&saved, lines.join("\n") + "\n").unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"))
+        .args(["eval", root.to_str().unwrap(), "-q", "--predictions"])
+        .arg(&saved)
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        table.contains("| 3 | 3 | 0 | 0 | 0.0 |"),
+        "3 frames, 3 people, all matched, no error: {table}"
+    );
+    std::fs::remove_dir_all(&root).ok();
+}

@@ -111,6 +111,11 @@ def load_checkpoint(model: Raptr, path: str, rules: list[tuple[str, str]],
     model.load_state_dict(ckpt, strict=False)
 
 
+# The tensors that set where the model samples and puts joints: bf16's 8-bit mantissa there moves
+# joints most (README.md, "Half precision"), so bf16 files keep them in f32 by default.
+LOCATION_TENSORS = "sampling_offsets|ref_pose_head|pose_head|joint_head|query_embed"
+
+
 def save_safetensors(model: Raptr, path: Path, dtype: str = "f32", keep_f32: str | None = None) -> None:
     """Every tensor in `dtype`, except those whose name matches the regex `keep_f32` (kept f32)."""
     keep = re.compile(keep_f32) if keep_f32 else None
@@ -161,8 +166,9 @@ def parse_args(argv=None):
     p.add_argument("--mapping", help="JSON file {checkpoint name: contract name}")
     p.add_argument("--dtype", choices=sorted(DTYPES), default="f32")
     p.add_argument("--keep-f32", metavar="REGEX",
-                   help="with --dtype f16/bf16: keep the tensors whose name matches in f32 "
-                        "(e.g. 'sampling_offsets|pose_head|joint_head'); the file then holds both dtypes")
+                   help="with --dtype f16/bf16: keep the tensors whose name matches in f32; the "
+                        "file then holds both dtypes. Default: for bf16, the tensors that set "
+                        f"locations ({LOCATION_TENSORS!r}); for f16, none. '' keeps none")
     p.add_argument("--no-onnx", action="store_true", help="write only model.safetensors")
     p.add_argument("--onnx-folded", action="store_true",
                    help="constant-folded eval-mode ONNX (BatchNorm folded, renamed initializers)")
@@ -193,7 +199,10 @@ def main(argv=None):
         load_checkpoint(model, args.checkpoint, rules, mapping)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_safetensors(model, out / "model.safetensors", args.dtype, args.keep_f32)
+    keep_f32 = args.keep_f32
+    if keep_f32 is None and args.dtype == "bf16":
+        keep_f32 = LOCATION_TENSORS
+    save_safetensors(model, out / "model.safetensors", args.dtype, keep_f32 or None)
     if not args.no_onnx:
         save_onnx(model, out / "model.onnx", folded=args.onnx_folded)
     print(f"wrote {out}")
