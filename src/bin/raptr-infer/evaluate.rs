@@ -17,7 +17,7 @@ use crate::args::{
     bundled_calibration, hex, load_calibration, load_weights, usage, EvalArgs, MergeArgs,
     SynthArgs, WeightsInfo,
 };
-use crate::output::write_atomic;
+use crate::output::{report_samples, write_atomic};
 use crate::{progress_bar, Failure};
 
 /// What `eval -o` writes and `eval-merge` reads.
@@ -201,33 +201,6 @@ fn parse_shard(s: &str) -> Result<(usize, usize), Failure> {
 
 /// A saved sample's predictions, or the error it failed with.
 type SavedOutcome = Result<Vec<Prediction>, SampleError>;
-
-/// The header and sample entries of a raptr-infer report, JSON (`{header fields...,
-/// "samples": [...]}`) or JSON lines (a `{"header": ...}` line, then one sample a line).
-fn report_samples(text: &str) -> Result<(serde_json::Value, Vec<serde_json::Value>), String> {
-    if let Ok(json) = serde_json::from_str::<serde_json::Value>(text) {
-        let samples = json["samples"]
-            .as_array()
-            .cloned()
-            .ok_or("no `samples` array")?;
-        return Ok((json, samples));
-    }
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let first: serde_json::Value = serde_json::from_str(lines.next().unwrap_or(""))
-        .map_err(|e| format!("neither a JSON report nor JSON lines: {e}"))?;
-    let Some(header) = first.get("header").cloned() else {
-        return Err("a JSON-lines report starts with its `header` line".into());
-    };
-    let mut samples = Vec::new();
-    for (n, line) in lines.enumerate() {
-        let value: serde_json::Value =
-            serde_json::from_str(line).map_err(|e| format!("line {}: {e}", n + 2))?;
-        if value.get("summary").is_none() {
-            samples.push(value);
-        }
-    }
-    Ok((header, samples))
-}
 
 /// Saved predictions by sample key ([`sample_key`]), with the config of the model that made
 /// them when the file's header has it.

@@ -340,3 +340,30 @@ fn is_broken_pipe(e: &anyhow::Error) -> bool {
             .and_then(|j| j.io_error_kind())
             == Some(std::io::ErrorKind::BrokenPipe)
 }
+
+/// The header and sample entries of a raptr-infer report, JSON (`{header fields...,
+/// "samples": [...]}`) or JSON lines (a `{"header": ...}` line, then one sample a line).
+pub fn report_samples(text: &str) -> Result<(serde_json::Value, Vec<serde_json::Value>), String> {
+    if let Ok(json) = serde_json::from_str::<serde_json::Value>(text) {
+        let samples = json["samples"]
+            .as_array()
+            .cloned()
+            .ok_or("no `samples` array")?;
+        return Ok((json, samples));
+    }
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let first: serde_json::Value = serde_json::from_str(lines.next().unwrap_or(""))
+        .map_err(|e| format!("neither a JSON report nor JSON lines: {e}"))?;
+    let Some(header) = first.get("header").cloned() else {
+        return Err("a JSON-lines report starts with its `header` line".into());
+    };
+    let mut samples = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let value: serde_json::Value =
+            serde_json::from_str(line).map_err(|e| format!("line {}: {e}", n + 2))?;
+        if value.get("summary").is_none() {
+            samples.push(value);
+        }
+    }
+    Ok((header, samples))
+}

@@ -12,7 +12,7 @@ use raptr::{Config, SampleError};
 use serde::Deserialize;
 
 use crate::args::{file_sha256, usage, InputInfo};
-use crate::output::write_atomic;
+use crate::output::{report_samples, write_atomic};
 use crate::Failure;
 
 /// `render`: the figure of one sample.
@@ -69,15 +69,7 @@ struct JointEntry {
     radar: [f64; 3],
 }
 
-/// A JSON report: the header fields and the samples.
-#[derive(Debug, Deserialize)]
-struct JsonReport {
-    #[serde(flatten)]
-    head: Head,
-    samples: Vec<Entry>,
-}
-
-/// Reads a JSON or JSON-lines report.
+/// Reads a JSON or JSON-lines report: its header and sample entries.
 fn read_report(path: &Path) -> Result<(Head, Vec<Entry>), Failure> {
     let io = |source| raptr::Error::Io {
         path: path.to_path_buf(),
@@ -91,31 +83,18 @@ fn read_report(path: &Path) -> Result<(Head, Vec<Entry>), Failure> {
         )));
     }
     let text = std::fs::read_to_string(path).map_err(io)?;
-    let bad = |e: serde_json::Error| {
+    let bad = |e: String| {
         usage(format!(
             "--poses {}: not a raptr-infer report (--format json or jsonl): {e}",
             path.display()
         ))
     };
-    if let Ok(report) = serde_json::from_str::<JsonReport>(&text) {
-        return Ok((report.head, report.samples));
-    }
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    #[derive(Deserialize)]
-    struct HeaderLine {
-        header: Head,
-    }
-    let first = lines.next().unwrap_or_default();
-    let head = serde_json::from_str::<HeaderLine>(first)
-        .map_err(bad)?
-        .header;
-    let mut entries = Vec::new();
-    for line in lines {
-        if line.starts_with("{\"summary\"") {
-            break;
-        }
-        entries.push(serde_json::from_str(line).map_err(bad)?);
-    }
+    let (header, samples) = report_samples(&text).map_err(bad)?;
+    let head = serde_json::from_value(header).map_err(|e| bad(e.to_string()))?;
+    let entries = samples
+        .into_iter()
+        .map(|s| serde_json::from_value(s).map_err(|e| bad(e.to_string())))
+        .collect::<Result<_, _>>()?;
     Ok((head, entries))
 }
 
