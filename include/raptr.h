@@ -12,7 +12,7 @@
 /*
  The version of this ABI: raised whenever a signature or a struct changes.
  */
-#define RAPTR_ABI_VERSION 1
+#define RAPTR_ABI_VERSION 2
 
 /*
  What a call did.
@@ -132,14 +132,16 @@ uint32_t raptr_abi_version(void);
 const char *raptr_last_error(void);
 
 /*
- Loads a weight file (`.safetensors`) and a calibration JSON into `*out`. On failure `*out`
- is NULL. Thread-safe.
+ Loads a weight file (`.safetensors`) and a calibration JSON into `*out`, the model running on
+ its own pool of `threads` workers (0: the process's shared pool, one worker per core). On
+ failure `*out` is NULL. Thread-safe.
 
  # Safety
  `weights` and `calibration` are NUL-terminated strings; `out` points to writable storage.
  */
 enum RaptrStatus raptr_model_load(const char *weights,
                                   const char *calibration,
+                                  size_t threads,
                                   struct RaptrModel **out);
 
 /*
@@ -233,6 +235,17 @@ enum RaptrStatus raptr_result_pose(const struct RaptrResult *result,
                                    float *score,
                                    double *world,
                                    size_t world_len);
+
+/*
+ The track id of pose `index` into `*track`: the same person keeps its id from frame to frame
+ of a stream (a gap or `raptr_stream_reset` starts new ids).
+
+ # Safety
+ `result` is NULL or a live handle; `track` points to a writable `uint64_t`.
+ */
+enum RaptrStatus raptr_result_track(const struct RaptrResult *result,
+                                    size_t index,
+                                    uint64_t *track);
 
 /*
  The result as JSON (`{"frame_id", "poses": [...]}`, the poses as in raptr-infer's report),

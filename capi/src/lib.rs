@@ -18,10 +18,12 @@ use std::path::Path;
 use std::sync::Arc;
 
 use ndarray::ArrayView2;
-use raptr::{Estimator, InferOptions, Pose, PoseStream, SampleErrorKind};
+use raptr::{
+    Calibration, Estimator, InferOptions, LoadOptions, Model, Pose, PoseStream, SampleErrorKind,
+};
 
 /// The version of this ABI: raised whenever a signature or a struct changes.
-pub const RAPTR_ABI_VERSION: u32 = 1;
+pub const RAPTR_ABI_VERSION: u32 = 2;
 
 /// What a call did.
 #[repr(C)]
@@ -191,8 +193,9 @@ pub extern "C" fn raptr_last_error() -> *const c_char {
     LAST_ERROR.with(|e| e.borrow().as_ptr())
 }
 
-/// Loads a weight file (`.safetensors`) and a calibration JSON into `*out`. On failure `*out`
-/// is NULL. Thread-safe.
+/// Loads a weight file (`.safetensors`) and a calibration JSON into `*out`, the model running on
+/// its own pool of `threads` workers (0: the process's shared pool, one worker per core). On
+/// failure `*out` is NULL. Thread-safe.
 ///
 /// # Safety
 /// `weights` and `calibration` are NUL-terminated strings; `out` points to writable storage.
@@ -200,6 +203,7 @@ pub extern "C" fn raptr_last_error() -> *const c_char {
 pub unsafe extern "C" fn raptr_model_load(
     weights: *const c_char,
     calibration: *const c_char,
+    threads: usize,
     out: *mut *mut RaptrModel,
 ) -> RaptrStatus {
     guard(|| {
@@ -209,7 +213,12 @@ pub unsafe extern "C" fn raptr_model_load(
         let weights = unsafe { path_arg(weights, "weights") }?;
         // SAFETY: as above.
         let calibration = unsafe { path_arg(calibration, "calibration") }?;
-        let estimator = Estimator::load(weights, calibration)?;
+        let options = LoadOptions {
+            threads: (threads > 0).then_some(threads),
+            ..LoadOptions::default()
+        };
+        let model = Model::load_with(weights, &options)?;
+        let estimator = Estimator::new(model, Calibration::load(calibration)?);
         let model = Box::new(RaptrModel {
             estimator: Arc::new(estimator),
         });
@@ -452,6 +461,35 @@ pub unsafe extern "C" fn raptr_result_pose(
         }
         // SAFETY: as above.
         unsafe { *score = pose.score };
+        Ok(())
+    })
+}
+
+/// The track id of pose `index` into `*track`: the same person keeps its id from frame to frame
+/// of a stream (a gap or `raptr_stream_reset` starts new ids).
+///
+/// # Safety
+/// `result` is NULL or a live handle; `track` points to a writable `uint64_t`.
+#[no_mangle]
+pub unsafe extern "C" fn raptr_result_track(
+    result: *const RaptrResult,
+    index: usize,
+    track: *mut u64,
+) -> RaptrStatus {
+    guard(|| {
+        // SAFETY: NULL or a live handle.
+        let result = unsafe { result.as_ref() }.ok_or_else(|| null("result"))?;
+        if track.is_null() {
+            return Err(null("track"));
+        }
+        let pose = result.poses.get(index).ok_or_else(|| {
+            Failure(
+                RaptrStatus::RaptrInvalidArgument,
+                format!("pose {index}: the result has {}", result.poses.len()),
+            )
+        })?;
+        // SAFETY: non-NULL and writable, by the caller's contract.
+        unsafe { *track = pose.track.unwrap_or_default() };
         Ok(())
     })
 }

@@ -25,15 +25,15 @@ int main(void) {
     const char *calibration = "weights/fixtures/calib.json";
     RaptrModel *model = (RaptrModel *)&checks; /* set to NULL by a failed load */
 
-    CHECK(raptr_model_load("no/such/model.safetensors", calibration, &model) == RAPTR_IO);
+    CHECK(raptr_model_load("no/such/model.safetensors", calibration, 0, &model) == RAPTR_IO);
     CHECK(model == NULL);
     CHECK(strstr(raptr_last_error(), "no/such/model.safetensors") != NULL);
-    CHECK(raptr_model_load(NULL, calibration, &model) == RAPTR_NULL_ARGUMENT);
-    CHECK(raptr_model_load(calibration, calibration, &model) == RAPTR_BAD_WEIGHTS);
-    CHECK(raptr_model_load(weights, weights, &model) == RAPTR_BAD_CALIBRATION);
-    CHECK(raptr_model_load(weights, calibration, NULL) == RAPTR_NULL_ARGUMENT);
+    CHECK(raptr_model_load(NULL, calibration, 0, &model) == RAPTR_NULL_ARGUMENT);
+    CHECK(raptr_model_load(calibration, calibration, 0, &model) == RAPTR_BAD_WEIGHTS);
+    CHECK(raptr_model_load(weights, weights, 0, &model) == RAPTR_BAD_CALIBRATION);
+    CHECK(raptr_model_load(weights, calibration, 0, NULL) == RAPTR_NULL_ARGUMENT);
 
-    CHECK(raptr_model_load(weights, calibration, &model) == RAPTR_OK);
+    CHECK(raptr_model_load(weights, calibration, 2, &model) == RAPTR_OK); /* its own 2 workers */
     RaptrModelInfo info;
     CHECK(raptr_model_info(NULL, &info) == RAPTR_NULL_ARGUMENT);
     CHECK(raptr_model_info(model, &info) == RAPTR_OK);
@@ -63,6 +63,9 @@ int main(void) {
     CHECK(raptr_result_pose(result, raptr_result_count(result), &score, world, 3) ==
           RAPTR_INVALID_ARGUMENT);
     CHECK(raptr_result_json(result) != NULL && strstr(raptr_result_json(result), "\"frame_id\":5"));
+    uint64_t track;
+    CHECK(raptr_result_track(result, raptr_result_count(result), &track) == RAPTR_INVALID_ARGUMENT);
+    CHECK(raptr_result_track(NULL, 0, &track) == RAPTR_NULL_ARGUMENT);
     raptr_result_free(result);
 
     /* An older frame id is refused and leaves the stream as it was: the next id works. */

@@ -36,7 +36,7 @@ int main(int argc, char **argv) {
         return 1;
     }
     RaptrModel *model = NULL;
-    RaptrStatus status = raptr_model_load(weights, calibration, &model);
+    RaptrStatus status = raptr_model_load(weights, calibration, 0, &model);
     if (status != RAPTR_OK) return fail("raptr_model_load", status);
     RaptrModelInfo info;
     status = raptr_model_info(model, &info);
@@ -71,8 +71,10 @@ int main(int argc, char **argv) {
             float score;
             status = raptr_result_pose(result, i, &score, world, 3 * info.joints);
             if (status != RAPTR_OK) return fail("raptr_result_pose", status);
-            printf("  person %zu: score %.3f, first joint at (%.3f, %.3f, %.3f) m\n", i, score,
-                   world[0], world[1], world[2]);
+            uint64_t track = 0;
+            raptr_result_track(result, i, &track);
+            printf("  person %zu (track %llu): score %.3f, first joint at (%.3f, %.3f, %.3f) m\n", i,
+                   (unsigned long long)track, score, world[0], world[1], world[2]);
         }
         if (frame == 7) printf("as JSON: %.160s...\n", raptr_result_json(result));
         raptr_result_free(result);
