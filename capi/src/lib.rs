@@ -92,6 +92,18 @@ pub struct RaptrResult {
     json: CString,
 }
 
+impl RaptrResult {
+    /// Pose `index`, or an error naming how many the result has.
+    fn pose(&self, index: usize) -> Result<&Pose, Failure> {
+        self.poses.get(index).ok_or_else(|| {
+            Failure(
+                RaptrStatus::RaptrInvalidArgument,
+                format!("pose {index}: the result has {}", self.poses.len()),
+            )
+        })
+    }
+}
+
 thread_local! {
     static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
 }
@@ -441,12 +453,7 @@ pub unsafe extern "C" fn raptr_result_pose(
         if world.is_null() {
             return Err(null("world"));
         }
-        let pose = result.poses.get(index).ok_or_else(|| {
-            Failure(
-                RaptrStatus::RaptrInvalidArgument,
-                format!("pose {index}: the result has {}", result.poses.len()),
-            )
-        })?;
+        let pose = result.pose(index)?;
         let need = 3 * pose.joints.len();
         if world_len < need {
             return Err(Failure(
@@ -482,12 +489,7 @@ pub unsafe extern "C" fn raptr_result_track(
         if track.is_null() {
             return Err(null("track"));
         }
-        let pose = result.poses.get(index).ok_or_else(|| {
-            Failure(
-                RaptrStatus::RaptrInvalidArgument,
-                format!("pose {index}: the result has {}", result.poses.len()),
-            )
-        })?;
+        let pose = result.pose(index)?;
         // SAFETY: non-NULL and writable, by the caller's contract.
         unsafe { *track = pose.track.unwrap_or_default() };
         Ok(())
