@@ -78,37 +78,19 @@ pub struct ViewPreprocess {
 }
 
 impl ViewPreprocess {
+    /// No change to either view (what a config without `preprocess` gets).
+    pub fn identity() -> Self {
+        Self {
+            hor: Preprocess::identity(),
+            ver: Preprocess::identity(),
+        }
+    }
+
     /// Checks both views.
     pub fn check(&self) -> Result<()> {
         self.hor.check("hor")?;
         self.ver.check("ver")
     }
-}
-
-/// The config as stored in a weight file (`raptr_config`): every key optional, so that a missing
-/// one is reported by name rather than by a parser.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct FileConfig {
-    num_frames: Option<usize>,
-    hor_shape: Option<[usize; 2]>,
-    ver_shape: Option<[usize; 2]>,
-    num_joints: Option<usize>,
-    backbone_width: Option<usize>,
-    d_model: Option<usize>,
-    ffn_dim: Option<usize>,
-    num_heads: Option<usize>,
-    num_levels: Option<usize>,
-    enc_layers: Option<usize>,
-    pose_layers: Option<usize>,
-    joint_layers: Option<usize>,
-    num_queries: Option<usize>,
-    enc_points: Option<usize>,
-    joint_points: Option<usize>,
-    view_selection: Option<bool>,
-    joint_names: Option<Vec<String>>,
-    preprocess: Option<ViewPreprocess>,
-    preprocess_days: Option<BTreeMap<String, ViewPreprocess>>,
 }
 
 /// Most frames per sample a config may stack.
@@ -134,8 +116,10 @@ pub const MAX_POINTS: usize = 64;
 /// Most parameters a config may describe (1 GiB of f32; the hiber preset has about 16M).
 pub const MAX_PARAMETERS: u64 = 1 << 28;
 
-/// Validated hyper-parameters; see contract section 1 for each key.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+/// Validated hyper-parameters; see contract section 1 for each key. The fields are the keys of
+/// a weight file's `raptr_config` JSON, every one required except the two preprocessing keys.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Config {
     /// Frames stacked as input channels, T.
     pub num_frames: usize,
@@ -172,125 +156,76 @@ pub struct Config {
     /// One name per joint.
     pub joint_names: Vec<String>,
     /// Per-view preprocessing (identity when the file has none).
+    #[serde(default = "ViewPreprocess::identity")]
     pub preprocess: ViewPreprocess,
     /// Per-recording-day preprocessing (MMVR's `dXsY` folders), replacing `preprocess` for that
     /// day's recordings; stored as `{"5": {"hor": ..., "ver": ...}}`.
-    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    #[serde(
+        default,
+        deserialize_with = "day_numbers",
+        skip_serializing_if = "BTreeMap::is_empty"
+    )]
     pub preprocess_days: BTreeMap<u32, ViewPreprocess>,
 }
 
-macro_rules! required {
-    ($file:ident, $($key:ident),+) => {
-        ($($file.$key.ok_or_else(|| Error::Config(format!("missing key `{}`", stringify!($key))))?),+)
-    };
+/// Reads `preprocess_days`, whose keys are day numbers written as JSON strings.
+fn day_numbers<'de, D: serde::Deserializer<'de>>(
+    deserializer: D,
+) -> std::result::Result<BTreeMap<u32, ViewPreprocess>, D::Error> {
+    let days = BTreeMap::<String, ViewPreprocess>::deserialize(deserializer)?;
+    days.into_iter()
+        .map(|(day, p)| match day.parse() {
+            Ok(number) => Ok((number, p)),
+            Err(_) => Err(serde::de::Error::custom(format!(
+                "`preprocess_days` key {day:?} is not a day number"
+            ))),
+        })
+        .collect()
 }
 
 impl Config {
-    /// Parses and validates the JSON of a `raptr_config`.
+    /// Parses and validates the JSON of a `raptr_config`; a missing or unknown key is an error
+    /// naming it.
     pub fn from_json(json: &str) -> Result<Self> {
-        let file: FileConfig =
-            serde_json::from_str(json).map_err(|e| Error::Config(format!("invalid JSON: {e}")))?;
-        let (num_frames, hor_shape, ver_shape, num_joints, backbone_width, d_model, ffn_dim) = required!(
-            file,
-            num_frames,
-            hor_shape,
-            ver_shape,
-            num_joints,
-            backbone_width,
-            d_model,
-            ffn_dim
-        );
-        let (num_heads, num_levels, enc_layers, pose_layers, joint_layers, num_queries) = required!(
-            file,
-            num_heads,
-            num_levels,
-            enc_layers,
-            pose_layers,
-            joint_layers,
-            num_queries
-        );
-        let (enc_points, joint_points, view_selection, joint_names) =
-            required!(file, enc_points, joint_points, view_selection, joint_names);
-        let preprocess = file.preprocess.unwrap_or(ViewPreprocess {
-            hor: Preprocess::identity(),
-            ver: Preprocess::identity(),
-        });
-        let mut preprocess_days = BTreeMap::new();
-        for (day, p) in file.preprocess_days.unwrap_or_default() {
-            let number = day.parse().map_err(|_| {
-                Error::Config(format!("`preprocess_days` key {day:?} is not a day number"))
-            })?;
-            preprocess_days.insert(number, p);
-        }
-        let cfg = Config {
-            num_frames,
-            hor_shape,
-            ver_shape,
-            num_joints,
-            backbone_width,
-            d_model,
-            ffn_dim,
-            num_heads,
-            num_levels,
-            enc_layers,
-            pose_layers,
-            joint_layers,
-            num_queries,
-            enc_points,
-            joint_points,
-            view_selection,
-            joint_names,
-            preprocess,
-            preprocess_days,
-        };
+        let cfg: Config = serde_json::from_str(json).map_err(|e| match e.classify() {
+            serde_json::error::Category::Data => Error::Config(e.to_string()),
+            _ => Error::Config(format!("invalid JSON: {e}")),
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     fn validate(&self) -> Result<()> {
         let bad = |msg: String| Err(Error::Config(msg));
-        let positive = [
-            ("num_frames", self.num_frames),
-            ("num_joints", self.num_joints),
-            ("backbone_width", self.backbone_width),
-            ("d_model", self.d_model),
-            ("ffn_dim", self.ffn_dim),
-            ("num_heads", self.num_heads),
-            ("num_queries", self.num_queries),
-            ("enc_points", self.enc_points),
-            ("joint_points", self.joint_points),
-            ("hor_shape[0]", self.hor_shape[0]),
-            ("hor_shape[1]", self.hor_shape[1]),
-            ("ver_shape[0]", self.ver_shape[0]),
-            ("ver_shape[1]", self.ver_shape[1]),
+        // Each size key's range, checked before anything is allocated from the config: a
+        // hostile or mistyped config is refused here rather than allocating what it describes.
+        let ranges = [
+            ("num_frames", self.num_frames, 1, MAX_FRAMES),
+            ("hor_shape[0]", self.hor_shape[0], 1, MAX_MAP_SIDE),
+            ("hor_shape[1]", self.hor_shape[1], 1, MAX_MAP_SIDE),
+            ("ver_shape[0]", self.ver_shape[0], 1, MAX_MAP_SIDE),
+            ("ver_shape[1]", self.ver_shape[1], 1, MAX_MAP_SIDE),
+            ("num_joints", self.num_joints, 1, MAX_JOINTS),
+            ("backbone_width", self.backbone_width, 1, MAX_BACKBONE_WIDTH),
+            ("d_model", self.d_model, 1, MAX_D_MODEL),
+            ("ffn_dim", self.ffn_dim, 1, MAX_FFN_DIM),
+            ("num_heads", self.num_heads, 1, MAX_HEADS),
+            ("enc_layers", self.enc_layers, 0, MAX_LAYERS),
+            ("pose_layers", self.pose_layers, 0, MAX_LAYERS),
+            ("joint_layers", self.joint_layers, 0, MAX_LAYERS),
+            ("num_queries", self.num_queries, 1, MAX_QUERIES),
+            ("enc_points", self.enc_points, 1, MAX_POINTS),
+            ("joint_points", self.joint_points, 1, MAX_POINTS),
         ];
-        if let Some((key, _)) = positive.iter().find(|(_, v)| *v == 0) {
-            return bad(format!("`{key}` must be positive"));
-        }
-        // Sane upper bounds, checked before anything is allocated from the config: a hostile
-        // or mistyped config is refused here rather than allocating what it describes.
-        let at_most = [
-            ("num_frames", self.num_frames, MAX_FRAMES),
-            ("hor_shape[0]", self.hor_shape[0], MAX_MAP_SIDE),
-            ("hor_shape[1]", self.hor_shape[1], MAX_MAP_SIDE),
-            ("ver_shape[0]", self.ver_shape[0], MAX_MAP_SIDE),
-            ("ver_shape[1]", self.ver_shape[1], MAX_MAP_SIDE),
-            ("num_joints", self.num_joints, MAX_JOINTS),
-            ("backbone_width", self.backbone_width, MAX_BACKBONE_WIDTH),
-            ("d_model", self.d_model, MAX_D_MODEL),
-            ("ffn_dim", self.ffn_dim, MAX_FFN_DIM),
-            ("num_heads", self.num_heads, MAX_HEADS),
-            ("enc_layers", self.enc_layers, MAX_LAYERS),
-            ("pose_layers", self.pose_layers, MAX_LAYERS),
-            ("joint_layers", self.joint_layers, MAX_LAYERS),
-            ("num_queries", self.num_queries, MAX_QUERIES),
-            ("enc_points", self.enc_points, MAX_POINTS),
-            ("joint_points", self.joint_points, MAX_POINTS),
-        ];
-        if let Some((key, value, max)) = at_most.iter().find(|(_, v, max)| v > max) {
-            return bad(format!(
-                "`{key}` is {value}, more than the {max} raptr accepts"
-            ));
+        for (key, value, min, max) in ranges {
+            if value < min {
+                return bad(format!("`{key}` must be positive"));
+            }
+            if value > max {
+                return bad(format!(
+                    "`{key}` is {value}, more than the {max} raptr accepts"
+                ));
+            }
         }
         let params = self.parameter_bound();
         if params > MAX_PARAMETERS {

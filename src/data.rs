@@ -23,10 +23,10 @@
 use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, Array4};
-use npyz::npz::NpzArchive;
 
 use crate::coords::Calibration;
-use crate::error::{require_file, Error, Result};
+use crate::error::{Error, Result};
+use crate::npy::{read_npy, NpzFile};
 
 /// The positions stacked into the sample of position `index`: the `t` positions ending at it,
 /// each one before the start of the recording replaced by `index` itself (RETR's rule: with
@@ -159,10 +159,10 @@ pub fn recording_day(path: &Path) -> Option<u32> {
 /// Reads the two heatmaps of frame `frame` (`FFFFF_radar.npz`) of a segment folder.
 pub fn read_frame_maps(dir: &Path, frame: u32) -> Result<(Array2<f32>, Array2<f32>)> {
     let radar = dir.join(format!("{frame:05}_radar.npz"));
-    require_file(&radar)?;
-    let mut npz = open(&radar)?;
-    let hor = read_f32(&mut npz, &radar, "hm_hori")?;
-    let ver = read_f32(&mut npz, &radar, "hm_vert")?;
+    let mut npz = NpzFile::open(&radar)?;
+    let any = |_: &[usize]| Ok(());
+    let hor = npz.read("hm_hori", any)?;
+    let ver = npz.read("hm_vert", any)?;
     Ok((
         to_2d(&radar, "hm_hori", hor)?,
         to_2d(&radar, "hm_vert", ver)?,
@@ -185,7 +185,7 @@ pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
         }
     }
     let pose = file("pose");
-    let (shape, data) = read_f32(&mut open(&pose)?, &pose, "kp")?;
+    let (shape, data) = NpzFile::open(&pose)?.read("kp", |_| Ok(()))?;
     if shape.len() != 3 || shape[1] != 17 || shape[2] != 3 {
         return Err(bad(&pose, "kp", &shape, "(n, 17, 3)"));
     }
@@ -195,9 +195,9 @@ pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
         .collect();
     let (mut bbox_hor, mut bbox_ver) = (Vec::new(), Vec::new());
     let bbox = file("bbox");
-    let mut npz = open(&bbox)?;
+    let mut npz = NpzFile::open(&bbox)?;
     for (key, out) in [("bbox_hori", &mut bbox_hor), ("bbox_vert", &mut bbox_ver)] {
-        let (shape, data) = read_f32(&mut npz, &bbox, key)?;
+        let (shape, data) = npz.read(key, |_| Ok(()))?;
         if shape.len() != 2 || shape[1] != 4 {
             return Err(bad(&bbox, key, &shape, "(n, 4)"));
         }
@@ -212,8 +212,8 @@ pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
         )));
     }
     let mut bbox_image = Vec::new();
-    if npz.array_names().any(|name| name == "bbox_i") {
-        let (shape, data) = read_f32(&mut npz, &bbox, "bbox_i")?;
+    if npz.has("bbox_i") {
+        let (shape, data) = npz.read("bbox_i", |_| Ok(()))?;
         if shape.len() != 2 || shape[1] < 4 || shape[0] != bbox_hor.len() {
             return Err(bad(
                 &bbox,
@@ -258,25 +258,11 @@ pub fn box_3d(
     }
 }
 
-fn open(path: &Path) -> Result<NpzArchive<std::io::BufReader<std::fs::File>>> {
-    NpzArchive::open(path)
-        .map_err(|e| Error::Input(format!("{}: not a readable .npz: {e}", path.display())))
-}
-
 fn bad(path: &Path, key: &str, shape: &[usize], expected: &str) -> Error {
     Error::Input(format!(
         "{}: key `{key}` has shape {shape:?}, expected {expected}",
         path.display()
     ))
-}
-
-fn read_f32<R: std::io::Read + std::io::Seek>(
-    npz: &mut NpzArchive<R>,
-    path: &Path,
-    key: &str,
-) -> Result<(Vec<usize>, Vec<f32>)> {
-    crate::input::read_float_array(npz, key, |_| Ok(()))
-        .map_err(|m| Error::Input(format!("{}: {m}", path.display())))
 }
 
 fn to_2d(path: &Path, key: &str, (shape, data): (Vec<usize>, Vec<f32>)) -> Result<Array2<f32>> {
@@ -460,22 +446,4 @@ impl Array2Pair {
             frames: [frame(0), frame(1)],
         }
     }
-}
-
-/// Reads a standalone `.npy` float array (f16, f32 or f64) as f32, refusing data larger than
-/// the file.
-fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
-    require_file(path)?;
-    let fail = |m: String| Error::Input(format!("{}: {m}", path.display()));
-    let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-    let open = || {
-        std::fs::File::open(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })
-    };
-    crate::input::check_header_shape(&mut open()?).map_err(fail)?;
-    let npy = npyz::NpyFile::new(std::io::BufReader::new(open()?))
-        .map_err(|e| fail(format!("not a readable .npy: {e}")))?;
-    crate::input::decode_array(npy, size, "array", |_| Ok(())).map_err(fail)
 }

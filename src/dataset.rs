@@ -14,7 +14,6 @@
 
 use std::path::{Path, PathBuf};
 
-use npyz::WriterBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
@@ -22,8 +21,8 @@ use crate::coords::Calibration;
 use crate::data::{box_3d, recording_day, Annotation, Box3, HiberSequence, MmvrFrame, MmvrSegment};
 use crate::error::{require_file, Error, Result};
 use crate::eval::Labels;
-use crate::input::read_float_array;
 use crate::input::Heatmaps;
+use crate::npy::{NpzFile, NpzWriter};
 
 /// The `format` value of `dataset.json`.
 pub const FORMAT: &str = "raptr-dataset";
@@ -94,15 +93,13 @@ impl Dataset {
 
 /// The labels of one sample file of raptr's layout, people of `k` joints.
 pub fn read_labels(path: &Path, k: usize) -> Result<Labels> {
-    require_file(path)?;
     let fail = |m: String| Error::Input(format!("{}: {m}", path.display()));
-    let mut npz =
-        npyz::npz::NpzArchive::open(path).map_err(|e| fail(format!("not a readable .npz: {e}")))?;
+    let mut npz = NpzFile::open(path)?;
     let people = |shape: &[usize]| match *shape {
         [_, kk, 3] if kk == k => Ok(()),
         _ => Err(format!("has shape {shape:?}, expected [n, {k}, 3]")),
     };
-    let (shape, joints) = read_float_array(&mut npz, "joints", people).map_err(fail)?;
+    let (shape, joints) = npz.read("joints", people)?;
     let group = |data: &[f32]| -> Vec<Vec<[f64; 3]>> {
         data.chunks(3 * k)
             .map(|p| {
@@ -113,8 +110,8 @@ pub fn read_labels(path: &Path, k: usize) -> Result<Labels> {
             .collect()
     };
     let joints = group(&joints);
-    let keypoints = if npz.array_names().any(|n| n == "keypoints") {
-        let (kshape, kp) = read_float_array(&mut npz, "keypoints", people).map_err(fail)?;
+    let keypoints = if npz.has("keypoints") {
+        let (kshape, kp) = npz.read("keypoints", people)?;
         if kshape[0] != shape[0] {
             return Err(fail(format!(
                 "{} keypoint sets for {} people",
@@ -125,13 +122,13 @@ pub fn read_labels(path: &Path, k: usize) -> Result<Labels> {
     } else {
         Vec::new()
     };
-    let boxes = if npz.array_names().any(|n| n == "boxes") {
+    let boxes = if npz.has("boxes") {
         let n = shape[0];
         let check = |b: &[usize]| match *b {
             [m, 6] if m == n => Ok(()),
             _ => Err(format!("has shape {b:?}, expected [{n}, 6]")),
         };
-        let (_, b) = read_float_array(&mut npz, "boxes", check).map_err(fail)?;
+        let (_, b) = npz.read("boxes", check)?;
         b.chunks(6)
             .map(|b| Box3 {
                 centre: [b[0] as f64, b[1] as f64, b[2] as f64],
@@ -162,20 +159,9 @@ pub fn write_sample(
         path: path.to_path_buf(),
         source: e,
     };
-    let mut npz = npyz::npz::NpzWriter::create(path).map_err(io)?;
-    let mut put = |name: &str, shape: &[usize], data: &[f32]| -> std::io::Result<()> {
-        let opts = zip::write::FileOptions::default()
-            .compression_method(zip::CompressionMethod::Deflated)
-            .last_modified_time(zip::DateTime::default()); // byte-reproducible files
-        let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
-        let mut w = npz
-            .array::<f32>(name, opts)?
-            .default_dtype()
-            .shape(&shape)
-            .begin_nd()?;
-        w.extend(data.iter().copied())?;
-        w.finish()
-    };
+    let mut npz = NpzWriter::create(path).map_err(io)?;
+    let mut put =
+        |name: &str, shape: &[usize], data: &[f32]| npz.put(name, shape, data.iter().copied());
     put("hor", &hor.1, hor.0).map_err(io)?;
     put("ver", &ver.1, ver.0).map_err(io)?;
     let flat = |people: &[Vec<[f64; 3]>]| -> Vec<f32> {
@@ -208,6 +194,7 @@ pub fn write_sample(
             .collect();
         put("boxes", &[labels.boxes.len(), 6], &boxes).map_err(io)?;
     }
+    npz.finish().map_err(io)?;
     Ok(())
 }
 

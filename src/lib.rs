@@ -5,7 +5,7 @@
 //! decoder layer, pose and joint decoders); [`weights`] the weight sources (safetensors, ONNX,
 //! the store that checks them); [`estimator`] and [`stream`] the embedding API; [`coords`]
 //! normalised, metric, world, camera and image coordinates. Apart from the model: input files
-//! ([`input`]), datasets ([`data`], [`dataset`], [`synth`]), metrics ([`eval`]), the radar front
+//! ([`input`]), NumPy arrays ([`npy`]), datasets ([`data`], [`dataset`], [`synth`]), metrics ([`eval`]), the radar front
 //! end ([`radar`]) and figures ([`render`]).
 
 pub mod config;
@@ -17,6 +17,7 @@ pub mod estimator;
 pub mod eval;
 pub mod input;
 pub mod model;
+pub mod npy;
 #[cfg(feature = "radar")]
 pub mod radar;
 #[cfg(feature = "render")]

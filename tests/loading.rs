@@ -102,7 +102,7 @@ fn config_errors_name_the_key() {
     let cases: Vec<(String, &str)> = vec![
         (
             config_with(|c| drop(c.as_object_mut().unwrap().remove("d_model"))),
-            "missing key `d_model`",
+            "missing field `d_model`",
         ),
         (
             config_with(|c| c["ver_shape"] = serde_json::json!([30, 40])),
@@ -147,8 +147,9 @@ fn config_errors_name_the_key() {
         ),
         (
             config_with(|c| c["d_model"] = "wide".into()),
-            "invalid JSON",
+            "invalid type: string \"wide\", expected usize",
         ),
+        ("{\"num_frames\": 4,".to_string(), "invalid JSON"),
     ];
     for (i, (json, want)) in cases.into_iter().enumerate() {
         let path = temp(&format!("config-{i}.safetensors"));

@@ -1,7 +1,6 @@
 //! The radar commands: `heatmaps` (raw DCA1000 captures to the model's input) and
 //! `simulate-raw` (simulated captures of moving point reflectors).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -209,23 +208,15 @@ pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
         )));
     }
     write_regular(&args.output, |file| {
-        let mut npz = npyz::npz::NpzWriter::new(std::io::BufWriter::new(file));
+        let mut npz = raptr::npy::NpzWriter::new(std::io::BufWriter::new(file));
         for (name, maps, grid) in [("hor", hor, &grids[0]), ("ver", ver, &grids[1])] {
-            let shape = [maps.len(), t, grid.rows, grid.columns].map(|d| d as u64);
-            let options = zip::write::FileOptions::default()
-                .compression_method(zip::CompressionMethod::Deflated);
-            let mut w = npyz::WriterBuilder::begin_nd(npyz::WriterBuilder::shape(
-                npyz::WriterBuilder::default_dtype(npz.array::<f32>(name, options)?),
-                &shape,
-            ))?;
-            for b in 0..maps.len() {
-                for f in stacked_positions(b, t) {
-                    w.extend(maps[f].iter().copied())?;
-                }
-            }
-            w.finish()?;
+            let shape = [maps.len(), t, grid.rows, grid.columns];
+            let stacked = (0..maps.len())
+                .flat_map(|b| stacked_positions(b, t))
+                .flat_map(|f| maps[f].iter().copied());
+            npz.put(name, &shape, stacked)?;
         }
-        npz.zip_writer().finish()?.flush()?;
+        npz.finish()?;
         Ok(())
     })
     .map_err(Failure::bad_input)?;

@@ -210,9 +210,7 @@ fn read_labels(
 ) -> Result<Option<Labels>, Failure> {
     let k = config.num_joints;
     let Some(path) = &args.labels else {
-        let has_joints = npyz::npz::NpzArchive::open(&args.input)
-            .map(|npz| npz.array_names().any(|n| n == "joints"))
-            .unwrap_or(false);
+        let has_joints = raptr::npy::NpzFile::open(&args.input).is_ok_and(|npz| npz.has("joints"));
         return Ok(if has_joints {
             Some(raptr::dataset::read_labels(&args.input, k)?)
         } else {
