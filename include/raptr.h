@@ -132,9 +132,10 @@ uint32_t raptr_abi_version(void);
 const char *raptr_last_error(void);
 
 /*
- Loads a weight file (`.safetensors`) and a calibration JSON into `*out`, the model running on
- its own pool of `threads` workers (0: the process's shared pool, one worker per core). On
- failure `*out` is NULL. Thread-safe.
+ Loads a weight file (`.safetensors`, or `.onnx` when the library is built with its `onnx`
+ feature; otherwise an `.onnx` file is refused saying so) and a calibration JSON into `*out`,
+ the model running on its own pool of `threads` workers (0: the process's shared pool, one
+ worker per core). On failure `*out` is NULL. Thread-safe.
 
  # Safety
  `weights` and `calibration` are NUL-terminated strings; `out` points to writable storage.

@@ -9,7 +9,6 @@ use std::path::{Path, PathBuf};
 
 use common::{fixture_dir, golden, max_abs_error, tensor, values};
 use prost::Message;
-use raptr::onnx::read_onnx;
 use raptr::Model;
 
 /// Largest joint or score difference allowed between the ONNX- and safetensors-loaded models.
@@ -23,8 +22,9 @@ fn outputs(model: &Model) -> (Vec<f64>, Vec<f64>) {
     (values(&out.joints), values(&out.scores))
 }
 
+/// Loads an ONNX file the way embedders do: `Model::load` picks the reader by extension.
 fn load(path: &Path) -> raptr::Result<Model> {
-    read_onnx(path, None).and_then(Model::from_weights)
+    Model::load(path)
 }
 
 #[test]

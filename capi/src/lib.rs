@@ -205,9 +205,10 @@ pub extern "C" fn raptr_last_error() -> *const c_char {
     LAST_ERROR.with(|e| e.borrow().as_ptr())
 }
 
-/// Loads a weight file (`.safetensors`) and a calibration JSON into `*out`, the model running on
-/// its own pool of `threads` workers (0: the process's shared pool, one worker per core). On
-/// failure `*out` is NULL. Thread-safe.
+/// Loads a weight file (`.safetensors`, or `.onnx` when the library is built with its `onnx`
+/// feature; otherwise an `.onnx` file is refused saying so) and a calibration JSON into `*out`,
+/// the model running on its own pool of `threads` workers (0: the process's shared pool, one
+/// worker per core). On failure `*out` is NULL. Thread-safe.
 ///
 /// # Safety
 /// `weights` and `calibration` are NUL-terminated strings; `out` points to writable storage.

@@ -183,14 +183,15 @@ impl Model {
         })
     }
 
-    /// Reads a safetensors weight file and builds the model.
+    /// Reads a weight file (safetensors, or ONNX with the `onnx` feature; see
+    /// [`WeightFile::read`]) and builds the model.
     pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {
         Self::load_with(path, &LoadOptions::default())
     }
 
     /// [`Model::load`] with the given options.
     pub fn load_with(path: impl AsRef<std::path::Path>, opts: &LoadOptions) -> Result<Self> {
-        Self::from_weights_with(WeightFile::read_safetensors(path)?, opts)
+        Self::from_weights_with(WeightFile::read(path)?, opts)
     }
 
     /// The model's config.

@@ -37,6 +37,28 @@ pub struct WeightFile {
 }
 
 impl WeightFile {
+    /// Reads a weight file by its extension: `.onnx` as ONNX (config from the model's metadata
+    /// or a sidecar `.json`; needs the `onnx` feature), anything else as safetensors.
+    pub fn read(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        if !path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
+        {
+            return Self::read_safetensors(path);
+        }
+        #[cfg(feature = "onnx")]
+        return onnx::read_onnx(path, None);
+        #[cfg(not(feature = "onnx"))]
+        Err(Error::Weights {
+            path: path.to_path_buf(),
+            problems: vec![
+                "an ONNX file, and this build of raptr has no ONNX support (its `onnx` feature)"
+                    .into(),
+            ],
+        })
+    }
+
     /// Reads a safetensors file (memory-mapped) with the config in its header metadata.
     pub fn read_safetensors(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();

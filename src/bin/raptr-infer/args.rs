@@ -148,7 +148,7 @@ pub struct ModelArgs {
     /// Report at most this many poses per sample (highest scores first).
     #[arg(long, value_name = "N")]
     pub max_people: Option<usize>,
-    /// Worker threads (default: all cores).
+    /// Worker threads of the model's own pool (default: rayon's global pool, all cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
     /// Samples per forward pass.
@@ -395,7 +395,8 @@ pub fn bundled_calibration(layout: &str) -> Result<Calibration, Failure> {
 }
 
 impl ModelArgs {
-    /// Checks the flags, sets the thread count, loads the model, calibration and preprocessing.
+    /// Checks the flags, loads the model (on its own pool of `--threads` workers), calibration
+    /// and preprocessing.
     pub fn load(&self) -> Result<(Estimator, InferOptions, WeightsInfo), Failure> {
         let in_unit_range = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
         for (flag, shown, ok) in [
@@ -417,16 +418,8 @@ impl ModelArgs {
         if self.batch_size == 0 {
             return Err(usage("--batch-size must be at least 1".into()));
         }
-        if let Some(threads) = self.threads {
-            if threads == 0 {
-                return Err(usage("--threads must be at least 1".into()));
-            }
-            // candle's matmul reads RAYON_NUM_THREADS; set both before any pool starts.
-            std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build_global()
-                .map_err(|e| usage(format!("--threads: {e}")))?;
+        if self.threads == Some(0) {
+            return Err(usage("--threads must be at least 1".into()));
         }
         let (weight_file, weights) =
             load_weights(self.weights.as_deref(), self.onnx_config.as_deref())?;
@@ -438,7 +431,7 @@ impl ModelArgs {
             weight_file,
             &LoadOptions {
                 kernels,
-                ..Default::default()
+                threads: self.threads,
             },
         )?;
         let mut estimator = Estimator::new(model, load_calibration(self.calib.as_deref())?);
