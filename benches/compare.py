@@ -233,7 +233,8 @@ def main() -> None:
     model = Raptr(cfg).eval()
     random_init(model, 0)
     save_safetensors(model, work / "model.safetensors")
-    save_onnx(model, work / "model.onnx")
+    # Batch 8 as well as 1: the TorchScript export has a dynamic batch axis.
+    save_onnx(model, work / "model.onnx", style="torchscript")
     (work / "config.json").write_text(json.dumps(cfg.to_json_dict()))
     rng = np.random.default_rng(0)
     hor = rng.standard_normal((BATCH, cfg.num_frames, *cfg.hor_shape), dtype=np.float32)

@@ -126,30 +126,62 @@ def save_safetensors(model: Raptr, path: Path, dtype: str = "f32", keep_f32: str
     os.chmod(path, 0o644)  # an ordinary file, whatever the umask
 
 
-def save_onnx(model: Raptr, path: Path, batch: int = 1, folded: bool = False) -> None:
-    """The whole forward pass as ONNX (opset 17, GridSample).
+# The ways torch exports a model to ONNX that raptr reads (README, "ONNX"). `dynamo` is what
+# `torch.onnx.export(model, args, path)` does by default since torch 2.9.
+ONNX_STYLES = {
+    "dynamo": "torch's default: the dynamo exporter, opset 18, optimize=True",
+    "dynamo-unoptimized": "the dynamo exporter with optimize=False",
+    "torchscript": "dynamo=False, no constant folding: parameter names preserved",
+    "torchscript-folded": "dynamo=False, do_constant_folding=True, eval mode: BatchNorm folded, "
+                          "initializers renamed onnx::*",
+    "torchscript-preserve": "dynamo=False, training=PRESERVE (the model in eval mode)",
+}
 
-    By default parameter names are preserved (no constant folding). `folded=True` is torch's
-    eval-mode export with constant folding: BatchNorm folded into the convolutions, linear
-    weights transposed and the attention's in-projection split, under `onnx::*` names.
+
+def save_onnx(model: Raptr, path: Path, batch: int = 1, style: str = "dynamo",
+              external_data: bool = False, half: bool = False) -> None:
+    """The whole forward pass as ONNX in one of `ONNX_STYLES`, the config in `metadata_props`.
+
+    `external_data=True` writes the weights to `<path>.data` beside the model (the dynamo
+    exporter's own default; raptr reads both). `half=True` exports `model.half()` (f16 weights
+    and inputs).
     """
     import onnx
 
+    if style not in ONNX_STYLES:
+        raise ValueError(f"unknown ONNX style {style!r}; one of {sorted(ONNX_STYLES)}")
     cfg = model.cfg
-    model = model.float().eval()
-    hor = torch.zeros(batch, cfg.num_frames, *cfg.hor_shape)
-    ver = torch.zeros(batch, cfg.num_frames, *cfg.ver_shape)
-    torch.onnx.export(model, (hor, ver), str(path), opset_version=17, dynamo=False,
-                      input_names=["hor", "ver"], output_names=["joints", "scores"],
-                      dynamic_axes={"hor": {0: "batch"}, "ver": {0: "batch"},
-                                    "joints": {0: "batch"}, "scores": {0: "batch"}},
-                      do_constant_folding=folded, training=torch.onnx.TrainingMode.EVAL,
-                      keep_initializers_as_inputs=False)
+    dtype = torch.float16 if half else torch.float32
+    model = model.to(dtype).eval()
+    hor = torch.zeros(batch, cfg.num_frames, *cfg.hor_shape, dtype=dtype)
+    ver = torch.zeros(batch, cfg.num_frames, *cfg.ver_shape, dtype=dtype)
+    names = dict(input_names=["hor", "ver"], output_names=["joints", "scores"])
+    if style.startswith("dynamo"):
+        torch.onnx.export(model, (hor, ver), str(path), dynamo=True,
+                          optimize=style == "dynamo", external_data=external_data, **names)
+    else:
+        torch.onnx.export(model, (hor, ver), str(path), opset_version=17, dynamo=False,
+                          dynamic_axes={"hor": {0: "batch"}, "ver": {0: "batch"},
+                                        "joints": {0: "batch"}, "scores": {0: "batch"}},
+                          do_constant_folding=style == "torchscript-folded",
+                          training=(torch.onnx.TrainingMode.PRESERVE
+                                    if style == "torchscript-preserve"
+                                    else torch.onnx.TrainingMode.EVAL),
+                          keep_initializers_as_inputs=False, **names)
     proto = onnx.load(str(path))
     entry = proto.metadata_props.add()
     entry.key, entry.value = "raptr_config", json.dumps(cfg.to_json_dict())
-    onnx.save(proto, str(path))
+    data = Path(str(path) + ".data")
+    if data.exists():
+        data.unlink()
+    if external_data:
+        onnx.save(proto, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+                  location=data.name, size_threshold=0)
+        os.chmod(data, 0o644)
+    else:
+        onnx.save(proto, str(path))
     os.chmod(path, 0o644)
+    model.float()
 
 
 def parse_args(argv=None):
@@ -170,8 +202,11 @@ def parse_args(argv=None):
                         "file then holds both dtypes. Default: for bf16, the tensors that set "
                         f"locations ({LOCATION_TENSORS!r}); for f16, none. '' keeps none")
     p.add_argument("--no-onnx", action="store_true", help="write only model.safetensors")
-    p.add_argument("--onnx-folded", action="store_true",
-                   help="constant-folded eval-mode ONNX (BatchNorm folded, renamed initializers)")
+    p.add_argument("--onnx-style", choices=sorted(ONNX_STYLES), default="dynamo",
+                   help="how torch exports model.onnx; " + "; ".join(
+                       f"{k}: {v}" for k, v in ONNX_STYLES.items()))
+    p.add_argument("--onnx-external-data", action="store_true",
+                   help="weights in model.onnx.data beside model.onnx")
     p.add_argument("--preprocess-days", metavar="mmvr|none|FILE",
                    help="per-recording-day preprocessing: `mmvr` (RETR's statistics of MMVR's days "
                         "1-9), `none`, or a JSON file {\"DAY\": {\"hor\": {...}, \"ver\": {...}}} "
@@ -204,7 +239,8 @@ def main(argv=None):
         keep_f32 = LOCATION_TENSORS
     save_safetensors(model, out / "model.safetensors", args.dtype, keep_f32 or None)
     if not args.no_onnx:
-        save_onnx(model, out / "model.onnx", folded=args.onnx_folded)
+        save_onnx(model, out / "model.onnx", style=args.onnx_style,
+                  external_data=args.onnx_external_data, half=args.dtype == "f16")
     print(f"wrote {out}")
 
 

@@ -110,7 +110,7 @@ def test_onnx_runtime_matches_pytorch(tmp_path, name):
     cfg = preset(name)
     model = Raptr(cfg).eval()
     random_init(model, 5)
-    save_onnx(model, tmp_path / "m.onnx", batch=1)
+    save_onnx(model, tmp_path / "m.onnx", batch=1, style="torchscript")  # batch 2 below
     hor = torch.randn(2, cfg.num_frames, *cfg.hor_shape)
     ver = torch.randn(2, cfg.num_frames, *cfg.ver_shape)
     with torch.no_grad():

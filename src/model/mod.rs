@@ -93,6 +93,47 @@ impl std::fmt::Debug for Model {
     }
 }
 
+/// The model's layers, loaded from a store.
+struct Layers {
+    backbone: Backbone,
+    input_proj: Vec<InputProj>,
+    hor: ViewGeometry,
+    ver: ViewGeometry,
+    encoder: Encoder,
+    decoder_geometry: DecoderGeometry,
+    pose_decoder: PoseDecoder,
+    joint_decoder: JointDecoder,
+}
+
+impl Layers {
+    /// Every layer of `cfg`, each asking `store` for its tensors.
+    fn load(cfg: &Config, store: &Store) -> Result<Self> {
+        let root = store.root();
+        let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
+        let backbone = Backbone::load(&root.pp("backbone"), cfg)?;
+        let input_proj = [2 * w, 4 * w, 8 * w]
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| InputProj::load(&root.pp("input_proj").pp(i), c, d))
+            .collect::<Result<Vec<_>>>()?;
+        let level_embed: Vec<Vec<f32>> = root.get(&[s, d], "level_embed").to_vec2()?;
+        let hor = ViewGeometry::new(Config::level_shapes(cfg.hor_shape), &level_embed, d)?;
+        let ver = ViewGeometry::new(Config::level_shapes(cfg.ver_shape), &level_embed, d)?;
+        let encoder = Encoder::load(&root.pp("encoder"), cfg, &hor, &ver)?;
+        let decoder_geometry = DecoderGeometry::new(&hor, &ver, root.kernels())?;
+        Ok(Self {
+            backbone,
+            input_proj,
+            hor,
+            ver,
+            encoder,
+            decoder_geometry,
+            pose_decoder: PoseDecoder::load(&root.pp("pose_decoder"), cfg)?,
+            joint_decoder: JointDecoder::load(&root.pp("joint_decoder"), cfg)?,
+        })
+    }
+}
+
 impl Model {
     /// Builds the model from a weight file, checking every tensor against the config: missing,
     /// unexpected and mis-shaped tensors are reported together.
@@ -125,6 +166,14 @@ impl Model {
         )
     }
 
+    /// Every tensor the contract asks of a weight file for `config`, with its shape, in the
+    /// order the model loads them.
+    pub(crate) fn contract_tensors(config: &Config) -> Result<Vec<(String, Vec<usize>)>> {
+        let store = Store::random(1, KernelPath::best());
+        Layers::load(config, &store)?;
+        Ok(store.requests())
+    }
+
     fn build(
         cfg: Config,
         store: Store,
@@ -142,22 +191,17 @@ impl Model {
             )),
             None => None,
         };
-        let root = store.root();
-        let kernels = root.kernels();
-        let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
-        let backbone = Backbone::load(&root.pp("backbone"), &cfg)?;
-        let input_proj = [2 * w, 4 * w, 8 * w]
-            .iter()
-            .enumerate()
-            .map(|(i, &c)| InputProj::load(&root.pp("input_proj").pp(i), c, d))
-            .collect::<Result<Vec<_>>>()?;
-        let level_embed: Vec<Vec<f32>> = root.get(&[s, d], "level_embed").to_vec2()?;
-        let hor = ViewGeometry::new(Config::level_shapes(cfg.hor_shape), &level_embed, d)?;
-        let ver = ViewGeometry::new(Config::level_shapes(cfg.ver_shape), &level_embed, d)?;
-        let encoder = Encoder::load(&root.pp("encoder"), &cfg, &hor, &ver)?;
-        let decoder_geometry = DecoderGeometry::new(&hor, &ver, kernels)?;
-        let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), &cfg)?;
-        let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), &cfg)?;
+        let kernels = store.kernels();
+        let Layers {
+            backbone,
+            input_proj,
+            hor,
+            ver,
+            encoder,
+            decoder_geometry,
+            pose_decoder,
+            joint_decoder,
+        } = Layers::load(&cfg, &store)?;
         store.finish(path).map_err(|e| match e {
             Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
                 problems.push(format!(

@@ -172,13 +172,19 @@ impl Mlp {
     }
 }
 
-/// Loads a bias-free convolution `conv.weight` and folds its eval-mode BatchNorm
-/// `bn.{weight,bias,running_mean,running_var}` into packed weights and a bias.
+/// A convolution without bias followed by an eval-mode BatchNorm, folded into one packed
+/// convolution. A weight file whose convolution already has BatchNorm folded in (an ONNX export
+/// with constant folding) holds the conv's folded `bias` and no BatchNorm: that is used as it is.
 pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<PackedConv> {
     let mut weight: Vec<f32> = conv
         .get(&[g.cout, g.cin, g.kernel, g.kernel], "weight")
         .flatten_all()?
         .to_vec1()?;
+    if conv.has("bias") && !bn.has("weight") {
+        let bias: Vec<f32> = conv.get(&[g.cout], "bias").to_vec1()?;
+        return Ok(PackedConv::new(g, &weight, &bias, conv.kernels())
+            .expect("shapes checked by the store"));
+    }
     let vector = |name| -> Result<Vec<f32>> { Ok(bn.get(&[g.cout], name).to_vec1()?) };
     let (gamma, beta) = (vector("weight")?, vector("bias")?);
     let (mean, var) = (vector("running_mean")?, vector("running_var")?);

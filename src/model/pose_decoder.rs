@@ -9,14 +9,16 @@ use super::nn::{Linear, Mlp};
 use super::pseudo3d::DecoderGeometry;
 use crate::config::Config;
 use crate::error::Result;
-use crate::weights::Scope;
+use crate::weights::{Scope, INITIAL_LOGITS};
 
 /// The pose decoder: N pose queries, one sampling point per joint.
 #[derive(Clone, Debug)]
 pub(crate) struct PoseDecoder {
     query_pos: Tensor,
     query_tgt: Tensor,
-    ref_pose_head: Linear,
+    /// `ref_pose_head(query_pos)`, `[N, 3K]`: the initial references' logits, which depend on
+    /// the weights alone.
+    initial_logits: Tensor,
     pose_head: Mlp,
     class_head: Linear,
     layers: Vec<DecoderLayer>,
@@ -40,10 +42,19 @@ impl PoseDecoder {
         let layers = (0..cfg.pose_layers)
             .map(|i| DecoderLayer::load(&vb.pp("layers").pp(i), cfg, k))
             .collect::<Result<_>>()?;
+        // An ONNX export that folded `ref_pose_head(query_pos)` into a constant holds only the
+        // product (weights/README.md, "Folded forms"); it is used as it is.
+        let initial_logits = if vb.has(INITIAL_LOGITS) && !vb.pp("ref_pose_head").has("weight") {
+            vb.get(&[cfg.num_queries, 3 * k], INITIAL_LOGITS)
+        } else {
+            Linear::load(&vb.pp("ref_pose_head"), d, 3 * k)?
+                .forward(&query_pos.unsqueeze(0)?)?
+                .squeeze(0)?
+        };
         Ok(Self {
             query_pos,
             query_tgt,
-            ref_pose_head: Linear::load(&vb.pp("ref_pose_head"), d, 3 * k)?,
+            initial_logits,
             pose_head: Mlp::load(&vb.pp("pose_head"), &[d, d, d, 3 * k])?,
             class_head: Linear::load(&vb.pp("class_head"), d, 1)?,
             layers,
@@ -70,7 +81,10 @@ impl PoseDecoder {
             .unsqueeze(0)?
             .broadcast_as((b, n, d))?
             .contiguous()?;
-        let reference0 = sigmoid(&self.ref_pose_head.forward(&pos)?)?.reshape((b, n, k, 3))?;
+        let reference0 = sigmoid(&self.initial_logits)?
+            .reshape((1, n, k, 3))?
+            .broadcast_as((b, n, k, 3))?
+            .contiguous()?;
         let mut reference = reference0.clone();
         let mut score_logits = Tensor::zeros((b, n), candle_core::DType::F32, &Device::Cpu)?;
         for (i, layer) in self.layers.iter().enumerate() {

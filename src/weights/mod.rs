@@ -4,7 +4,7 @@
 pub mod onnx;
 
 use std::cell::RefCell;
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Display;
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -15,6 +15,10 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::config::Config;
 use crate::error::{config_of, require_file, Error, Result};
+
+/// The folded form of the pose decoder's `ref_pose_head(query_embed[:, :d])`, `[N, 3K]`, that
+/// an ONNX file may hold instead of `ref_pose_head` (weights/README.md, "Folded forms").
+pub(crate) const INITIAL_LOGITS: &str = "initial_reference_logits";
 
 /// The header metadata key that holds the config JSON.
 pub const CONFIG_KEY: &str = "raptr_config";
@@ -34,6 +38,9 @@ pub struct WeightFile {
     /// Initializers of an ONNX file that mapped to no contract name (listed when a tensor is
     /// missing); empty for safetensors.
     pub unmapped_initializers: Vec<String>,
+    /// Where each tensor of an ONNX file came from (initializer and transform, for `raptr-infer
+    /// inspect`); empty for safetensors, whose tensors carry their names.
+    pub sources: BTreeMap<String, String>,
 }
 
 impl WeightFile {
@@ -129,6 +136,7 @@ impl WeightFile {
             tensors,
             dtypes,
             unmapped_initializers: Vec::new(),
+            sources: BTreeMap::new(),
         })
     }
 }
@@ -145,6 +153,8 @@ pub(crate) struct Store {
     random: Option<RefCell<u64>>,
     used: RefCell<BTreeSet<String>>,
     problems: RefCell<Vec<String>>,
+    /// Every tensor asked for, in order, with its shape.
+    requests: RefCell<Vec<(String, Vec<usize>)>>,
 }
 
 impl Store {
@@ -155,6 +165,7 @@ impl Store {
             random: None,
             used: RefCell::default(),
             problems: RefCell::default(),
+            requests: RefCell::default(),
         }
     }
 
@@ -171,6 +182,17 @@ impl Store {
             store: self,
             prefix: String::new(),
         }
+    }
+
+    /// The kernel path the weights are packed for.
+    pub(crate) fn kernels(&self) -> KernelPath {
+        self.kernels
+    }
+
+    /// Every tensor asked for so far, with its shape: the contract's list of tensors for the
+    /// config the model was built from.
+    pub(crate) fn requests(&self) -> Vec<(String, Vec<usize>)> {
+        self.requests.borrow().clone()
     }
 
     /// All problems found, unexpected tensors included; `Ok` when there are none.
@@ -222,9 +244,18 @@ impl<'a> Scope<'a> {
         }
     }
 
+    /// Whether the store holds `prefix.name` (never, for random weights).
+    pub(crate) fn has(&self, name: &str) -> bool {
+        self.store.tensors.contains_key(&self.pp(name).prefix)
+    }
+
     /// The tensor `prefix.name`, which must have `shape`.
     pub(crate) fn get(&self, shape: &[usize], name: &str) -> Tensor {
         let full = self.pp(name).prefix;
+        self.store
+            .requests
+            .borrow_mut()
+            .push((full.clone(), shape.to_vec()));
         if let Some(state) = &self.store.random {
             return random_tensor(&full, shape, &mut state.borrow_mut());
         }

@@ -1,0 +1,240 @@
+//! Constants that torch's dynamo exporter (its optimiser, on by default) folds out of weights,
+//! read back where the contract allows it exactly:
+//!
+//! - the encoder's positions, `sine + level_embed[l]` per level: the contract's sine positions
+//!   are subtracted, and what is left must be one vector per level (`level_embed`);
+//! - a decoder's query embedding, sliced into its position and content halves and expanded to
+//!   the batch: the content half is the one whose sum feeds a `LayerNormalization` (the first
+//!   residual), the position half the other (added to every layer's queries);
+//! - the pose decoder's initial references `ref_pose_head(query_pos)`, which depend on weights
+//!   alone: the product cannot be split back into `ref_pose_head`, so it is kept as the folded
+//!   form the pose decoder accepts instead (`pose_decoder.initial_reference_logits`).
+
+use candle_core::{Device, Tensor};
+
+use super::{Resolver, Use};
+use crate::config::Config;
+use crate::model::position::sine_position;
+use crate::weights::INITIAL_LOGITS;
+
+/// Largest spread of `positions - sine` within one level still read as one level embedding:
+/// the rounding of the exporter's sines, about 1e-7 in f32, and 2^-9 (the spacing of f16 values
+/// near 2) in a 16-bit export.
+const LEVEL_SPREAD: f32 = 1e-4;
+const LEVEL_SPREAD_16_BIT: f32 = 2e-3;
+
+impl Resolver<'_, '_> {
+    /// Claims what a folded constant holds; `false` when `u` is not one of the folded forms.
+    /// `sixteen_bit`: the initializer is stored in f16 or bf16.
+    pub(super) fn folded_use(
+        &mut self,
+        init: &str,
+        u: &Use,
+        cfg: &Config,
+        sixteen_bit: bool,
+    ) -> bool {
+        let node = &self.graph.nodes[u.node];
+        if node.op_type != "Add" || u.slot > 1 {
+            return false;
+        }
+        let dims = without_leading_ones(u.value.dims());
+        let scope = self.graph.scope(u.node).to_string();
+        let spread = if sixteen_bit {
+            LEVEL_SPREAD_16_BIT
+        } else {
+            LEVEL_SPREAD
+        };
+        self.level_embed(init, u, &dims, cfg, spread)
+            || self.query_half(init, u, &dims, &scope)
+            || self.initial_logits(init, u, &dims, &scope, cfg)
+    }
+
+    fn level_embed(
+        &mut self,
+        init: &str,
+        u: &Use,
+        dims: &[usize],
+        cfg: &Config,
+        spread: f32,
+    ) -> bool {
+        let d = cfg.d_model;
+        for view in [cfg.hor_shape, cfg.ver_shape] {
+            let levels = Config::level_shapes(view);
+            let tokens: usize = levels.iter().map(|(r, c)| r * c).sum();
+            if dims != [tokens, d] {
+                continue;
+            }
+            let Ok(values) = u.value.flatten_all().and_then(|t| t.to_vec1::<f32>()) else {
+                return false;
+            };
+            let mut embed = Vec::with_capacity(levels.len() * d);
+            let mut start = 0;
+            for &(rows, cols) in &levels {
+                let sine = sine_position(rows, cols, d);
+                let level = &values[start * d..(start + rows * cols) * d];
+                let residual: Vec<f32> = level.iter().zip(&sine).map(|(p, s)| p - s).collect();
+                let mut mean = vec![0f64; d];
+                for token in residual.chunks(d) {
+                    mean.iter_mut()
+                        .zip(token)
+                        .for_each(|(m, &r)| *m += r as f64);
+                }
+                let mean: Vec<f32> = mean
+                    .iter()
+                    .map(|m| (m / (rows * cols) as f64) as f32)
+                    .collect();
+                let constant = residual
+                    .chunks(d)
+                    .all(|t| t.iter().zip(&mean).all(|(a, b)| (a - b).abs() <= spread));
+                if !constant {
+                    return false;
+                }
+                embed.extend_from_slice(&mean);
+                start += rows * cols;
+            }
+            let Ok(t) = Tensor::from_vec(embed, (levels.len(), d), &Device::Cpu) else {
+                return false;
+            };
+            let how = self.how(
+                u,
+                "the folded positions less the contract's sine positions, one vector per level",
+            );
+            // Both views' positions give it; in a 16-bit export they agree to its rounding only.
+            self.claims
+                .claim_within("level_embed".into(), t, init, how, spread.max(super::AGREE));
+            return true;
+        }
+        false
+    }
+
+    fn query_half(&mut self, init: &str, u: &Use, dims: &[usize], scope: &str) -> bool {
+        let Some(value) = one_copy(&u.value, dims) else {
+            return false;
+        };
+        let [n, d] = value.dims() else {
+            return false;
+        };
+        let (n, d) = (*n, *d);
+        let owner = self.wanted.iter().find_map(|(name, shape)| {
+            let m = name.strip_suffix(".query_embed.weight")?;
+            (shape.as_slice() == [n, 2 * d] && scope.starts_with(m)).then(|| m.to_string())
+        });
+        let Some(owner) = owner else {
+            return false;
+        };
+        let node = &self.graph.nodes[u.node];
+        let feeds_norm = node.output.first().is_some_and(|out| {
+            self.graph
+                .readers(out)
+                .iter()
+                .any(|&(r, _)| self.graph.nodes[r].op_type == "LayerNormalization")
+        });
+        let half = usize::from(feeds_norm); // 0: position, 1: content
+        let halves = self.query_halves.entry(owner).or_default();
+        match &halves[half] {
+            Some((old, _)) if !super::same(old, &value) => return false,
+            Some(_) => {}
+            None => halves[half] = Some((value, init.to_string())),
+        }
+        self.claims.used.insert(init.to_string());
+        true
+    }
+
+    fn initial_logits(
+        &mut self,
+        init: &str,
+        u: &Use,
+        dims: &[usize],
+        scope: &str,
+        cfg: &Config,
+    ) -> bool {
+        let k = cfg.num_joints;
+        if dims != [cfg.num_queries, k, 3]
+            || !scope.starts_with("pose_decoder")
+            || self.claims.has("pose_decoder.ref_pose_head.weight")
+        {
+            return false;
+        }
+        let other = &self.graph.nodes[u.node].input[1 - u.slot];
+        if !self.flows_from(other, "pose_decoder.pose_head") {
+            return false;
+        }
+        let Ok(t) = u.value.reshape((cfg.num_queries, 3 * k)) else {
+            return false;
+        };
+        let how = self.how(
+            u,
+            "the initial references' logits ref_pose_head(query_pos), folded by the exporter",
+        );
+        self.claim(format!("pose_decoder.{INITIAL_LOGITS}"), t, init, how);
+        true
+    }
+
+    /// Whether `value` is computed, a few steps back, from a product of a module under `prefix`.
+    fn flows_from(&self, value: &str, prefix: &str) -> bool {
+        let mut frontier = vec![value.to_string()];
+        for _ in 0..8 {
+            let mut next = Vec::new();
+            for v in &frontier {
+                let Some(p) = self.graph.producer(v) else {
+                    continue;
+                };
+                if let Some(super::Target::Linear(m)) = self.targets.get(&p) {
+                    if m.starts_with(prefix) {
+                        return true;
+                    }
+                }
+                next.extend(self.graph.nodes[p].input.iter().cloned());
+            }
+            frontier = next;
+        }
+        false
+    }
+
+    /// The query embeddings found as two halves, joined `[position | content]`.
+    pub(super) fn assemble_query_embeddings(&mut self) {
+        for (owner, halves) in std::mem::take(&mut self.query_halves) {
+            match halves {
+                [Some((pos, pi)), Some((tgt, ti))] => match Tensor::cat(&[&pos, &tgt], 1) {
+                    Ok(t) => self.claims.claim(
+                        format!("{owner}.query_embed.weight"),
+                        t,
+                        &format!("{pi}, {ti}"),
+                        "its position and content halves, told apart by their data flow".into(),
+                    ),
+                    Err(e) => self.err.push(format!("{owner}.query_embed.weight: {e}")),
+                },
+                [pos, tgt] => self.err.push(format!(
+                    "{owner}.query_embed.weight: found its {} half only ({})",
+                    if pos.is_some() { "position" } else { "content" },
+                    pos.or(tgt).map(|(_, i)| i).unwrap_or_default()
+                )),
+            }
+        }
+    }
+}
+
+/// `dims` without leading 1s (a batch of one), keeping at least one.
+fn without_leading_ones(dims: &[usize]) -> Vec<usize> {
+    let first = dims
+        .iter()
+        .position(|&d| d != 1)
+        .unwrap_or(dims.len().saturating_sub(1));
+    dims[first..].to_vec()
+}
+
+/// A `[n, d]` tensor from `value` of `dims` `[n, d]`, or `[copies, n, d]` whose copies (an
+/// expansion to the batch) are all equal.
+fn one_copy(value: &Tensor, dims: &[usize]) -> Option<Tensor> {
+    let value = value.reshape(dims).ok()?;
+    match *dims {
+        [_, _] => Some(value),
+        [copies, _, _] => {
+            let first = value.get(0).ok()?;
+            (1..copies)
+                .all(|c| value.get(c).is_ok_and(|v| super::same(&v, &first)))
+                .then_some(first)
+        }
+        _ => None,
+    }
+}
