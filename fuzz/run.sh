@@ -14,7 +14,7 @@ declare -A seeds=(
     [npz_input]="$repo/weights/bundled/sample-mmvr-00383.npz"
     [safetensors]="$repo/weights/bundled/model.safetensors"
     [raptr_config]="$repo/weights/presets/tiny.json $repo/weights/presets/hiber.json"
-    [onnx]="$repo/weights/fixtures/tiny/model-folded.onnx"
+    [onnx]="$repo/weights/fixtures/onnx/ref-torchscript-folded.onnx.gz"
     [json_files]="$repo/weights/fixtures/calib.json"
     [datasets]="$repo/weights/fixtures/mmvr-sample/00383_bbox.npz $repo/weights/fixtures/mmvr-sample/00383_pose.npz"
     [radar]="$repo/weights/radar/iwr1843.json $repo/weights/fixtures/radar/two-lane.json"
@@ -22,7 +22,9 @@ declare -A seeds=(
 for target in ${TARGETS:-npz_input safetensors raptr_config onnx json_files datasets radar}; do
     mkdir -p "corpus/$target"
     for seed in ${seeds[$target]}; do
-        if [ -d "$seed" ]; then cp "$seed"/* "corpus/$target/" 2>/dev/null || true; else cp "$seed" "corpus/$target/"; fi
+        if [ -d "$seed" ]; then cp "$seed"/* "corpus/$target/" 2>/dev/null || true
+        elif [ "${seed%.gz}" != "$seed" ]; then gunzip -c "$seed" > "corpus/$target/$(basename "${seed%.gz}")"
+        else cp "$seed" "corpus/$target/"; fi
     done
     cp "$repo/tests/fuzz_regressions/$target"/* "corpus/$target/" 2>/dev/null || true
     echo "== $target: $seconds s"

@@ -729,39 +729,53 @@ fn world_joints(report: &serde_json::Value) -> Vec<f64> {
         .collect()
 }
 
+#[cfg(feature = "onnx")]
 #[test]
 fn onnx_weights_agree_with_safetensors() {
     let dir = scratch("onnx");
-    let input = dir.join("sample.npz");
-    tiny_input(&input, Some(2));
-    let run_with = |weights: &str| -> serde_json::Value {
+    let input = dir.join("micro.npz");
+    let (hor, ver) = (vec![2, 2, 32, 40], vec![2, 2, 32, 36]);
+    let n = |s: &[u64]| s.iter().product::<u64>() as usize;
+    write_npz(
+        &input,
+        &[
+            ("hor", &hor, Data::F32(values(n(&hor), 1))),
+            ("ver", &ver, Data::F32(values(n(&ver), 2))),
+        ],
+        true,
+    );
+    let run_with = |weights: &Path| -> serde_json::Value {
         let out = dir.join("a.json");
-        let w = repo(&format!("weights/fixtures/tiny/{weights}"));
         let o = run(&[
             input.to_str().unwrap(),
             "--weights",
-            w.to_str().unwrap(),
+            weights.to_str().unwrap(),
             "--threshold",
             "0",
             "-o",
             out.to_str().unwrap(),
         ]);
-        assert!(o.status.success(), "{weights}: {}", stderr(&o));
+        assert!(o.status.success(), "{}: {}", weights.display(), stderr(&o));
         let json = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         std::fs::remove_file(&out).unwrap();
         json
     };
-    let want = world_joints(&run_with("model.safetensors"));
-    assert_eq!(want.len(), 2 * 4 * 5 * 3);
-    for style in ["model.onnx", "model-folded.onnx"] {
-        let got = world_joints(&run_with(style));
+    let want = world_joints(&run_with(
+        &common::fixture_dir("onnx").join("model.safetensors"),
+    ));
+    assert_eq!(want.len(), 2 * 3 * 5 * 3);
+    // torch's default export (dynamo, external data) and TorchScript's folded one.
+    for name in ["ref-dynamo", "ref-torchscript-folded"] {
+        let report = run_with(&common::onnx_export(name, &dir));
+        assert_eq!(report["weights"]["dtypes"], serde_json::json!(["f32"]));
+        let got = world_joints(&report);
         assert_eq!(got.len(), want.len());
         let err = got
             .iter()
             .zip(&want)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
-        assert!(err <= 1e-5, "{style}: world joints differ by {err:.2e} m");
+        assert!(err <= 1e-5, "{name}: world joints differ by {err:.2e} m");
     }
 }
 
@@ -1073,4 +1087,46 @@ fn a_file_of_mixed_dtypes_loads_and_the_header_lists_them() {
     let json: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     validate_schema(&json);
     assert_eq!(json["weights"]["dtypes"], serde_json::json!(["f32", "f16"]));
+}
+
+/// `inspect` shows where each tensor of an ONNX export came from, and says why one that does
+/// not load is refused.
+#[cfg(feature = "onnx")]
+#[test]
+fn inspect_shows_the_onnx_mapping_and_the_refusals() {
+    let dir = scratch("inspect");
+    let folded = common::onnx_export("ref-torchscript-folded", &dir);
+    let o = run(&["inspect", folded.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8(o.stdout).unwrap();
+    for want in [
+        "stored dtypes: f32",
+        "backbone.conv1.bias [2] <- onnx::",
+        "BatchNorm folded in",
+        "pose_decoder.layers.0.self_attn.in_proj_weight [96, 32] <- onnx::MatMul_",
+        "told apart by their data flow",
+        "loads: yes",
+    ] {
+        assert!(text.contains(want), "no {want:?} in\n{text}");
+    }
+    let safetensors = common::fixture_dir("onnx").join("model.safetensors");
+    let o = run(&["inspect", safetensors.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("level_embed [3, 32]\n"));
+    // An export missing a tensor: the mapping is shown, then the refusal, exit 2.
+    let mut model = candle_onnx::read_file(&folded).unwrap();
+    let graph = model.graph.as_mut().unwrap();
+    graph
+        .initializer
+        .retain(|t| t.name != "encoder.layers.0.norm1.weight");
+    let broken = dir.join("broken.onnx");
+    std::fs::write(&broken, prost::Message::encode_to_vec(&model)).unwrap();
+    let o = run(&["inspect", broken.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("tensors ("));
+    assert!(
+        stderr(&o).contains("missing tensor encoder.layers.0.norm1.weight [32]"),
+        "{}",
+        stderr(&o)
+    );
 }

@@ -1,5 +1,8 @@
-//! ONNX weight import: both export styles give the safetensors model's outputs; broken files
-//! give errors that name the problem.
+//! ONNX weight import: every export style of both PyTorch references gives the safetensors
+//! model's outputs; broken and hostile files give errors that name the problem.
+//!
+//! The exports are `weights/fixtures/onnx/*.onnx.gz` (the `micro` preset, made by
+//! `python weights/make_fixtures.py`), inflated here into a scratch folder.
 
 #![cfg(feature = "onnx")]
 
@@ -7,58 +10,142 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{fixture_dir, golden, max_abs_error, tensor, values};
+use candle_core::{DType, Device, Tensor};
+use common::{fixture_dir, max_abs_error, onnx_export, values};
 use prost::Message;
+use raptr::weights::WeightFile;
 use raptr::Model;
 
-/// Largest joint or score difference allowed between the ONNX- and safetensors-loaded models.
+/// Largest joint or score difference allowed between an f32 export and the safetensors model
+/// (and between an f16 export whose weights keep their names and the f16-rounded model).
 const TOL: f64 = 1e-5;
 
-fn outputs(model: &Model) -> (Vec<f64>, Vec<f64>) {
-    let g = golden("tiny");
-    let out = model
-        .forward(&tensor(&g["pre.hor"]), &tensor(&g["pre.ver"]))
-        .unwrap();
+/// The same for the dynamo exporter's f16 export: its optimiser folds the positions plus level
+/// embeddings into one f16 constant, so `level_embed` comes back to within f16 rounding
+/// (the `level_embed` read back differs from the f16 weights by up to 2^-10 of its values).
+const TOL_FOLDED_F16: f64 = 2e-3;
+
+/// Every export, with the tolerance it is held to and whether its weights are f16.
+const EXPORTS: [(&str, f64, bool); 8] = [
+    ("ref-dynamo", TOL, false),
+    ("ref-dynamo-unoptimized", TOL, false),
+    ("ref-torchscript", TOL, false),
+    ("ref-torchscript-folded", TOL, false),
+    ("ref-torchscript-f16", TOL, true),
+    ("ref-dynamo-f16", TOL_FOLDED_F16, true),
+    ("alt-dynamo", TOL, false),
+    ("alt-torchscript-folded", TOL, false),
+];
+
+fn scratch() -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("raptr-onnx-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// An export inflated into the scratch folder.
+fn export(name: &str) -> PathBuf {
+    onnx_export(name, &scratch())
+}
+
+/// Deterministic heatmaps of the micro preset's shapes, batch 2.
+fn inputs(model: &Model) -> (Tensor, Tensor) {
+    let cfg = model.config();
+    let map = |shape: [usize; 2], phase: f32| {
+        let dims = (2, cfg.num_frames, shape[0], shape[1]);
+        let n = dims.0 * dims.1 * dims.2 * dims.3;
+        let data: Vec<f32> = (0..n)
+            .map(|i| (i as f32 * 0.37 + phase).sin() * 1.5)
+            .collect();
+        Tensor::from_vec(data, dims, &Device::Cpu).unwrap()
+    };
+    (map(cfg.hor_shape, 0.0), map(cfg.ver_shape, 1.0))
+}
+
+fn outputs(model: &Model, hor: &Tensor, ver: &Tensor) -> (Vec<f64>, Vec<f64>) {
+    let out = model.forward(hor, ver).unwrap();
     (values(&out.joints), values(&out.scores))
 }
 
-/// Loads an ONNX file the way embedders do: `Model::load` picks the reader by extension.
-fn load(path: &Path) -> raptr::Result<Model> {
-    Model::load(path)
+/// The micro model from safetensors, its tensors rounded to f16 when `half`.
+fn reference(half: bool) -> Model {
+    let mut wf = WeightFile::read(fixture_dir("onnx").join("model.safetensors")).unwrap();
+    if half {
+        for t in wf.tensors.values_mut() {
+            *t = t
+                .to_dtype(DType::F16)
+                .and_then(|t| t.to_dtype(DType::F32))
+                .unwrap();
+        }
+    }
+    Model::from_weights(wf).unwrap()
 }
 
 #[test]
-fn both_export_styles_match_the_safetensors_model() {
-    let reference = Model::load(fixture_dir("tiny").join("model.safetensors")).unwrap();
-    let (want_joints, want_scores) = outputs(&reference);
-    for file in ["model.onnx", "model-folded.onnx"] {
-        let model = load(&fixture_dir("tiny").join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
-        assert_eq!(
-            model.config(),
-            reference.config(),
-            "{file}: config from metadata_props"
-        );
-        let (joints, scores) = outputs(&model);
-        let (err_j, _) = max_abs_error(&joints, &want_joints);
-        let (err_s, _) = max_abs_error(&scores, &want_scores);
-        assert!(
-            err_j <= TOL && err_s <= TOL,
-            "{file}: joints off by {err_j:.2e}, scores by {err_s:.2e}"
-        );
+fn every_export_style_of_both_references_matches_the_safetensors_model() {
+    for (half, want_dtype) in [(false, DType::F32), (true, DType::F16)] {
+        let reference = reference(half);
+        let (hor, ver) = inputs(&reference);
+        let (want_joints, want_scores) = outputs(&reference, &hor, &ver);
+        for (name, tol, f16) in EXPORTS.iter().filter(|e| e.2 == half) {
+            let path = export(name);
+            let wf = WeightFile::read(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(wf.dtypes, [want_dtype], "{name}: the weights' stored dtype");
+            assert_eq!(
+                &wf.config,
+                reference.config(),
+                "{name}: config from metadata_props"
+            );
+            assert!(!wf.sources.is_empty(), "{name}: no provenance recorded");
+            let model = Model::from_weights(wf).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let (joints, scores) = outputs(&model, &hor, &ver);
+            let (err_j, _) = max_abs_error(&joints, &want_joints);
+            let (err_s, _) = max_abs_error(&scores, &want_scores);
+            assert!(
+                err_j <= *tol && err_s <= *tol,
+                "{name} (f16: {f16}): joints off by {err_j:.2e}, scores by {err_s:.2e} (tolerance {tol:.0e})"
+            );
+        }
     }
 }
 
-fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("raptr-onnx-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+#[test]
+fn folded_forms_are_read_back_not_made_up() {
+    // TorchScript's constant folding puts BatchNorm into the convolutions: the convolution's
+    // folded bias is used, and no BatchNorm tensor appears.
+    let folded = WeightFile::read(export("ref-torchscript-folded")).unwrap();
+    assert!(folded.tensors.contains_key("backbone.conv1.bias"));
+    assert!(!folded.tensors.keys().any(|k| k.contains(".bn")));
+    let source = &folded.sources["backbone.conv1.bias"];
+    assert!(source.contains("BatchNorm folded in"), "{source}");
+    // q, k and v blocks are told apart by data flow.
+    let source = &folded.sources["pose_decoder.layers.0.self_attn.in_proj_weight"];
+    assert!(source.contains("told apart by their data flow"), "{source}");
+
+    // The dynamo optimiser folds what depends on weights alone; what cannot be split back
+    // (ref_pose_head applied to the query positions) is kept as its product.
+    let dynamo = WeightFile::read(export("ref-dynamo")).unwrap();
+    assert!(dynamo.sources["level_embed"].contains("less the contract's sine positions"));
+    assert!(dynamo
+        .tensors
+        .contains_key("pose_decoder.initial_reference_logits"));
+    assert!(!dynamo
+        .tensors
+        .contains_key("pose_decoder.ref_pose_head.weight"));
+    // The second reference writes the pose decoder's self-attention out, and the optimiser
+    // folds the whole first self-attention into its result.
+    let alt = WeightFile::read(export("alt-dynamo")).unwrap();
+    assert!(alt
+        .tensors
+        .contains_key("pose_decoder.layers.0.self_attn_residual"));
+    assert!(alt.tensors.contains_key("pose_decoder.query_pos"));
 }
 
-/// Writes a copy of the folded fixture after `edit`.
+/// Writes a copy of the folded TorchScript fixture after `edit`.
 fn edited(name: &str, edit: impl FnOnce(&mut candle_onnx::onnx::ModelProto)) -> PathBuf {
-    let mut model = candle_onnx::read_file(fixture_dir("tiny").join("model-folded.onnx")).unwrap();
+    let mut model = candle_onnx::read_file(export("ref-torchscript-folded")).unwrap();
     edit(&mut model);
-    let path = temp(name);
+    let path = scratch().join(name);
     std::fs::write(&path, model.encode_to_vec()).unwrap();
     path
 }
@@ -73,7 +160,7 @@ fn initializer(
 }
 
 fn err(path: &Path) -> String {
-    load(path)
+    Model::load(path)
         .err()
         .map(|e| e.to_string())
         .unwrap_or_else(|| panic!("{} loaded", path.display()))
@@ -81,8 +168,8 @@ fn err(path: &Path) -> String {
 
 #[test]
 fn broken_onnx_files_are_errors() {
-    let bytes = std::fs::read(fixture_dir("tiny").join("model.onnx")).unwrap();
-    let truncated = temp("truncated.onnx");
+    let bytes = std::fs::read(export("ref-torchscript")).unwrap();
+    let truncated = scratch().join("truncated.onnx");
     std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
     assert!(
         err(&truncated).contains("not an ONNX (protobuf) model"),
@@ -90,7 +177,7 @@ fn broken_onnx_files_are_errors() {
         err(&truncated)
     );
 
-    let text = temp("text.onnx");
+    let text = scratch().join("text.onnx");
     std::fs::write(&text, "this is not protobuf at all, just words\n").unwrap();
     assert!(
         err(&text).contains("not an ONNX (protobuf) model"),
@@ -121,7 +208,7 @@ fn broken_onnx_files_are_errors() {
     );
 
     let short = edited("short.onnx", |m| {
-        initializer(m, |t| t.name == "level_embed" || t.dims == [1, 3, 32])
+        initializer(m, |t| t.name == "encoder.layers.0.norm1.weight")
             .raw_data
             .truncate(8);
     });
@@ -131,13 +218,63 @@ fn broken_onnx_files_are_errors() {
         err(&short)
     );
 
+    let huge = edited("huge.onnx", |m| {
+        initializer(m, |t| t.name == "encoder.layers.0.norm1.weight").dims = vec![1 << 40, 1 << 40];
+    });
+    assert!(err(&huge).contains("dims overflow"), "{}", err(&huge));
+
     let no_config = edited("no-config.onnx", |m| m.metadata_props.clear());
     assert!(err(&no_config).contains("no config"), "{}", err(&no_config));
     // ... unless a sidecar JSON sits next to the file.
-    let cfg = Model::load(fixture_dir("tiny").join("model.safetensors"))
-        .unwrap()
-        .config()
-        .to_json();
+    let cfg = reference(false).config().to_json();
     std::fs::write(no_config.with_extension("json"), cfg).unwrap();
-    assert!(load(&no_config).is_ok());
+    assert!(Model::load(&no_config).is_ok());
+
+    let hostile = edited("hostile-config.onnx", |m| {
+        let entry = m
+            .metadata_props
+            .iter_mut()
+            .find(|e| e.key == "raptr_config")
+            .unwrap();
+        let mut cfg: serde_json::Value = serde_json::from_str(&entry.value).unwrap();
+        cfg["num_queries"] = 1_000_000_000u64.into();
+        entry.value = cfg.to_string();
+    });
+    let e = err(&hostile);
+    assert!(e.contains("`num_queries` is 1000000000, more than"), "{e}");
+}
+
+#[test]
+fn external_data_stays_in_the_models_folder() {
+    let model = export("ref-dynamo");
+    let data = PathBuf::from(format!("{}.data", model.display()));
+    let with_location = |name: &str, location: &str| -> PathBuf {
+        let mut m = candle_onnx::read_file(&model).unwrap();
+        for t in &mut m.graph.as_mut().unwrap().initializer {
+            for e in &mut t.external_data {
+                if e.key == "location" {
+                    e.value = location.to_string();
+                }
+            }
+        }
+        let path = scratch().join(name);
+        std::fs::write(&path, m.encode_to_vec()).unwrap();
+        path
+    };
+    for location in ["../escape.data", "/etc/passwd", "sub/../../x.data"] {
+        let e = err(&with_location("escape.onnx", location));
+        assert!(
+            e.contains("not a plain relative path inside the model's directory"),
+            "{location}: {e}"
+        );
+    }
+    let e = err(&with_location("absent.onnx", "absent.onnx.data"));
+    assert!(e.contains("absent.onnx.data"), "{e}");
+    // A data file cut short is an error naming the bytes, not a read past its end.
+    let short = scratch().join("short-data.onnx");
+    std::fs::copy(&model, &short).unwrap();
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(scratch().join("short.data"), &bytes[..bytes.len() / 2]).unwrap();
+    let e = err(&with_location("short-data.onnx", "short.data"));
+    assert!(e.contains("past its end"), "{e}");
 }

@@ -7,12 +7,16 @@ like MMVR's, K=17, two layers everywhere, log preprocessing and NaN in the input
 
 - `model.safetensors` (f32): seeded random weights (`export.random_init`) with the config in the
   header (the Rust tests derive the f16 and bf16 files from it);
-- `model.onnx` and `model-folded.onnx` (tiny only, to keep the fixtures small): the whole forward
-  pass, with parameter names preserved, and as torch's constant-folded eval-mode export;
 - `golden.npz`: raw inputs and every stage of the reference forward pass, computed in float64 from
   the f32 weights: backbone levels, projected levels, positions, encoder memory after each layer,
   pose-decoder references, scores and view-mask logits after each layer, joint-decoder joints after
   each layer, and the final joints in radar, world and image coordinates.
+
+and in `weights/fixtures/onnx/`, for the ONNX import (`tests/onnx.rs`), the `micro` preset's
+`model.safetensors` and its exports by both references (`raptr_ref.Raptr` and the differently
+written `raptr_ref_alt.RaptrAlt`, same weights), gzipped (`NAME.onnx.gz`, external data in
+`NAME.onnx.data.gz`): see `ONNX_FIXTURES`. TorchScript's `training=PRESERVE` export of the eval-mode
+model is checked to be byte-identical to its `EVAL` export, so the latter stands for both.
 
 The script checks what the fixtures must exercise (all four view-mask patterns, sampling points
 outside the maps, no mask logit or score within a hair of its threshold) and fails otherwise.
@@ -32,10 +36,24 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from export import random_init, save_onnx, save_safetensors  # noqa: E402
 from raptr_ref import Raptr, preprocess, preset  # noqa: E402
+from raptr_ref_alt import RaptrAlt  # noqa: E402
 from calibration import Calibration  # noqa: E402
 
-# preset -> (seed, whether to commit an ONNX export). f16/bf16 files are made by the tests.
-FIXTURES = {"tiny": (1, True), "mmvr-small": (3, False)}
+# preset -> seed. f16/bf16 files are made by the tests.
+FIXTURES = {"tiny": 1, "mmvr-small": 3}
+
+# The ONNX exports of the micro preset: file name -> (reference, style, options of save_onnx).
+ONNX_FIXTURES = {
+    "ref-dynamo": ("ref", "dynamo", {"external_data": True}),  # torch's defaults
+    "ref-dynamo-unoptimized": ("ref", "dynamo-unoptimized", {}),
+    "ref-torchscript": ("ref", "torchscript", {}),
+    "ref-torchscript-folded": ("ref", "torchscript-folded", {}),
+    "ref-torchscript-f16": ("ref", "torchscript", {"half": True}),
+    "ref-dynamo-f16": ("ref", "dynamo", {"half": True}),
+    "alt-dynamo": ("alt", "dynamo", {}),
+    "alt-torchscript-folded": ("alt", "torchscript-folded", {}),
+}
+ONNX_SEED = 2
 BATCH = 2
 MARGIN = 1e-4
 
@@ -86,7 +104,7 @@ def outside_fraction(model: Raptr, stages: dict) -> float:
 
 def main() -> None:
     calib = Calibration.load(HERE / "fixtures" / "calib.json")
-    for name, (seed, with_onnx) in FIXTURES.items():
+    for name, seed in FIXTURES.items():
         cfg = preset(name)
         out = HERE / "fixtures" / name
         out.mkdir(parents=True, exist_ok=True)
@@ -96,9 +114,6 @@ def main() -> None:
             # Weights are rounded to f32 first: the f32 file is the model.
             model.float()
             save_safetensors(model, out / "model.safetensors", "f32")
-            if with_onnx:
-                save_onnx(model, out / "model.onnx")
-                save_onnx(model, out / "model-folded.onnx", folded=True)
             hor, ver = make_inputs(cfg, seed)
             model.double()
             hor64 = preprocess(hor.double(), cfg.preprocess["hor"])
@@ -118,6 +133,55 @@ def main() -> None:
         arrays.update({k: v.detach().numpy() for k, v in stages.items()})
         np.savez_compressed(out / "golden.npz", **arrays)
         print(f"{name}: {len(arrays)} arrays, encoder points outside the maps: {frac:.0%}")
+    make_onnx_fixtures(HERE / "fixtures" / "onnx")
+
+
+def gzip_file(path: Path) -> None:
+    """`path` -> `path.gz` (no timestamp: reruns give the same bytes), removing `path`."""
+    import gzip
+
+    with open(path, "rb") as src, open(f"{path}.gz", "wb") as raw:
+        with gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=9, mtime=0, filename="") as dst:
+            dst.write(src.read())
+    path.unlink()
+
+
+def make_onnx_fixtures(out: Path) -> None:
+    """The micro preset's safetensors file and `ONNX_FIXTURES`, after checking that both
+    references compute the same outputs from the same weights."""
+    import tempfile
+
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("*.gz"):
+        old.unlink()
+    cfg = preset("micro")
+    ref = Raptr(cfg).eval()
+    random_init(ref, ONNX_SEED)
+    ref.float()
+    alt = RaptrAlt(cfg).eval()
+    alt.load_state_dict(ref.state_dict(), strict=True)
+    save_safetensors(ref, out / "model.safetensors", "f32")
+    hor, ver = make_inputs(cfg, ONNX_SEED)
+    with torch.no_grad():
+        (j_ref, s_ref), (j_alt, s_alt) = ref(hor, ver), alt(hor, ver)
+    gap = max((j_ref - j_alt).abs().max().item(), (s_ref - s_alt).abs().max().item())
+    if gap > 1e-5:
+        raise SystemExit(f"raptr_ref_alt differs from raptr_ref by {gap:.2e}")
+    models = {"ref": ref, "alt": alt}
+    for name, (which, style, options) in ONNX_FIXTURES.items():
+        path = out / f"{name}.onnx"
+        save_onnx(models[which], path, style=style, **options)
+        models[which].float()
+        gzip_file(path)
+        if Path(f"{path}.data").exists():
+            gzip_file(Path(f"{path}.data"))
+    with tempfile.TemporaryDirectory() as tmp:
+        eval_, preserve = Path(tmp) / "eval.onnx", Path(tmp) / "preserve.onnx"
+        save_onnx(ref, eval_, style="torchscript")
+        save_onnx(ref, preserve, style="torchscript-preserve")
+        if eval_.read_bytes() != preserve.read_bytes():
+            raise SystemExit("the PRESERVE export differs from the EVAL one: commit it as well")
+    print(f"onnx: micro preset, {len(ONNX_FIXTURES)} exports; references agree to {gap:.1e}")
 
 
 if __name__ == "__main__":

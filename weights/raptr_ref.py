@@ -102,7 +102,7 @@ def mmvr_preprocess_days() -> dict:
 
 
 def preset(name: str) -> RaptrConfig:
-    """The presets of contract section 1, plus two small ones for fixtures."""
+    """The presets of contract section 1, plus small ones for fixtures and the demo."""
     common = dict(num_frames=4, backbone_width=64, d_model=128, ffn_dim=1024, num_heads=8,
                   num_levels=3, enc_layers=3, pose_layers=2, joint_layers=3, num_queries=10,
                   enc_points=4, joint_points=4, view_selection=True)
@@ -128,13 +128,21 @@ def preset(name: str) -> RaptrConfig:
                            joint_names=["head", "left_hand", "right_hand", "left_foot", "right_foot"],
                            enc_layers=1, pose_layers=1, joint_layers=1,
                            **{**small, "backbone_width": 6})
+    if name == "micro":
+        # The ONNX import fixtures: every block, two pose-decoder layers, small (32 rows: the
+        # coarsest level keeps 2 cells, which GroupNorm needs at batch 1).
+        return RaptrConfig(hor_shape=[32, 40], ver_shape=[32, 36], num_joints=5,
+                           joint_names=["head", "left_hand", "right_hand", "left_foot", "right_foot"],
+                           enc_layers=1, pose_layers=2, joint_layers=1,
+                           **{**small, "num_frames": 2, "backbone_width": 2, "ffn_dim": 32,
+                              "num_queries": 3})
     if name == "mmvr-small":
         pre = {"hor": {"log": True, "nan_fill": 1.5, "mean": 0.8, "std": 0.6},
                "ver": {"log": True, "nan_fill": 0.5, "mean": 0.7, "std": 0.5}}
         return RaptrConfig(hor_shape=[64, 32], ver_shape=[64, 32], num_joints=17,
                            joint_names=COCO17, enc_layers=2, pose_layers=2, joint_layers=2,
                            preprocess=pre, **{**small, "backbone_width": 4})
-    raise ValueError(f"unknown preset {name!r}; known: tiny, mmvr-small, mmvr-demo, mmvr, hiber")
+    raise ValueError(f"unknown preset {name!r}; known: tiny, micro, mmvr-small, mmvr-demo, mmvr, hiber")
 
 
 def inverse_sigmoid(x: torch.Tensor) -> torch.Tensor:

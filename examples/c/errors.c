@@ -32,9 +32,12 @@ int main(void) {
     CHECK(raptr_model_load(calibration, calibration, 0, &model) == RAPTR_BAD_WEIGHTS);
     CHECK(raptr_model_load(weights, weights, 0, &model) == RAPTR_BAD_CALIBRATION);
     /* The default build has no ONNX reader (the `onnx` feature): an .onnx file says so. */
-    CHECK(raptr_model_load("weights/fixtures/tiny/model.onnx", calibration, 0, &model) ==
-          RAPTR_BAD_WEIGHTS);
+    const char *onnx = "target/raptr-errors-example.onnx";
+    FILE *f = fopen(onnx, "w");
+    CHECK(f != NULL && fputs("not read", f) >= 0 && fclose(f) == 0);
+    CHECK(raptr_model_load(onnx, calibration, 0, &model) == RAPTR_BAD_WEIGHTS);
     CHECK(strstr(raptr_last_error(), "no ONNX support") != NULL);
+    remove(onnx);
     CHECK(raptr_model_load(weights, calibration, 0, NULL) == RAPTR_NULL_ARGUMENT);
 
     CHECK(raptr_model_load(weights, calibration, 2, &model) == RAPTR_OK); /* its own 2 workers */

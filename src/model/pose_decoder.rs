@@ -4,7 +4,7 @@
 use candle_core::{Device, Tensor};
 use candle_nn::ops::sigmoid;
 
-use super::decoder_layer::{refine, split_queries, DecoderLayer, LayerOutput};
+use super::decoder_layer::{refine, DecoderStack, LayerOutput};
 use super::nn::{Linear, Mlp};
 use super::pseudo3d::DecoderGeometry;
 use crate::config::Config;
@@ -14,14 +14,12 @@ use crate::weights::{Scope, INITIAL_LOGITS};
 /// The pose decoder: N pose queries, one sampling point per joint.
 #[derive(Clone, Debug)]
 pub(crate) struct PoseDecoder {
-    query_pos: Tensor,
-    query_tgt: Tensor,
+    stack: DecoderStack,
     /// `ref_pose_head(query_pos)`, `[N, 3K]`: the initial references' logits, which depend on
     /// the weights alone.
     initial_logits: Tensor,
     pose_head: Mlp,
     class_head: Linear,
-    layers: Vec<DecoderLayer>,
     joints: usize,
 }
 
@@ -38,26 +36,21 @@ pub(crate) struct Poses {
 impl PoseDecoder {
     pub(crate) fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
         let (d, k) = (cfg.d_model, cfg.num_joints);
-        let (query_pos, query_tgt) = split_queries(vb, cfg.num_queries, d)?;
-        let layers = (0..cfg.pose_layers)
-            .map(|i| DecoderLayer::load(&vb.pp("layers").pp(i), cfg, k))
-            .collect::<Result<_>>()?;
+        let stack = DecoderStack::load(vb, cfg, cfg.num_queries, cfg.pose_layers, k)?;
         // An ONNX export that folded `ref_pose_head(query_pos)` into a constant holds only the
         // product (weights/README.md, "Folded forms"); it is used as it is.
         let initial_logits = if vb.has(INITIAL_LOGITS) && !vb.pp("ref_pose_head").has("weight") {
             vb.get(&[cfg.num_queries, 3 * k], INITIAL_LOGITS)
         } else {
             Linear::load(&vb.pp("ref_pose_head"), d, 3 * k)?
-                .forward(&query_pos.unsqueeze(0)?)?
+                .forward(&stack.pos.unsqueeze(0)?)?
                 .squeeze(0)?
         };
         Ok(Self {
-            query_pos,
-            query_tgt,
+            stack,
             initial_logits,
             pose_head: Mlp::load(&vb.pp("pose_head"), &[d, d, d, 3 * k])?,
             class_head: Linear::load(&vb.pp("class_head"), d, 1)?,
-            layers,
             joints: k,
         })
     }
@@ -69,42 +62,33 @@ impl PoseDecoder {
         mut record: impl FnMut(LayerOutput),
     ) -> Result<Poses> {
         let b = memory.dim(0)?;
-        let (n, d) = self.query_pos.dims2()?;
-        let k = self.joints;
-        let pos = self
-            .query_pos
-            .unsqueeze(0)?
-            .broadcast_as((b, n, d))?
-            .contiguous()?;
-        let mut tgt = self
-            .query_tgt
-            .unsqueeze(0)?
-            .broadcast_as((b, n, d))?
-            .contiguous()?;
+        let (n, k) = (self.stack.pos.dim(0)?, self.joints);
         let reference0 = sigmoid(&self.initial_logits)?
             .reshape((1, n, k, 3))?
             .broadcast_as((b, n, k, 3))?
             .contiguous()?;
-        let mut reference = reference0.clone();
         let mut score_logits = Tensor::zeros((b, n), candle_core::DType::F32, &Device::Cpu)?;
-        for (i, layer) in self.layers.iter().enumerate() {
-            let (t, mask_logits) = layer.forward(&tgt, &pos, &reference, memory, geom)?;
-            tgt = t;
-            reference = refine(
-                &reference,
-                &self.pose_head.forward(&tgt)?.reshape((b, n, k, 3))?,
-            )?;
-            score_logits = self.class_head.forward(&tgt)?.squeeze(2)?;
-            record(LayerOutput {
-                layer: i,
-                reference: &reference,
-                score: Some(&score_logits),
-                mask_logits: mask_logits.as_ref(),
-            });
-        }
+        let joints = self.stack.forward(
+            b,
+            reference0.clone(),
+            memory,
+            geom,
+            |layer, tgt, reference, mask_logits| {
+                let delta = self.pose_head.forward(tgt)?.reshape((b, n, k, 3))?;
+                let reference = refine(reference, &delta)?;
+                score_logits = self.class_head.forward(tgt)?.squeeze(2)?;
+                record(LayerOutput {
+                    layer,
+                    reference: &reference,
+                    score: Some(&score_logits),
+                    mask_logits: mask_logits.as_ref(),
+                });
+                Ok(reference)
+            },
+        )?;
         Ok(Poses {
             reference0,
-            joints: reference,
+            joints,
             score_logits,
         })
     }

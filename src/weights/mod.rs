@@ -20,6 +20,14 @@ use crate::error::{config_of, require_file, Error, Result};
 /// an ONNX file may hold instead of `ref_pose_head` (weights/README.md, "Folded forms").
 pub(crate) const INITIAL_LOGITS: &str = "initial_reference_logits";
 
+/// The folded form of a decoder's first-layer `tgt + self_attn(tgt + pos, tgt)`, `[n, d]`, under
+/// `layers.0` (weights/README.md, "Folded forms").
+pub(crate) const FIRST_RESIDUAL: &str = "self_attn_residual";
+
+/// A decoder's query positions alone, `[n, d]`, held with [`FIRST_RESIDUAL`] when the export
+/// folded the query embedding's content half away.
+pub(crate) const QUERY_POS: &str = "query_pos";
+
 /// The header metadata key that holds the config JSON.
 pub const CONFIG_KEY: &str = "raptr_config";
 
@@ -56,6 +64,8 @@ impl WeightFile {
         }
         #[cfg(feature = "onnx")]
         return onnx::read_onnx(path, None);
+        #[cfg(not(feature = "onnx"))]
+        require_file(path)?;
         #[cfg(not(feature = "onnx"))]
         Err(Error::Weights {
             path: path.to_path_buf(),

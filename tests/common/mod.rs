@@ -22,6 +22,24 @@ pub fn fixture_dir(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// `weights/fixtures/onnx/NAME.onnx.gz` (and its external data `NAME.onnx.data.gz`, if any),
+/// inflated into `dir`: the path of the model there.
+pub fn onnx_export(name: &str, dir: &std::path::Path) -> PathBuf {
+    use std::io::Read;
+    let inflate = |file: &str| -> Option<PathBuf> {
+        let raw = std::fs::read(fixture_dir("onnx").join(format!("{file}.gz"))).ok()?;
+        let mut bytes = Vec::new();
+        flate2::read::GzDecoder::new(raw.as_slice())
+            .read_to_end(&mut bytes)
+            .unwrap();
+        let out = dir.join(file);
+        std::fs::write(&out, bytes).unwrap();
+        Some(out)
+    };
+    inflate(&format!("{name}.onnx.data"));
+    inflate(&format!("{name}.onnx")).unwrap_or_else(|| panic!("no ONNX fixture {name}"))
+}
+
 /// Every array of a fixture's `golden.npz`, as f64.
 pub fn golden(name: &str) -> BTreeMap<String, ArrayD<f64>> {
     let path = fixture_dir(name).join("golden.npz");

@@ -74,6 +74,9 @@ pub enum Command {
     /// Estimate poses of live frame pairs from standard input or a TCP connection, a JSON line
     /// per frame.
     Stream(crate::stream::StreamArgs),
+    /// Show a weight file (safetensors or ONNX): its config, its tensors and, for ONNX, which
+    /// initializer and transform gave each; exits 2 with every problem if it does not load.
+    Inspect(crate::inspect::InspectArgs),
     /// Turn raw radar captures (TI DCA1000) into the model's input heatmaps (.npz).
     #[cfg(feature = "radar")]
     Heatmaps(crate::radar::HeatmapsArgs),

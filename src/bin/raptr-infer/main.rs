@@ -2,6 +2,7 @@
 
 mod args;
 mod evaluate;
+mod inspect;
 mod output;
 #[cfg(feature = "radar")]
 mod radar;
@@ -95,6 +96,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Some(Command::Eval(args)) => evaluate::eval(args),
         Some(Command::EvalMerge(args)) => evaluate::merge(args),
         Some(Command::Stream(args)) => stream::stream(args),
+        Some(Command::Inspect(args)) => inspect::inspect(args),
         #[cfg(feature = "radar")]
         Some(Command::Heatmaps(args)) => radar::heatmaps(args),
         #[cfg(feature = "radar")]

@@ -13,6 +13,9 @@ use candle_onnx::onnx::{GraphProto, NodeProto, StringStringEntryProto, TensorPro
 /// loop.
 const MAX_DEPTH: usize = 24;
 
+/// The most uses followed from one initializer (a bound for hostile graphs that fan out).
+const MAX_USES: usize = 4096;
+
 /// Integer constants longer than this are not shapes or axes.
 const MAX_INT_CONSTANT: usize = 64;
 
@@ -120,12 +123,10 @@ impl<'g> Graph<'g> {
         depth: usize,
         out: &mut Vec<Use>,
     ) {
-        for &(node, slot) in self
-            .readers
-            .get(name)
-            .map(Vec::as_slice)
-            .unwrap_or_default()
-        {
+        for &(node, slot) in self.readers(name) {
+            if out.len() >= MAX_USES {
+                return;
+            }
             let n = &self.nodes[node];
             let next = if slot == 0 && depth < MAX_DEPTH {
                 self.apply_layout(n, value)

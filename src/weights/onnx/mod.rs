@@ -49,7 +49,8 @@ pub fn read_onnx(path: impl AsRef<Path>, config: Option<&Path>) -> Result<Weight
     let mut external = ExternalData::new(path);
     let mut initializers = BTreeMap::new();
     let mut dtypes = HashMap::new();
-    let mut problems = Vec::new();
+    // Initializers by problem, so that one bad data file is one message.
+    let mut problems: BTreeMap<String, Vec<&str>> = BTreeMap::new();
     for t in &graph.initializer {
         match decode(t, &mut external) {
             Ok(Some((tensor, dtype))) => {
@@ -57,10 +58,20 @@ pub fn read_onnx(path: impl AsRef<Path>, config: Option<&Path>) -> Result<Weight
                 dtypes.insert(t.name.clone(), dtype);
             }
             Ok(None) => {} // integer constants (shapes, indices): not weights
-            Err(p) => problems.push(format!("initializer {}: {p}", t.name)),
+            Err(p) => problems.entry(p).or_default().push(&t.name),
         }
     }
     if !problems.is_empty() {
+        let problems = problems
+            .into_iter()
+            .map(|(problem, names)| match names.as_slice() {
+                [one] => format!("initializer {one}: {problem}"),
+                [first, rest @ ..] => {
+                    format!("initializers {first} and {} more: {problem}", rest.len())
+                }
+                [] => problem,
+            })
+            .collect();
         return Err(Error::Weights {
             path: path.to_path_buf(),
             problems,
@@ -272,7 +283,8 @@ impl ExternalData {
                 .all(|c| matches!(c, Component::Normal(_)))
             {
                 return Err(format!(
-                    "external data {location:?} is not a plain relative path inside the model's                      directory"
+                    "external data {location:?} is not a plain relative path inside the model's \
+                     directory"
                 ));
             }
             let path = self.dir.join(relative);

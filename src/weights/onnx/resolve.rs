@@ -303,7 +303,9 @@ impl Resolver<'_, '_> {
                 }
             }
             ("Mul", slot) if slot < 2 => {
-                let other = &n.input[1 - slot];
+                let Some(other) = n.input.get(1 - slot) else {
+                    return;
+                };
                 let v = flat(&u.value);
                 let m = v
                     .as_ref()
@@ -328,6 +330,9 @@ impl Resolver<'_, '_> {
             return;
         }
         let dims = w.dims().to_vec();
+        if dims.len() != 2 {
+            return;
+        }
         let module = self
             .module(s, "weight", &dims)
             .or_else(|| self.module_of_named_bias(u.node, &dims));
@@ -454,7 +459,7 @@ impl Resolver<'_, '_> {
         if n.op_type != "Add" || u.slot > 1 {
             return;
         }
-        let Some(producer) = self.graph.producer(&n.input[1 - u.slot]) else {
+        let Some(producer) = n.input.get(1 - u.slot).and_then(|i| self.graph.producer(i)) else {
             return;
         };
         let Some(target) = self.targets.get(&producer).cloned() else {

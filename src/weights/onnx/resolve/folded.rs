@@ -15,7 +15,7 @@ use candle_core::{Device, Tensor};
 use super::{Resolver, Use};
 use crate::config::Config;
 use crate::model::position::sine_position;
-use crate::weights::INITIAL_LOGITS;
+use crate::weights::{FIRST_RESIDUAL, INITIAL_LOGITS, QUERY_POS};
 
 /// Largest spread of `positions - sine` within one level still read as one level embedding:
 /// the rounding of the exporter's sines, about 1e-7 in f32, and 2^-9 (the spacing of f16 values
@@ -34,11 +34,14 @@ impl Resolver<'_, '_> {
         sixteen_bit: bool,
     ) -> bool {
         let node = &self.graph.nodes[u.node];
+        let dims = without_leading_ones(u.value.dims());
+        let scope = self.graph.scope(u.node).to_string();
+        if node.op_type == "LayerNormalization" && u.slot == 0 {
+            return self.first_residual(init, u, &dims, &scope);
+        }
         if node.op_type != "Add" || u.slot > 1 {
             return false;
         }
-        let dims = without_leading_ones(u.value.dims());
-        let scope = self.graph.scope(u.node).to_string();
         let spread = if sixteen_bit {
             LEVEL_SPREAD_16_BIT
         } else {
@@ -46,7 +49,7 @@ impl Resolver<'_, '_> {
         };
         self.level_embed(init, u, &dims, cfg, spread)
             || self.query_half(init, u, &dims, &scope)
-            || self.initial_logits(init, u, &dims, &scope, cfg)
+            || self.initial_logits(init, u, &dims, cfg)
     }
 
     fn level_embed(
@@ -107,6 +110,31 @@ impl Resolver<'_, '_> {
         false
     }
 
+    /// A constant entering a decoder's first `norm1`: the first layer's self-attention folded.
+    fn first_residual(&mut self, init: &str, u: &Use, dims: &[usize], scope: &str) -> bool {
+        let Some(owner) = scope.strip_suffix(".layers.0.norm1") else {
+            return false;
+        };
+        let Some(value) = one_copy(&u.value, dims) else {
+            return false;
+        };
+        let wanted = format!("{owner}.layers.0.norm1.weight");
+        if self.wanted.get(&wanted).map(Vec::as_slice) != value.dims().get(1..) {
+            return false;
+        }
+        let how = self.how(
+            u,
+            "the first layer's tgt + self_attn(tgt + pos, tgt), folded by the exporter",
+        );
+        self.claim(
+            format!("{owner}.layers.0.{FIRST_RESIDUAL}"),
+            value,
+            init,
+            how,
+        );
+        true
+    }
+
     fn query_half(&mut self, init: &str, u: &Use, dims: &[usize], scope: &str) -> bool {
         let Some(value) = one_copy(&u.value, dims) else {
             return false;
@@ -115,9 +143,12 @@ impl Resolver<'_, '_> {
             return false;
         };
         let (n, d) = (*n, *d);
+        let downstream = self
+            .module_downstream(u.node)
+            .unwrap_or_else(|| scope.to_string());
         let owner = self.wanted.iter().find_map(|(name, shape)| {
             let m = name.strip_suffix(".query_embed.weight")?;
-            (shape.as_slice() == [n, 2 * d] && scope.starts_with(m)).then(|| m.to_string())
+            (shape.as_slice() == [n, 2 * d] && downstream.starts_with(m)).then(|| m.to_string())
         });
         let Some(owner) = owner else {
             return false;
@@ -140,22 +171,15 @@ impl Resolver<'_, '_> {
         true
     }
 
-    fn initial_logits(
-        &mut self,
-        init: &str,
-        u: &Use,
-        dims: &[usize],
-        scope: &str,
-        cfg: &Config,
-    ) -> bool {
+    /// A constant added to the pose head's first refinement: `σ⁻¹(σ(ref_pose_head(pos)))`.
+    fn initial_logits(&mut self, init: &str, u: &Use, dims: &[usize], cfg: &Config) -> bool {
         let k = cfg.num_joints;
-        if dims != [cfg.num_queries, k, 3]
-            || !scope.starts_with("pose_decoder")
-            || self.claims.has("pose_decoder.ref_pose_head.weight")
-        {
+        if dims != [cfg.num_queries, k, 3] || self.claims.has("pose_decoder.ref_pose_head.weight") {
             return false;
         }
-        let other = &self.graph.nodes[u.node].input[1 - u.slot];
+        let Some(other) = self.graph.nodes[u.node].input.get(1 - u.slot) else {
+            return false;
+        };
         if !self.flows_from(other, "pose_decoder.pose_head") {
             return false;
         }
@@ -173,10 +197,11 @@ impl Resolver<'_, '_> {
     /// Whether `value` is computed, a few steps back, from a product of a module under `prefix`.
     fn flows_from(&self, value: &str, prefix: &str) -> bool {
         let mut frontier = vec![value.to_string()];
+        let mut seen = std::collections::HashSet::new();
         for _ in 0..8 {
             let mut next = Vec::new();
             for v in &frontier {
-                let Some(p) = self.graph.producer(v) else {
+                let Some(p) = self.graph.producer(v).filter(|&p| seen.insert(p)) else {
                     continue;
                 };
                 if let Some(super::Target::Linear(m)) = self.targets.get(&p) {
@@ -204,6 +229,20 @@ impl Resolver<'_, '_> {
                     ),
                     Err(e) => self.err.push(format!("{owner}.query_embed.weight: {e}")),
                 },
+                [Some((pos, pi)), None]
+                    if self
+                        .claims
+                        .has(&format!("{owner}.layers.0.{FIRST_RESIDUAL}")) =>
+                {
+                    self.claims.claim(
+                        format!("{owner}.{QUERY_POS}"),
+                        pos,
+                        &pi,
+                        "the query embedding's position half; the content half was folded into \
+                         the first layer's self-attention"
+                            .into(),
+                    )
+                }
                 [pos, tgt] => self.err.push(format!(
                     "{owner}.query_embed.weight: found its {} half only ({})",
                     if pos.is_some() { "position" } else { "content" },
