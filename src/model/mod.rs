@@ -72,14 +72,7 @@ pub struct Model {
     kernels: KernelPath,
     /// The model's own worker pool (`LoadOptions::threads`), shared by its clones.
     pool: Option<Arc<rayon::ThreadPool>>,
-    backbone: Backbone,
-    input_proj: Vec<InputProj>,
-    hor: ViewGeometry,
-    ver: ViewGeometry,
-    encoder: Encoder,
-    decoder_geometry: DecoderGeometry,
-    pose_decoder: PoseDecoder,
-    joint_decoder: JointDecoder,
+    layers: Layers,
 }
 
 /// The config and how the model runs, never the weights.
@@ -94,6 +87,7 @@ impl std::fmt::Debug for Model {
 }
 
 /// The model's layers, loaded from a store.
+#[derive(Clone)]
 struct Layers {
     backbone: Backbone,
     input_proj: Vec<InputProj>,
@@ -192,16 +186,7 @@ impl Model {
             None => None,
         };
         let kernels = store.kernels();
-        let Layers {
-            backbone,
-            input_proj,
-            hor,
-            ver,
-            encoder,
-            decoder_geometry,
-            pose_decoder,
-            joint_decoder,
-        } = Layers::load(&cfg, &store)?;
+        let layers = Layers::load(&cfg, &store)?;
         store.finish(path).map_err(|e| match e {
             Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
                 problems.push(format!(
@@ -216,14 +201,7 @@ impl Model {
             config: cfg,
             kernels,
             pool,
-            backbone,
-            input_proj,
-            hor,
-            ver,
-            encoder,
-            decoder_geometry,
-            pose_decoder,
-            joint_decoder,
+            layers,
         })
     }
 
@@ -297,10 +275,16 @@ impl Model {
 
     fn backbone_both(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
         if hor.dims() != ver.dims() {
-            return Ok([self.backbone.forward(hor)?, self.backbone.forward(ver)?]);
+            return Ok([
+                self.layers.backbone.forward(hor)?,
+                self.layers.backbone.forward(ver)?,
+            ]);
         }
         let b = hor.dim(0)?;
-        let both = self.backbone.forward(&Tensor::cat(&[hor, ver], 0)?)?;
+        let both = self
+            .layers
+            .backbone
+            .forward(&Tensor::cat(&[hor, ver], 0)?)?;
         let split = |start| {
             both.iter()
                 .map(|l| Ok(l.narrow(0, start, b)?.contiguous()?))
@@ -318,8 +302,9 @@ impl Model {
     /// Stage 3: the pose decoder on the memory; returns `(joints [B, N, K, 3], score logits [B, N])`.
     pub fn decode_poses(&self, memory: &Tensor) -> Result<(Tensor, Tensor)> {
         let poses = self.in_pool(|| {
-            self.pose_decoder
-                .forward(memory, &self.decoder_geometry, |_| {})
+            self.layers
+                .pose_decoder
+                .forward(memory, &self.layers.decoder_geometry, |_| {})
         })?;
         Ok((poses.joints, poses.score_logits))
     }
@@ -327,8 +312,9 @@ impl Model {
     /// Stage 4: the joint decoder refines `poses` `[B, N, K, 3]` against the memory.
     pub fn refine_joints(&self, poses: &Tensor, memory: &Tensor) -> Result<Tensor> {
         self.in_pool(|| {
-            self.joint_decoder
-                .forward(poses, memory, &self.decoder_geometry, |_| {})
+            self.layers
+                .joint_decoder
+                .forward(poses, memory, &self.layers.decoder_geometry, |_| {})
         })
     }
 
@@ -338,12 +324,12 @@ impl Model {
         put: &mut dyn FnMut(String, &Tensor),
     ) -> Result<Tensor> {
         let mut tokens = Vec::with_capacity(2);
-        for ((view, geom), levels) in [("hor", &self.hor), ("ver", &self.ver)]
+        for ((view, geom), levels) in [("hor", &self.layers.hor), ("ver", &self.layers.ver)]
             .into_iter()
             .zip(levels)
         {
             let mut flat = Vec::with_capacity(levels.len());
-            for (s, (c, proj)) in levels.iter().zip(&self.input_proj).enumerate() {
+            for (s, (c, proj)) in levels.iter().zip(&self.layers.input_proj).enumerate() {
                 // Recorded channels first, as the reference's NCHW tensors.
                 put(format!("backbone.{view}.{s}"), &c.permute((0, 3, 1, 2))?);
                 let p = proj.forward(c)?;
@@ -357,11 +343,11 @@ impl Model {
             put(format!("pos.{view}"), &geom.pos);
             tokens.push(Tensor::cat(&flat, 1)?);
         }
-        let (x_hor, x_ver) = self.encoder.forward(
+        let (x_hor, x_ver) = self.layers.encoder.forward(
             tokens[0].clone(),
             tokens[1].clone(),
-            &self.hor,
-            &self.ver,
+            &self.layers.hor,
+            &self.layers.ver,
             |i, h, v| {
                 put(format!("enc.{i}.hor"), h);
                 put(format!("enc.{i}.ver"), v);
@@ -386,22 +372,24 @@ impl Model {
             }
         };
         let memory = self.encode_recorded(&self.backbone_levels(&hor, &ver)?, &mut put)?;
-        let poses =
-            self.pose_decoder
-                .forward(&memory, &self.decoder_geometry, |o: LayerOutput| {
-                    put(format!("pose.{}.ref", o.layer), o.reference);
-                    if let Some(s) = o.score {
-                        put(format!("pose.{}.score", o.layer), s);
-                    }
-                    if let Some(m) = o.mask_logits {
-                        put(format!("pose.{}.mask_logits", o.layer), m);
-                    }
-                })?;
+        let poses = self.layers.pose_decoder.forward(
+            &memory,
+            &self.layers.decoder_geometry,
+            |o: LayerOutput| {
+                put(format!("pose.{}.ref", o.layer), o.reference);
+                if let Some(s) = o.score {
+                    put(format!("pose.{}.score", o.layer), s);
+                }
+                if let Some(m) = o.mask_logits {
+                    put(format!("pose.{}.mask_logits", o.layer), m);
+                }
+            },
+        )?;
         put("pose.ref0".into(), &poses.reference0);
-        let joints = self.joint_decoder.forward(
+        let joints = self.layers.joint_decoder.forward(
             &poses.joints,
             &memory,
-            &self.decoder_geometry,
+            &self.layers.decoder_geometry,
             |o: LayerOutput| {
                 put(format!("joint.{}.joints", o.layer), o.reference);
                 if let Some(m) = o.mask_logits {

@@ -285,41 +285,45 @@ impl<'g> Graph<'g> {
 
     /// Whether `value` is computed from a `Softmax` a few element-wise or layout steps back.
     pub(super) fn comes_from_softmax(&self, value: &str) -> bool {
-        let mut value = value.to_string();
-        for _ in 0..8 {
-            let Some(p) = self.producer(&value) else {
-                return false;
-            };
-            let n = &self.nodes[p];
-            if n.op_type == "Softmax" {
-                return true;
-            }
-            if !PASS_THROUGH.contains(&n.op_type.as_str()) && n.op_type != "Dropout" {
-                return false;
-            }
-            match n.input.first() {
-                Some(i) => value = i.clone(),
-                None => return false,
-            }
-        }
-        false
+        self.comes_from(
+            value,
+            "Softmax",
+            |op| PASS_THROUGH.contains(&op) || op == "Dropout",
+            8,
+        )
     }
 
     /// Whether `value` is the output of an `InstanceNormalization` (through layout operators):
     /// the normalisation step of a GroupNorm.
     pub(super) fn comes_from_instance_norm(&self, value: &str) -> bool {
-        let mut value = value.to_string();
-        for _ in 0..4 {
-            let Some(p) = self.producer(&value) else {
+        self.comes_from(
+            value,
+            "InstanceNormalization",
+            |op| matches!(op, "Reshape" | "Identity" | "Cast"),
+            4,
+        )
+    }
+
+    /// Whether `value` is the output of an `op` node, at most `steps` nodes back through first
+    /// inputs of nodes that `through` accepts.
+    fn comes_from(
+        &self,
+        value: &str,
+        op: &str,
+        through: impl Fn(&str) -> bool,
+        steps: usize,
+    ) -> bool {
+        let mut value = value;
+        for _ in 0..steps {
+            let Some(p) = self.producer(value) else {
                 return false;
             };
             let n = &self.nodes[p];
-            match n.op_type.as_str() {
-                "InstanceNormalization" => return true,
-                "Reshape" | "Identity" | "Cast" => match n.input.first() {
-                    Some(i) => value = i.clone(),
-                    None => return false,
-                },
+            if n.op_type == op {
+                return true;
+            }
+            match n.input.first() {
+                Some(i) if through(&n.op_type) => value = i,
                 _ => return false,
             }
         }

@@ -198,6 +198,27 @@ struct Resolver<'a, 'g> {
 
 const ROLES: [&str; 3] = ["q", "k", "v"];
 
+/// Puts `value` (from `init`) in its `role`'s place; an agreeing copy is fine, another value an
+/// error naming both initializers.
+fn place(
+    parts: &mut [Option<(Tensor, String)>; 3],
+    role: usize,
+    value: Tensor,
+    init: &str,
+) -> Result<(), String> {
+    match &parts[role] {
+        Some((old, old_init)) if !same(old, &value) => Err(format!(
+            "initializers {old_init} and {init} are both its {}",
+            ROLES[role]
+        )),
+        Some(_) => Ok(()),
+        None => {
+            parts[role] = Some((value, init.to_string()));
+            Ok(())
+        }
+    }
+}
+
 impl Resolver<'_, '_> {
     fn wants(&self, name: &str) -> bool {
         self.wanted.contains_key(name)
@@ -367,13 +388,8 @@ impl Resolver<'_, '_> {
             return;
         };
         let parts = self.in_proj.entry(m.to_string()).or_default();
-        match &parts[role] {
-            Some((old, old_init)) if !same(old, &w) => self.err.push(format!(
-                "{m}: initializers {old_init} and {init} are both its {} block",
-                ROLES[role]
-            )),
-            Some(_) => {}
-            None => parts[role] = Some((w, init.to_string())),
+        if let Err(e) = place(parts, role, w, init) {
+            self.err.push(format!("{m}: {e} block"));
         }
         self.targets
             .insert(u.node, Target::InProjPart(m.to_string(), role));
@@ -479,13 +495,8 @@ impl Resolver<'_, '_> {
             }
             Target::InProjPart(m, role) => {
                 let parts = self.in_proj_bias.entry(m.clone()).or_default();
-                match &parts[role] {
-                    Some((old, old_init)) if !same(old, &v) => self.err.push(format!(
-                        "{m}: initializers {old_init} and {init} are both its {} bias",
-                        ROLES[role]
-                    )),
-                    Some(_) => {}
-                    None => parts[role] = Some((v, init.to_string())),
+                if let Err(e) = place(parts, role, v, init) {
+                    self.err.push(format!("{m}: {e} bias"));
                 }
             }
         }
