@@ -224,6 +224,8 @@ fn broken_onnx_files_are_errors() {
     assert!(err(&huge).contains("dims overflow"), "{}", err(&huge));
 
     let no_config = edited("no-config.onnx", |m| m.metadata_props.clear());
+    // (A scratch folder left by an earlier run of the same process id may hold the sidecar.)
+    let _ = std::fs::remove_file(no_config.with_extension("json"));
     assert!(err(&no_config).contains("no config"), "{}", err(&no_config));
     // ... unless a sidecar JSON sits next to the file.
     let cfg = reference(false).config().to_json();
