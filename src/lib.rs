@@ -27,8 +27,11 @@ pub mod synth;
 pub mod weights;
 
 pub use model::position;
+/// ONNX weight import (feature `onnx`).
 #[cfg(feature = "onnx")]
-pub use weights::onnx;
+pub mod onnx {
+    pub use crate::model::read_onnx;
+}
 
 pub use config::{Config, Preprocess};
 pub use coords::Calibration;

@@ -13,7 +13,6 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use common::{fixture_dir, max_abs_error, onnx_export, values};
 use prost::Message;
-use raptr::weights::WeightFile;
 use raptr::Model;
 
 /// Largest joint or score difference allowed between an f32 export and the safetensors model
@@ -69,7 +68,7 @@ fn outputs(model: &Model, hor: &Tensor, ver: &Tensor) -> (Vec<f64>, Vec<f64>) {
 
 /// The micro model from safetensors, its tensors rounded to f16 when `half`.
 fn reference(half: bool) -> Model {
-    let mut wf = WeightFile::read(fixture_dir("onnx").join("model.safetensors")).unwrap();
+    let mut wf = Model::read_weights(fixture_dir("onnx").join("model.safetensors")).unwrap();
     if half {
         for t in wf.tensors.values_mut() {
             *t = t
@@ -89,7 +88,7 @@ fn every_export_style_of_both_references_matches_the_safetensors_model() {
         let (want_joints, want_scores) = outputs(&reference, &hor, &ver);
         for (name, tol, f16) in EXPORTS.iter().filter(|e| e.2 == half) {
             let path = export(name);
-            let wf = WeightFile::read(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let wf = Model::read_weights(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(wf.dtypes, [want_dtype], "{name}: the weights' stored dtype");
             assert_eq!(
                 &wf.config,
@@ -113,7 +112,7 @@ fn every_export_style_of_both_references_matches_the_safetensors_model() {
 fn folded_forms_are_read_back_not_made_up() {
     // TorchScript's constant folding puts BatchNorm into the convolutions: the convolution's
     // folded bias is used, and no BatchNorm tensor appears.
-    let folded = WeightFile::read(export("ref-torchscript-folded")).unwrap();
+    let folded = Model::read_weights(export("ref-torchscript-folded")).unwrap();
     assert!(folded.tensors.contains_key("backbone.conv1.bias"));
     assert!(!folded.tensors.keys().any(|k| k.contains(".bn")));
     let source = &folded.sources["backbone.conv1.bias"];
@@ -124,7 +123,7 @@ fn folded_forms_are_read_back_not_made_up() {
 
     // The dynamo optimiser folds what depends on weights alone; what cannot be split back
     // (ref_pose_head applied to the query positions) is kept as its product.
-    let dynamo = WeightFile::read(export("ref-dynamo")).unwrap();
+    let dynamo = Model::read_weights(export("ref-dynamo")).unwrap();
     assert!(dynamo.sources["level_embed"].contains("less the contract's sine positions"));
     assert!(dynamo
         .tensors
@@ -134,7 +133,7 @@ fn folded_forms_are_read_back_not_made_up() {
         .contains_key("pose_decoder.ref_pose_head.weight"));
     // The second reference writes the pose decoder's self-attention out, and the optimiser
     // folds the whole first self-attention into its result.
-    let alt = WeightFile::read(export("alt-dynamo")).unwrap();
+    let alt = Model::read_weights(export("alt-dynamo")).unwrap();
     assert!(alt
         .tensors
         .contains_key("pose_decoder.layers.0.self_attn_residual"));

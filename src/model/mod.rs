@@ -86,6 +86,34 @@ impl std::fmt::Debug for Model {
     }
 }
 
+/// Reads the weights and config of an ONNX export (`torch.onnx.export`, any style: README.md,
+/// "ONNX"). The config comes from `config` when given, else from the model's `metadata_props`
+/// (`raptr_config`), else from a sidecar `.json` next to the file.
+#[cfg(feature = "onnx")]
+pub fn read_onnx(
+    path: impl AsRef<std::path::Path>,
+    config: Option<&std::path::Path>,
+) -> Result<WeightFile> {
+    crate::weights::onnx::read_onnx(path.as_ref(), config, &ModelContract)
+}
+
+/// The contract as the model defines it: the tensors its layers ask for, its sine positions.
+#[cfg(feature = "onnx")]
+struct ModelContract;
+
+#[cfg(feature = "onnx")]
+impl crate::weights::Contract for ModelContract {
+    fn tensors(&self, config: &Config) -> Result<Vec<(String, Vec<usize>)>> {
+        let store = Store::random(1, KernelPath::best());
+        Layers::load(config, &store)?;
+        Ok(store.requests())
+    }
+
+    fn sine_position(&self, rows: usize, cols: usize, d: usize) -> Vec<f32> {
+        position::sine_position(rows, cols, d)
+    }
+}
+
 /// The model's layers, loaded from a store.
 #[derive(Clone)]
 struct Layers {
@@ -160,12 +188,29 @@ impl Model {
         )
     }
 
-    /// Every tensor the contract asks of a weight file for `config`, with its shape, in the
-    /// order the model loads them.
-    pub(crate) fn contract_tensors(config: &Config) -> Result<Vec<(String, Vec<usize>)>> {
-        let store = Store::random(1, KernelPath::best());
-        Layers::load(config, &store)?;
-        Ok(store.requests())
+    /// Reads a weight file by its extension, without building the model: `.onnx` as ONNX
+    /// ([`read_onnx`], config from its metadata or a sidecar `.json`; needs the `onnx` feature),
+    /// anything else as safetensors.
+    pub fn read_weights(path: impl AsRef<std::path::Path>) -> Result<WeightFile> {
+        let path = path.as_ref();
+        if !path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
+        {
+            return WeightFile::read_safetensors(path);
+        }
+        #[cfg(feature = "onnx")]
+        return read_onnx(path, None);
+        #[cfg(not(feature = "onnx"))]
+        crate::error::require_file(path)?;
+        #[cfg(not(feature = "onnx"))]
+        Err(Error::Weights {
+            path: path.to_path_buf(),
+            problems: vec![
+                "an ONNX file, and this build of raptr has no ONNX support (its `onnx` feature)"
+                    .into(),
+            ],
+        })
     }
 
     fn build(
@@ -206,14 +251,14 @@ impl Model {
     }
 
     /// Reads a weight file (safetensors, or ONNX with the `onnx` feature; see
-    /// [`WeightFile::read`]) and builds the model.
+    /// [`Model::read_weights`]) and builds the model.
     pub fn load(path: impl AsRef<std::path::Path>) -> Result<Self> {
         Self::load_with(path, &LoadOptions::default())
     }
 
     /// [`Model::load`] with the given options.
     pub fn load_with(path: impl AsRef<std::path::Path>, opts: &LoadOptions) -> Result<Self> {
-        Self::from_weights_with(WeightFile::read(path)?, opts)
+        Self::from_weights_with(Self::read_weights(path)?, opts)
     }
 
     /// The model's config.

@@ -1,7 +1,7 @@
 //! Weight files: reading safetensors through memmap2, and a store that checks every tensor.
 
 #[cfg(feature = "onnx")]
-pub mod onnx;
+pub(crate) mod onnx;
 
 use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -28,6 +28,17 @@ pub(crate) const FIRST_RESIDUAL: &str = "self_attn_residual";
 /// folded the query embedding's content half away.
 pub(crate) const QUERY_POS: &str = "query_pos";
 
+/// What reading a weight file needs to know of the model, which the model supplies (so that
+/// this module does not depend on the model's).
+#[cfg(feature = "onnx")]
+pub(crate) trait Contract {
+    /// Every tensor a weight file of `config` holds, with its shape, in the order the model
+    /// loads them.
+    fn tensors(&self, config: &Config) -> Result<Vec<(String, Vec<usize>)>>;
+    /// The contract's sine positions of a `rows x cols` map, `[rows * cols, d]` row-major.
+    fn sine_position(&self, rows: usize, cols: usize, d: usize) -> Vec<f32>;
+}
+
 /// The header metadata key that holds the config JSON.
 pub const CONFIG_KEY: &str = "raptr_config";
 
@@ -52,30 +63,6 @@ pub struct WeightFile {
 }
 
 impl WeightFile {
-    /// Reads a weight file by its extension: `.onnx` as ONNX (config from the model's metadata
-    /// or a sidecar `.json`; needs the `onnx` feature), anything else as safetensors.
-    pub fn read(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        if !path
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
-        {
-            return Self::read_safetensors(path);
-        }
-        #[cfg(feature = "onnx")]
-        return onnx::read_onnx(path, None);
-        #[cfg(not(feature = "onnx"))]
-        require_file(path)?;
-        #[cfg(not(feature = "onnx"))]
-        Err(Error::Weights {
-            path: path.to_path_buf(),
-            problems: vec![
-                "an ONNX file, and this build of raptr has no ONNX support (its `onnx` feature)"
-                    .into(),
-            ],
-        })
-    }
-
     /// Reads a safetensors file (memory-mapped) with the config in its header metadata.
     pub fn read_safetensors(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
@@ -164,6 +151,7 @@ pub(crate) struct Store {
     used: RefCell<BTreeSet<String>>,
     problems: RefCell<Vec<String>>,
     /// Every tensor asked for, in order, with its shape.
+    #[cfg(feature = "onnx")]
     requests: RefCell<Vec<(String, Vec<usize>)>>,
 }
 
@@ -175,6 +163,7 @@ impl Store {
             random: None,
             used: RefCell::default(),
             problems: RefCell::default(),
+            #[cfg(feature = "onnx")]
             requests: RefCell::default(),
         }
     }
@@ -201,6 +190,7 @@ impl Store {
 
     /// Every tensor asked for so far, with its shape: the contract's list of tensors for the
     /// config the model was built from.
+    #[cfg(feature = "onnx")]
     pub(crate) fn requests(&self) -> Vec<(String, Vec<usize>)> {
         self.requests.borrow().clone()
     }
@@ -262,6 +252,7 @@ impl<'a> Scope<'a> {
     /// The tensor `prefix.name`, which must have `shape`.
     pub(crate) fn get(&self, shape: &[usize], name: &str) -> Tensor {
         let full = self.pp(name).prefix;
+        #[cfg(feature = "onnx")]
         self.store
             .requests
             .borrow_mut()

@@ -23,13 +23,16 @@ use candle_onnx::onnx::TensorProto;
 
 use crate::config::Config;
 use crate::error::{config_of, require_file, Error, Result};
-use crate::weights::{WeightFile, CONFIG_KEY};
+use crate::weights::{Contract, WeightFile, CONFIG_KEY};
 
-/// Reads the weights and config of an ONNX model. The config comes from `config` when given,
-/// else from the model's `metadata_props` (`raptr_config`), else from a sidecar `.json` next to
-/// the file.
-pub fn read_onnx(path: impl AsRef<Path>, config: Option<&Path>) -> Result<WeightFile> {
-    let path = path.as_ref();
+/// Reads the weights and config of an ONNX model, resolving the tensors `contract` lists. The
+/// config comes from `config` when given, else from the model's `metadata_props`
+/// (`raptr_config`), else from a sidecar `.json` next to the file.
+pub(crate) fn read_onnx(
+    path: &Path,
+    config: Option<&Path>,
+    contract: &dyn Contract,
+) -> Result<WeightFile> {
     let fail = |problem: String| Error::Weights {
         path: path.to_path_buf(),
         problems: vec![problem],
@@ -77,20 +80,25 @@ pub fn read_onnx(path: impl AsRef<Path>, config: Option<&Path>) -> Result<Weight
             problems,
         });
     }
-    let wanted: HashMap<String, Vec<usize>> = crate::Model::contract_tensors(&config)?
-        .into_iter()
-        .collect();
+    let wanted: HashMap<String, Vec<usize>> = contract.tensors(&config)?.into_iter().collect();
     let sixteen_bit = dtypes
         .iter()
         .filter(|(_, d)| matches!(d, DType::F16 | DType::BF16))
         .map(|(name, _)| name.clone())
         .collect();
     let index = graph::Graph::new(graph, &bytes);
-    let resolved = resolve::resolve(&index, &initializers, &wanted, &config, &sixteen_bit)
-        .map_err(|problems| Error::Weights {
-            path: path.to_path_buf(),
-            problems,
-        })?;
+    let resolved = resolve::resolve(
+        &index,
+        &initializers,
+        &wanted,
+        &config,
+        &sixteen_bit,
+        contract,
+    )
+    .map_err(|problems| Error::Weights {
+        path: path.to_path_buf(),
+        problems,
+    })?;
     let mut used_dtypes: Vec<DType> = Vec::new();
     for d in resolved.used.iter().filter_map(|name| dtypes.get(name)) {
         if !used_dtypes.contains(d) {

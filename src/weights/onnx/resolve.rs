@@ -18,6 +18,7 @@ use candle_core::Tensor;
 
 use super::graph::{Graph, Use};
 use crate::config::Config;
+use crate::weights::Contract;
 
 mod folded;
 
@@ -115,6 +116,7 @@ pub(super) fn resolve(
     wanted: &HashMap<String, Vec<usize>>,
     cfg: &Config,
     sixteen_bit: &BTreeSet<String>,
+    contract: &dyn Contract,
 ) -> Result<Resolved, Vec<String>> {
     let mut claims = Claims::default();
     for (name, t) in initializers {
@@ -135,6 +137,7 @@ pub(super) fn resolve(
         in_proj_bias: BTreeMap::new(),
         query_halves: BTreeMap::new(),
         pending_blocks: Vec::new(),
+        contract,
         err: Vec::new(),
     };
     for (name, uses) in &uses {
@@ -191,6 +194,8 @@ struct Resolver<'a, 'g> {
     in_proj_bias: BTreeMap<String, [Option<(Tensor, String)>; 3]>,
     /// Square linear blocks of unknown module, placed once the out-projections are known.
     pending_blocks: Vec<(String, Use, Tensor)>,
+    /// The model's side of the contract (its sine positions).
+    contract: &'a dyn Contract,
     /// Query embeddings found as halves by module: (position, content).
     query_halves: BTreeMap<String, [Option<(Tensor, String)>; 2]>,
     err: Vec<String>,

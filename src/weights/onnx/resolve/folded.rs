@@ -14,7 +14,6 @@ use candle_core::{Device, Tensor};
 
 use super::{Resolver, Use};
 use crate::config::Config;
-use crate::model::position::sine_position;
 use crate::weights::{FIRST_RESIDUAL, INITIAL_LOGITS, QUERY_POS};
 
 /// Largest spread of `positions - sine` within one level still read as one level embedding:
@@ -73,7 +72,7 @@ impl Resolver<'_, '_> {
             let mut embed = Vec::with_capacity(levels.len() * d);
             let mut start = 0;
             for &(rows, cols) in &levels {
-                let sine = sine_position(rows, cols, d);
+                let sine = self.contract.sine_position(rows, cols, d);
                 let level = &values[start * d..(start + rows * cols) * d];
                 let residual: Vec<f32> = level.iter().zip(&sine).map(|(p, s)| p - s).collect();
                 let mut mean = vec![0f64; d];
