@@ -1,4 +1,4 @@
-//! Coordinates (contract sections 2 and 8): normalised radar `u` in [0,1]³ ↔ metric radar ↔
+//! Coordinates (contract sections 2 and 8): normalised radar `u` in `[0, 1]³` ↔ metric radar ↔
 //! world ↔ camera ↔ image pixels (pinhole with Brown-Conrady distortion, OpenCV order).
 //!
 //! The calibration is JSON (the same file the PyTorch reference reads):

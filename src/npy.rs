@@ -3,7 +3,7 @@
 //!
 //! Reading never trusts a header: a shape whose element count overflows, data larger than the
 //! archive entry or file holds, and (for arrays read whole) more than [`MAX_ARRAY_BYTES`] are
-//! refused before anything of that size is allocated. Entries streamed by [`FloatStream`] are
+//! refused before anything of that size is allocated. Entries streamed (heatmaps) are
 //! checked against their size and CRC-32 as they are read.
 
 use std::fs::File;
@@ -15,7 +15,7 @@ use npyz::{DType, NpyFile, NpyReader, TypeChar, WriterBuilder};
 
 use crate::error::{require_file, Error, Result};
 
-/// The most bytes of one array read whole (heatmaps are streamed by [`FloatStream`], with no
+/// The most bytes of one array read whole (heatmaps are streamed, with no
 /// such cap).
 pub const MAX_ARRAY_BYTES: u64 = 2 << 30;
 
