@@ -217,6 +217,28 @@ fn broken_onnx_files_are_errors() {
         err(&short)
     );
 
+    // A named initializer and one the data flow resolves, both claiming one tensor with other
+    // values: an error naming both, not one silently kept.
+    let collision = edited("collision.onnx", |m| {
+        let graph = m.graph.as_mut().unwrap();
+        let mut duplicate = graph
+            .initializer
+            .iter()
+            .find(|t| t.name == "encoder.layers.0.norm1.weight")
+            .unwrap()
+            .clone();
+        duplicate.name = "encoder.layers.0.linear1.weight".into();
+        duplicate.dims = vec![32, 32];
+        duplicate.raw_data = vec![0; 32 * 32 * 4];
+        graph.initializer.push(duplicate);
+    });
+    let e = err(&collision);
+    assert!(
+        e.contains("encoder.layers.0.linear1.weight: initializers encoder.layers.0.linear1.weight and onnx::")
+            && e.contains("with different values"),
+        "{e}"
+    );
+
     let huge = edited("huge.onnx", |m| {
         initializer(m, |t| t.name == "encoder.layers.0.norm1.weight").dims = vec![1 << 40, 1 << 40];
     });

@@ -216,9 +216,22 @@ impl PackedConv {
         bias: &[f32],
         path: KernelPath,
     ) -> Option<Self> {
+        Self::new_scaled(geometry, weight, None, bias, path)
+    }
+
+    /// [`PackedConv::new`] of `weight` with each output channel `co` multiplied by `scale[co]`
+    /// as it is packed (a BatchNorm folded in without a scaled copy of the weights).
+    pub fn new_scaled(
+        geometry: ConvGeometry,
+        weight: &[f32],
+        scale: Option<&[f32]>,
+        bias: &[f32],
+        path: KernelPath,
+    ) -> Option<Self> {
         let g = geometry;
         let taps = g.kernel * g.kernel;
         let ok = weight.len() == g.cout * g.cin * taps
+            && scale.is_none_or(|s| s.len() == g.cout)
             && bias.len() == g.cout
             && g.kernel > 0
             && g.stride > 0
@@ -243,6 +256,11 @@ impl PackedConv {
                     let row = &mut rows[(tap * g.cin + ci) * block..][..lanes];
                     for (lane, w) in row.iter_mut().enumerate() {
                         *w = src[(lane * g.cin + ci) * taps + tap];
+                    }
+                    if let Some(scale) = scale {
+                        row.iter_mut()
+                            .zip(&scale[first..first + lanes])
+                            .for_each(|(w, s)| *w *= s);
                     }
                 }
             }

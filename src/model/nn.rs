@@ -176,25 +176,27 @@ impl Mlp {
 /// convolution. A weight file whose convolution already has BatchNorm folded in (an ONNX export
 /// with constant folding) holds the conv's folded `bias` and no BatchNorm: that is used as it is.
 pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<PackedConv> {
-    let mut weight: Vec<f32> = conv
-        .get(&[g.cout, g.cin, g.kernel, g.kernel], "weight")
-        .flatten_all()?
-        .to_vec1()?;
+    let weight = conv.get(&[g.cout, g.cin, g.kernel, g.kernel], "weight");
+    let pack = |scale: Option<&[f32]>, bias: &[f32]| {
+        with_host_f32(&weight, |w| {
+            PackedConv::new_scaled(g, w, scale, bias, conv.kernels())
+                .expect("shapes checked by the store")
+        })
+    };
     if conv.has("bias") && !bn.has("weight") {
         let bias: Vec<f32> = conv.get(&[g.cout], "bias").to_vec1()?;
-        return Ok(PackedConv::new(g, &weight, &bias, conv.kernels())
-            .expect("shapes checked by the store"));
+        return pack(None, &bias);
     }
     let vector = |name| -> Result<Vec<f32>> { Ok(bn.get(&[g.cout], name).to_vec1()?) };
     let (gamma, beta) = (vector("weight")?, vector("bias")?);
     let (mean, var) = (vector("running_mean")?, vector("running_var")?);
-    let mut bias = Vec::with_capacity(g.cout);
-    for (co, kernel) in weight.chunks_mut(g.cin * g.kernel * g.kernel).enumerate() {
-        let scale = gamma[co] / (var[co] + NORM_EPS as f32).sqrt();
-        kernel.iter_mut().for_each(|w| *w *= scale);
-        bias.push(beta[co] - mean[co] * scale);
-    }
-    Ok(PackedConv::new(g, &weight, &bias, conv.kernels()).expect("shapes checked by the store"))
+    let scale: Vec<f32> = (0..g.cout)
+        .map(|co| gamma[co] / (var[co] + NORM_EPS as f32).sqrt())
+        .collect();
+    let bias: Vec<f32> = (0..g.cout)
+        .map(|co| beta[co] - mean[co] * scale[co])
+        .collect();
+    pack(Some(&scale), &bias)
 }
 
 /// `nn.MultiheadAttention(d, M, batch_first=True)` without masks or dropout.
