@@ -1,4 +1,5 @@
-//! Model hyper-parameters (contract section 1): the file form and the validated form.
+//! Model hyper-parameters (contract section 1): the `raptr_config` JSON of a weight file,
+//! parsed into [`Config`] and checked against raptr's bounds.
 
 use std::collections::BTreeMap;
 

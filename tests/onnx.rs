@@ -244,6 +244,82 @@ fn broken_onnx_files_are_errors() {
     });
     assert!(err(&huge).contains("dims overflow"), "{}", err(&huge));
 
+    // An initializer without values, whatever its dimensions, is no weight (and no hang).
+    let empty = edited("empty.onnx", |m| {
+        let t = initializer(m, |t| t.name == "encoder.layers.0.norm1.weight");
+        t.dims = vec![1 << 40, 0, 5];
+        t.raw_data.clear();
+    });
+    let e = err(&empty);
+    assert!(
+        e.contains("missing tensor encoder.layers.0.norm1.weight"),
+        "{e}"
+    );
+
+    // Hostile graphs: a value computed twice is refused; a Reshape whose target overflows or
+    // does not hold the values, and an Unsqueeze of a million axes, are not layout steps.
+    let twice = edited("twice.onnx", |m| {
+        let graph = m.graph.as_mut().unwrap();
+        let copy = graph.node[3].clone();
+        graph.node.push(copy);
+    });
+    assert!(err(&twice).contains("computes value"), "{}", err(&twice));
+    for (name, target) in [
+        ("overflow.onnx", vec![-1i64, 1 << 33, 1 << 33]),
+        (
+            "wrapping.onnx",
+            vec![
+                (1 << 32) + 1,
+                (1 << 32) - 1,
+                (1 << 32) + 1,
+                (1 << 32) - 1,
+                32,
+            ],
+        ),
+        ("unsqueeze.onnx", vec![0; 1_000_000]),
+    ] {
+        let hostile = edited(name, |m| {
+            let graph = m.graph.as_mut().unwrap();
+            let op = if name == "unsqueeze.onnx" {
+                "Unsqueeze"
+            } else {
+                "Reshape"
+            };
+            graph.initializer.push(candle_onnx::onnx::TensorProto {
+                name: "hostile_shape".into(),
+                data_type: 7,
+                dims: vec![target.len() as i64],
+                int64_data: target.clone(),
+                ..Default::default()
+            });
+            let mut node = candle_onnx::onnx::NodeProto {
+                op_type: op.into(),
+                name: "/hostile".into(),
+                input: vec![
+                    "encoder.layers.0.norm1.weight".into(),
+                    "hostile_shape".into(),
+                ],
+                output: vec!["hostile_out".into()],
+                ..Default::default()
+            };
+            if op == "Unsqueeze" {
+                node.input.truncate(1);
+                node.attribute.push(candle_onnx::onnx::AttributeProto {
+                    name: "axes".into(),
+                    ints: target.clone(),
+                    ..Default::default()
+                });
+            }
+            graph.node.push(node);
+        });
+        // The norm's scale still resolves through its real use; the model loads.
+        assert!(
+            Model::load(&hostile).is_ok(),
+            "{name}: {:?}",
+            Model::load(&hostile).err()
+        );
+    }
+
     let no_config = edited("no-config.onnx", |m| m.metadata_props.clear());
     // (A scratch folder left by an earlier run of the same process id may hold the sidecar.)
     let _ = std::fs::remove_file(no_config.with_extension("json"));

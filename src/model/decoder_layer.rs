@@ -26,7 +26,7 @@ pub(super) fn refine(reference: &Tensor, delta: &Tensor) -> Result<Tensor> {
 /// Self-attention, pseudo-3D cross-attention and FFN, each with a residual and LayerNorm.
 #[derive(Clone, Debug)]
 pub(super) struct DecoderLayer {
-    /// `None` for a first layer whose self-attention came folded (see [`load_stack`]).
+    /// `None` for a first layer whose self-attention came folded (see [`DecoderStack`]).
     self_attn: Option<MultiheadAttention>,
     norm1: LayerNorm,
     cross_attn: Pseudo3dAttn,

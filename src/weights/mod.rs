@@ -51,8 +51,9 @@ pub struct WeightFile {
     pub config: Config,
     /// Every tensor by contract name, converted to f32.
     pub tensors: HashMap<String, Tensor>,
-    /// The storage dtypes of the file's tensors (f32, f16, bf16), each once, f32 first: a
-    /// half-precision file may keep some tensors in f32 (`weights/export.py --keep-f32`).
+    /// The storage dtypes of the file's tensors (f32, f16, bf16; f64 in an ONNX file), each
+    /// once, widest first: a half-precision file may keep some tensors in f32
+    /// (`weights/export.py --keep-f32`).
     pub dtypes: Vec<DType>,
     /// Initializers of an ONNX file that mapped to no contract name (listed when a tensor is
     /// missing); empty for safetensors.

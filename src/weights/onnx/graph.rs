@@ -13,8 +13,13 @@ use candle_onnx::onnx::{GraphProto, NodeProto, StringStringEntryProto, TensorPro
 /// loop.
 const MAX_DEPTH: usize = 24;
 
-/// The most uses followed from one initializer (a bound for hostile graphs that fan out).
-const MAX_USES: usize = 4096;
+/// The most nodes visited from one initializer, uses and layout steps together: real exports
+/// read a weight a few times (each view once); a bound on the work and the copies of hostile
+/// graphs that fan out.
+const MAX_VISITS: usize = 64;
+
+/// The highest rank a layout step may produce (weights have at most 6 dimensions).
+pub(super) const MAX_RANK: usize = 8;
 
 /// Integer constants longer than this are not shapes or axes.
 const MAX_INT_CONSTANT: usize = 64;
@@ -45,7 +50,7 @@ pub(super) struct Graph<'g> {
 impl<'g> Graph<'g> {
     /// The index of `graph`, whose nodes' metadata (lost by candle-onnx's schema) is read from
     /// `file`, the model's bytes.
-    pub(super) fn new(graph: &'g GraphProto, file: &[u8]) -> Self {
+    pub(super) fn new(graph: &'g GraphProto, file: &[u8]) -> Result<Self, String> {
         let nodes = graph.node.as_slice();
         let metadata = NodeMetadata::of(file);
         let scopes = nodes
@@ -62,8 +67,14 @@ impl<'g> Graph<'g> {
             }
         }
         for (i, n) in nodes.iter().enumerate() {
-            for out in &n.output {
-                producer.entry(out.as_str()).or_insert(i);
+            for out in n.output.iter().filter(|o| !o.is_empty()) {
+                if producer.insert(out.as_str(), i).is_some() {
+                    return Err(format!(
+                        "the graph computes value {out:?} twice (node {}); ONNX values have one \
+                         producer",
+                        n.name
+                    ));
+                }
             }
             for (slot, input) in n.input.iter().enumerate() {
                 if !input.is_empty() {
@@ -76,13 +87,13 @@ impl<'g> Graph<'g> {
                 }
             }
         }
-        Self {
+        Ok(Self {
             nodes,
             scopes,
             producer,
             readers,
             ints,
-        }
+        })
     }
 
     /// The nodes that read `value`, with the input slot.
@@ -111,7 +122,8 @@ impl<'g> Graph<'g> {
     /// Every node that uses the initializer `name` (value `value`), through layout operators.
     pub(super) fn uses(&self, name: &str, value: &Tensor) -> Vec<Use> {
         let mut out = Vec::new();
-        self.follow(name, value, &mut Vec::new(), 0, &mut out);
+        let mut visits = 0;
+        self.follow(name, value, &mut Vec::new(), &mut visits, &mut out);
         out
     }
 
@@ -120,15 +132,16 @@ impl<'g> Graph<'g> {
         name: &str,
         value: &Tensor,
         steps: &mut Vec<String>,
-        depth: usize,
+        visits: &mut usize,
         out: &mut Vec<Use>,
     ) {
         for &(node, slot) in self.readers(name) {
-            if out.len() >= MAX_USES {
+            *visits += 1;
+            if *visits > MAX_VISITS {
                 return;
             }
             let n = &self.nodes[node];
-            let next = if slot == 0 && depth < MAX_DEPTH {
+            let next = if slot == 0 && steps.len() < MAX_DEPTH {
                 self.apply_layout(n, value)
             } else {
                 None
@@ -136,7 +149,7 @@ impl<'g> Graph<'g> {
             match (next, n.output.first()) {
                 (Some((v, step)), Some(output)) => {
                     steps.push(step);
-                    self.follow(output, &v, steps, depth + 1, out);
+                    self.follow(output, &v, steps, visits, out);
                     steps.pop();
                 }
                 _ => out.push(Use {
@@ -158,14 +171,17 @@ impl<'g> Graph<'g> {
             let a = if a < 0 { a + rank } else { a };
             (0..rank).contains(&a).then_some(a as usize)
         };
-        let axes = || -> Option<Vec<i64>> {
-            match n.attribute.iter().find(|a| a.name == "axes") {
-                Some(a) => Some(a.ints.clone()),
-                None => n
-                    .input
-                    .get(1)
-                    .and_then(|i| self.ints(i))
-                    .map(<[i64]>::to_vec),
+        // The axes of `Unsqueeze`/`Squeeze`: the attribute (opset < 13) or a constant input;
+        // `Some(None)` when there are none (Squeeze: every dimension of size 1).
+        let axes = || -> Option<Option<Vec<i64>>> {
+            match (
+                n.attribute.iter().find(|a| a.name == "axes"),
+                n.input.get(1),
+            ) {
+                (Some(a), _) if a.ints.len() <= MAX_RANK => Some(Some(a.ints.clone())),
+                (Some(_), _) => None,
+                (None, Some(i)) if !i.is_empty() => self.ints(i).map(|v| Some(v.to_vec())),
+                (None, _) => Some(None),
             }
         };
         match n.op_type.as_str() {
@@ -202,24 +218,35 @@ impl<'g> Graph<'g> {
                         _ => return None,
                     }
                 }
+                let known = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))?;
                 if let Some(i) = infer {
-                    let known: usize = shape.iter().product();
                     if known == 0 || !count.is_multiple_of(known) {
                         return None;
                     }
                     shape[i] = count / known;
+                } else if known != count {
+                    return None;
+                }
+                if shape.len() > MAX_RANK {
+                    return None;
                 }
                 let v = value.reshape(shape.as_slice()).ok()?;
                 Some((v, format!("Reshape {shape:?}")))
             }
             "Unsqueeze" => {
-                let axes = axes()?;
+                let axes = axes()??;
                 let out_rank = rank + axes.len() as i64;
+                if out_rank as usize > MAX_RANK {
+                    return None;
+                }
                 let mut at: Vec<usize> = axes
                     .iter()
                     .map(|&a| axis(a, out_rank))
                     .collect::<Option<_>>()?;
                 at.sort_unstable();
+                if at.windows(2).any(|w| w[0] == w[1]) {
+                    return None;
+                }
                 let mut shape = dims.clone();
                 for a in at {
                     if a > shape.len() {
@@ -231,7 +258,7 @@ impl<'g> Graph<'g> {
                 Some((v, format!("Unsqueeze to {shape:?}")))
             }
             "Squeeze" => {
-                let drop: HashSet<usize> = match axes() {
+                let drop: HashSet<usize> = match axes()? {
                     Some(a) => a.iter().map(|&a| axis(a, rank)).collect::<Option<_>>()?,
                     None => (0..dims.len()).filter(|&i| dims[i] == 1).collect(),
                 };

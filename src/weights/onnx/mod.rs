@@ -86,7 +86,7 @@ pub(crate) fn read_onnx(
         .filter(|(_, d)| matches!(d, DType::F16 | DType::BF16))
         .map(|(name, _)| name.clone())
         .collect();
-    let index = graph::Graph::new(graph, &bytes);
+    let index = graph::Graph::new(graph, &bytes).map_err(&fail)?;
     let resolved = resolve::resolve(
         &index,
         &initializers,
@@ -105,7 +105,7 @@ pub(crate) fn read_onnx(
             used_dtypes.push(*d);
         }
     }
-    used_dtypes.sort_by_key(|d| *d != DType::F32);
+    used_dtypes.sort_by_key(|d| std::cmp::Reverse(d.size_in_bytes()));
     let unmapped = initializers
         .iter()
         .filter(|(name, _)| !resolved.used.contains(*name))
@@ -167,10 +167,6 @@ fn decode(
         .iter()
         .map(|&d| usize::try_from(d).map_err(|_| format!("negative dim {d}")))
         .collect::<std::result::Result<_, _>>()?;
-    let count = dims
-        .iter()
-        .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or("dims overflow")?;
     let (dtype, size) = match t.data_type {
         FLOAT => (DType::F32, 4),
         FLOAT16 => (DType::F16, 2),
@@ -178,6 +174,16 @@ fn decode(
         DOUBLE => (DType::F64, 8),
         _ => return Ok(None),
     };
+    if dims.len() > graph::MAX_RANK {
+        return Err(format!("{} dimensions", dims.len()));
+    }
+    let count = dims
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or("dims overflow")?;
+    if count == 0 {
+        return Ok(None); // no values: not a weight, whatever its other dimensions
+    }
     let bytes = count.checked_mul(size).ok_or("dims overflow")?;
     let tensor = if t.data_location == EXTERNAL {
         let data = external.read(t, bytes)?;
@@ -296,6 +302,19 @@ impl ExternalData {
                 ));
             }
             let path = self.dir.join(relative);
+            // A link inside the folder must not lead out of it either.
+            let inside = match (
+                std::fs::canonicalize(&path),
+                std::fs::canonicalize(&self.dir),
+            ) {
+                (Ok(target), Ok(dir)) => target.starts_with(dir),
+                _ => true, // a missing file fails to open below, naming it
+            };
+            if !inside {
+                return Err(format!(
+                    "external data {location:?} leads outside the model's directory"
+                ));
+            }
             let file = std::fs::File::open(&path)
                 .map_err(|e| format!("external data {}: {e}", path.display()))?;
             // SAFETY: the map is read-only and only copied out of while the model loads; a

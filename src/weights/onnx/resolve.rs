@@ -47,7 +47,8 @@ enum Target {
 /// Claims on contract names, checked for collisions.
 #[derive(Default)]
 struct Claims {
-    tensors: HashMap<String, (Tensor, String, String)>,
+    /// Each claimed name: its value, the initializers it came from, how.
+    tensors: HashMap<String, (Tensor, Vec<String>, String)>,
     /// Initializers that gave a tensor, also as an agreeing copy of another's.
     used: BTreeSet<String>,
     problems: Vec<String>,
@@ -56,31 +57,33 @@ struct Claims {
 impl Claims {
     /// `name` is `value`, from initializer `init` by `how`.
     fn claim(&mut self, name: String, value: Tensor, init: &str, how: String) {
-        self.claim_within(name, value, init, how, AGREE)
+        self.claim_from(name, value, vec![init.to_string()], how, AGREE)
     }
 
-    /// [`Claims::claim`] of a value derived from rounded data: another claim within `tolerance`
-    /// of it agrees.
-    fn claim_within(
+    /// `name` is `value`, made from the initializers `inits` by `how`; another claim within
+    /// `tolerance` of it agrees (a value derived from rounded data is only that close).
+    fn claim_from(
         &mut self,
         name: String,
         value: Tensor,
-        init: &str,
+        inits: Vec<String>,
         how: String,
         tolerance: f32,
     ) {
-        if let Some((old, old_init, _)) = self.tensors.get(&name) {
+        if let Some((old, old_inits, _)) = self.tensors.get(&name) {
             if within(old, &value, tolerance) {
-                self.used.extend(init.split(", ").map(str::to_string));
+                self.used.extend(inits);
             } else {
                 self.problems.push(format!(
-                    "{name}: initializers {old_init} and {init} both map to it, with different values"
+                    "{name}: initializers {} and {} both map to it, with different values",
+                    old_inits.join(", "),
+                    inits.join(", ")
                 ));
             }
             return;
         }
-        self.used.extend(init.split(", ").map(str::to_string));
-        self.tensors.insert(name, (value, init.to_string(), how));
+        self.used.extend(inits.iter().cloned());
+        self.tensors.insert(name, (value, inits, how));
     }
 
     fn has(&self, name: &str) -> bool {
@@ -152,7 +155,10 @@ pub(super) fn resolve(
         }
     }
     for (name, uses) in &uses {
-        if resolver.claims.used.contains(*name) || resolver.in_proj_member(name) {
+        if resolver.claims.used.contains(*name)
+            || resolver.in_proj_member(name)
+            || resolver.query_half(name, uses)
+        {
             continue;
         }
         for u in uses {
@@ -175,7 +181,8 @@ pub(super) fn resolve(
         sources: BTreeMap::new(),
         used: claims.used,
     };
-    for (name, (t, init, how)) in claims.tensors {
+    for (name, (t, inits, how)) in claims.tensors {
+        let init = inits.join(", ");
         resolved
             .sources
             .insert(name.clone(), format!("{init} ({how})"));
@@ -202,6 +209,15 @@ struct Resolver<'a, 'g> {
 }
 
 const ROLES: [&str; 3] = ["q", "k", "v"];
+
+/// Whether `Gemm` node `n` is `x W^T + b` or `x W + b` (no scaling, no transposed input).
+fn gemm_is_linear(n: &candle_onnx::onnx::NodeProto) -> bool {
+    n.attribute.iter().all(|a| match a.name.as_str() {
+        "alpha" | "beta" => a.f == 1.0,
+        "transA" => a.i == 0,
+        _ => true,
+    })
+}
 
 /// Puts `value` (from `init`) in its `role`'s place; an agreeing copy is fine, another value an
 /// error naming both initializers.
@@ -273,23 +289,8 @@ impl Resolver<'_, '_> {
                     self.targets.insert(u.node, Target::Linear(m));
                 }
             }
-            ("Conv", 2) => {
-                let Some(Target::Linear(s)) = self.targets.get(&u.node).cloned() else {
-                    return;
-                };
-                let folded = !self.wants(&format!("{s}.bias"));
-                let how = self.how(
-                    u,
-                    if folded {
-                        "the convolution's bias, BatchNorm folded in"
-                    } else {
-                        "the convolution's bias"
-                    },
-                );
-                if let Some(v) = flat(&u.value) {
-                    self.claim(format!("{s}.bias"), v, init, how);
-                }
-            }
+            // A Gemm that scales its product or transposes its input is no Linear.
+            ("Gemm", 1) if !gemm_is_linear(n) => {}
             ("Gemm", 1) => {
                 let trans_b = n.attribute.iter().any(|a| a.name == "transB" && a.i == 1);
                 let weight = if trans_b {
@@ -299,14 +300,6 @@ impl Resolver<'_, '_> {
                 };
                 if let Some(w) = weight {
                     self.linear_weight(init, u, &s, w);
-                }
-            }
-            ("Gemm", 2) => {
-                if let (Some(Target::Linear(m)), Some(v)) =
-                    (self.targets.get(&u.node).cloned(), flat(&u.value))
-                {
-                    let how = self.how(u, "the product's bias");
-                    self.claim(format!("{m}.bias"), v, init, how);
                 }
             }
             ("MatMul", 1) if u.value.rank() == 2 => {
@@ -474,25 +467,48 @@ impl Resolver<'_, '_> {
         })
     }
 
-    /// Pass 2: the initializer added to a product is the product's bias.
+    /// Pass 2: biases. Input 2 of a resolved `Conv` or `Gemm` is its module's bias (a `Conv`'s
+    /// is BatchNorm folded in when the contract's convolution has none); an initializer added to
+    /// a resolved product (or to a GroupNorm's scaled output) is that module's bias. Each must
+    /// have the bias's shape.
     fn bias_use(&mut self, init: &str, u: &Use) {
         let n = &self.graph.nodes[u.node];
-        if n.op_type != "Add" || u.slot > 1 {
-            return;
-        }
-        let Some(producer) = n.input.get(1 - u.slot).and_then(|i| self.graph.producer(i)) else {
-            return;
+        let target = match (n.op_type.as_str(), u.slot) {
+            ("Conv" | "Gemm", 2) => self.targets.get(&u.node).cloned(),
+            ("Add", slot) if slot < 2 => n
+                .input
+                .get(1 - slot)
+                .and_then(|i| self.graph.producer(i))
+                .and_then(|p| self.targets.get(&p).cloned()),
+            _ => None,
         };
-        let Some(target) = self.targets.get(&producer).cloned() else {
-            return;
-        };
-        let Ok(v) = u.value.flatten_all() else {
+        let (Some(target), Ok(v)) = (target, u.value.flatten_all()) else {
             return;
         };
         match target {
             Target::Linear(m) => {
-                let how = self.how(u, "added to that module's product: its bias");
-                self.claim(format!("{m}.bias"), v, init, how);
+                let (name, folded) = (format!("{m}.bias"), !self.wants(&format!("{m}.bias")));
+                let shape = if folded {
+                    // A convolution without bias in the contract: BatchNorm folded in, one
+                    // value per output channel.
+                    let cout = (n.op_type == "Conv")
+                        .then(|| self.wanted.get(&format!("{m}.weight")))
+                        .flatten()
+                        .and_then(|w| w.first().copied());
+                    cout.map(|c| vec![c])
+                } else {
+                    self.wanted.get(&name).cloned()
+                };
+                if shape.as_deref() != Some(v.dims()) {
+                    return;
+                }
+                let what = match (n.op_type.as_str(), folded) {
+                    ("Conv", true) => "the convolution's bias, BatchNorm folded in",
+                    ("Conv" | "Gemm", _) => "the product's bias",
+                    _ => "added to that module's product: its bias",
+                };
+                let how = self.how(u, what);
+                self.claim(name, v, init, how);
             }
             Target::InProj(m) => {
                 let how = self.how(u, "the in-projection's bias");
@@ -597,18 +613,19 @@ impl Resolver<'_, '_> {
             };
             let how = "three in-projection blocks, told apart by their data flow";
             self.claims
-                .claim(format!("{m}.in_proj_weight"), w.0, &w.1, how.into());
+                .claim_from(format!("{m}.in_proj_weight"), w.0, w.1, how.into(), AGREE);
             let Some(bias) = biases.remove(&m) else {
                 self.err
                     .push(format!("{m}: in-projection blocks without biases"));
                 continue;
             };
             if let Some(b) = self.complete(&m, "in-projection bias", bias) {
-                self.claims.claim(
+                self.claims.claim_from(
                     format!("{m}.in_proj_bias"),
                     b.0,
-                    &b.1,
+                    b.1,
                     "the biases added to those blocks".into(),
+                    AGREE,
                 );
             }
         }
@@ -621,7 +638,7 @@ impl Resolver<'_, '_> {
         m: &str,
         what: &str,
         parts: [Option<(Tensor, String)>; 3],
-    ) -> Option<(Tensor, String)> {
+    ) -> Option<(Tensor, Vec<String>)> {
         let missing: Vec<&str> = (0..3)
             .filter(|&r| parts[r].is_none())
             .map(|r| ROLES[r])
@@ -649,7 +666,7 @@ impl Resolver<'_, '_> {
         let tensors: Vec<&Tensor> = parts.iter().map(|p| &p.0).collect();
         let names: Vec<&str> = parts.iter().map(|p| p.1.as_str()).collect();
         match Tensor::cat(&tensors, 0) {
-            Ok(t) => Some((t, names.join(", "))),
+            Ok(t) => Some((t, names.iter().map(|n| n.to_string()).collect())),
             Err(e) => {
                 self.err.push(format!("{m}: {what}s: {e}"));
                 None

@@ -46,9 +46,7 @@ impl Resolver<'_, '_> {
         } else {
             LEVEL_SPREAD
         };
-        self.level_embed(init, u, &dims, cfg, spread)
-            || self.query_half(init, u, &dims, &scope)
-            || self.initial_logits(init, u, &dims, cfg)
+        self.level_embed(init, u, &dims, cfg, spread) || self.initial_logits(init, u, &dims, cfg)
     }
 
     fn level_embed(
@@ -102,16 +100,28 @@ impl Resolver<'_, '_> {
                 "the folded positions less the contract's sine positions, one vector per level",
             );
             // Both views' positions give it; in a 16-bit export they agree to its rounding only.
-            self.claims
-                .claim_within("level_embed".into(), t, init, how, spread.max(super::AGREE));
+            self.claims.claim_from(
+                "level_embed".into(),
+                t,
+                vec![init.to_string()],
+                how,
+                spread.max(super::AGREE),
+            );
             return true;
         }
         false
     }
 
     /// A constant entering a decoder's first `norm1`: the first layer's self-attention folded.
+    /// The norm is known by its named scale where the scope does not say.
     fn first_residual(&mut self, init: &str, u: &Use, dims: &[usize], scope: &str) -> bool {
-        let Some(owner) = scope.strip_suffix(".layers.0.norm1") else {
+        let named_scale = self.graph.nodes[u.node]
+            .input
+            .get(1)
+            .and_then(|w| w.strip_suffix(".weight"))
+            .filter(|m| self.wants(&format!("{m}.weight")));
+        let norm = named_scale.unwrap_or(scope);
+        let Some(owner) = norm.strip_suffix(".layers.0.norm1").map(str::to_string) else {
             return false;
         };
         let Some(value) = one_copy(&u.value, dims) else {
@@ -134,17 +144,26 @@ impl Resolver<'_, '_> {
         true
     }
 
-    fn query_half(&mut self, init: &str, u: &Use, dims: &[usize], scope: &str) -> bool {
-        let Some(value) = one_copy(&u.value, dims) else {
+    /// A decoder's query-embedding half, expanded to the batch, judged over all its uses (each
+    /// an `Add`): the content half is the one whose sum feeds a `LayerNormalization` (the first
+    /// layer's residual), the position half the other. `false` when it is not one.
+    pub(super) fn query_half(&mut self, init: &str, uses: &[Use]) -> bool {
+        let Some(first) = uses.first() else {
             return false;
         };
-        let [n, d] = value.dims() else {
+        let adds = uses
+            .iter()
+            .all(|u| u.slot < 2 && self.graph.nodes[u.node].op_type == "Add");
+        let dims = without_leading_ones(first.value.dims());
+        let Some(value) = one_copy(&first.value, &dims).filter(|_| adds) else {
             return false;
         };
-        let (n, d) = (*n, *d);
+        let &[n, d] = value.dims() else {
+            return false;
+        };
         let downstream = self
-            .module_downstream(u.node)
-            .unwrap_or_else(|| scope.to_string());
+            .module_downstream(first.node)
+            .unwrap_or_else(|| self.graph.scope(first.node).to_string());
         let owner = self.wanted.iter().find_map(|(name, shape)| {
             let m = name.strip_suffix(".query_embed.weight")?;
             (shape.as_slice() == [n, 2 * d] && downstream.starts_with(m)).then(|| m.to_string())
@@ -152,17 +171,24 @@ impl Resolver<'_, '_> {
         let Some(owner) = owner else {
             return false;
         };
-        let node = &self.graph.nodes[u.node];
-        let feeds_norm = node.output.first().is_some_and(|out| {
-            self.graph
-                .readers(out)
-                .iter()
-                .any(|&(r, _)| self.graph.nodes[r].op_type == "LayerNormalization")
+        let feeds_norm = uses.iter().any(|u| {
+            self.graph.nodes[u.node].output.first().is_some_and(|out| {
+                self.graph
+                    .readers(out)
+                    .iter()
+                    .any(|&(r, _)| self.graph.nodes[r].op_type == "LayerNormalization")
+            })
         });
-        let half = usize::from(feeds_norm); // 0: position, 1: content
-        let halves = self.query_halves.entry(owner).or_default();
+        let half = usize::from(feeds_norm);
+        let halves = self.query_halves.entry(owner.clone()).or_default();
         match &halves[half] {
-            Some((old, _)) if !super::same(old, &value) => return false,
+            Some((old, old_init)) if !super::same(old, &value) => {
+                let which = ["position", "content"][half];
+                self.err.push(format!(
+                    "{owner}.query_embed.weight: initializers {old_init} and {init} are both its \
+                     {which} half"
+                ));
+            }
             Some(_) => {}
             None => halves[half] = Some((value, init.to_string())),
         }
@@ -220,11 +246,12 @@ impl Resolver<'_, '_> {
         for (owner, halves) in std::mem::take(&mut self.query_halves) {
             match halves {
                 [Some((pos, pi)), Some((tgt, ti))] => match Tensor::cat(&[&pos, &tgt], 1) {
-                    Ok(t) => self.claims.claim(
+                    Ok(t) => self.claims.claim_from(
                         format!("{owner}.query_embed.weight"),
                         t,
-                        &format!("{pi}, {ti}"),
+                        vec![pi, ti],
                         "its position and content halves, told apart by their data flow".into(),
+                        super::AGREE,
                     ),
                     Err(e) => self.err.push(format!("{owner}.query_embed.weight: {e}")),
                 },
