@@ -139,17 +139,19 @@ ONNX_STYLES = {
 
 
 def save_onnx(model: Raptr, path: Path, batch: int = 1, style: str = "dynamo",
-              external_data: bool = False, half: bool = False) -> None:
+              external_data: bool | None = None, half: bool = False) -> None:
     """The whole forward pass as ONNX in one of `ONNX_STYLES`, the config in `metadata_props`.
 
-    `external_data=True` writes the weights to `<path>.data` beside the model (the dynamo
-    exporter's own default; raptr reads both). `half=True` exports `model.half()` (f16 weights
-    and inputs).
+    `external_data=True` writes the weights to `<path>.data` beside the model, `False` inside it;
+    `None` does what torch does by default (the dynamo exporter: external, TorchScript: inside).
+    raptr reads both. `half=True` exports `model.half()` (f16 weights and inputs).
     """
     import onnx
 
     if style not in ONNX_STYLES:
         raise ValueError(f"unknown ONNX style {style!r}; one of {sorted(ONNX_STYLES)}")
+    if external_data is None:
+        external_data = style.startswith("dynamo")
     cfg = model.cfg
     dtype = torch.float16 if half else torch.float32
     model = model.to(dtype).eval()
@@ -205,8 +207,13 @@ def parse_args(argv=None):
     p.add_argument("--onnx-style", choices=sorted(ONNX_STYLES), default="dynamo",
                    help="how torch exports model.onnx; " + "; ".join(
                        f"{k}: {v}" for k, v in ONNX_STYLES.items()))
-    p.add_argument("--onnx-external-data", action="store_true",
-                   help="weights in model.onnx.data beside model.onnx")
+    data = p.add_mutually_exclusive_group()
+    data.add_argument("--onnx-external-data", dest="onnx_external", action="store_const",
+                      const=True, help="weights in model.onnx.data beside model.onnx (the "
+                                       "default of torch's dynamo exporter, so of --onnx-style "
+                                       "dynamo*)")
+    data.add_argument("--onnx-inline-data", dest="onnx_external", action="store_const",
+                      const=False, help="weights inside model.onnx (TorchScript's default)")
     p.add_argument("--preprocess-days", metavar="mmvr|none|FILE",
                    help="per-recording-day preprocessing: `mmvr` (RETR's statistics of MMVR's days "
                         "1-9), `none`, or a JSON file {\"DAY\": {\"hor\": {...}, \"ver\": {...}}} "
@@ -240,7 +247,7 @@ def main(argv=None):
     save_safetensors(model, out / "model.safetensors", args.dtype, keep_f32 or None)
     if not args.no_onnx:
         save_onnx(model, out / "model.onnx", style=args.onnx_style,
-                  external_data=args.onnx_external_data, half=args.dtype == "f16")
+                  external_data=args.onnx_external, half=args.dtype == "f16")
     print(f"wrote {out}")
 
 

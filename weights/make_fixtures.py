@@ -45,12 +45,12 @@ FIXTURES = {"tiny": 1, "mmvr-small": 3}
 # The ONNX exports of the micro preset: file name -> (reference, style, options of save_onnx).
 ONNX_FIXTURES = {
     "ref-dynamo": ("ref", "dynamo", {"external_data": True}),  # torch's defaults
-    "ref-dynamo-unoptimized": ("ref", "dynamo-unoptimized", {}),
+    "ref-dynamo-unoptimized": ("ref", "dynamo-unoptimized", {"external_data": False}),
     "ref-torchscript": ("ref", "torchscript", {}),
     "ref-torchscript-folded": ("ref", "torchscript-folded", {}),
     "ref-torchscript-f16": ("ref", "torchscript", {"half": True}),
-    "ref-dynamo-f16": ("ref", "dynamo", {"half": True}),
-    "alt-dynamo": ("alt", "dynamo", {}),
+    "ref-dynamo-f16": ("ref", "dynamo", {"half": True, "external_data": False}),
+    "alt-dynamo": ("alt", "dynamo", {"external_data": False}),
     "alt-torchscript-folded": ("alt", "torchscript-folded", {}),
 }
 ONNX_SEED = 2
