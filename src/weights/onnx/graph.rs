@@ -279,18 +279,13 @@ impl<'g> Graph<'g> {
     /// The first product (`MatMul` or `Gemm`) that the output of `node` flows into, through
     /// element-wise, layout and softmax operators (never through `Shape`), and the input slot
     /// it arrives at.
-    pub(super) fn next_matmul(&self, node: usize) -> Option<(usize, usize)> {
+    pub(super) fn next_product(&self, node: usize) -> Option<(usize, usize)> {
         let mut frontier: Vec<&str> = self.nodes[node].output.iter().map(String::as_str).collect();
         let mut seen = HashSet::new();
         for _ in 0..MAX_DEPTH {
             let mut next = Vec::new();
             for value in frontier {
-                for &(r, slot) in self
-                    .readers
-                    .get(value)
-                    .map(Vec::as_slice)
-                    .unwrap_or_default()
-                {
+                for &(r, slot) in self.readers(value) {
                     let n = &self.nodes[r];
                     if n.op_type == "MatMul" || n.op_type == "Gemm" {
                         return Some((r, slot));

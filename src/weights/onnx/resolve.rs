@@ -219,25 +219,34 @@ fn gemm_is_linear(n: &candle_onnx::onnx::NodeProto) -> bool {
     })
 }
 
-/// Puts `value` (from `init`) in its `role`'s place; an agreeing copy is fine, another value an
-/// error naming both initializers.
-fn place(
-    parts: &mut [Option<(Tensor, String)>; 3],
-    role: usize,
+/// Puts `value` (from `init`) in place `slot` of a tensor found in parts; an agreeing copy is
+/// fine, another value is an error naming both initializers (`what` names the place).
+fn place<const N: usize>(
+    parts: &mut [Option<(Tensor, String)>; N],
+    slot: usize,
     value: Tensor,
     init: &str,
+    what: &str,
 ) -> Result<(), String> {
-    match &parts[role] {
+    match &parts[slot] {
         Some((old, old_init)) if !same(old, &value) => Err(format!(
-            "initializers {old_init} and {init} are both its {}",
-            ROLES[role]
+            "initializers {old_init} and {init} are both its {what}"
         )),
         Some(_) => Ok(()),
         None => {
-            parts[role] = Some((value, init.to_string()));
+            parts[slot] = Some((value, init.to_string()));
             Ok(())
         }
     }
+}
+
+/// `dims` without leading 1s (a batch of one), keeping at least one.
+fn without_leading_ones(dims: &[usize]) -> Vec<usize> {
+    let first = dims
+        .iter()
+        .position(|&d| d != 1)
+        .unwrap_or(dims.len().saturating_sub(1));
+    dims[first..].to_vec()
 }
 
 impl Resolver<'_, '_> {
@@ -386,8 +395,8 @@ impl Resolver<'_, '_> {
             return;
         };
         let parts = self.in_proj.entry(m.to_string()).or_default();
-        if let Err(e) = place(parts, role, w, init) {
-            self.err.push(format!("{m}: {e} block"));
+        if let Err(e) = place(parts, role, w, init, &format!("{} block", ROLES[role])) {
+            self.err.push(format!("{m}: {e}"));
         }
         self.targets
             .insert(u.node, Target::InProjPart(m.to_string(), role));
@@ -408,7 +417,7 @@ impl Resolver<'_, '_> {
     fn attention_module(&self, node: usize) -> Option<String> {
         let mut at = node;
         for _ in 0..4 {
-            let (next, _) = self.graph.next_matmul(at)?;
+            let (next, _) = self.graph.next_product(at)?;
             if let Some(Target::Linear(m)) = self.targets.get(&next) {
                 return m.strip_suffix(".out_proj").map(str::to_string);
             }
@@ -456,7 +465,7 @@ impl Resolver<'_, '_> {
 
     /// q (0), k (1) or v (2): where the product of in-projection block `node` flows.
     fn attention_role(&self, node: usize) -> Option<usize> {
-        let (product, slot) = self.graph.next_matmul(node)?;
+        let (product, slot) = self.graph.next_product(node)?;
         let other = self.graph.nodes[product].input.get(1 - slot.min(1))?;
         Some(if self.graph.comes_from_softmax(other) {
             2
@@ -516,8 +525,8 @@ impl Resolver<'_, '_> {
             }
             Target::InProjPart(m, role) => {
                 let parts = self.in_proj_bias.entry(m.clone()).or_default();
-                if let Err(e) = place(parts, role, v, init) {
-                    self.err.push(format!("{m}: {e} bias"));
+                if let Err(e) = place(parts, role, v, init, &format!("{} bias", ROLES[role])) {
+                    self.err.push(format!("{m}: {e}"));
                 }
             }
         }
@@ -531,10 +540,7 @@ impl Resolver<'_, '_> {
         let s = self
             .module_downstream(u.node)
             .unwrap_or_else(|| self.graph.scope(u.node).to_string());
-        let mut dims = u.value.dims().to_vec();
-        while dims.len() > 1 && dims[0] == 1 {
-            dims.remove(0);
-        }
+        let dims = without_leading_ones(u.value.dims());
         // The embedding's owner (`pose_decoder` of `pose_decoder.query_embed.weight`, the root
         // for `level_embed`) holds the use.
         let under = |name: &str| {

@@ -12,7 +12,7 @@
 
 use candle_core::{Device, Tensor};
 
-use super::{Resolver, Use};
+use super::{place, without_leading_ones, Resolver, Use};
 use crate::config::Config;
 use crate::weights::{FIRST_RESIDUAL, INITIAL_LOGITS, QUERY_POS};
 
@@ -180,17 +180,10 @@ impl Resolver<'_, '_> {
             })
         });
         let half = usize::from(feeds_norm);
+        let which = ["position half", "content half"][half];
         let halves = self.query_halves.entry(owner.clone()).or_default();
-        match &halves[half] {
-            Some((old, old_init)) if !super::same(old, &value) => {
-                let which = ["position", "content"][half];
-                self.err.push(format!(
-                    "{owner}.query_embed.weight: initializers {old_init} and {init} are both its \
-                     {which} half"
-                ));
-            }
-            Some(_) => {}
-            None => halves[half] = Some((value, init.to_string())),
+        if let Err(e) = place(halves, half, value, init, which) {
+            self.err.push(format!("{owner}.query_embed.weight: {e}"));
         }
         self.claims.used.insert(init.to_string());
         true
@@ -277,15 +270,6 @@ impl Resolver<'_, '_> {
             }
         }
     }
-}
-
-/// `dims` without leading 1s (a batch of one), keeping at least one.
-fn without_leading_ones(dims: &[usize]) -> Vec<usize> {
-    let first = dims
-        .iter()
-        .position(|&d| d != 1)
-        .unwrap_or(dims.len().saturating_sub(1));
-    dims[first..].to_vec()
 }
 
 /// A `[n, d]` tensor from `value` of `dims` `[n, d]`, or `[copies, n, d]` whose copies (an
