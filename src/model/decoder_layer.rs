@@ -25,9 +25,14 @@ pub(super) fn refine(reference: &Tensor, delta: &Tensor) -> Result<Tensor> {
 
 /// Self-attention, pseudo-3D cross-attention and FFN, each with a residual and LayerNorm.
 #[derive(Clone, Debug)]
-pub(super) struct DecoderLayer {
-    /// `None` for a first layer whose self-attention came folded (see [`DecoderStack`]).
-    self_attn: Option<MultiheadAttention>,
+struct DecoderLayer {
+    self_attn: MultiheadAttention,
+    body: LayerBody,
+}
+
+/// A decoder layer after its self-attention: `norm1`, the cross-attention and the FFN.
+#[derive(Clone, Debug)]
+struct LayerBody {
     norm1: LayerNorm,
     cross_attn: Pseudo3dAttn,
     norm2: LayerNorm,
@@ -37,19 +42,36 @@ pub(super) struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    fn load(vb: &Scope, cfg: &Config, points: usize, with_self_attn: bool) -> Result<Self> {
-        let d = cfg.d_model;
-        let self_attn = if with_self_attn {
-            Some(MultiheadAttention::load(
-                &vb.pp("self_attn"),
-                d,
-                cfg.num_heads,
-            )?)
-        } else {
-            None
-        };
+    fn load(vb: &Scope, cfg: &Config, points: usize) -> Result<Self> {
         Ok(Self {
-            self_attn,
+            self_attn: MultiheadAttention::load(&vb.pp("self_attn"), cfg.d_model, cfg.num_heads)?,
+            body: LayerBody::load(vb, cfg, points)?,
+        })
+    }
+
+    /// `tgt + self_attn(tgt + pos, tgt)`, the input of `norm1`.
+    fn self_attn_residual(&self, tgt: &Tensor, pos: &Tensor) -> Result<Tensor> {
+        Ok((tgt + self.self_attn.forward(&(tgt + pos)?, tgt)?)?)
+    }
+
+    /// The whole layer on queries `tgt` with positions `pos`.
+    fn forward(
+        &self,
+        tgt: &Tensor,
+        pos: &Tensor,
+        reference: &Tensor,
+        memory: &Tensor,
+        geom: &DecoderGeometry,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let residual = self.self_attn_residual(tgt, pos)?;
+        self.body.forward(&residual, pos, reference, memory, geom)
+    }
+}
+
+impl LayerBody {
+    fn load(vb: &Scope, cfg: &Config, points: usize) -> Result<Self> {
+        let d = cfg.d_model;
+        Ok(Self {
             norm1: LayerNorm::load(&vb.pp("norm1"), d),
             cross_attn: Pseudo3dAttn::load(&vb.pp("cross_attn"), cfg, points)?,
             norm2: LayerNorm::load(&vb.pp("norm2"), d),
@@ -59,30 +81,8 @@ impl DecoderLayer {
         })
     }
 
-    /// `tgt + self_attn(tgt + pos, tgt)`, the input of `norm1`.
-    fn self_attn_residual(&self, tgt: &Tensor, pos: &Tensor) -> Result<Tensor> {
-        let self_attn = self
-            .self_attn
-            .as_ref()
-            .expect("only a folded first layer has no self-attention, and it is never asked");
-        Ok((tgt + self_attn.forward(&(tgt + pos)?, tgt)?)?)
-    }
-
-    /// The whole layer on queries `tgt` with positions `pos`.
-    pub(super) fn forward(
-        &self,
-        tgt: &Tensor,
-        pos: &Tensor,
-        reference: &Tensor,
-        memory: &Tensor,
-        geom: &DecoderGeometry,
-    ) -> Result<(Tensor, Option<Tensor>)> {
-        let residual = self.self_attn_residual(tgt, pos)?;
-        self.forward_from(&residual, pos, reference, memory, geom)
-    }
-
-    /// The layer after its self-attention, from `norm1`'s input `residual`.
-    pub(super) fn forward_from(
+    /// The layer from `norm1`'s input `residual`; returns the queries and the view-mask logits.
+    fn forward(
         &self,
         residual: &Tensor,
         pos: &Tensor,
@@ -111,9 +111,11 @@ impl DecoderLayer {
 pub(super) struct DecoderStack {
     /// Query positions, `[n, d]`.
     pub pos: Tensor,
-    /// The first layer's `norm1` input, `[n, d]` (`None` without layers).
-    first_residual: Option<Tensor>,
-    layers: Vec<DecoderLayer>,
+    /// The first layer after its self-attention, with that self-attention's result `[n, d]`
+    /// (`None` without layers).
+    first: Option<(LayerBody, Tensor)>,
+    /// The other layers.
+    rest: Vec<DecoderLayer>,
 }
 
 impl DecoderStack {
@@ -126,41 +128,36 @@ impl DecoderStack {
         points: usize,
     ) -> Result<Self> {
         let d = cfg.d_model;
-        let layer = |i: usize, with_self_attn| {
-            DecoderLayer::load(&vb.pp("layers").pp(i), cfg, points, with_self_attn)
-        };
-        let first = vb.pp("layers").pp(0);
+        let layers = vb.pp("layers");
+        let first = layers.pp(0);
         let folded =
             count > 0 && first.has(FIRST_RESIDUAL) && !first.pp("self_attn").has("in_proj_weight");
-        if folded {
+        let (pos, first) = if folded {
             let pos = if vb.has(QUERY_POS) {
                 vb.get(&[n, d], QUERY_POS)
             } else {
                 split_queries(vb, n, d)?.0
             };
-            let first_residual = Some(first.get(&[n, d], FIRST_RESIDUAL));
-            let layers = (0..count).map(|i| layer(i, i > 0)).collect::<Result<_>>()?;
-            return Ok(Self {
-                pos,
-                first_residual,
-                layers,
-            });
-        }
-        let (pos, tgt) = split_queries(vb, n, d)?;
-        let layers: Vec<DecoderLayer> =
-            (0..count).map(|i| layer(i, true)).collect::<Result<_>>()?;
-        let first_residual = match layers.first() {
-            Some(l) => Some(
-                l.self_attn_residual(&tgt.unsqueeze(0)?, &pos.unsqueeze(0)?)?
-                    .squeeze(0)?,
-            ),
-            None => None,
+            let residual = first.get(&[n, d], FIRST_RESIDUAL);
+            (pos, Some((LayerBody::load(&first, cfg, points)?, residual)))
+        } else {
+            let (pos, tgt) = split_queries(vb, n, d)?;
+            let first = match count {
+                0 => None,
+                _ => {
+                    let layer = DecoderLayer::load(&first, cfg, points)?;
+                    let residual = layer
+                        .self_attn_residual(&tgt.unsqueeze(0)?, &pos.unsqueeze(0)?)?
+                        .squeeze(0)?;
+                    Some((layer.body, residual))
+                }
+            };
+            (pos, first)
         };
-        Ok(Self {
-            pos,
-            first_residual,
-            layers,
-        })
+        let rest = (1..count)
+            .map(|i| DecoderLayer::load(&layers.pp(i), cfg, points))
+            .collect::<Result<_>>()?;
+        Ok(Self { pos, first, rest })
     }
 
     /// Runs every layer on `copies` copies of the queries, calling `step` after each with the
@@ -168,27 +165,26 @@ impl DecoderStack {
     pub(super) fn forward(
         &self,
         copies: usize,
-        mut reference: Tensor,
+        reference: Tensor,
         memory: &Tensor,
         geom: &DecoderGeometry,
         mut step: impl FnMut(usize, &Tensor, &Tensor, Option<Tensor>) -> Result<Tensor>,
     ) -> Result<Tensor> {
+        let Some((first, residual)) = &self.first else {
+            return Ok(reference);
+        };
         let (n, d) = self.pos.dims2()?;
         let batch = |t: &Tensor| -> Result<Tensor> {
             Ok(t.unsqueeze(0)?.broadcast_as((copies, n, d))?.contiguous()?)
         };
         let pos = batch(&self.pos)?;
-        let mut tgt: Option<Tensor> = None;
-        for (i, layer) in self.layers.iter().enumerate() {
-            let (t, mask_logits) = match (&tgt, &self.first_residual) {
-                (Some(t), _) => layer.forward(t, &pos, &reference, memory, geom)?,
-                (None, Some(r)) => {
-                    layer.forward_from(&batch(r)?, &pos, &reference, memory, geom)?
-                }
-                (None, None) => unreachable!("a stack with layers has its first residual"),
-            };
-            reference = step(i, &t, &reference, mask_logits)?;
-            tgt = Some(t);
+        let (mut tgt, mask_logits) =
+            first.forward(&batch(residual)?, &pos, &reference, memory, geom)?;
+        let mut reference = step(0, &tgt, &reference, mask_logits)?;
+        for (i, layer) in self.rest.iter().enumerate() {
+            let (t, mask_logits) = layer.forward(&tgt, &pos, &reference, memory, geom)?;
+            reference = step(i + 1, &t, &reference, mask_logits)?;
+            tgt = t;
         }
         Ok(reference)
     }
