@@ -32,8 +32,12 @@ pub fn onnx_export(name: &str, dir: &std::path::Path) -> PathBuf {
         flate2::read::GzDecoder::new(raw.as_slice())
             .read_to_end(&mut bytes)
             .unwrap();
+        // Written aside and renamed: tests running at once may inflate the same export, and a
+        // reader must never see a half-written file.
         let out = dir.join(file);
-        std::fs::write(&out, bytes).unwrap();
+        let part = dir.join(format!("{file}.{:?}.part", std::thread::current().id()));
+        std::fs::write(&part, bytes).unwrap();
+        std::fs::rename(&part, &out).unwrap();
         Some(out)
     };
     inflate(&format!("{name}.onnx.data"));
