@@ -37,6 +37,10 @@ fn convolutions(c: &mut Criterion) {
         ("3x3 128->128 20x25", 128, 128, 3, 1, 20, 25),
         ("3x3 256->256 10x13", 256, 256, 3, 1, 10, 13),
         ("3x3 512->512 5x7", 512, 512, 3, 1, 5, 7),
+        // The encoder's linears: 665 tokens of each view as a row of a 1x1 convolution.
+        ("linear 128->1024 1330 tokens", 128, 1024, 1, 1, 1, 665),
+        ("linear 1024->128 1330 tokens", 1024, 128, 1, 1, 1, 665),
+        ("linear 128->128 1330 tokens", 128, 128, 1, 1, 1, 665),
     ];
     for (name, cin, cout, kernel, stride, rows, cols) in shapes {
         let g = ConvGeometry {
@@ -59,7 +63,7 @@ fn convolutions(c: &mut Criterion) {
         let flops = 2 * 2 * cout * r * cc * cin * kernel * kernel;
         group.throughput(Throughput::Elements(flops as u64));
         group.bench_function(name, |b| {
-            b.iter(|| conv.forward(&x, None, true, 1).unwrap())
+            b.iter(|| conv.forward(&x, None, true, kernel / 2).unwrap())
         });
     }
     group.finish();
@@ -80,14 +84,25 @@ fn samplings(c: &mut Criterion) {
         path(),
     )
     .unwrap();
+    // As the model runs them: straight from the query projection (offsets, logits and, for
+    // the decoder, the view-mask logits), softmax and locations in the kernel.
     let n = enc.tokens();
-    let value = Tensor::from_vec(values(n * 128, 4), (1, n, 8, 16), &dev).unwrap();
-    let loc = Tensor::from_vec(values(n * 8 * 3 * 4 * 2, 5), (1, n, 8, 3, 4, 2), &dev).unwrap();
-    let w = Tensor::from_vec(values(n * 8 * 3 * 4, 6), (1, n, 8, 3, 4, 1), &dev).unwrap();
-    group.bench_function("encoder (665 queries)", |b| {
-        b.iter(|| enc.forward(&value, &(&loc + 0.5).unwrap(), &w).unwrap())
+    let value = Tensor::from_vec(values(2 * n * 128, 4), (2, n, 8, 16), &dev).unwrap();
+    let projected = Tensor::from_vec(
+        values(2 * n * 8 * 3 * 4 * 3, 5),
+        (2, n, 8 * 3 * 4 * 3),
+        &dev,
+    )
+    .unwrap();
+    let reference = Tensor::from_vec(values(n * 2, 6), (1, n, 1, 2), &dev).unwrap();
+    let reference = (reference + 0.5).unwrap();
+    group.bench_function("encoder (2 x 665 queries)", |b| {
+        b.iter(|| {
+            enc.forward_projected(&value, &projected, &reference)
+                .unwrap()
+        })
     });
-    // Joint decoder: 10 poses x 14 joints, two views, 3-D locations.
+    // Joint decoder: 10 poses x 14 joints, two views, 3-D locations, the view mask.
     let views = vec![
         ViewLayout {
             levels: hor.clone(),
@@ -104,21 +119,19 @@ fn samplings(c: &mut Criterion) {
     let n = dec.tokens();
     let value = Tensor::from_vec(values(n * 128, 7), (1, n, 8, 16), &dev).unwrap();
     let q = 140;
-    let loc = Tensor::from_vec(
-        values(10 * 14 * 8 * 3 * 4 * 3, 8),
-        (10, 14, 8, 3, 4, 3),
-        &dev,
-    )
-    .unwrap();
-    let w = Tensor::from_vec(
-        values(10 * 14 * 8 * 3 * 4 * 2, 9),
-        (10, 14, 8, 3, 4, 2),
-        &dev,
-    )
-    .unwrap();
-    group.bench_function(format!("joint decoder ({q} queries, 2 views)"), |b| {
-        b.iter(|| dec.forward(&value, &(&loc + 0.5).unwrap(), &w).unwrap())
-    });
+    let features = 8 * 3 * 4 * 5 + 4 * 2;
+    let projected = Tensor::from_vec(values(q * features, 8), (10, 14, features), &dev).unwrap();
+    let reference = Tensor::from_vec(values(q * 3, 9), (10, 14, 1, 3), &dev).unwrap();
+    let reference = (reference + 0.5).unwrap();
+    group.bench_function(
+        format!("joint decoder ({q} queries, 2 views, masked)"),
+        |b| {
+            b.iter(|| {
+                dec.forward_projected_masked(&value, &projected, &reference)
+                    .unwrap()
+            })
+        },
+    );
     group.finish();
 }
 

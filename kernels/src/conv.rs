@@ -6,7 +6,9 @@
 //! the activations stay NHWC from the stem to the last level, each map carrying the zero border
 //! its consumer's padding needs, so a convolution reads its input in place: for a tile of
 //! output pixels and a block of output channels, the kernel path's [`ConvKernel`] sums every tap
-//! and input channel in registers.
+//! and input channel in registers. A block's weights are read in panels of at most 16 KiB
+//! (whole taps, or part of one tap's channels), each panel going through all of a task's tiles
+//! while it sits in the L1 cache; a later panel adds to what the earlier ones wrote.
 
 use rayon::prelude::*;
 
@@ -328,10 +330,14 @@ impl PackedConv {
         let chunks = tiles.len().div_ceil(TILES_PER_TASK);
         let out_rows = x.batch * rows;
         let blocks = g.cout.div_ceil(block);
-        let block_weights = taps.len() * g.cin * block;
-        let weights = as_floats(&self.weight);
         let (shared, out_len) = (SharedOutput(out.data.as_mut_ptr()), out.data.len());
         let out_map = &out;
+        let products = Products {
+            input: x.data.as_ref(),
+            step: g.stride * g.cin,
+            taps: &taps,
+            relu,
+        };
         // Tasks in (block, row, chunk) order: each thread sweeps the rows for one block of
         // weights at a time, which keeps those weights in its cache.
         (0..blocks * out_rows * chunks)
@@ -340,37 +346,194 @@ impl PackedConv {
                 let (blk, row) = (task / (out_rows * chunks), task / chunks % out_rows);
                 let (b, oy) = (row / rows, row % rows);
                 let iy = (oy * g.stride) as isize - g.padding as isize;
-                let chunk = task % chunks * TILES_PER_TASK;
-                for &(ox, pixels) in tiles.iter().skip(chunk).take(TILES_PER_TASK) {
+                let first = task % chunks * TILES_PER_TASK;
+                let task_tiles = &tiles[first..(first + TILES_PER_TASK).min(tiles.len())];
+                let tile_at = |i: usize| {
+                    let (ox, pixels) = task_tiles[i];
                     let ix = (ox * g.stride) as isize - g.padding as isize;
-                    let input = TileInput {
-                        input: x.data.as_ref(),
+                    let (y, x_out) = (oy as isize, ox as isize);
+                    let at = out_map.at(b, y, x_out) + blk * block;
+                    let residual = residual
+                        .as_ref()
+                        .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x_out) + blk * block..]);
+                    TileAt {
                         base: x.at(b, iy, ix),
-                        step: g.stride * g.cin,
-                        taps: &taps,
-                        channels: g.cin,
-                        weights: &weights[blk * block_weights..][..block_weights],
-                    };
-                    let (y, x) = (oy as isize, ox as isize);
-                    let lanes = block.min(g.cout - blk * block);
-                    let at = out_map.at(b, y, x) + blk * block;
-                    assert!(at + (pixels - 1) * g.cout + lanes <= out_len);
-                    let output = TileOutput {
-                        dst: shared.at(at),
-                        step: g.cout,
-                        lanes,
-                        bias: &self.bias[blk * block..][..block],
-                        residual: residual
-                            .as_ref()
-                            .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x) + blk * block..]),
-                        relu,
-                    };
-                    // SAFETY: the tile writes this block's channels of its own pixels, which
-                    // are inside the output (asserted above) and which no other task touches.
-                    unsafe { self.kernel.tile(pixels, &input, &output) };
-                }
+                        at,
+                        pixels,
+                        residual,
+                    }
+                };
+                // SAFETY: the tiles write this block's channels of this task's pixels, which no
+                // other task touches; `block_tiles` checks that they lie inside the output.
+                unsafe {
+                    self.block_tiles(&products, blk, task_tiles.len(), tile_at, &shared, out_len)
+                };
             });
         Some(out)
+    }
+
+    /// Computes `count` tiles of output block `blk` (tile `i` as `tile_at(i)` places it) panel
+    /// by panel: every tile runs through one panel of weights before the next panel, so the
+    /// panel stays in the L1 cache; a later panel adds to what the earlier ones wrote, and the
+    /// last applies the ReLU.
+    ///
+    /// Panics when a tile's output would leave the `out_len` floats at `dst`.
+    ///
+    /// # Safety
+    /// The `out_len` floats at `dst` are writable and initialised, and nothing else reads or
+    /// writes the tiles' outputs during the call.
+    unsafe fn block_tiles<'r>(
+        &self,
+        products: &Products,
+        blk: usize,
+        count: usize,
+        tile_at: impl Fn(usize) -> TileAt<'r>,
+        dst: &SharedOutput,
+        out_len: usize,
+    ) {
+        let g = self.geometry;
+        let block = self.kernel.block;
+        let lanes = block.min(g.cout - blk * block);
+        let weights = as_floats(&self.weight);
+        let block_weights = &weights[blk * products.taps.len() * g.cin * block..];
+        let panels = panels(products.taps.len(), g.cin, block);
+        for (i, panel) in panels.iter().enumerate() {
+            let (first, last) = (i == 0, i + 1 == panels.len());
+            let start = (panel.taps.start * g.cin + panel.channels.start) * block;
+            let len = panel.taps.len() * panel.channels.len() * block;
+            for tile in (0..count).map(&tile_at) {
+                let input = TileInput {
+                    input: products.input,
+                    base: tile.base + panel.channels.start,
+                    step: products.step,
+                    taps: &products.taps[panel.taps.clone()],
+                    channels: panel.channels.len(),
+                    weights: &block_weights[start..][..len],
+                };
+                assert!(tile.at + (tile.pixels - 1) * g.cout + lanes <= out_len);
+                let output = TileOutput {
+                    dst: dst.at(tile.at),
+                    step: g.cout,
+                    lanes,
+                    bias: first.then(|| &self.bias[blk * block..][..block]),
+                    residual: if first { tile.residual } else { None },
+                    accumulate: !first,
+                    relu: last && products.relu,
+                };
+                // SAFETY: the output is inside the buffer (asserted above), initialised, and
+                // only this call touches it (the caller vouches).
+                unsafe { self.kernel.tile(tile.pixels, &input, &output) };
+            }
+        }
+    }
+
+    /// `relu?(x W^T + bias + residual?)` of a 1x1 convolution (a linear layer) on the rows of
+    /// `x` `[rows, cin]`, written to `out` `[rows, cout]`, on this thread; `residual` has
+    /// `out`'s shape. Returns `None` when the convolution is not 1x1 with stride 1 and no
+    /// padding, or a length does not fit.
+    pub(crate) fn dense_rows(
+        &self,
+        x: &[f32],
+        out: &mut [f32],
+        residual: Option<&[f32]>,
+        relu: bool,
+    ) -> Option<()> {
+        let g = self.geometry;
+        let rows = x.len() / g.cin;
+        let fits = g.kernel == 1
+            && g.stride == 1
+            && g.padding == 0
+            && x.len() == rows * g.cin
+            && out.len() == rows * g.cout
+            && residual.is_none_or(|r| r.len() == out.len());
+        if !fits {
+            return None;
+        }
+        let tiles = row_tiles(rows, self.kernel.max_pixels);
+        let products = Products {
+            input: x,
+            step: g.cin,
+            taps: &[0],
+            relu,
+        };
+        let block = self.kernel.block;
+        let (shared, out_len) = (SharedOutput(out.as_mut_ptr()), out.len());
+        for blk in 0..g.cout.div_ceil(block) {
+            let tile_at = |i: usize| {
+                let (first, pixels) = tiles[i];
+                let at = first * g.cout + blk * block;
+                TileAt {
+                    base: first * g.cin,
+                    at,
+                    pixels,
+                    residual: residual.map(|r| &r[at..]),
+                }
+            };
+            // SAFETY: `out` is borrowed uniquely and initialised; `block_tiles` checks that
+            // the tiles lie inside it.
+            unsafe { self.block_tiles(&products, blk, tiles.len(), tile_at, &shared, out_len) };
+        }
+        Some(())
+    }
+}
+
+/// Packed weight floats in one panel: 16 KiB, a third of a current x86 core's L1 data cache.
+const PANEL_FLOATS: usize = 4096;
+
+/// What the tiles of one product read: the input, the step between its output pixels' inputs,
+/// each tap's offset, and whether the output gets a ReLU.
+struct Products<'a> {
+    input: &'a [f32],
+    step: usize,
+    taps: &'a [usize],
+    relu: bool,
+}
+
+/// One tile of a task: where its input starts, where its output starts, its pixels, and the
+/// residual from its first output.
+struct TileAt<'r> {
+    base: usize,
+    at: usize,
+    pixels: usize,
+    residual: Option<&'r [f32]>,
+}
+
+/// A run of packed weight rows that a task's tiles go through together: whole taps when a
+/// tap's channels fit a panel, else part of one tap's channels.
+struct Panel {
+    taps: std::ops::Range<usize>,
+    channels: std::ops::Range<usize>,
+}
+
+/// The panels of `taps` taps of `cin` channels packed in rows of `block` floats, in packing
+/// order, each at most [`PANEL_FLOATS`] (or one row).
+fn panels(taps: usize, cin: usize, block: usize) -> Vec<Panel> {
+    let rows = (PANEL_FLOATS / block).max(1);
+    if taps == 1 {
+        // A 1x1 product reads its weight rows once per tile either way: split, its tiles
+        // would jump between their input rows (measured slower).
+        vec![Panel {
+            taps: 0..1,
+            channels: 0..cin,
+        }]
+    } else if cin >= rows {
+        (0..taps)
+            .flat_map(|t| {
+                (0..cin).step_by(rows).map(move |c| Panel {
+                    taps: t..t + 1,
+                    channels: c..(c + rows).min(cin),
+                })
+            })
+            .collect()
+    } else {
+        let per_panel = rows / cin;
+        (0..taps)
+            .step_by(per_panel)
+            .map(|t| Panel {
+                taps: t..(t + per_panel).min(taps),
+                channels: 0..cin,
+            })
+            .collect()
     }
 }
 

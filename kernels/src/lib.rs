@@ -10,7 +10,9 @@
 //! - [`apply_view_mask`]: the hard view-selection mask and its redistribution rule.
 //!
 //! [`conv`] holds the backbone's convolution (NHWC maps with a zero border, packed weights, a
-//! direct convolution with fused bias, residual and ReLU) and its max-pool.
+//! direct convolution with fused bias, residual and ReLU) and its max-pool; [`LayerNorm`] and
+//! [`FeedForward`] (a transformer layer's norms and FFN fused per chunk of tokens) are built
+//! on its products.
 //!
 //! Every kernel has one implementation per instruction set ([`Isa`]: AVX-512, AVX2+FMA, NEON
 //! and a portable one), chosen once as a [`KernelPath`] when a kernel is built, never by global
@@ -26,16 +28,20 @@
 #![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod conv;
+mod feed_forward;
 mod isa;
 mod mask;
 mod math;
 mod microkernel;
 pub mod naive;
+mod norm;
 mod sampling;
 
+pub use feed_forward::FeedForward;
 pub use isa::{mul_add, Isa, KernelPath, PathError, Vectorized, BASELINE_FMA, KERNELS_VAR};
 pub use mask::apply_view_mask;
 pub use microkernel::ConvKernel;
+pub use norm::LayerNorm;
 pub use sampling::{DeformSampling, SamplingShape, ViewLayout};
 
 /// Borrows the f32 data of a contiguous CPU storage, or says why it cannot.

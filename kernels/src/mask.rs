@@ -47,75 +47,81 @@ impl CustomOp2 for ViewMask {
         let (_, head_levels, points, views) = mask_dims(l1.dims(), l2.dims())?;
         let weights = f32_slice(s1, l1, "view mask weights")?;
         let logits = f32_slice(s2, l2, "view mask logits")?;
-        let mut out = vec![0f32; weights.len()];
+        let mut out = weights.to_vec();
         if out.is_empty() {
             return Ok((CpuStorage::F32(out), l1.shape().clone()));
         }
         let levels = head_levels / l1.dims()[2];
         let per_row = head_levels * points * views;
-        // Each worker's buffers for the rows it runs: whether each (point, view) is kept, and
-        // how many views each point keeps.
-        let scratch = || {
-            (
-                Vec::with_capacity(points * views),
-                Vec::with_capacity(points),
-            )
-        };
         out.par_chunks_mut(per_row)
-            .zip(weights.par_chunks(per_row))
             .zip(logits.par_chunks(points * views))
-            .for_each_init(scratch, |(keep, kept_per_point), ((out, a), logit)| {
-                keep.clear();
-                keep.extend(logit.iter().map(|&l| l > 0.0));
-                kept_per_point.clear();
-                kept_per_point.extend(keep.chunks(views).map(|k| k.iter().filter(|&&b| b).count()));
-                let kept_per_head = levels * kept_per_point.iter().sum::<usize>();
-                if kept_per_head == 0 {
-                    return; // every entry dropped: the head outputs zero
-                }
-                for (out, a) in out
-                    .chunks_mut(levels * points * views)
-                    .zip(a.chunks(levels * points * views))
-                {
-                    redistribute_head(a, keep, kept_per_point, kept_per_head, out);
+            .for_each_init(KeptViews::default, |kept, (out, logit)| {
+                kept.read(logit, views);
+                for head in out.chunks_mut(levels * points * views) {
+                    kept.apply(head, levels);
                 }
             });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 
-/// One head, `a` and `out` `[S, P, V]`: move dropped weight to kept views, pool dead points.
-fn redistribute_head(
-    a: &[f32],
-    keep: &[bool],
-    kept_per_point: &[usize],
-    kept_per_head: usize,
-    out: &mut [f32],
-) {
-    let views = keep.len() / kept_per_point.len();
-    let mut pool = 0f32;
-    for (point, a) in a.chunks(views).enumerate() {
-        if kept_per_point[point % kept_per_point.len()] == 0 {
-            pool += a.iter().sum::<f32>();
-        }
+/// The views each point of a query keeps (its logit `> 0`), read from the query's mask logits
+/// `[P, V]`; the buffers are reused from query to query.
+#[derive(Default)]
+pub(crate) struct KeptViews {
+    /// Whether each (point, view) is kept, `[P, V]`.
+    keep: Vec<bool>,
+    /// How many views each point keeps, `[P]`.
+    per_point: Vec<usize>,
+}
+
+impl KeptViews {
+    /// Reads one query's mask logits `[P, V]`.
+    pub(crate) fn read(&mut self, logits: &[f32], views: usize) {
+        self.keep.clear();
+        self.keep.extend(logits.iter().map(|&l| l > 0.0));
+        self.per_point.clear();
+        self.per_point.extend(
+            self.keep
+                .chunks(views)
+                .map(|k| k.iter().filter(|&&b| b).count()),
+        );
     }
-    let share = pool / kept_per_head as f32;
-    for (point, (out, a)) in out.chunks_mut(views).zip(a.chunks(views)).enumerate() {
-        let p = point % kept_per_point.len();
-        let kept = kept_per_point[p];
-        if kept == 0 {
-            continue;
+
+    /// Applies the rule to one head's softmaxed weights `[S, P, V]` (`levels` = S) in place:
+    /// dropped weight moves to the point's kept views, the weight of a point with none to the
+    /// head's pool, shared by every kept entry; a head with no kept entry becomes zeros.
+    pub(crate) fn apply(&self, head: &mut [f32], levels: usize) {
+        let views = self.keep.len() / self.per_point.len();
+        let kept_per_head = levels * self.per_point.iter().sum::<usize>();
+        if kept_per_head == 0 {
+            head.fill(0.0);
+            return;
         }
-        let keep = &keep[p * views..][..views];
-        let dropped: f32 = a
-            .iter()
-            .zip(keep)
-            .filter(|(_, &k)| !k)
-            .map(|(w, _)| w)
+        let points = self.per_point.len();
+        let pool: f32 = head
+            .chunks(views)
+            .enumerate()
+            .filter(|(point, _)| self.per_point[point % points] == 0)
+            .map(|(_, w)| w.iter().sum::<f32>())
             .sum();
-        for ((o, &w), &k) in out.iter_mut().zip(a).zip(keep) {
-            if k {
-                *o = w + dropped / kept as f32 + share;
+        let share = pool / kept_per_head as f32;
+        for (point, w) in head.chunks_mut(views).enumerate() {
+            let p = point % points;
+            let kept = self.per_point[p];
+            let keep = &self.keep[p * views..][..views];
+            let dropped: f32 = w
+                .iter()
+                .zip(keep)
+                .filter(|(_, &k)| !k)
+                .map(|(w, _)| w)
+                .sum();
+            for (w, &k) in w.iter_mut().zip(keep) {
+                *w = if k {
+                    *w + dropped / kept as f32 + share
+                } else {
+                    0.0
+                };
             }
         }
     }

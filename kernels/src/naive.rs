@@ -251,3 +251,33 @@ pub fn conv2d(
     }
     out
 }
+
+/// `nn.LayerNorm(d)` of each row of `x` `[rows, d]`: biased variance, in f64.
+pub fn layer_norm(x: &[f32], weight: &[f32], bias: &[f32], eps: f64) -> Vec<f32> {
+    let d = weight.len();
+    x.chunks(d)
+        .flat_map(|row| {
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / d as f64;
+            let rstd = 1.0 / (var + eps).sqrt();
+            row.iter()
+                .zip(weight)
+                .zip(bias)
+                .map(move |((&v, &w), &b)| ((v as f64 - mean) * rstd * w as f64 + b as f64) as f32)
+        })
+        .collect()
+}
+
+/// `nn.Linear`: each row of `x` `[rows, d_in]` times `weight` `[d_out, d_in]` transposed, plus
+/// `bias` `[d_out]`, in f64.
+pub fn linear(x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
+    let d_in = weight.len() / bias.len();
+    x.chunks(d_in)
+        .flat_map(|row| {
+            weight.chunks(d_in).zip(bias).map(move |(w, &b)| {
+                let dot: f64 = row.iter().zip(w).map(|(&a, &w)| a as f64 * w as f64).sum();
+                (dot + b as f64) as f32
+            })
+        })
+        .collect()
+}

@@ -4,6 +4,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::isa::{mul_add, KernelPath, Vectorized};
+use crate::mask::KeptViews;
 use crate::math;
 use crate::{as_f32, f32_slice};
 
@@ -179,8 +180,34 @@ impl DeformSampling {
         projected: &Tensor,
         reference: &Tensor,
     ) -> Result<Tensor> {
-        self.projected_dims(value.dims(), projected.dims(), reference.dims())?;
-        let op = Projected(self);
+        self.run_projected(value, projected, reference, false)
+    }
+
+    /// [`DeformSampling::forward_projected`] with the hard view-selection mask
+    /// ([`crate::apply_view_mask`]'s rule) applied to each head's softmaxed weights: each
+    /// query's features end with its mask logits `[P, V]`, `projected` being
+    /// `[Bq, Q, M*S*P*C + M*S*P*V + P*V]`.
+    pub fn forward_projected_masked(
+        &self,
+        value: &Tensor,
+        projected: &Tensor,
+        reference: &Tensor,
+    ) -> Result<Tensor> {
+        self.run_projected(value, projected, reference, true)
+    }
+
+    fn run_projected(
+        &self,
+        value: &Tensor,
+        projected: &Tensor,
+        reference: &Tensor,
+        masked: bool,
+    ) -> Result<Tensor> {
+        let op = Projected {
+            sampler: self,
+            masked,
+        };
+        self.projected_dims(value.dims(), projected.dims(), reference.dims(), masked)?;
         as_f32(value)?.apply_op3_no_bwd(&as_f32(projected)?, &as_f32(reference)?, &op)
     }
 
@@ -207,23 +234,26 @@ impl DeformSampling {
         Ok(())
     }
 
-    /// The shape of a projected call and the number R of reference points per query.
+    /// The shape of a projected call (with the mask logits when `masked`) and the number R of
+    /// reference points per query.
     fn projected_dims(
         &self,
         value: &[usize],
         projected: &[usize],
         reference: &[usize],
+        masked: bool,
     ) -> Result<(SamplingShape, usize)> {
         let (s, c, v) = (self.levels(), self.loc_dim, self.views.len());
         let (batch, heads, head_dim) = self.value_dims(value)?;
         let &[query_batch, queries, features] = projected else {
             candle_core::bail!("deform sampling: projected must be [Bq, Q, F], got {projected:?}");
         };
-        let per_point = heads * s * (c + v);
+        let per_point = heads * s * (c + v) + if masked { v } else { 0 };
         if per_point == 0 || features == 0 || !features.is_multiple_of(per_point) {
+            let mask = if masked { " + the V mask logits" } else { "" };
             candle_core::bail!(
                 "deform sampling: {features} projected features are not P x {per_point} \
-                 (M={heads}, S={s}, C={c}, V={v})"
+                 (M={heads}, S={s}, C={c}, V={v}: M*S*(C+V){mask})"
             );
         }
         let points = features / per_point;
@@ -294,6 +324,7 @@ impl DeformSampling {
             loc: vec![0f32; s * p * c],
             weights: vec![0f32; s * p * v],
             taps: Taps::with_capacity(4 * s * p * v),
+            kept: KeptViews::default(),
         };
         let call = Call {
             dims,
@@ -346,8 +377,9 @@ impl DeformSampling {
                 reference,
                 shared_reference,
                 refs,
+                masked,
             } => {
-                let features = heads * s * p * (c + v);
+                let features = heads * s * p * (c + v) + if masked { p * v } else { 0 };
                 let ref_query = if shared_reference {
                     query % queries
                 } else {
@@ -360,6 +392,11 @@ impl DeformSampling {
                     &mut scratch.loc,
                     &mut scratch.weights,
                 );
+                if masked {
+                    let logits = &projected[query * features + heads * s * p * (c + v)..];
+                    scratch.kept.read(&logits[..p * v], v);
+                    scratch.kept.apply(&mut scratch.weights, s);
+                }
                 (&scratch.loc[..], &scratch.weights[..])
             }
         };
@@ -507,6 +544,8 @@ struct Scratch {
     loc: Vec<f32>,
     weights: Vec<f32>,
     taps: Taps,
+    /// The views a query's points keep, for a masked call.
+    kept: KeptViews,
 }
 
 /// `acc = Σ weight * value[offset..][..Dh]` over the taps, the accumulator in registers for
@@ -515,14 +554,29 @@ struct Scratch {
 fn gather_by_width<const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
     #[inline(always)]
     fn fixed<const N: usize, const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
-        let mut acc = [0f32; N];
-        for (&o, &w) in taps.offsets.iter().zip(&taps.weights) {
+        // One sum per corner of a point, so that each multiply-add need not wait for the one
+        // before it.
+        let mut acc = [[0f32; N]; 4];
+        let offsets = taps.offsets.chunks_exact(4);
+        let weights = taps.weights.chunks_exact(4);
+        let rest = offsets.remainder().iter().zip(weights.remainder());
+        for (o, w) in offsets.zip(weights) {
+            for (acc, (&o, &w)) in acc.iter_mut().zip(o.iter().zip(w)) {
+                let src: &[f32; N] = value[o..o + N].try_into().expect("N channels");
+                for (a, &s) in acc.iter_mut().zip(src) {
+                    *a = mul_add::<FMA>(w, s, *a);
+                }
+            }
+        }
+        for (&o, &w) in rest {
             let src: &[f32; N] = value[o..o + N].try_into().expect("N channels");
-            for (a, &s) in acc.iter_mut().zip(src) {
+            for (a, &s) in acc[0].iter_mut().zip(src) {
                 *a = mul_add::<FMA>(w, s, *a);
             }
         }
-        out.copy_from_slice(&acc);
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = (acc[0][i] + acc[1][i]) + (acc[2][i] + acc[3][i]);
+        }
     }
     match out.len() {
         16 => fixed::<16, FMA>(value, taps, out),
@@ -543,12 +597,14 @@ fn gather_by_width<const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32])
 enum Points<'a> {
     /// Locations `[Bq, Q, M, S, P, C]` and weights `[Bq, Q, M, S, P, V]` as given.
     Given { loc: &'a [f32], weights: &'a [f32] },
-    /// The query projection `[Bq, Q, F]` and reference points `[1 or Bq, Q, R, C]`.
+    /// The query projection `[Bq, Q, F]` and reference points `[1 or Bq, Q, R, C]`; when
+    /// `masked`, each query's features end with its view-mask logits `[P, V]`.
     Projected {
         projected: &'a [f32],
         reference: &'a [f32],
         shared_reference: bool,
         refs: usize,
+        masked: bool,
     },
 }
 
@@ -606,8 +662,11 @@ impl SamplingShape {
     }
 }
 
-/// [`DeformSampling::forward_projected`] as a custom op.
-struct Projected<'a>(&'a DeformSampling);
+/// [`DeformSampling::forward_projected`] (and its masked twin when `masked`) as a custom op.
+struct Projected<'a> {
+    sampler: &'a DeformSampling,
+    masked: bool,
+}
 
 impl CustomOp3 for Projected<'_> {
     fn name(&self) -> &'static str {
@@ -623,15 +682,18 @@ impl CustomOp3 for Projected<'_> {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (dims, refs) = self.0.projected_dims(l1.dims(), l2.dims(), l3.dims())?;
+        let (dims, refs) =
+            self.sampler
+                .projected_dims(l1.dims(), l2.dims(), l3.dims(), self.masked)?;
         let points = Points::Projected {
             projected: f32_slice(s2, l2, "deform sampling projection")?,
             reference: f32_slice(s3, l3, "deform sampling reference")?,
             shared_reference: l3.dims()[0] == 1,
             refs,
+            masked: self.masked,
         };
         let value = f32_slice(s1, l1, "deform sampling value")?;
-        let out = self.0.run(dims, value, points);
+        let out = self.sampler.run(dims, value, points);
         Ok((CpuStorage::F32(out), dims.output_shape()))
     }
 }

@@ -183,7 +183,9 @@ fn check(c: &Case) {
 
 /// `forward_projected` on a random projection (offsets of a few pixels, logits of a few
 /// units) against the naive projection then the naive sampling; with one reference point per
-/// query shared by the batch, and with one per point and query batch entry.
+/// query shared by the batch, and with one per point and query batch entry. And
+/// `forward_projected_masked`, each query's features followed by random view-mask logits,
+/// against the naive projection, the naive view mask, then the naive sampling.
 fn check_projected(c: &Case) {
     let s = c.shape;
     let (levels, v, dev) = (c.views[0].levels.len(), c.views.len(), Device::Cpu);
@@ -191,28 +193,43 @@ fn check_projected(c: &Case) {
     let mut rng = Rng(s.points as u64 * 31 + v as u64);
     let mut projected = rng.uniform(s.query_batch * s.queries * features, -3.0, 3.0);
     projected[0] = f32::NAN; // a NaN offset samples nothing at that point
+    let mask = rng.uniform(s.query_batch * s.queries * s.points * v, -1.0, 1.0);
+    let with_mask: Vec<f32> = projected
+        .chunks(features)
+        .zip(mask.chunks(s.points * v))
+        .flat_map(|(f, m)| f.iter().chain(m).copied())
+        .collect();
     for (ref_batch, refs) in [(1, 1), (s.query_batch, s.points)] {
         let reference = rng.uniform(ref_batch * s.queries * refs * s.loc_dim, -0.2, 1.2);
         let (loc, weights) = naive::project_points(&c.views, s, &projected, &reference, refs);
-        let want = naive::deform_sampling(&c.views, s, &c.value, &loc, &weights);
-        assert!(want.iter().all(|x| x.is_finite()));
-        for kernel in paths() {
-            let op = sampler(c, kernel);
-            let value_shape = (s.batch, op.tokens(), s.heads, s.head_dim);
-            let got = op
-                .forward_projected(
-                    &Tensor::from_slice(&c.value, value_shape, &dev).unwrap(),
-                    &Tensor::from_slice(&projected, (s.query_batch, s.queries, features), &dev)
-                        .unwrap(),
-                    &Tensor::from_slice(&reference, (ref_batch, s.queries, refs, s.loc_dim), &dev)
-                        .unwrap(),
-                )
-                .unwrap();
-            let diff = max_diff(&got.flatten_all().unwrap().to_vec1().unwrap(), &want);
-            assert!(
-                diff <= TOL,
-                "{kernel:?} refs {refs}: max difference {diff} > {TOL}"
-            );
+        let masked_weights = naive::view_mask(&weights, &mask, s.heads, levels, s.points, v);
+        for (masked, input, weights) in [
+            (false, &projected, weights),
+            (true, &with_mask, masked_weights),
+        ] {
+            let want = naive::deform_sampling(&c.views, s, &c.value, &loc, &weights);
+            assert!(want.iter().all(|x| x.is_finite()));
+            let width = input.len() / (s.query_batch * s.queries);
+            for kernel in paths() {
+                let op = sampler(c, kernel);
+                let value_shape = (s.batch, op.tokens(), s.heads, s.head_dim);
+                let value = Tensor::from_slice(&c.value, value_shape, &dev).unwrap();
+                let input =
+                    Tensor::from_slice(input, (s.query_batch, s.queries, width), &dev).unwrap();
+                let reference_shape = (ref_batch, s.queries, refs, s.loc_dim);
+                let reference = Tensor::from_slice(&reference, reference_shape, &dev).unwrap();
+                let got = if masked {
+                    op.forward_projected_masked(&value, &input, &reference)
+                } else {
+                    op.forward_projected(&value, &input, &reference)
+                };
+                let got = got.unwrap().flatten_all().unwrap().to_vec1().unwrap();
+                let diff = max_diff(&got, &want);
+                assert!(
+                    diff <= TOL,
+                    "{kernel:?} refs {refs} masked {masked}: max difference {diff} > {TOL}"
+                );
+            }
         }
     }
 }
@@ -441,6 +458,78 @@ fn mask_keeps_everything_when_all_logits_are_positive() {
     assert!(max_diff(&run_mask(&w, &logits, d), &w) <= 1e-7);
 }
 
+/// The fused feed-forward block and LayerNorm against the naive norm and products, on a
+/// width that is not a multiple of any register (tails), token counts below one tile, within
+/// one chunk and over several, and a NaN token that stays NaN without touching the others.
+#[test]
+fn feed_forward_matches_naive_norms_and_products() {
+    use raptr_kernels::conv::{ConvGeometry, PackedConv};
+    use raptr_kernels::{FeedForward, LayerNorm};
+    let (d, hidden, eps) = (20, 70, 1e-5);
+    let mut rng = Rng(21);
+    let norm = |rng: &mut Rng| (rng.uniform(d, 0.5, 1.5), rng.uniform(d, -0.5, 0.5));
+    let (w_in, b_in) = norm(&mut rng);
+    let (w_out, b_out) = norm(&mut rng);
+    let (up_w, up_b) = (
+        rng.uniform(hidden * d, -0.3, 0.3),
+        rng.uniform(hidden, -0.3, 0.3),
+    );
+    let (down_w, down_b) = (
+        rng.uniform(d * hidden, -0.3, 0.3),
+        rng.uniform(d, -0.3, 0.3),
+    );
+    let linear = |cin, cout| ConvGeometry {
+        cin,
+        cout,
+        kernel: 1,
+        stride: 1,
+        padding: 0,
+    };
+    for tokens in [1, 5, 30, 150] {
+        let mut input = rng.uniform(tokens * d, -2.0, 2.0);
+        if tokens > 1 {
+            input[d] = f32::NAN; // token 1
+        }
+        let x = naive::layer_norm(&input, &w_in, &b_in, eps);
+        let hidden_act: Vec<f32> = naive::linear(&x, &up_w, &up_b)
+            .into_iter()
+            .map(|h| h.max(0.0))
+            .collect();
+        let sum: Vec<f32> = naive::linear(&hidden_act, &down_w, &down_b)
+            .iter()
+            .zip(&x)
+            .map(|(a, b)| a + b)
+            .collect();
+        let want = naive::layer_norm(&sum, &w_out, &b_out, eps);
+        for path in paths() {
+            let make_norm = |w: &[f32], b: &[f32]| {
+                LayerNorm::new(w.to_vec(), b.to_vec(), eps as f32, path).unwrap()
+            };
+            let norm_in = make_norm(&w_in, &b_in);
+            let normed = norm_in.forward(&input).unwrap();
+            let block = FeedForward::new(
+                norm_in,
+                PackedConv::new(linear(d, hidden), &up_w, &up_b, path).unwrap(),
+                PackedConv::new(linear(hidden, d), &down_w, &down_b, path).unwrap(),
+                make_norm(&w_out, &b_out),
+            )
+            .unwrap();
+            let got = block.forward(&input).unwrap();
+            for (i, (got, want)) in [(&normed, &x), (&got, &want)].into_iter().enumerate() {
+                for (t, (g, w)) in got.chunks(d).zip(want.chunks(d)).enumerate() {
+                    if t == 1 && tokens > 1 {
+                        assert!(g.iter().all(|v| v.is_nan()), "{path:?} NaN token");
+                    } else {
+                        let diff = max_diff(g, w);
+                        assert!(diff <= 1e-5, "{path:?} {tokens} tokens, step {i}: {diff}");
+                    }
+                }
+            }
+            assert!(block.forward(&input[1..]).is_none(), "a partial token");
+        }
+    }
+}
+
 mod conv {
     use super::{max_diff, paths, Rng};
     use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
@@ -474,6 +563,10 @@ mod conv {
             (7, 21, 3, 2, 1, 5, long),
             (7, 37, 3, 2, 1, 5, long),
             (9, 64, 1, 1, 0, 2, 1),
+            // Weight panels (16 KiB of packed rows each): several taps per panel with a short
+            // last one, and one tap's channels split over panels on every path.
+            (40, 20, 3, 1, 1, 5, long),
+            (300, 33, 3, 2, 1, 5, 9),
         ] {
             let g = ConvGeometry {
                 cin,

@@ -4,7 +4,7 @@
 use candle_core::Tensor;
 use candle_nn::ops::sigmoid;
 
-use super::nn::{LayerNorm, Linear, MultiheadAttention};
+use super::nn::{FeedForward, LayerNorm, MultiheadAttention};
 use super::pseudo3d::{DecoderGeometry, Pseudo3dAttn};
 use crate::config::Config;
 use crate::error::Result;
@@ -35,10 +35,8 @@ struct DecoderLayer {
 struct LayerBody {
     norm1: LayerNorm,
     cross_attn: Pseudo3dAttn,
-    norm2: LayerNorm,
-    linear1: Linear,
-    linear2: Linear,
-    norm3: LayerNorm,
+    /// `norm2`, `linear1`, `linear2`, `norm3`.
+    ffn: FeedForward,
 }
 
 impl DecoderLayer {
@@ -72,12 +70,9 @@ impl LayerBody {
     fn load(vb: &Scope, cfg: &Config, points: usize) -> Result<Self> {
         let d = cfg.d_model;
         Ok(Self {
-            norm1: LayerNorm::load(&vb.pp("norm1"), d),
+            norm1: LayerNorm::load(&vb.pp("norm1"), d)?,
             cross_attn: Pseudo3dAttn::load(&vb.pp("cross_attn"), cfg, points)?,
-            norm2: LayerNorm::load(&vb.pp("norm2"), d),
-            linear1: Linear::load(&vb.pp("linear1"), d, cfg.ffn_dim)?,
-            linear2: Linear::load(&vb.pp("linear2"), cfg.ffn_dim, d)?,
-            norm3: LayerNorm::load(&vb.pp("norm3"), d),
+            ffn: FeedForward::load(vb, "norm2", "norm3", d, cfg.ffn_dim)?,
         })
     }
 
@@ -95,10 +90,7 @@ impl LayerBody {
         let (attended, mask_logits) =
             self.cross_attn
                 .forward(&(&tgt + pos)?, reference, &values, geom)?;
-        let tgt = self.norm2.forward(&(tgt + attended)?)?;
-        let hidden = self.linear1.forward_fused(&tgt, None, true)?;
-        let out = self.linear2.forward_fused(&hidden, Some(&tgt), false)?;
-        Ok((self.norm3.forward(&out)?, mask_logits))
+        Ok((self.ffn.forward(&(tgt + attended)?)?, mask_logits))
     }
 }
 

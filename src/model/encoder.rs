@@ -3,7 +3,7 @@
 use candle_core::Tensor;
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
-use super::nn::{LayerNorm, Linear};
+use super::nn::{FeedForward, Linear};
 use super::position::ViewGeometry;
 use crate::config::Config;
 use crate::error::Result;
@@ -99,33 +99,24 @@ struct EncoderLayer {
     /// [`MsDeformAttn::project_positions`] of each view.
     hor_pos: Tensor,
     ver_pos: Tensor,
-    norm1: LayerNorm,
-    linear1: Linear,
-    linear2: Linear,
-    norm2: LayerNorm,
+    /// `norm1`, `linear1`, `linear2`, `norm2`.
+    ffn: FeedForward,
 }
 
 impl EncoderLayer {
     fn load(vb: &Scope, cfg: &Config, hor: &ViewGeometry, ver: &ViewGeometry) -> Result<Self> {
-        let d = cfg.d_model;
         let cross_attn = MsDeformAttn::load(&vb.pp("cross_attn"), cfg)?;
         Ok(Self {
             hor_pos: cross_attn.project_positions(&hor.pos)?,
             ver_pos: cross_attn.project_positions(&ver.pos)?,
             cross_attn,
-            norm1: LayerNorm::load(&vb.pp("norm1"), d),
-            linear1: Linear::load(&vb.pp("linear1"), d, cfg.ffn_dim)?,
-            linear2: Linear::load(&vb.pp("linear2"), cfg.ffn_dim, d)?,
-            norm2: LayerNorm::load(&vb.pp("norm2"), d),
+            ffn: FeedForward::load(vb, "norm1", "norm2", cfg.d_model, cfg.ffn_dim)?,
         })
     }
 
     /// The norms and FFN after the attention; `attended` is `x + attn(x + pos)`.
     fn residual(&self, attended: &Tensor) -> Result<Tensor> {
-        let x = self.norm1.forward(attended)?;
-        let hidden = self.linear1.forward_fused(&x, None, true)?;
-        self.norm2
-            .forward(&self.linear2.forward_fused(&hidden, Some(&x), false)?)
+        self.ffn.forward(attended)
     }
 }
 

@@ -1,6 +1,6 @@
 //! The small layers the blocks are built from, each loaded from its weight scope.
 
-use candle_core::{Module, Tensor, D};
+use candle_core::{Tensor, D};
 use candle_nn::ops::softmax_last_dim;
 
 use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
@@ -128,22 +128,70 @@ impl Linear {
     }
 }
 
-/// `nn.LayerNorm(d)`.
+/// `nn.LayerNorm(d)` over the last dimension.
 #[derive(Clone, Debug)]
-pub(crate) struct LayerNorm(candle_nn::LayerNorm);
+pub(crate) struct LayerNorm(raptr_kernels::LayerNorm);
 
 impl LayerNorm {
-    pub(crate) fn load(vb: &Scope, d: usize) -> Self {
-        Self(candle_nn::LayerNorm::new(
-            vb.get(&[d], "weight"),
-            vb.get(&[d], "bias"),
-            NORM_EPS,
-        ))
+    pub(crate) fn load(vb: &Scope, d: usize) -> Result<Self> {
+        let weight = vb.get(&[d], "weight").to_vec1::<f32>()?;
+        let bias = vb.get(&[d], "bias").to_vec1::<f32>()?;
+        let norm = raptr_kernels::LayerNorm::new(weight, bias, NORM_EPS as f32, vb.kernels())
+            .ok_or_else(|| Error::Input(format!("a LayerNorm of {d} values")))?;
+        Ok(Self(norm))
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(self.0.forward(&x.contiguous()?)?)
+        map_tokens(x, "a LayerNorm", self.0.dim(), |xd| self.0.forward(xd))
     }
+}
+
+/// A layer's feed-forward block, `norm_out(x + linear2(relu(linear1(x))))` with
+/// `x = norm_in(input)`, fused per chunk of tokens (the kernels' [`FeedForward`]).
+///
+/// [`FeedForward`]: raptr_kernels::FeedForward
+#[derive(Clone, Debug)]
+pub(crate) struct FeedForward(raptr_kernels::FeedForward);
+
+impl FeedForward {
+    /// `vb.{norm_in}`, `vb.linear1`, `vb.linear2`, `vb.{norm_out}` of a layer `d` wide with
+    /// `ffn_dim` hidden values.
+    pub(crate) fn load(
+        vb: &Scope,
+        norm_in: &str,
+        norm_out: &str,
+        d: usize,
+        ffn_dim: usize,
+    ) -> Result<Self> {
+        let block = raptr_kernels::FeedForward::new(
+            LayerNorm::load(&vb.pp(norm_in), d)?.0,
+            Linear::load(&vb.pp("linear1"), d, ffn_dim)?.0,
+            Linear::load(&vb.pp("linear2"), ffn_dim, d)?.0,
+            LayerNorm::load(&vb.pp(norm_out), d)?.0,
+        )
+        .ok_or_else(|| Error::Input(format!("a feed-forward block {d} -> {ffn_dim} -> {d}")))?;
+        Ok(Self(block))
+    }
+
+    /// The block on the tokens of `x` `[.., d]`.
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        map_tokens(x, "a feed-forward block", self.0.dim(), |xd| {
+            self.0.forward(xd)
+        })
+    }
+}
+
+/// `f` on the tokens of `x` `[.., width]` (its f32 data), as a tensor of `x`'s shape; `None`
+/// from `f` (a length that is not whole tokens) is an error naming `what`.
+fn map_tokens(
+    x: &Tensor,
+    what: &str,
+    width: usize,
+    f: impl FnOnce(&[f32]) -> Option<Vec<f32>>,
+) -> Result<Tensor> {
+    let y = with_host_f32(x, f)?
+        .ok_or_else(|| Error::Input(format!("{what} of {width} values on {:?}", x.dims())))?;
+    Ok(Tensor::from_vec(y, x.dims(), x.device())?)
 }
 
 /// Linear layers with ReLU between them (`layers.{i}`).

@@ -1,9 +1,8 @@
 //! The pseudo-3D deformable attention (contract sections 5 and 6): 3D reference points and
 //! offsets projected onto both views and sampled there, with the optional view-selection mask.
 
-use candle_core::{Device, Tensor};
-use candle_nn::ops::softmax_last_dim;
-use raptr_kernels::{apply_view_mask, DeformSampling, KernelPath, ViewLayout};
+use candle_core::Tensor;
+use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
 use super::nn::{Linear, Mlp};
 use super::position::ViewGeometry;
@@ -12,11 +11,11 @@ use crate::error::Result;
 use crate::weights::Scope;
 
 /// The two views as the pseudo-3D attention sees them: horizontal maps span (u_x, u_z), vertical
-/// maps (u_y, u_z); offsets are divided per level by `(W_s, H_s, D_s)`.
+/// maps (u_y, u_z); the sampler divides offsets per level by `(W_s, H_s, D_s)` (the horizontal
+/// map's columns and rows, the vertical map's columns).
 #[derive(Clone, Debug)]
 pub(crate) struct DecoderGeometry {
     sampler: DeformSampling,
-    normalizer: Tensor,
 }
 
 impl DecoderGeometry {
@@ -33,16 +32,8 @@ impl DecoderGeometry {
                 row_axis: 2,
             },
         ];
-        let norm: Vec<f32> = hor
-            .levels
-            .iter()
-            .zip(&ver.levels)
-            .flat_map(|(&(d, w), &(_, h))| [w as f32, h as f32, d as f32])
-            .collect();
-        let levels = hor.levels.len();
         Ok(Self {
             sampler: DeformSampling::new(views, 3, kernels)?,
-            normalizer: Tensor::from_vec(norm, (1, 1, 1, levels, 1, 3), &Device::Cpu)?,
         })
     }
 }
@@ -56,7 +47,6 @@ pub(super) struct Pseudo3dAttn {
     output_proj: Linear,
     view_mask: Option<Mlp>,
     heads: usize,
-    levels: usize,
     points: usize,
 }
 
@@ -82,7 +72,6 @@ impl Pseudo3dAttn {
                 .then(|| Mlp::load(&vb.pp("view_mask"), &[d, d, points * VIEWS]))
                 .transpose()?,
             heads: m,
-            levels: s,
             points,
         })
     }
@@ -97,7 +86,8 @@ impl Pseudo3dAttn {
     }
 
     /// `query` `[Bq, Q, d]`, `reference` `[Bq, Q, J, 3]` (point p uses reference `p / (P/J)`),
-    /// `values` from [`Self::project_values`]. Returns the output and the view-mask logits.
+    /// `values` from [`Self::project_values`]. Returns the output and the view-mask logits
+    /// `[Bq, Q, P, 2]`. Offsets, softmax and the view mask happen in the sampling kernel.
     pub(super) fn forward(
         &self,
         query: &Tensor,
@@ -106,34 +96,23 @@ impl Pseudo3dAttn {
         geom: &DecoderGeometry,
     ) -> Result<(Tensor, Option<Tensor>)> {
         let (bq, q, _) = query.dims3()?;
-        let (m, s, p) = (self.heads, self.levels, self.points);
-        let j = reference.dim(2)?;
-        let per_ref = p / j;
-        let reference = reference
-            .unsqueeze(3)?
-            .broadcast_as((bq, q, j, per_ref, 3))?
-            .contiguous()?
-            .reshape((bq, q, 1, 1, p, 3))?;
         let projected = self.query_proj.forward(query)?;
-        let offsets = projected
-            .narrow(2, 0, m * s * p * 3)?
-            .reshape((bq, q, m, s, p, 3))?;
-        let loc = offsets
-            .broadcast_div(&geom.normalizer)?
-            .broadcast_add(&reference)?;
-        let logits = projected
-            .narrow(2, m * s * p * 3, m * s * p * VIEWS)?
-            .reshape((bq, q, m, s * p * VIEWS))?;
-        let mut weights = softmax_last_dim(&logits)?.reshape((bq, q, m, s, p, VIEWS))?;
-        let mask_logits = match &self.view_mask {
+        let reference = reference.contiguous()?;
+        let (out, mask_logits) = match &self.view_mask {
             Some(mlp) => {
-                let lg = mlp.forward(query)?.reshape((bq, q, p, VIEWS))?;
-                weights = apply_view_mask(&weights, &lg)?;
-                Some(lg)
+                let logits = mlp.forward(query)?;
+                let projected = Tensor::cat(&[&projected, &logits], 2)?;
+                let out = geom
+                    .sampler
+                    .forward_projected_masked(values, &projected, &reference)?;
+                (out, Some(logits.reshape((bq, q, self.points, VIEWS))?))
             }
-            None => None,
+            None => (
+                geom.sampler
+                    .forward_projected(values, &projected, &reference)?,
+                None,
+            ),
         };
-        let out = geom.sampler.forward(values, &loc, &weights)?;
         Ok((self.output_proj.forward(&out)?, mask_logits))
     }
 }

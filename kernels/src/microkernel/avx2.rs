@@ -47,7 +47,7 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
     // SAFETY: the caller has AVX2 and FMA and checked the reads.
     let acc = unsafe { accumulate::<Avx2, PIXELS, 2>(t) };
-    // Bias, residual, ReLU (max(0, v) keeps NaN: vmaxps returns its second operand when
+    // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its second operand when
     // either is NaN), and a store masked to the block's real channels. A half with no real
     // channel is skipped whole: its address may lie past the output.
     let zero = _mm256_setzero_ps();
@@ -59,7 +59,9 @@ unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
         }
         let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes as i32), lane_index);
         // SAFETY: `bias` holds the block's 16 floats.
-        let bias = unsafe { _mm256_loadu_ps(out.bias.as_ptr().add(8 * half)) };
+        let bias = out.bias.map_or(zero, |b| unsafe {
+            _mm256_loadu_ps(b.as_ptr().add(8 * half))
+        });
         for (p, a) in acc.iter().enumerate() {
             let at = p * out.step + 8 * half;
             let mut v = _mm256_add_ps(a[half], bias);
@@ -67,6 +69,11 @@ unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
                 // SAFETY: the caller checked `(pixels - 1) * step + lanes <= r.len()`, and
                 // the mask reads only this half's real lanes.
                 v = _mm256_add_ps(v, unsafe { _mm256_maskload_ps(r.as_ptr().add(at), mask) });
+            }
+            if out.accumulate {
+                // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes, which
+                // the mask reads.
+                v = _mm256_add_ps(v, unsafe { _mm256_maskload_ps(out.dst.add(at), mask) });
             }
             if out.relu {
                 v = _mm256_max_ps(zero, v);

@@ -54,7 +54,7 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
     // SAFETY: the caller has AVX-512F and checked the reads.
     let acc = unsafe { accumulate::<Avx512, PIXELS, 2>(t) };
-    // Bias, residual, ReLU (max(0, v) keeps NaN: vmaxps returns its second operand when
+    // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its second operand when
     // either is NaN), and a store masked to the block's real channels. A half with no real
     // channel is skipped whole: its address may lie past the output.
     let zero = _mm512_setzero_ps();
@@ -65,7 +65,9 @@ unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
         }
         let mask = ((1u32 << lanes) - 1) as u16;
         // SAFETY: `bias` holds the block's 32 floats.
-        let bias = unsafe { _mm512_loadu_ps(out.bias.as_ptr().add(16 * half)) };
+        let bias = out.bias.map_or(zero, |b| unsafe {
+            _mm512_loadu_ps(b.as_ptr().add(16 * half))
+        });
         for (p, a) in acc.iter().enumerate() {
             let at = p * out.step + 16 * half;
             let mut v = _mm512_add_ps(a[half], bias);
@@ -75,6 +77,11 @@ unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
                 v = _mm512_add_ps(v, unsafe {
                     _mm512_maskz_loadu_ps(mask, r.as_ptr().add(at))
                 });
+            }
+            if out.accumulate {
+                // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes, which
+                // the mask reads.
+                v = _mm512_add_ps(v, unsafe { _mm512_maskz_loadu_ps(mask, out.dst.add(at)) });
             }
             if out.relu {
                 v = _mm512_max_ps(zero, v);

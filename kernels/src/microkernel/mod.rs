@@ -38,15 +38,18 @@ pub(crate) struct TileInput<'a> {
     pub(crate) weights: &'a [f32],
 }
 
-/// Where a tile writes: `relu?(acc + bias + residual?)` for pixel `p`, channel `lane < lanes`
-/// at `dst + p * step + lane`, the residual at `residual[p * step + lane]`.
+/// Where a tile writes: `relu?(acc + bias + residual? + dst?)` for pixel `p`, channel
+/// `lane < lanes` at `dst + p * step + lane`, the residual at `residual[p * step + lane]`;
+/// with `accumulate`, what `dst` holds (the sum of an earlier panel of taps and channels) is
+/// added.
 pub(crate) struct TileOutput<'a> {
     pub(crate) dst: *mut f32,
     pub(crate) step: usize,
     pub(crate) lanes: usize,
-    /// `block` floats.
-    pub(crate) bias: &'a [f32],
+    /// `block` floats, or none to add.
+    pub(crate) bias: Option<&'a [f32]>,
     pub(crate) residual: Option<&'a [f32]>,
+    pub(crate) accumulate: bool,
     pub(crate) relu: bool,
 }
 
@@ -107,14 +110,16 @@ impl ConvKernel {
     /// Panics when a read would leave `input`, `weights`, `bias` or the residual.
     ///
     /// # Safety
-    /// `out.dst + p * out.step + lane` for `p < pixels`, `lane < out.lanes` is writable, and
-    /// nothing else reads or writes it during the call.
+    /// `out.dst + p * out.step + lane` for `p < pixels`, `lane < out.lanes` is writable (and
+    /// initialised, with `out.accumulate`), and nothing else reads or writes it during the
+    /// call.
     pub(crate) unsafe fn tile(&self, pixels: usize, t: &TileInput, out: &TileOutput) {
         assert!((1..=self.max_pixels).contains(&pixels) && (1..=self.block).contains(&out.lanes));
         let last_tap = t.taps.iter().copied().max().unwrap_or(0);
         assert!(t.base + last_tap + (pixels - 1) * t.step + t.channels <= t.input.len());
         assert!(t.weights.len() >= t.taps.len() * t.channels * self.block);
-        assert!(t.weights.as_ptr().align_offset(64) == 0 && out.bias.len() >= self.block);
+        assert!(t.weights.as_ptr().align_offset(64) == 0);
+        assert!(out.bias.is_none_or(|b| b.len() >= self.block));
         if let Some(r) = out.residual {
             assert!((pixels - 1) * out.step + out.lanes <= r.len());
         }

@@ -49,28 +49,34 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
     // SAFETY: the caller has NEON and checked the reads.
     let acc = unsafe { accumulate::<Neon, PIXELS, 4>(t) };
-    // Bias, residual, ReLU (vmaxq_f32 returns NaN when either operand is NaN, as PyTorch's
-    // ReLU keeps NaN), then the block's real channels are written.
+    // Bias, residual, an earlier panel's sum, ReLU (vmaxq_f32 returns NaN when either operand
+    // is NaN, as PyTorch's ReLU keeps NaN), then the block's real channels are written.
     let zero = vdupq_n_f32(0.0);
     // SAFETY: `bias` holds BLOCK floats.
-    let bias: [float32x4_t; 4] =
-        std::array::from_fn(|q| unsafe { vld1q_f32(out.bias.as_ptr().add(4 * q)) });
+    let bias: [float32x4_t; 4] = std::array::from_fn(|q| {
+        out.bias
+            .map_or(zero, |b| unsafe { vld1q_f32(b.as_ptr().add(4 * q)) })
+    });
     for (p, a) in acc.iter().enumerate() {
         let at = p * out.step;
         let mut v = [0f32; BLOCK];
         for q in 0..4 {
             let mut s = vaddq_f32(a[q], bias[q]);
-            if out.relu && out.residual.is_none() {
+            if out.relu && out.residual.is_none() && !out.accumulate {
                 s = vmaxq_f32(zero, s);
             }
             // SAFETY: `v` holds BLOCK floats.
             unsafe { vst1q_f32(v.as_mut_ptr().add(4 * q), s) };
         }
         let v = &mut v[..out.lanes];
-        if let Some(r) = out.residual {
-            // The caller checked `(pixels - 1) * step + lanes <= r.len()`.
-            for (v, &r) in v.iter_mut().zip(&r[at..at + out.lanes]) {
-                *v += r;
+        if out.residual.is_some() || out.accumulate {
+            for (lane, v) in v.iter_mut().enumerate() {
+                // The caller checked `(pixels - 1) * step + lanes <= r.len()`.
+                *v += out.residual.map_or(0.0, |r| r[at + lane]);
+                if out.accumulate {
+                    // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes.
+                    *v += unsafe { *out.dst.add(at + lane) };
+                }
                 if out.relu {
                     *v = if *v < 0.0 { 0.0 } else { *v };
                 }

@@ -37,7 +37,9 @@ unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
         let dst = unsafe { std::slice::from_raw_parts_mut(out.dst.add(p * out.step), out.lanes) };
         let res = out.residual.map(|r| &r[p * out.step..][..out.lanes]);
         for (lane, d) in dst.iter_mut().enumerate() {
-            let v = acc[lane] + out.bias[lane] + res.map_or(0.0, |r| r[lane]);
+            let earlier = if out.accumulate { *d } else { 0.0 };
+            let bias = out.bias.map_or(0.0, |b| b[lane]);
+            let v = acc[lane] + bias + res.map_or(0.0, |r| r[lane]) + earlier;
             // `v < 0` is false for NaN: NaN stays NaN, as PyTorch's ReLU keeps it.
             *d = if out.relu && v < 0.0 { 0.0 } else { v };
         }
