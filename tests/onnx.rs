@@ -72,9 +72,10 @@ fn reference(half: bool) -> Model {
     if half {
         for t in wf.tensors.values_mut() {
             *t = t
-                .to_dtype(DType::F16)
-                .and_then(|t| t.to_dtype(DType::F32))
-                .unwrap();
+                .to_tensor()
+                .and_then(|t| Ok(t.to_dtype(DType::F16)?.to_dtype(DType::F32)?))
+                .unwrap()
+                .into();
         }
     }
     Model::from_weights(wf).unwrap()

@@ -249,24 +249,27 @@ impl PackedConv {
         let floats = as_floats_mut(&mut packed);
         // One block of output channels at a time: its source rows ([cin, k, k] per channel)
         // stay in cache while every (tap, input channel) row of the block is written whole.
-        for (blk, rows) in floats.chunks_mut(taps * g.cin * block).enumerate() {
-            let first = blk * block;
-            let lanes = block.min(g.cout - first);
-            let src = &weight[first * g.cin * taps..][..lanes * g.cin * taps];
-            for ci in 0..g.cin {
-                for tap in 0..taps {
-                    let row = &mut rows[(tap * g.cin + ci) * block..][..lanes];
-                    for (lane, w) in row.iter_mut().enumerate() {
-                        *w = src[(lane * g.cin + ci) * taps + tap];
-                    }
-                    if let Some(scale) = scale {
-                        row.iter_mut()
-                            .zip(&scale[first..first + lanes])
-                            .for_each(|(w, s)| *w *= s);
+        floats
+            .par_chunks_mut(taps * g.cin * block)
+            .enumerate()
+            .for_each(|(blk, rows)| {
+                let first = blk * block;
+                let lanes = block.min(g.cout - first);
+                let src = &weight[first * g.cin * taps..][..lanes * g.cin * taps];
+                for ci in 0..g.cin {
+                    for tap in 0..taps {
+                        let row = &mut rows[(tap * g.cin + ci) * block..][..lanes];
+                        for (lane, w) in row.iter_mut().enumerate() {
+                            *w = src[(lane * g.cin + ci) * taps + tap];
+                        }
+                        if let Some(scale) = scale {
+                            row.iter_mut()
+                                .zip(&scale[first..first + lanes])
+                                .for_each(|(w, s)| *w *= s);
+                        }
                     }
                 }
-            }
-        }
+            });
         let mut padded_bias = bias.to_vec();
         padded_bias.resize(blocks * block, 0.0);
         Some(Self {

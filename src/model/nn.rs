@@ -19,25 +19,24 @@ pub(crate) struct Linear(PackedConv);
 
 impl Linear {
     pub(crate) fn load(vb: &Scope, d_in: usize, d_out: usize) -> Result<Self> {
-        Self::from_parts(
-            &vb.get(&[d_out, d_in], "weight"),
-            &vb.get(&[d_out], "bias"),
-            vb.kernels(),
-        )
+        let bias = vb.get(&[d_out], "bias").to_vec1::<f32>()?;
+        let packed = vb.with_f32(&[d_out, d_in], "weight", |w| {
+            PackedConv::new(linear(d_in, d_out), w, &bias, vb.kernels())
+        })?;
+        Self::packed(packed, d_out, &bias)
     }
 
     /// From `weight` `[d_out, d_in]` and `bias` `[d_out]`, packed for `kernels`.
     pub(crate) fn from_parts(weight: &Tensor, bias: &Tensor, kernels: KernelPath) -> Result<Self> {
         let (d_out, d_in) = weight.dims2()?;
-        let g = ConvGeometry {
-            cin: d_in,
-            cout: d_out,
-            kernel: 1,
-            stride: 1,
-            padding: 0,
-        };
         let bias = bias.to_vec1::<f32>()?;
-        let packed = with_host_f32(weight, |w| PackedConv::new(g, w, &bias, kernels))?;
+        let packed = with_host_f32(weight, |w| {
+            PackedConv::new(linear(d_in, d_out), w, &bias, kernels)
+        })?;
+        Self::packed(packed, d_out, &bias)
+    }
+
+    fn packed(packed: Option<PackedConv>, d_out: usize, bias: &[f32]) -> Result<Self> {
         Ok(Self(packed.ok_or_else(|| {
             Error::Input(format!(
                 "a linear bias of {} for {d_out} outputs",
@@ -125,6 +124,17 @@ impl Linear {
             })?
         })??;
         Ok(Tensor::from_vec(y.into_nhwc(), out_dims, x.device())?)
+    }
+}
+
+/// A linear layer's geometry: a 1x1 convolution.
+fn linear(d_in: usize, d_out: usize) -> ConvGeometry {
+    ConvGeometry {
+        cin: d_in,
+        cout: d_out,
+        kernel: 1,
+        stride: 1,
+        padding: 0,
     }
 }
 
@@ -224,9 +234,8 @@ impl Mlp {
 /// convolution. A weight file whose convolution already has BatchNorm folded in (an ONNX export
 /// with constant folding) holds the conv's folded `bias` and no BatchNorm: that is used as it is.
 pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<PackedConv> {
-    let weight = conv.get(&[g.cout, g.cin, g.kernel, g.kernel], "weight");
     let pack = |scale: Option<&[f32]>, bias: &[f32]| {
-        with_host_f32(&weight, |w| {
+        conv.with_f32(&[g.cout, g.cin, g.kernel, g.kernel], "weight", |w| {
             PackedConv::new_scaled(g, w, scale, bias, conv.kernels())
                 .expect("shapes checked by the store")
         })

@@ -2,19 +2,24 @@
 
 #[cfg(feature = "onnx")]
 pub(crate) mod onnx;
+mod stored;
 
 use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Display;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use candle_core::{CpuStorage, DType, Device, Storage, Tensor};
 use raptr_kernels::KernelPath;
+use rayon::prelude::*;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::config::Config;
 use crate::error::{config_of, require_file, Error, Result};
+
+pub use stored::StoredTensor;
 
 /// The folded form of the pose decoder's `ref_pose_head(query_embed[:, :d])`, `[N, 3K]`, that
 /// an ONNX file may hold instead of `ref_pose_head` (weights/README.md, "Folded forms").
@@ -49,8 +54,9 @@ pub struct WeightFile {
     pub path: PathBuf,
     /// The validated config.
     pub config: Config,
-    /// Every tensor by contract name, converted to f32.
-    pub tensors: HashMap<String, Tensor>,
+    /// Every tensor by contract name: f32 tensors of a safetensors file stay in its memory
+    /// map until the model packs them; the others are converted to f32.
+    pub tensors: HashMap<String, StoredTensor>,
     /// The storage dtypes of the file's tensors (f32, f16, bf16; f64 in an ONNX file), each
     /// once, widest first: a half-precision file may keep some tensors in f32
     /// (`weights/export.py --keep-f32`).
@@ -72,17 +78,25 @@ impl WeightFile {
             path: path.to_path_buf(),
             source,
         })?;
-        // SAFETY: the map is read-only and lives only while `from_bytes` copies out of it; a
-        // file truncated under us may fault, which is the usual caveat of memory-mapped reading.
+        // SAFETY: the map is read-only and lives while the tensors that stay in it do (until
+        // the model has packed them); a file truncated under us may fault, which is the usual
+        // caveat of memory-mapped reading.
         let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::from_bytes(&mmap, path)
+        let map = Arc::new(mmap);
+        Self::parse(&map, path, Some(&map))
     }
 
-    /// Parses the bytes of a safetensors file; `path` names it in errors.
+    /// Parses the bytes of a safetensors file; `path` names it in errors. Every tensor is
+    /// copied out of `bytes`.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self> {
+        Self::parse(bytes, path, None)
+    }
+
+    /// Parses `bytes`; when they are `map`, its f32 tensors stay there.
+    fn parse(bytes: &[u8], path: &Path, map: Option<&Arc<memmap2::Mmap>>) -> Result<Self> {
         let fail = |problem: String| Error::Weights {
             path: path.to_path_buf(),
             problems: vec![problem],
@@ -97,28 +111,48 @@ impl WeightFile {
         let config = Config::from_json(json).map_err(config_of(path))?;
         let st = SafeTensors::deserialize(bytes)
             .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
+        // Copies (of what cannot stay in the map) in parallel: for a large file, copies and
+        // their page faults are most of the load.
+        let read: Vec<std::result::Result<(String, DType, StoredTensor), String>> = st
+            .tensors()
+            .into_par_iter()
+            .map(|(name, view)| {
+                let dtype = match view.dtype() {
+                    Dtype::F32 => DType::F32,
+                    Dtype::F16 => DType::F16,
+                    Dtype::BF16 => DType::BF16,
+                    other => {
+                        return Err(format!(
+                            "{name}: dtype {other:?} (expected F32, F16 or BF16)"
+                        ))
+                    }
+                };
+                let start = (view.data().as_ptr() as usize).wrapping_sub(bytes.as_ptr() as usize);
+                let mapped = map
+                    .filter(|_| dtype == DType::F32)
+                    .and_then(|map| StoredTensor::mapped(map, start, view.shape()));
+                if let Some(mapped) = mapped {
+                    return Ok((name, dtype, mapped));
+                }
+                Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)
+                    .and_then(|t| t.to_dtype(DType::F32))
+                    .map(|t| (name.clone(), dtype, t.into()))
+                    .map_err(|e| format!("{name}: {e}"))
+            })
+            .collect();
         let mut tensors = HashMap::new();
         let mut dtypes = Vec::new();
         let mut problems = Vec::new();
-        for (name, view) in st.tensors() {
-            let dtype = match view.dtype() {
-                Dtype::F32 => DType::F32,
-                Dtype::F16 => DType::F16,
-                Dtype::BF16 => DType::BF16,
-                other => {
-                    problems.push(format!(
-                        "{name}: dtype {other:?} (expected F32, F16 or BF16)"
-                    ));
-                    continue;
+        for entry in read {
+            match entry {
+                Ok((name, dtype, tensor)) => {
+                    if !dtypes.contains(&dtype) {
+                        dtypes.push(dtype);
+                    }
+                    tensors.insert(name, tensor);
                 }
-            };
-            if !dtypes.contains(&dtype) {
-                dtypes.push(dtype);
+                Err(problem) => problems.push(problem),
             }
-            let tensor = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)
-                .and_then(|t| t.to_dtype(DType::F32))
-                .map_err(|e| fail(format!("{name}: {e}")))?;
-            tensors.insert(name, tensor);
         }
         if !problems.is_empty() {
             return Err(Error::Weights {
@@ -144,7 +178,7 @@ impl WeightFile {
 /// [`Store::finish`]. While building, a defective tensor is stood in for by zeros of the expected
 /// shape so that the build goes on and finds every other defect; `finish` then fails.
 pub(crate) struct Store {
-    tensors: HashMap<String, Tensor>,
+    tensors: HashMap<String, StoredTensor>,
     /// The kernel path the weights are packed for.
     kernels: KernelPath,
     /// When set, every tensor asked for is drawn at random from this generator state instead.
@@ -157,7 +191,7 @@ pub(crate) struct Store {
 }
 
 impl Store {
-    pub(crate) fn new(tensors: HashMap<String, Tensor>, kernels: KernelPath) -> Self {
+    pub(crate) fn new(tensors: HashMap<String, StoredTensor>, kernels: KernelPath) -> Self {
         Self {
             tensors,
             kernels,
@@ -252,6 +286,33 @@ impl<'a> Scope<'a> {
 
     /// The tensor `prefix.name`, which must have `shape`.
     pub(crate) fn get(&self, shape: &[usize], name: &str) -> Tensor {
+        match self.lookup(shape, name) {
+            Lookup::Found(stored) => stored.to_tensor().unwrap_or_else(|e| {
+                self.problem(format!("{}: {e}", self.pp(name).prefix));
+                zeros(shape)
+            }),
+            Lookup::StandIn(t) => t,
+        }
+    }
+
+    /// Runs `f` on the f32 values of `prefix.name`, which must have `shape`: borrowed from the
+    /// weight file's map where they are there (no copy), as [`Scope::get`] otherwise.
+    pub(crate) fn with_f32<R>(
+        &self,
+        shape: &[usize],
+        name: &str,
+        f: impl FnOnce(&[f32]) -> R,
+    ) -> Result<R> {
+        match self.lookup(shape, name) {
+            Lookup::Found(stored) => stored.with_f32(f),
+            Lookup::StandIn(t) => with_host_f32(&t, f),
+        }
+    }
+
+    /// Books a request for `prefix.name` of `shape` and finds it: a stored tensor of that
+    /// shape (values checked), or a stand-in (random weights, or zeros for a tensor that is
+    /// missing or mis-shaped, which is a problem).
+    fn lookup(&self, shape: &[usize], name: &str) -> Lookup<'a> {
         let full = self.pp(name).prefix;
         #[cfg(feature = "onnx")]
         self.store
@@ -259,36 +320,37 @@ impl<'a> Scope<'a> {
             .borrow_mut()
             .push((full.clone(), shape.to_vec()));
         if let Some(state) = &self.store.random {
-            return random_tensor(&full, shape, &mut state.borrow_mut());
+            return Lookup::StandIn(random_tensor(&full, shape, &mut state.borrow_mut()));
         }
         let found = self.store.tensors.get(&full);
         self.store.used.borrow_mut().insert(full.clone());
         match found {
             Some(t) if t.dims() == shape => {
-                if !all_finite(t) {
-                    self.store
-                        .problems
-                        .borrow_mut()
-                        .push(format!("{full}: holds NaN or infinity"));
+                if !t.with_f32(all_finite).unwrap_or(false) {
+                    self.problem(format!("{full}: holds NaN or infinity"));
                 }
-                t.clone()
+                Lookup::Found(t)
             }
             Some(t) => {
-                self.store
-                    .problems
-                    .borrow_mut()
-                    .push(format!("{full}: shape {:?}, expected {shape:?}", t.dims()));
-                zeros(shape)
+                self.problem(format!("{full}: shape {:?}, expected {shape:?}", t.dims()));
+                Lookup::StandIn(zeros(shape))
             }
             None => {
-                self.store
-                    .problems
-                    .borrow_mut()
-                    .push(format!("missing tensor {full} {shape:?}"));
-                zeros(shape)
+                self.problem(format!("missing tensor {full} {shape:?}"));
+                Lookup::StandIn(zeros(shape))
             }
         }
     }
+
+    fn problem(&self, problem: String) {
+        self.store.problems.borrow_mut().push(problem);
+    }
+}
+
+/// What [`Scope::lookup`] found.
+enum Lookup<'a> {
+    Found(&'a StoredTensor),
+    StandIn(Tensor),
 }
 
 /// Plausible random values for the tensor `name`: norm scales and variances in [0.5, 1.5),
@@ -325,13 +387,16 @@ fn random_tensor(name: &str, shape: &[usize], state: &mut u64) -> Tensor {
     Tensor::from_vec(data, shape, &Device::Cpu).expect("a tensor of its own shape")
 }
 
-fn all_finite(t: &Tensor) -> bool {
-    // Chunks without an early exit inside, so that the check vectorises.
-    let finite = |v: &[f32]| {
-        v.chunks(4096)
-            .all(|c| c.iter().fold(true, |all, x| all & x.is_finite()))
-    };
-    with_host_f32(t, finite).unwrap_or(false)
+/// Whether no value is NaN or infinite: their exponent bits are all set, a comparison of bit
+/// patterns that vectorises on any x86-64 or aarch64 baseline (chunks in parallel, no early
+/// exit inside one).
+fn all_finite(values: &[f32]) -> bool {
+    const EXPONENT: u32 = 0x7f80_0000;
+    values.par_chunks(1 << 16).all(|c| {
+        c.iter().fold(0u32, |bad, x| {
+            bad | u32::from(x.to_bits() & EXPONENT == EXPONENT)
+        }) == 0
+    })
 }
 
 fn zeros(shape: &[usize]) -> Tensor {

@@ -195,7 +195,11 @@ pub fn fixture_tensors(name: &str) -> (Vec<(String, candle_core::Tensor)>, raptr
     let wf =
         raptr::weights::WeightFile::read_safetensors(fixture_dir(name).join("model.safetensors"))
             .unwrap();
-    let mut tensors: Vec<_> = wf.tensors.into_iter().collect();
+    let mut tensors: Vec<_> = wf
+        .tensors
+        .into_iter()
+        .map(|(name, t)| (name, t.to_tensor().unwrap()))
+        .collect();
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
     (tensors, wf.config)
 }

@@ -346,24 +346,20 @@ pub fn load_weights(
 ) -> Result<(WeightFile, WeightsInfo), Failure> {
     match path {
         Some(path) => {
-            let bytes = std::fs::read(path).map_err(|source| raptr::Error::Io {
-                path: path.to_path_buf(),
-                source,
-            })?;
             let wf = if path
                 .extension()
                 .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
             {
                 read_onnx_weights(path, onnx_config)?
             } else {
-                WeightFile::from_bytes(&bytes, path)?
+                WeightFile::read_safetensors(path)?
             };
             let dtypes = wf.dtypes.iter().map(|d| d.as_str().to_string()).collect();
             Ok((
                 wf,
                 WeightsInfo {
                     path: path.display().to_string(),
-                    sha256: sha256(&bytes),
+                    sha256: file_sha256(path)?,
                     dtypes,
                 },
             ))

@@ -114,7 +114,11 @@ pub(crate) fn read_onnx(
     Ok(WeightFile {
         path: path.to_path_buf(),
         config,
-        tensors: resolved.tensors,
+        tensors: resolved
+            .tensors
+            .into_iter()
+            .map(|(name, t)| (name, t.into()))
+            .collect(),
         dtypes: used_dtypes,
         unmapped_initializers: unmapped,
         sources: resolved.sources,
