@@ -8,6 +8,9 @@ use crate::mask::KeptViews;
 use crate::math;
 use crate::{as_f32, f32_slice};
 
+/// The longest side of a level: pixel coordinates up to it are exact in f32 and in i32.
+const MAX_SIDE: usize = 1 << 24;
+
 /// One view of the sampled value: the `(rows, cols)` of each level, and which coordinates of a
 /// sampling location run along the view's columns and rows.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -100,6 +103,12 @@ impl DeformSampling {
                 if rows == 0 || cols == 0 {
                     candle_core::bail!(
                         "deform sampling: view {v} has an empty level {rows}x{cols}"
+                    );
+                }
+                if rows.max(cols) > MAX_SIDE {
+                    candle_core::bail!(
+                        "deform sampling: view {v} has a level {rows}x{cols}, more than \
+                         {MAX_SIDE} along a side"
                     );
                 }
                 starts.push(tokens);
@@ -460,36 +469,53 @@ impl DeformSampling {
     /// would be mispredicted often, so an off-map corner reads a clamped pixel with weight 0.
     #[inline(always)]
     fn taps(&self, row: &Row, taps: &mut Taps) {
-        taps.offsets.clear();
-        taps.weights.clear();
         let (c, v, p) = (self.loc_dim, self.views.len(), row.points);
+        let count = 4 * self.levels() * p * v;
+        taps.offsets.resize(count, 0);
+        taps.weights.resize(count, 0.0);
+        let mut corners_out = taps
+            .offsets
+            .chunks_exact_mut(4)
+            .zip(taps.weights.chunks_exact_mut(4));
+        let token_stride = row.heads * row.head_dim;
         for (vi, view) in self.views.iter().enumerate() {
             for (s, &(rows, cols)) in view.levels.iter().enumerate() {
-                let start = self.level_starts[vi][s];
+                let base = self.level_starts[vi][s] * token_stride + row.head * row.head_dim;
+                let (rows_f, cols_f) = (rows as f32, cols as f32);
                 for i in s * p..(s + 1) * p {
+                    let Some((offsets, weights)) = corners_out.next() else {
+                        return;
+                    };
                     let weight = row.weights[i * v + vi];
-                    let x = row.loc[i * c + view.col_axis] * cols as f32 - 0.5;
-                    let y = row.loc[i * c + view.row_axis] * rows as f32 - 0.5;
+                    let x = row.loc[i * c + view.col_axis] * cols_f - 0.5;
+                    let y = row.loc[i * c + view.row_axis] * rows_f - 0.5;
                     // Outside by more than a pixel (floor below -1 or at the size), or NaN.
-                    let inside = x >= -1.0 && x < cols as f32 && y >= -1.0 && y < rows as f32;
+                    let inside = x >= -1.0 && x < cols_f && y >= -1.0 && y < rows_f;
                     let (x, y, weight) = if inside {
                         (x, y, weight)
                     } else {
                         (0.0, 0.0, 0.0)
                     };
                     let (fx, fy) = (x.floor(), y.floor());
-                    let ((xa, wxa), (xb, wxb)) = corners(fx as isize, x - fx, cols);
-                    let ((ya, wya), (yb, wyb)) = corners(fy as isize, y - fy, rows);
-                    for (cx, cy, w) in [
-                        (xa, ya, wxa * wya),
-                        (xb, ya, wxb * wya),
-                        (xa, yb, wxa * wyb),
-                        (xb, yb, wxb * wyb),
-                    ] {
-                        let token = start + cy * cols + cx;
-                        taps.offsets
-                            .push((token * row.heads + row.head) * row.head_dim);
-                        taps.weights.push(weight * w);
+                    // SAFETY: `x` and `y` are finite, in [-1, cols) and [-1, rows), so their
+                    // floors are integers in [-1, cols - 1] and [-1, rows - 1], which an i32
+                    // holds (the map sizes are checked to fit one when the sampler is made).
+                    let (ix, iy) =
+                        unsafe { (fx.to_int_unchecked::<i32>(), fy.to_int_unchecked::<i32>()) };
+                    let ((xa, wxa), (xb, wxb)) = corners(ix, x - fx, cols);
+                    let ((ya, wya), (yb, wyb)) = corners(iy, y - fy, rows);
+                    let (row_a, row_b) = (ya * cols, yb * cols);
+                    for (k, (token, w)) in [
+                        (row_a + xa, wxa * wya),
+                        (row_a + xb, wxb * wya),
+                        (row_b + xa, wxa * wyb),
+                        (row_b + xb, wxb * wyb),
+                    ]
+                    .into_iter()
+                    .enumerate()
+                    {
+                        offsets[k] = base + token * token_stride;
+                        weights[k] = weight * w;
                     }
                 }
             }
@@ -623,8 +649,8 @@ struct Row<'a> {
 /// (`floor >= -1`): each corner's pixel index, clamped onto the map, and its bilinear weight,
 /// zero where the corner is off the map.
 #[inline(always)]
-fn corners(floor: isize, frac: f32, n: usize) -> ((usize, f32), (usize, f32)) {
-    let last = n as isize - 1;
+fn corners(floor: i32, frac: f32, n: usize) -> ((usize, f32), (usize, f32)) {
+    let last = n as i32 - 1;
     let low = if floor >= 0 { 1.0 - frac } else { 0.0 };
     let high = if floor < last { frac } else { 0.0 };
     (

@@ -742,6 +742,13 @@ fn degenerate_shapes_are_results_or_errors_never_panics() {
             row_axis: 1,
         };
         assert!(DeformSampling::new(vec![empty_level], 2, path).is_err());
+        let huge_level = ViewLayout {
+            levels: vec![(1, (1 << 24) + 1)],
+            col_axis: 0,
+            row_axis: 1,
+        };
+        let err = DeformSampling::new(vec![huge_level], 2, path).unwrap_err();
+        assert!(err.to_string().contains("along a side"), "{err}");
         let g = |cin, cout| ConvGeometry {
             cin,
             cout,
