@@ -102,6 +102,45 @@ impl FeatureMap {
         Some(map)
     }
 
+    /// A map of `buffer`'s memory whose border is zero and whose interior holds whatever the
+    /// buffer held, for a kernel that writes every interior value.
+    fn reusing(
+        mut buffer: Vec<f32>,
+        [batch, rows, cols, channels]: [usize; 4],
+        pad: usize,
+    ) -> Self {
+        let len = batch * (rows + 2 * pad) * (cols + 2 * pad) * channels;
+        buffer.resize(len, 0.0);
+        let map = Self {
+            data: buffer,
+            batch,
+            rows,
+            cols,
+            channels,
+            pad,
+        };
+        map.with_zero_border()
+    }
+
+    /// The map with its border set to zero.
+    fn with_zero_border(mut self) -> Self {
+        let (pad, c, rows, cols) = (self.pad, self.channels, self.rows, self.cols);
+        if pad == 0 {
+            return self;
+        }
+        let row_stride = self.row_stride();
+        for (i, row) in self.data.chunks_mut(row_stride).enumerate() {
+            let y = i % (rows + 2 * pad);
+            if y < pad || y >= rows + pad {
+                row.fill(0.0);
+            } else {
+                row[..pad * c].fill(0.0);
+                row[(cols + pad) * c..].fill(0.0);
+            }
+        }
+        self
+    }
+
     /// The interior, `[batch, rows, cols, channels]` (NHWC): the data itself when there is no
     /// border.
     pub fn into_nhwc(self) -> Vec<f32> {
@@ -177,6 +216,26 @@ impl<D: AsRef<[f32]>> FeatureMap<D> {
         let padded_rows = self.rows + 2 * self.pad;
         let row = b * padded_rows + (y + self.pad as isize) as usize;
         row * self.row_stride() + (x + self.pad as isize) as usize * self.channels
+    }
+}
+
+/// The memory of maps a forward pass no longer needs, for its next maps: reused, a map needs
+/// no fresh pages faulted in and no zeroing of the interior that its convolution overwrites.
+#[derive(Debug, Default)]
+pub struct MapBuffers(Vec<Vec<f32>>);
+
+impl MapBuffers {
+    /// Keeps `map`'s memory for a later map.
+    pub fn recycle(&mut self, map: FeatureMap) {
+        self.0.push(map.data);
+    }
+
+    /// The smallest kept buffer that holds `len` floats, else a fresh one of zeros.
+    fn take(&mut self, len: usize) -> Vec<f32> {
+        let fitting = (0..self.0.len())
+            .filter(|&i| self.0[i].capacity() >= len)
+            .min_by_key(|&i| self.0[i].capacity());
+        fitting.map_or_else(|| vec![0.0; len], |i| self.0.swap_remove(i))
     }
 }
 
@@ -310,6 +369,18 @@ impl PackedConv {
         relu: bool,
         out_pad: usize,
     ) -> Option<FeatureMap> {
+        self.forward_with(x, residual, relu, out_pad, &mut MapBuffers::default())
+    }
+
+    /// [`PackedConv::forward`] writing into memory from `buffers` where one is large enough.
+    pub fn forward_with<X: AsRef<[f32]> + Sync>(
+        &self,
+        x: &FeatureMap<X>,
+        residual: Option<FeatureMap<&[f32]>>,
+        relu: bool,
+        out_pad: usize,
+        buffers: &mut MapBuffers,
+    ) -> Option<FeatureMap> {
         let g = self.geometry;
         if x.channels != g.cin || x.pad < g.padding {
             return None;
@@ -321,7 +392,10 @@ impl PackedConv {
                 return None;
             }
         }
-        let mut out = FeatureMap::zeros(x.batch, rows, cols, g.cout, out_pad);
+        let shape = [x.batch, rows, cols, g.cout];
+        let len = x.batch * (rows + 2 * out_pad) * (cols + 2 * out_pad) * g.cout;
+        // The first panel of weights writes every interior value (TileOutput::accumulate off).
+        let mut out = FeatureMap::reusing(buffers.take(len), shape, out_pad);
         if out.data.is_empty() {
             return Some(out);
         }

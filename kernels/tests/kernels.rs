@@ -616,6 +616,36 @@ mod conv {
     }
 
     /// `y = weight * x + bias` on one channel.
+    /// A map written into recycled memory (here full of NaN, larger and smaller than needed)
+    /// is the map written into fresh zeros: interior overwritten, border zero.
+    #[test]
+    fn recycled_memory_gives_the_same_map() {
+        use raptr_kernels::conv::MapBuffers;
+        let mut rng = Rng(5);
+        let g = ConvGeometry {
+            cin: 40,
+            cout: 20,
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+        };
+        let weight = rng.uniform(20 * 40 * 9, -0.5, 0.5);
+        let input = rng.uniform(2 * 40 * 6 * 7, -1.0, 1.0);
+        let x = FeatureMap::from_nchw(&input, [2, 40, 6, 7], 1).unwrap();
+        for path in paths() {
+            let conv = PackedConv::new(g, &weight, &[0.25; 20], path).unwrap();
+            let fresh = conv.forward(&x, None, true, 1).unwrap();
+            for floats in [50_000, 2_000, 10] {
+                let nan = vec![f32::NAN; floats];
+                let garbage = FeatureMap::from_nhwc(nan, [1, 1, 1, floats]).unwrap();
+                let mut buffers = MapBuffers::default();
+                buffers.recycle(garbage);
+                let reused = conv.forward_with(&x, None, true, 1, &mut buffers).unwrap();
+                assert_eq!(reused, fresh, "{path:?}, {floats} recycled floats");
+            }
+        }
+    }
+
     fn affine(weight: f32, bias: f32) -> (ConvGeometry, PackedConv) {
         let g = ConvGeometry {
             cin: 1,

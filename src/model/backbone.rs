@@ -1,7 +1,7 @@
 //! ResNet-18 backbone (contract section 3) with BatchNorm folded into the convolutions.
 
 use candle_core::{Device, Tensor};
-use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
+use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, MapBuffers, PackedConv};
 use raptr_kernels::KernelPath;
 
 use super::nn::load_conv_bn;
@@ -22,16 +22,17 @@ struct BasicBlock {
 /// 3x3 convolutions that read it (the 1x1 downsampling reads inside it).
 const BORDER: usize = 1;
 
-/// `conv` on `x` with the output border `out_pad`, or an error naming the map and the
-/// convolution that do not fit.
+/// `conv` on `x` with the output border `out_pad`, in memory from `buffers` where it can, or
+/// an error naming the map and the convolution that do not fit.
 fn run(
     conv: &PackedConv,
     x: &FeatureMap,
     residual: Option<&FeatureMap>,
     relu: bool,
     out_pad: usize,
+    buffers: &mut MapBuffers,
 ) -> Result<FeatureMap> {
-    conv.forward(x, residual.map(FeatureMap::view), relu, out_pad)
+    conv.forward_with(x, residual.map(FeatureMap::view), relu, out_pad, buffers)
         .ok_or_else(|| {
             Error::Input(format!(
                 "backbone: a {}x{} map of {} channels does not fit {:?}",
@@ -67,16 +68,22 @@ impl BasicBlock {
         })
     }
 
-    /// `relu(bn2(conv2(relu(bn1(conv1(x))))) + shortcut(x))`, the residual and ReLU fused.
-    fn forward(&self, x: &FeatureMap) -> Result<FeatureMap> {
-        let y = run(&self.conv1, x, None, true, BORDER)?;
-        match &self.downsample {
+    /// `relu(bn2(conv2(relu(bn1(conv1(x))))) + shortcut(x))`, the residual and ReLU fused;
+    /// `x` and the block's intermediate maps go to `buffers` after.
+    fn forward(&self, x: FeatureMap, buffers: &mut MapBuffers) -> Result<FeatureMap> {
+        let y = run(&self.conv1, &x, None, true, BORDER, buffers)?;
+        let out = match &self.downsample {
             Some(ds) => {
-                let shortcut = run(ds, x, None, false, BORDER)?;
-                run(&self.conv2, &y, Some(&shortcut), true, BORDER)
+                let shortcut = run(ds, &x, None, false, BORDER, buffers)?;
+                let out = run(&self.conv2, &y, Some(&shortcut), true, BORDER, buffers)?;
+                buffers.recycle(shortcut);
+                out
             }
-            None => run(&self.conv2, &y, Some(x), true, BORDER),
-        }
+            None => run(&self.conv2, &y, Some(&x), true, BORDER, buffers)?,
+        };
+        buffers.recycle(y);
+        buffers.recycle(x);
+        Ok(out)
     }
 }
 
@@ -125,13 +132,17 @@ impl Backbone {
             FeatureMap::from_nchw(data, [b, t, rows, cols], stem_pad)
                 .expect("the length of a [B, T, D, L] tensor")
         })?;
+        // Each map's memory serves a later one of this pass.
+        let mut buffers = MapBuffers::default();
         // The max-pool clips its windows itself, so the stem's output needs no border.
-        let stem = run(&self.stem, &input, None, true, 0)?;
+        let stem = run(&self.stem, &input, None, true, 0, &mut buffers)?;
         let mut x = max_pool_3x3_s2(&stem, BORDER, self.kernels);
+        buffers.recycle(stem);
+        buffers.recycle(input);
         let mut levels = Vec::with_capacity(3);
         for (i, layer) in self.layers.iter().enumerate() {
             for block in layer {
-                x = block.forward(&x)?;
+                x = block.forward(x, &mut buffers)?;
             }
             if i >= 1 {
                 let shape = (x.batch(), x.rows(), x.cols(), x.channels());
