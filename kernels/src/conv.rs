@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use crate::isa::{KernelPath, Vectorized};
 use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
 
-/// Tiles of one output row that one parallel task computes.
+/// Tiles that one parallel task computes (of one or more output rows).
 const TILES_PER_TASK: usize = 8;
 
 /// Geometry of a square convolution.
@@ -404,8 +404,11 @@ impl PackedConv {
             .collect();
         let block = self.kernel.block;
         let tiles = row_tiles(cols, self.kernel.max_pixels);
-        let chunks = tiles.len().div_ceil(TILES_PER_TASK);
-        let out_rows = x.batch * rows;
+        // The tiles of all output rows in a row, cut into tasks of TILES_PER_TASK: a small map
+        // (a row of one tile) still gives each task several tiles to share its weight panels.
+        let per_row = tiles.len();
+        let all_tiles = x.batch * rows * per_row;
+        let chunks = all_tiles.div_ceil(TILES_PER_TASK);
         let blocks = g.cout.div_ceil(block);
         let (shared, out_len) = (SharedOutput(out.data.as_mut_ptr()), out.data.len());
         let out_map = &out;
@@ -415,37 +418,32 @@ impl PackedConv {
             taps: &taps,
             relu,
         };
-        // Tasks in (block, row, chunk) order: each thread sweeps the rows for one block of
-        // weights at a time, which keeps those weights in its cache.
-        (0..blocks * out_rows * chunks)
-            .into_par_iter()
-            .for_each(|task| {
-                let (blk, row) = (task / (out_rows * chunks), task / chunks % out_rows);
+        // Tasks in (block, tiles) order: each thread sweeps the map for one block of weights
+        // at a time, which keeps those weights in its cache.
+        (0..blocks * chunks).into_par_iter().for_each(|task| {
+            let (blk, first) = (task / chunks, task % chunks * TILES_PER_TASK);
+            let count = TILES_PER_TASK.min(all_tiles - first);
+            let tile_at = |i: usize| {
+                let (row, (ox, pixels)) = ((first + i) / per_row, tiles[(first + i) % per_row]);
                 let (b, oy) = (row / rows, row % rows);
                 let iy = (oy * g.stride) as isize - g.padding as isize;
-                let first = task % chunks * TILES_PER_TASK;
-                let task_tiles = &tiles[first..(first + TILES_PER_TASK).min(tiles.len())];
-                let tile_at = |i: usize| {
-                    let (ox, pixels) = task_tiles[i];
-                    let ix = (ox * g.stride) as isize - g.padding as isize;
-                    let (y, x_out) = (oy as isize, ox as isize);
-                    let at = out_map.at(b, y, x_out) + blk * block;
-                    let residual = residual
-                        .as_ref()
-                        .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x_out) + blk * block..]);
-                    TileAt {
-                        base: x.at(b, iy, ix),
-                        at,
-                        pixels,
-                        residual,
-                    }
-                };
-                // SAFETY: the tiles write this block's channels of this task's pixels, which no
-                // other task touches; `block_tiles` checks that they lie inside the output.
-                unsafe {
-                    self.block_tiles(&products, blk, task_tiles.len(), tile_at, &shared, out_len)
-                };
-            });
+                let ix = (ox * g.stride) as isize - g.padding as isize;
+                let (y, x_out) = (oy as isize, ox as isize);
+                let at = out_map.at(b, y, x_out) + blk * block;
+                let residual = residual
+                    .as_ref()
+                    .map(|r| &r.data[r.at(b.min(r.batch - 1), y, x_out) + blk * block..]);
+                TileAt {
+                    base: x.at(b, iy, ix),
+                    at,
+                    pixels,
+                    residual,
+                }
+            };
+            // SAFETY: the tiles write this block's channels of this task's pixels, which no
+            // other task touches; `block_tiles` checks that they lie inside the output.
+            unsafe { self.block_tiles(&products, blk, count, tile_at, &shared, out_len) };
+        });
         Some(out)
     }
 
