@@ -3,7 +3,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::isa::{mul_add, KernelPath, Vectorized};
+use crate::isa::{mul_add, Isa, KernelPath, Vectorized};
 use crate::mask::KeptViews;
 use crate::math;
 use crate::{as_f32, f32_slice};
@@ -144,6 +144,16 @@ impl DeformSampling {
     /// The kernel path the sampler runs.
     pub fn path(&self) -> KernelPath {
         self.path
+    }
+
+    /// The path the rows are compiled for: AVX2 + FMA (which every AVX-512 CPU has) on the
+    /// AVX-512 path, where the taps' scalar selects compile to mask-register moves and the
+    /// 16-channel gather gains nothing from wider registers (measured 10% slower).
+    fn rows_path(&self) -> KernelPath {
+        match self.path.isa() {
+            Isa::Avx512 => KernelPath::new(Isa::Avx2).unwrap_or(self.path),
+            _ => self.path,
+        }
     }
 
     /// Number of value tokens over all views and levels.
@@ -340,10 +350,11 @@ impl DeformSampling {
             value,
             points,
         };
+        let path = self.rows_path();
         out.par_chunks_mut(head_dim)
             .enumerate()
             .for_each_init(scratch, |scratch, (row, acc)| {
-                self.path.vectorize(RowJob {
+                path.vectorize(RowJob {
                     sampler: self,
                     call: &call,
                     row,
