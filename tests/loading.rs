@@ -314,3 +314,25 @@ fn a_model_runs_on_its_own_pool_and_its_debug_has_no_weights() {
     );
     assert!(debug.contains("threads: 1"), "{debug}");
 }
+
+/// A safetensors file read through its memory map (f32 tensors left in the map, packed from
+/// there) holds bit for bit the values of the same bytes copied out.
+#[test]
+fn mapped_tensors_hold_the_file_values() {
+    let path = fixture_dir("tiny").join("model.safetensors");
+    let mapped = WeightFile::read_safetensors(&path).unwrap();
+    let copied = WeightFile::from_bytes(&std::fs::read(&path).unwrap(), &path).unwrap();
+    assert_eq!(mapped.tensors.len(), copied.tensors.len());
+    for (name, t) in &mapped.tensors {
+        let bits = |t: &raptr::weights::StoredTensor| -> Vec<u32> {
+            let t = t.to_tensor().unwrap().flatten_all().unwrap();
+            t.to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect()
+        };
+        assert_eq!(t.dims(), copied.tensors[name].dims(), "{name}");
+        assert_eq!(bits(t), bits(&copied.tensors[name]), "{name}");
+    }
+}
