@@ -61,9 +61,8 @@ pub struct FeatureMap<D = Vec<f32>> {
 impl FeatureMap {
     /// A map of zeros.
     pub fn zeros(batch: usize, rows: usize, cols: usize, channels: usize, pad: usize) -> Self {
-        let len = batch * (rows + 2 * pad) * (cols + 2 * pad) * channels;
         Self {
-            data: vec![0.0; len],
+            data: vec![0.0; padded_len([batch, rows, cols, channels], pad)],
             batch,
             rows,
             cols,
@@ -102,14 +101,15 @@ impl FeatureMap {
         Some(map)
     }
 
-    /// A map of `buffer`'s memory whose border is zero and whose interior holds whatever the
-    /// buffer held, for a kernel that writes every interior value.
+    /// A map in memory from `buffers` whose border is zero and whose interior holds whatever
+    /// that memory held, for a kernel that writes every interior value.
     fn reusing(
-        mut buffer: Vec<f32>,
+        buffers: &mut MapBuffers,
         [batch, rows, cols, channels]: [usize; 4],
         pad: usize,
     ) -> Self {
-        let len = batch * (rows + 2 * pad) * (cols + 2 * pad) * channels;
+        let len = padded_len([batch, rows, cols, channels], pad);
+        let mut buffer = buffers.take(len);
         buffer.resize(len, 0.0);
         let map = Self {
             data: buffer,
@@ -219,6 +219,11 @@ impl<D: AsRef<[f32]>> FeatureMap<D> {
     }
 }
 
+/// Floats of a `[batch, rows, cols, channels]` map with a border of `pad`.
+fn padded_len([batch, rows, cols, channels]: [usize; 4], pad: usize) -> usize {
+    batch * (rows + 2 * pad) * (cols + 2 * pad) * channels
+}
+
 /// The memory of maps a forward pass no longer needs, for its next maps: reused, a map needs
 /// no fresh pages faulted in and no zeroing of the interior that its convolution overwrites.
 #[derive(Debug, Default)]
@@ -248,6 +253,8 @@ pub struct PackedConv {
     kernel: ConvKernel,
     weight: Vec<Line>,
     bias: Vec<f32>,
+    /// The panels a block's weights are read in ([`panels`] of the geometry and block).
+    panels: Vec<Panel>,
 }
 
 impl std::fmt::Debug for PackedConv {
@@ -336,6 +343,7 @@ impl PackedConv {
             kernel,
             weight: packed,
             bias: padded_bias,
+            panels: panels(taps, g.cin, block),
         })
     }
 
@@ -392,10 +400,8 @@ impl PackedConv {
                 return None;
             }
         }
-        let shape = [x.batch, rows, cols, g.cout];
-        let len = x.batch * (rows + 2 * out_pad) * (cols + 2 * out_pad) * g.cout;
         // The first panel of weights writes every interior value (TileOutput::accumulate off).
-        let mut out = FeatureMap::reusing(buffers.take(len), shape, out_pad);
+        let mut out = FeatureMap::reusing(buffers, [x.batch, rows, cols, g.cout], out_pad);
         if out.data.is_empty() {
             return Some(out);
         }
@@ -471,9 +477,8 @@ impl PackedConv {
         let lanes = block.min(g.cout - blk * block);
         let weights = as_floats(&self.weight);
         let block_weights = &weights[blk * products.taps.len() * g.cin * block..];
-        let panels = panels(products.taps.len(), g.cin, block);
-        for (i, panel) in panels.iter().enumerate() {
-            let (first, last) = (i == 0, i + 1 == panels.len());
+        for (i, panel) in self.panels.iter().enumerate() {
+            let (first, last) = (i == 0, i + 1 == self.panels.len());
             let start = (panel.taps.start * g.cin + panel.channels.start) * block;
             let len = panel.taps.len() * panel.channels.len() * block;
             for tile in (0..count).map(&tile_at) {
@@ -575,6 +580,7 @@ struct TileAt<'r> {
 
 /// A run of packed weight rows that a task's tiles go through together: whole taps when a
 /// tap's channels fit a panel, else part of one tap's channels.
+#[derive(Clone)]
 struct Panel {
     taps: std::ops::Range<usize>,
     channels: std::ops::Range<usize>,
