@@ -395,11 +395,11 @@ impl DeformSampling {
             Points::Projected {
                 projected,
                 reference,
+                features,
                 shared_reference,
                 refs,
                 masked,
             } => {
-                let features = heads * s * p * (c + v) + if masked { p * v } else { 0 };
                 let ref_query = if shared_reference {
                     query % queries
                 } else {
@@ -413,8 +413,9 @@ impl DeformSampling {
                     &mut scratch.weights,
                 );
                 if masked {
-                    let logits = &projected[query * features + heads * s * p * (c + v)..];
-                    scratch.kept.read(&logits[..p * v], v);
+                    // The query's features end with its mask logits.
+                    let logits = &projected[(query + 1) * features - p * v..][..p * v];
+                    scratch.kept.read(logits, v);
                     scratch.kept.apply(&mut scratch.weights, s);
                 }
                 (&scratch.loc[..], &scratch.weights[..])
@@ -591,24 +592,19 @@ struct Scratch {
 fn gather_by_width<const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
     #[inline(always)]
     fn fixed<const N: usize, const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
-        // One sum per corner of a point, so that each multiply-add need not wait for the one
-        // before it.
+        // One sum per corner of a point (the taps come in a point's four corners), so that
+        // each multiply-add need not wait for the one before it.
         let mut acc = [[0f32; N]; 4];
-        let offsets = taps.offsets.chunks_exact(4);
-        let weights = taps.weights.chunks_exact(4);
-        let rest = offsets.remainder().iter().zip(weights.remainder());
-        for (o, w) in offsets.zip(weights) {
+        let corners = taps
+            .offsets
+            .chunks_exact(4)
+            .zip(taps.weights.chunks_exact(4));
+        for (o, w) in corners {
             for (acc, (&o, &w)) in acc.iter_mut().zip(o.iter().zip(w)) {
                 let src: &[f32; N] = value[o..o + N].try_into().expect("N channels");
                 for (a, &s) in acc.iter_mut().zip(src) {
                     *a = mul_add::<FMA>(w, s, *a);
                 }
-            }
-        }
-        for (&o, &w) in rest {
-            let src: &[f32; N] = value[o..o + N].try_into().expect("N channels");
-            for (a, &s) in acc[0].iter_mut().zip(src) {
-                *a = mul_add::<FMA>(w, s, *a);
             }
         }
         for (i, o) in out.iter_mut().enumerate() {
@@ -634,10 +630,12 @@ fn gather_by_width<const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32])
 enum Points<'a> {
     /// Locations `[Bq, Q, M, S, P, C]` and weights `[Bq, Q, M, S, P, V]` as given.
     Given { loc: &'a [f32], weights: &'a [f32] },
-    /// The query projection `[Bq, Q, F]` and reference points `[1 or Bq, Q, R, C]`; when
-    /// `masked`, each query's features end with its view-mask logits `[P, V]`.
+    /// The query projection `[Bq, Q, F]` (`features` = F) and reference points
+    /// `[1 or Bq, Q, R, C]`; when `masked`, each query's features end with its view-mask
+    /// logits `[P, V]`.
     Projected {
         projected: &'a [f32],
+        features: usize,
         reference: &'a [f32],
         shared_reference: bool,
         refs: usize,
@@ -724,6 +722,7 @@ impl CustomOp3 for Projected<'_> {
                 .projected_dims(l1.dims(), l2.dims(), l3.dims(), self.masked)?;
         let points = Points::Projected {
             projected: f32_slice(s2, l2, "deform sampling projection")?,
+            features: l2.dims()[2],
             reference: f32_slice(s3, l3, "deform sampling reference")?,
             shared_reference: l3.dims()[0] == 1,
             refs,
