@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
+use raptr_kernels::conv::{ConvGeometry, FeatureMap, MapBuffers, PackedConv};
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
 /// The kernel path of `RAPTR_KERNELS` (the best one when unset).
@@ -63,7 +63,13 @@ fn convolutions(c: &mut Criterion) {
         let flops = 2 * 2 * cout * r * cc * cin * kernel * kernel;
         group.throughput(Throughput::Elements(flops as u64));
         group.bench_function(name, |b| {
-            b.iter(|| conv.forward(&x, None, true, kernel / 2).unwrap())
+            let mut buffers = MapBuffers::default();
+            b.iter(|| {
+                let y = conv
+                    .forward_with(&x, None, true, kernel / 2, &mut buffers)
+                    .unwrap();
+                buffers.recycle(y);
+            })
         });
     }
     group.finish();

@@ -6,9 +6,11 @@
 //! the activations stay NHWC from the stem to the last level, each map carrying the zero border
 //! its consumer's padding needs, so a convolution reads its input in place: for a tile of
 //! output pixels and a block of output channels, the kernel path's [`ConvKernel`] sums every tap
-//! and input channel in registers. A block's weights are read in panels of at most 16 KiB
-//! (whole taps, or part of one tap's channels), each panel going through all of a task's tiles
-//! while it sits in the L1 cache; a later panel adds to what the earlier ones wrote.
+//! and input channel in registers. The taps of one kernel row are neighbours in an NHWC row, so
+//! a tile sees a row of taps as one tap of `k * cin` channels. A block's weights are read in
+//! panels of at most 16 KiB (whole kernel rows, or part of one row's channels), each panel
+//! going through all of a task's tiles while it sits in the L1 cache; a later panel adds to
+//! what the earlier ones wrote.
 
 use rayon::prelude::*;
 
@@ -343,7 +345,7 @@ impl PackedConv {
             kernel,
             weight: packed,
             bias: padded_bias,
-            panels: panels(taps, g.cin, block),
+            panels: panels(g.kernel, g.kernel * g.cin, block),
         })
     }
 
@@ -405,9 +407,8 @@ impl PackedConv {
         if out.data.is_empty() {
             return Some(out);
         }
-        let taps: Vec<usize> = (0..g.kernel)
-            .flat_map(|ky| (0..g.kernel).map(move |kx| ky * x.row_stride() + kx * g.cin))
-            .collect();
+        // One tap per kernel row: its `k` taps' channels lie side by side in the input row.
+        let taps: Vec<usize> = (0..g.kernel).map(|ky| ky * x.row_stride()).collect();
         let block = self.kernel.block;
         let tiles = row_tiles(cols, self.kernel.max_pixels);
         // The tiles of all output rows in a row, cut into tasks of TILES_PER_TASK: a small map
@@ -422,6 +423,7 @@ impl PackedConv {
             input: x.data.as_ref(),
             step: g.stride * g.cin,
             taps: &taps,
+            channels: g.kernel * g.cin,
             relu,
         };
         // Tasks in (block, tiles) order: each thread sweeps the map for one block of weights
@@ -476,10 +478,10 @@ impl PackedConv {
         let block = self.kernel.block;
         let lanes = block.min(g.cout - blk * block);
         let weights = as_floats(&self.weight);
-        let block_weights = &weights[blk * products.taps.len() * g.cin * block..];
+        let block_weights = &weights[blk * products.taps.len() * products.channels * block..];
         for (i, panel) in self.panels.iter().enumerate() {
             let (first, last) = (i == 0, i + 1 == self.panels.len());
-            let start = (panel.taps.start * g.cin + panel.channels.start) * block;
+            let start = (panel.taps.start * products.channels + panel.channels.start) * block;
             let len = panel.taps.len() * panel.channels.len() * block;
             for tile in (0..count).map(&tile_at) {
                 let input = TileInput {
@@ -534,6 +536,7 @@ impl PackedConv {
             input: x,
             step: g.cin,
             taps: &[0],
+            channels: g.cin,
             relu,
         };
         let block = self.kernel.block;
@@ -561,11 +564,13 @@ impl PackedConv {
 const PANEL_FLOATS: usize = 4096;
 
 /// What the tiles of one product read: the input, the step between its output pixels' inputs,
-/// each tap's offset, and whether the output gets a ReLU.
+/// each tap's offset and channels (a kernel row's taps as one), and whether the output gets a
+/// ReLU.
 struct Products<'a> {
     input: &'a [f32],
     step: usize,
     taps: &'a [usize],
+    channels: usize,
     relu: bool,
 }
 
@@ -598,11 +603,13 @@ fn panels(taps: usize, cin: usize, block: usize) -> Vec<Panel> {
             channels: 0..cin,
         }]
     } else if cin >= rows {
+        // As few panels a tap as fit, of even size.
+        let size = cin.div_ceil(cin.div_ceil(rows));
         (0..taps)
             .flat_map(|t| {
-                (0..cin).step_by(rows).map(move |c| Panel {
+                (0..cin).step_by(size).map(move |c| Panel {
                     taps: t..t + 1,
-                    channels: c..(c + rows).min(cin),
+                    channels: c..(c + size).min(cin),
                 })
             })
             .collect()

@@ -563,8 +563,10 @@ mod conv {
             (7, 21, 3, 2, 1, 5, long),
             (7, 37, 3, 2, 1, 5, long),
             (9, 64, 1, 1, 0, 2, 1),
-            // Weight panels (16 KiB of packed rows each): several taps per panel with a short
-            // last one, and one tap's channels split over panels on every path.
+            // Weight panels (16 KiB of packed rows each; a kernel row's taps are one row of
+            // k * cin channels): several kernel rows per panel with a short last one, and one
+            // kernel row's channels split over panels, on every path.
+            (8, 20, 7, 1, 3, 9, long),
             (40, 20, 3, 1, 1, 5, long),
             (300, 33, 3, 2, 1, 5, 9),
         ] {
