@@ -19,9 +19,11 @@ pub(crate) fn exp(x: f32) -> f32 {
         p = p * r + c;
     }
     let e_r = (p * (r * r) + r) + 1.0;
-    // n is an integer in [-126, 127] for finite x (0 for NaN, whose e_r is NaN).
-    let scale = f32::from_bits((((n as i32) + 127) as u32) << 23);
-    e_r * scale
+    // n is an integer in [-126, 127] for finite x, so n + 127 + 1.5 * 2^23 is exact and its
+    // low 22 mantissa bits are n + 127: the exponent bits of 2^n, with no conversion to an
+    // integer (which would not vectorise). For NaN, e_r is NaN and so is the product.
+    let biased = (n + (127.0 + ROUND)).to_bits() & 0x003f_ffff;
+    e_r * f32::from_bits(biased << 23)
 }
 
 #[cfg(test)]

@@ -116,6 +116,12 @@ impl DeformSampling {
             }
             level_starts.push(starts);
         }
+        if tokens > i32::MAX as usize {
+            candle_core::bail!(
+                "deform sampling: {tokens} value tokens, more than {} over all levels",
+                i32::MAX
+            );
+        }
         let extents = (0..levels)
             .map(|s| {
                 (0..loc_dim)
@@ -339,16 +345,23 @@ impl DeformSampling {
         if out.is_empty() {
             return out;
         }
+        let refs = match points {
+            Points::Projected { refs, .. } => refs,
+            Points::Given { .. } => 1,
+        };
+        let table = PointTable::new(self, p, refs);
+        let chunks = table.chunks.len();
         let scratch = || Scratch {
             loc: vec![0f32; s * p * c],
             weights: vec![0f32; s * p * v],
-            taps: Taps::with_capacity(4 * s * p * v),
+            taps: vec![TapLanes::default(); chunks],
             kept: KeptViews::default(),
         };
         let call = Call {
             dims,
             value,
             points,
+            table,
         };
         let path = self.rows_path();
         out.par_chunks_mut(head_dim)
@@ -405,10 +418,11 @@ impl DeformSampling {
                 } else {
                     query
                 };
-                self.project(
+                project(
+                    &call.table,
                     &projected[query * features..][..features],
                     &reference[ref_query * refs * c..][..refs * c],
-                    (m, heads, p),
+                    (m, heads),
                     &mut scratch.loc,
                     &mut scratch.weights,
                 );
@@ -421,133 +435,15 @@ impl DeformSampling {
                 (&scratch.loc[..], &scratch.weights[..])
             }
         };
-        let row = Row {
-            head: m,
-            heads,
-            head_dim,
-            points: p,
-            loc,
-            weights,
-        };
         let batch_stride = self.tokens * heads * head_dim;
         let sample = bq / (query_batch / batch);
-        self.taps(&row, &mut scratch.taps);
-        gather_by_width::<FMA>(
-            &call.value[sample * batch_stride..][..batch_stride],
-            &scratch.taps,
-            acc,
-        );
-    }
-
-    /// Head `m`'s locations `[S, P, C]` and softmaxed weights `[S, P, V]` from one query's
-    /// `projected` features and its `reference` points `[R, C]`.
-    #[inline(always)]
-    fn project(
-        &self,
-        projected: &[f32],
-        reference: &[f32],
-        (m, heads, p): (usize, usize, usize),
-        loc: &mut [f32],
-        weights: &mut [f32],
-    ) {
-        let (s, c) = (self.levels(), self.loc_dim);
-        let per_ref = p / (reference.len() / c);
-        let offsets = &projected[m * s * p * c..][..s * p * c];
-        let logits = &projected[heads * s * p * c + m * weights.len()..][..weights.len()];
-        let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        for (w, &l) in weights.iter_mut().zip(logits) {
-            *w = math::exp(l - max);
-        }
-        let inv = 1.0 / weights.iter().sum::<f32>();
-        weights.iter_mut().for_each(|w| *w *= inv);
-        // loc and offsets are [S, P, C]; the nested loops avoid integer divisions per entry.
-        let (mut locs, mut offsets) = (loc.chunks_mut(c), offsets.chunks(c));
-        for extent in &self.extents {
-            for point in 0..p {
-                let (l, o) = (locs.next(), offsets.next());
-                let (Some(l), Some(o)) = (l, o) else { return };
-                let r = &reference[point / per_ref * c..][..c];
-                for (((l, &o), &r), &e) in l.iter_mut().zip(o).zip(r).zip(extent) {
-                    *l = r + o / e;
-                }
-            }
-        }
-    }
-
-    /// The four bilinear corners of every point of `row`, for every view and level: where each
-    /// corner's channels start in the sample's value, and its weight.
-    ///
-    /// Branch-free: whether a point or a corner falls off the map depends on the data and
-    /// would be mispredicted often, so an off-map corner reads a clamped pixel with weight 0.
-    #[inline(always)]
-    fn taps(&self, row: &Row, taps: &mut Taps) {
-        let (c, v, p) = (self.loc_dim, self.views.len(), row.points);
-        let count = 4 * self.levels() * p * v;
-        taps.offsets.resize(count, 0);
-        taps.weights.resize(count, 0.0);
-        let mut corners_out = taps
-            .offsets
-            .chunks_exact_mut(4)
-            .zip(taps.weights.chunks_exact_mut(4));
-        let token_stride = row.heads * row.head_dim;
-        for (vi, view) in self.views.iter().enumerate() {
-            for (s, &(rows, cols)) in view.levels.iter().enumerate() {
-                let base = self.level_starts[vi][s] * token_stride + row.head * row.head_dim;
-                let (rows_f, cols_f) = (rows as f32, cols as f32);
-                for i in s * p..(s + 1) * p {
-                    let Some((offsets, weights)) = corners_out.next() else {
-                        return;
-                    };
-                    let weight = row.weights[i * v + vi];
-                    let x = row.loc[i * c + view.col_axis] * cols_f - 0.5;
-                    let y = row.loc[i * c + view.row_axis] * rows_f - 0.5;
-                    // Outside by more than a pixel (floor below -1 or at the size), or NaN.
-                    let inside = x >= -1.0 && x < cols_f && y >= -1.0 && y < rows_f;
-                    let (x, y, weight) = if inside {
-                        (x, y, weight)
-                    } else {
-                        (0.0, 0.0, 0.0)
-                    };
-                    let (fx, fy) = (x.floor(), y.floor());
-                    // SAFETY: `x` and `y` are finite, in [-1, cols) and [-1, rows), so their
-                    // floors are integers in [-1, cols - 1] and [-1, rows - 1], which an i32
-                    // holds (the map sizes are checked to fit one when the sampler is made).
-                    let (ix, iy) =
-                        unsafe { (fx.to_int_unchecked::<i32>(), fy.to_int_unchecked::<i32>()) };
-                    let ((xa, wxa), (xb, wxb)) = corners(ix, x - fx, cols);
-                    let ((ya, wya), (yb, wyb)) = corners(iy, y - fy, rows);
-                    let (row_a, row_b) = (ya * cols, yb * cols);
-                    for (k, (token, w)) in [
-                        (row_a + xa, wxa * wya),
-                        (row_a + xb, wxb * wya),
-                        (row_b + xa, wxa * wyb),
-                        (row_b + xb, wxb * wyb),
-                    ]
-                    .into_iter()
-                    .enumerate()
-                    {
-                        offsets[k] = base + token * token_stride;
-                        weights[k] = weight * w;
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// The corners of one (query, head) row: where each corner's channels start in the value, and
-/// its weight.
-struct Taps {
-    offsets: Vec<usize>,
-    weights: Vec<f32>,
-}
-
-impl Taps {
-    fn with_capacity(n: usize) -> Self {
-        Self {
-            offsets: Vec::with_capacity(n),
-            weights: Vec::with_capacity(n),
-        }
+        call.table.taps(loc, weights, &mut scratch.taps);
+        let value = Value {
+            data: &call.value[sample * batch_stride..][..batch_stride],
+            token_stride: heads * head_dim,
+            head: m * head_dim,
+        };
+        gather_by_width::<FMA>(&value, &scratch.taps, call.table.points, acc);
     }
 }
 
@@ -575,33 +471,249 @@ struct Call<'a> {
     dims: SamplingShape,
     value: &'a [f32],
     points: Points<'a>,
+    table: PointTable,
 }
 
 /// A worker's buffers for the rows it runs.
 struct Scratch {
     loc: Vec<f32>,
     weights: Vec<f32>,
-    taps: Taps,
+    taps: Vec<TapLanes>,
     /// The views a query's points keep, for a masked call.
     kept: KeptViews,
 }
 
-/// `acc = Σ weight * value[offset..][..Dh]` over the taps, the accumulator in registers for
-/// the usual head widths.
-#[inline(always)]
-fn gather_by_width<const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
+/// Points computed side by side: eight fill an AVX2 register (the rows run on AVX2 at most).
+const LANES: usize = 8;
+
+/// What a call's rows share about their points, in the order of the taps (view, level, point):
+/// where each point's coordinates and weight sit in a row's locations `[S, P, C]` and weights
+/// `[S, P, V]`, and its level's size; and what a projected row needs to make its locations.
+struct PointTable {
+    /// Points of a row over all views and levels (`V * S * P`).
+    points: usize,
+    /// The points in runs of [`LANES`], the last padded with points that read entry 0.
+    chunks: Vec<PointLanes>,
+    /// Per location entry `[S, P, C]`: the reference coordinate it starts from (an index into
+    /// a query's `[R, C]` reference points) and the level's size along its axis.
+    reference_at: Vec<usize>,
+    extent: Vec<f32>,
+}
+
+/// [`LANES`] points of a [`PointTable`].
+#[derive(Clone, Copy, Default)]
+struct PointLanes {
+    x_at: [usize; LANES],
+    y_at: [usize; LANES],
+    weight_at: [usize; LANES],
+    cols: [f32; LANES],
+    rows: [f32; LANES],
+    /// `cols - 1` and `rows - 1` (the last pixel), and the level's first token.
+    last_col: [i32; LANES],
+    last_row: [i32; LANES],
+    first_token: [i32; LANES],
+}
+
+/// The four bilinear corners of [`LANES`] points: each corner's token (over all views and
+/// levels) and weight.
+#[derive(Clone, Copy, Default)]
+struct TapLanes {
+    tokens: [[i32; LANES]; 4],
+    weights: [[f32; LANES]; 4],
+}
+
+impl PointTable {
+    /// The table of `sampler`'s calls with `p` points per level and `refs` reference points a
+    /// query (a multiple of which `p` is).
+    fn new(sampler: &DeformSampling, p: usize, refs: usize) -> Self {
+        let (s, c, v) = (sampler.levels(), sampler.loc_dim, sampler.views.len());
+        let padding = PointLanes {
+            cols: [1.0; LANES],
+            rows: [1.0; LANES],
+            ..Default::default()
+        };
+        let mut chunks = vec![padding; (v * s * p).div_ceil(LANES)];
+        let mut n = 0;
+        for (vi, view) in sampler.views.iter().enumerate() {
+            for (si, &(rows, cols)) in view.levels.iter().enumerate() {
+                for i in si * p..(si + 1) * p {
+                    let (chunk, j) = (&mut chunks[n / LANES], n % LANES);
+                    chunk.x_at[j] = i * c + view.col_axis;
+                    chunk.y_at[j] = i * c + view.row_axis;
+                    chunk.weight_at[j] = i * v + vi;
+                    chunk.cols[j] = cols as f32;
+                    chunk.rows[j] = rows as f32;
+                    // Checked when the sampler was made: sides up to 2^24, all tokens up to
+                    // i32::MAX.
+                    chunk.last_col[j] = cols as i32 - 1;
+                    chunk.last_row[j] = rows as i32 - 1;
+                    chunk.first_token[j] = sampler.level_starts[vi][si] as i32;
+                    n += 1;
+                }
+            }
+        }
+        let per_ref = (p / refs.max(1)).max(1);
+        let (mut reference_at, mut extent) = (Vec::new(), Vec::new());
+        for extents in &sampler.extents {
+            for point in 0..p {
+                for (axis, &e) in extents.iter().enumerate() {
+                    reference_at.push(point / per_ref * c + axis);
+                    extent.push(e);
+                }
+            }
+        }
+        Self {
+            points: v * s * p,
+            chunks,
+            reference_at,
+            extent,
+        }
+    }
+
+    /// The four bilinear corners of every point of a row, from its locations `loc` `[S, P, C]`
+    /// and weights `[S, P, V]`.
+    ///
+    /// Branch-free, [`LANES`] points side by side: whether a point or a corner falls off the
+    /// map depends on the data, so an off-map corner reads a clamped pixel with weight 0.
     #[inline(always)]
-    fn fixed<const N: usize, const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32]) {
-        // One sum per corner of a point (the taps come in a point's four corners), so that
-        // each multiply-add need not wait for the one before it.
+    fn taps(&self, loc: &[f32], weights: &[f32], taps: &mut [TapLanes]) {
+        // Each step a plain loop over the lanes, so that it compiles to vector instructions.
+        for (chunk, out) in self.chunks.iter().zip(taps) {
+            let (mut x, mut y, mut weight) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
+            for j in 0..LANES {
+                x[j] = loc[chunk.x_at[j]] * chunk.cols[j] - 0.5;
+                y[j] = loc[chunk.y_at[j]] * chunk.rows[j] - 0.5;
+                weight[j] = weights[chunk.weight_at[j]];
+            }
+            let (mut ix, mut iy) = ([0i32; LANES], [0i32; LANES]);
+            for j in 0..LANES {
+                // Outside by more than a pixel (floor below -1 or at the size), or NaN.
+                let inside = (x[j] >= -1.0)
+                    & (x[j] < chunk.cols[j])
+                    & (y[j] >= -1.0)
+                    & (y[j] < chunk.rows[j]);
+                let (xj, yj) = if inside { (x[j], y[j]) } else { (0.0, 0.0) };
+                weight[j] = if inside { weight[j] } else { 0.0 };
+                let (fx, fy) = (xj.floor(), yj.floor());
+                // SAFETY: `xj` and `yj` are finite, in [-1, cols) and [-1, rows), so their
+                // floors are integers in [-1, cols - 1] and [-1, rows - 1], which an i32
+                // holds (the map sizes are checked to fit one when the sampler is made).
+                (ix[j], iy[j]) =
+                    unsafe { (fx.to_int_unchecked::<i32>(), fy.to_int_unchecked::<i32>()) };
+                // The fractions, in place of the coordinates.
+                (x[j], y[j]) = (xj - fx, yj - fy);
+            }
+            let (mut xa, mut xb, mut wxa, mut wxb) =
+                ([0; LANES], [0; LANES], [0.0; LANES], [0.0; LANES]);
+            for j in 0..LANES {
+                ((xa[j], wxa[j]), (xb[j], wxb[j])) = corners(ix[j], x[j], chunk.last_col[j]);
+            }
+            let (mut ya, mut yb, mut wya, mut wyb) =
+                ([0; LANES], [0; LANES], [0.0; LANES], [0.0; LANES]);
+            for j in 0..LANES {
+                ((ya[j], wya[j]), (yb[j], wyb[j])) = corners(iy[j], y[j], chunk.last_row[j]);
+            }
+            for j in 0..LANES {
+                let width = chunk.last_col[j] + 1;
+                let row_a = chunk.first_token[j] + ya[j] * width;
+                let row_b = chunk.first_token[j] + yb[j] * width;
+                out.tokens[0][j] = row_a + xa[j];
+                out.tokens[1][j] = row_a + xb[j];
+                out.tokens[2][j] = row_b + xa[j];
+                out.tokens[3][j] = row_b + xb[j];
+            }
+            for j in 0..LANES {
+                out.weights[0][j] = weight[j] * (wxa[j] * wya[j]);
+                out.weights[1][j] = weight[j] * (wxb[j] * wya[j]);
+                out.weights[2][j] = weight[j] * (wxa[j] * wyb[j]);
+                out.weights[3][j] = weight[j] * (wxb[j] * wyb[j]);
+            }
+        }
+    }
+}
+
+/// The two corners along one axis whose last pixel is `last` around a point at
+/// `floor + frac` (`floor >= -1`): each corner's pixel index, clamped onto the map, and its
+/// bilinear weight, zero where the corner is off the map.
+#[inline(always)]
+fn corners(floor: i32, frac: f32, last: i32) -> ((i32, f32), (i32, f32)) {
+    let low = if floor >= 0 { 1.0 - frac } else { 0.0 };
+    let high = if floor < last { frac } else { 0.0 };
+    ((floor.max(0), low), ((floor + 1).min(last), high))
+}
+
+/// Head `m`'s locations `[S, P, C]` and softmaxed weights `[S, P, V]` from one query's
+/// `projected` features and its `reference` points `[R, C]`.
+#[inline(always)]
+fn project(
+    table: &PointTable,
+    projected: &[f32],
+    reference: &[f32],
+    (m, heads): (usize, usize),
+    loc: &mut [f32],
+    weights: &mut [f32],
+) {
+    let offsets = &projected[m * loc.len()..][..loc.len()];
+    let logits = &projected[heads * loc.len() + m * weights.len()..][..weights.len()];
+    // The largest logit and the exponentials, [`LANES`] at a time (a max ignoring NaN, in any
+    // order, is the same), the last run padded.
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    for run in logits.chunks(LANES) {
+        let mut l = [f32::NEG_INFINITY; LANES];
+        l.iter_mut().zip(run).for_each(|(l, &r)| *l = r);
+        for j in 0..LANES {
+            lanes[j] = lanes[j].max(l[j]);
+        }
+    }
+    let max = lanes.into_iter().fold(f32::NEG_INFINITY, f32::max);
+    for (w, run) in weights.chunks_mut(LANES).zip(logits.chunks(LANES)) {
+        let mut e = [0f32; LANES];
+        e.iter_mut().zip(run).for_each(|(e, &r)| *e = r);
+        for e in &mut e {
+            *e = math::exp(*e - max);
+        }
+        w.iter_mut().zip(e).for_each(|(w, e)| *w = e);
+    }
+    let inv = 1.0 / weights.iter().sum::<f32>();
+    weights.iter_mut().for_each(|w| *w *= inv);
+    let along = table.reference_at.iter().zip(&table.extent);
+    for ((l, &o), (&r, &e)) in loc.iter_mut().zip(offsets).zip(along) {
+        *l = reference[r] + o / e;
+    }
+}
+
+/// The value a row reads: one sample's tokens of `token_stride` floats, the row's head
+/// starting `head` floats into each.
+struct Value<'a> {
+    data: &'a [f32],
+    token_stride: usize,
+    head: usize,
+}
+
+/// `acc = Σ weight * value[token][head..][..Dh]` over the four corners of the first `points`
+/// points of `taps`, the accumulator in registers for the usual head widths.
+#[inline(always)]
+fn gather_by_width<const FMA: bool>(
+    value: &Value,
+    taps: &[TapLanes],
+    points: usize,
+    out: &mut [f32],
+) {
+    #[inline(always)]
+    fn fixed<const N: usize, const FMA: bool>(
+        value: &Value,
+        taps: &[TapLanes],
+        points: usize,
+        out: &mut [f32],
+    ) {
+        // One sum per corner of a point, so that each multiply-add need not wait for the one
+        // before it.
         let mut acc = [[0f32; N]; 4];
-        let corners = taps
-            .offsets
-            .chunks_exact(4)
-            .zip(taps.weights.chunks_exact(4));
-        for (o, w) in corners {
-            for (acc, (&o, &w)) in acc.iter_mut().zip(o.iter().zip(w)) {
-                let src: &[f32; N] = value[o..o + N].try_into().expect("N channels");
+        for (chunk, j) in each_point(taps, points) {
+            for (k, acc) in acc.iter_mut().enumerate() {
+                let at = chunk.tokens[k][j] as usize * value.token_stride + value.head;
+                let src: &[f32; N] = value.data[at..at + N].try_into().expect("N channels");
+                let w = chunk.weights[k][j];
                 for (a, &s) in acc.iter_mut().zip(src) {
                     *a = mul_add::<FMA>(w, s, *a);
                 }
@@ -612,17 +724,30 @@ fn gather_by_width<const FMA: bool>(value: &[f32], taps: &Taps, out: &mut [f32])
         }
     }
     match out.len() {
-        16 => fixed::<16, FMA>(value, taps, out),
-        32 => fixed::<32, FMA>(value, taps, out),
+        16 => fixed::<16, FMA>(value, taps, points, out),
+        32 => fixed::<32, FMA>(value, taps, points, out),
         dh => {
             out.fill(0.0);
-            for (&o, &w) in taps.offsets.iter().zip(&taps.weights) {
-                for (a, &s) in out.iter_mut().zip(&value[o..o + dh]) {
-                    *a = mul_add::<FMA>(w, s, *a);
+            for (chunk, j) in each_point(taps, points) {
+                for k in 0..4 {
+                    let at = chunk.tokens[k][j] as usize * value.token_stride + value.head;
+                    let w = chunk.weights[k][j];
+                    for (a, &s) in out.iter_mut().zip(&value.data[at..at + dh]) {
+                        *a = mul_add::<FMA>(w, s, *a);
+                    }
                 }
             }
         }
     }
+}
+
+/// The first `points` points of `taps` in order, as (their lanes, their lane). The caller's
+/// loop body stays in the caller (a closure would be compiled without its target features).
+#[inline(always)]
+fn each_point(taps: &[TapLanes], points: usize) -> impl Iterator<Item = (&TapLanes, usize)> {
+    taps.iter().enumerate().flat_map(move |(c, chunk)| {
+        (0..LANES.min(points.saturating_sub(c * LANES))).map(move |j| (chunk, j))
+    })
 }
 
 /// Where the points of a call come from.
@@ -641,31 +766,6 @@ enum Points<'a> {
         refs: usize,
         masked: bool,
     },
-}
-
-/// One (query, head) row: its head among `heads` of `head_dim` channels, its points'
-/// locations `[S, P, C]` and weights `[S, P, V]`.
-struct Row<'a> {
-    head: usize,
-    heads: usize,
-    head_dim: usize,
-    points: usize,
-    loc: &'a [f32],
-    weights: &'a [f32],
-}
-
-/// The two corners along one axis of `n` pixels around a point at `floor + frac`
-/// (`floor >= -1`): each corner's pixel index, clamped onto the map, and its bilinear weight,
-/// zero where the corner is off the map.
-#[inline(always)]
-fn corners(floor: i32, frac: f32, n: usize) -> ((usize, f32), (usize, f32)) {
-    let last = n as i32 - 1;
-    let low = if floor >= 0 { 1.0 - frac } else { 0.0 };
-    let high = if floor < last { frac } else { 0.0 };
-    (
-        (floor.max(0) as usize, low),
-        ((floor + 1).min(last) as usize, high),
-    )
 }
 
 impl CustomOp3 for DeformSampling {

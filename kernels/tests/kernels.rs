@@ -781,6 +781,14 @@ fn degenerate_shapes_are_results_or_errors_never_panics() {
         };
         let err = DeformSampling::new(vec![huge_level], 2, path).unwrap_err();
         assert!(err.to_string().contains("along a side"), "{err}");
+        // Sides that fit, but 2^31 tokens over the levels: more than a token index holds.
+        let many_tokens = ViewLayout {
+            levels: vec![(1 << 23, 1 << 7), (1 << 23, 1 << 7)],
+            col_axis: 0,
+            row_axis: 1,
+        };
+        let err = DeformSampling::new(vec![many_tokens], 2, path).unwrap_err();
+        assert!(err.to_string().contains("value tokens"), "{err}");
         let g = |cin, cout| ConvGeometry {
             cin,
             cout,
