@@ -12,10 +12,13 @@
 //! going through all of a task's tiles while it sits in the L1 cache; a later panel adds to
 //! what the earlier ones wrote.
 
+mod winograd;
+
 use rayon::prelude::*;
 
 use crate::isa::{KernelPath, Vectorized};
 use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
+use winograd::Winograd;
 
 /// Tiles that one parallel task computes (of one or more output rows).
 const TILES_PER_TASK: usize = 8;
@@ -246,17 +249,50 @@ impl MapBuffers {
     }
 }
 
+/// How a convolution computes its sums.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvMethod {
+    /// Every tap and input channel, the weights packed as they are.
+    Direct,
+    /// Winograd's F(2x2, 3x3), for 3x3 convolutions of stride 1 and padding 1: 2.25x fewer
+    /// multiply-adds, the same result up to rounding.
+    Winograd,
+}
+
+impl ConvMethod {
+    /// Whether Winograd's method computes a convolution of geometry `g`.
+    pub fn winograd_fits(g: ConvGeometry) -> bool {
+        (g.kernel, g.stride, g.padding) == (3, 1, 1)
+    }
+
+    /// The faster method for `g`: Winograd's where it fits and its transformed weights (16
+    /// points of `cin x cout`, 1.8x the direct method's) stay in a core's L2 cache, at most
+    /// 1 MiB. Measured on the backbone's shapes (Xeon, AVX-512, 2 threads): 1.3-1.6x the
+    /// direct method at 64 and 128 channels, even at 256, half its speed at 512.
+    pub fn fastest(g: ConvGeometry) -> Self {
+        const MAX_WEIGHT_FLOATS: usize = (1 << 20) / 4;
+        if Self::winograd_fits(g) && 16 * g.cin * g.cout <= MAX_WEIGHT_FLOATS {
+            Self::Winograd
+        } else {
+            Self::Direct
+        }
+    }
+}
+
 /// A convolution with its weights packed for one kernel path: `[cout / block][k * k][cin]`
 /// rows of `block` output channels (zero beyond `cout`), `block` being the path's
-/// [`ConvKernel`] tile width, and a bias.
+/// [`ConvKernel`] tile width, and a bias; or, computed by Winograd's method, its transformed
+/// weights.
 #[derive(Clone)]
 pub struct PackedConv {
     geometry: ConvGeometry,
     kernel: ConvKernel,
+    /// The direct method's packed weights (none for Winograd's).
     weight: Vec<Line>,
     bias: Vec<f32>,
     /// The panels a block's weights are read in ([`panels`] of the geometry and block).
     panels: Vec<Panel>,
+    winograd: Option<Box<Winograd>>,
 }
 
 impl std::fmt::Debug for PackedConv {
@@ -298,6 +334,26 @@ impl PackedConv {
         bias: &[f32],
         path: KernelPath,
     ) -> Option<Self> {
+        Self::with_method(
+            geometry,
+            weight,
+            scale,
+            bias,
+            path,
+            ConvMethod::fastest(geometry),
+        )
+    }
+
+    /// [`PackedConv::new_scaled`] computed by `method`; `None` also when the method does not
+    /// fit the geometry.
+    pub fn with_method(
+        geometry: ConvGeometry,
+        weight: &[f32],
+        scale: Option<&[f32]>,
+        bias: &[f32],
+        path: KernelPath,
+        method: ConvMethod,
+    ) -> Option<Self> {
         let g = geometry;
         let taps = g.kernel * g.kernel;
         let ok = weight.len() == g.cout * g.cin * taps
@@ -306,13 +362,26 @@ impl PackedConv {
             && g.kernel > 0
             && g.stride > 0
             && g.cin > 0
-            && g.cout > 0;
+            && g.cout > 0
+            && (method == ConvMethod::Direct || ConvMethod::winograd_fits(g));
         if !ok {
             return None;
         }
         let kernel = ConvKernel::of(path);
         let block = kernel.block;
         let blocks = g.cout.div_ceil(block);
+        let mut padded_bias = bias.to_vec();
+        padded_bias.resize(blocks * block, 0.0);
+        if method == ConvMethod::Winograd {
+            return Some(Self {
+                geometry,
+                kernel,
+                weight: Vec::new(),
+                bias: padded_bias,
+                panels: Vec::new(),
+                winograd: Some(Box::new(Winograd::new(g, weight, scale, path)?)),
+            });
+        }
         let mut packed = vec![Line([0.0; LINE]); blocks * taps * g.cin * block / LINE];
         let floats = as_floats_mut(&mut packed);
         // One block of output channels at a time: its source rows ([cin, k, k] per channel)
@@ -338,15 +407,22 @@ impl PackedConv {
                     }
                 }
             });
-        let mut padded_bias = bias.to_vec();
-        padded_bias.resize(blocks * block, 0.0);
         Some(Self {
             geometry,
             kernel,
             weight: packed,
             bias: padded_bias,
             panels: panels(g.kernel, g.kernel * g.cin, block),
+            winograd: None,
         })
+    }
+
+    /// How the convolution computes its sums.
+    pub fn method(&self) -> ConvMethod {
+        match self.winograd {
+            Some(_) => ConvMethod::Winograd,
+            None => ConvMethod::Direct,
+        }
     }
 
     /// The geometry.
@@ -402,9 +478,14 @@ impl PackedConv {
                 return None;
             }
         }
-        // The first panel of weights writes every interior value (TileOutput::accumulate off).
+        // The first panel of weights writes every interior value (TileOutput::accumulate off),
+        // as does Winograd's method.
         let mut out = FeatureMap::reusing(buffers, [x.batch, rows, cols, g.cout], out_pad);
         if out.data.is_empty() {
+            return Some(out);
+        }
+        if let Some(winograd) = &self.winograd {
+            winograd.forward(x, residual.as_ref(), &self.bias[..g.cout], relu, &mut out);
             return Some(out);
         }
         // One tap per kernel row: its `k` taps' channels lie side by side in the input row.

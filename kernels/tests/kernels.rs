@@ -532,7 +532,7 @@ fn feed_forward_matches_naive_norms_and_products() {
 
 mod conv {
     use super::{max_diff, paths, Rng};
-    use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, PackedConv};
+    use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, ConvMethod, FeatureMap, PackedConv};
     use raptr_kernels::{naive, KernelPath};
 
     /// `[B, H, W, C]` -> `[B, C, H, W]`.
@@ -602,16 +602,67 @@ mod conv {
             for pad in [padding, padding + 2] {
                 let x = FeatureMap::from_nchw(&input, [2, cin, rows, cols], pad).unwrap();
                 let res = FeatureMap::from_nchw(&residual, [2, cout, out_rows, out_cols], 1);
-                for kernel in paths() {
-                    let conv = PackedConv::new(g, &weight, &bias, kernel).unwrap();
+                for (kernel, method) in paths_and_methods(g) {
+                    let conv =
+                        PackedConv::with_method(g, &weight, None, &bias, kernel, method).unwrap();
                     let plain = conv.forward(&x, None, false, 0).unwrap();
                     let got = nchw(&plain.to_nhwc(), out_shape);
-                    assert!(max_diff(&got, &want) < 1e-5, "{g:?} {kernel:?}");
+                    assert!(max_diff(&got, &want) < 1e-5, "{g:?} {kernel:?} {method:?}");
                     let fused = conv
                         .forward(&x, res.as_ref().map(FeatureMap::view), true, 1)
                         .unwrap();
                     let got = nchw(&fused.to_nhwc(), out_shape);
-                    assert!(max_diff(&got, &expect) < 1e-5, "{g:?} {kernel:?} fused");
+                    let diff = max_diff(&got, &expect);
+                    assert!(diff < 1e-5, "{g:?} {kernel:?} {method:?} fused");
+                }
+            }
+        }
+    }
+
+    /// Every kernel path with every method that computes `g` (Winograd's where it fits).
+    fn paths_and_methods(g: ConvGeometry) -> Vec<(KernelPath, ConvMethod)> {
+        let mut methods = vec![ConvMethod::Direct];
+        if ConvMethod::winograd_fits(g) {
+            methods.push(ConvMethod::Winograd);
+        }
+        paths()
+            .into_iter()
+            .flat_map(|p| methods.iter().map(move |&m| (p, m)))
+            .collect()
+    }
+
+    /// A NaN input reaches exactly the outputs whose 3x3 window holds it, by either method
+    /// (Winograd's mixes a 4x4 block of inputs into four outputs, but no output takes a
+    /// transformed point its window lacks), at every position of a 2x2 block.
+    #[test]
+    fn a_nan_input_reaches_the_outputs_of_its_window() {
+        let g = ConvGeometry {
+            cin: 3,
+            cout: 5,
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+        };
+        let mut rng = Rng(3);
+        let weight = rng.uniform(5 * 3 * 9, -0.5, 0.5);
+        let (rows, cols) = (6, 7);
+        for (ny, nx) in [(2, 2), (2, 3), (3, 2), (3, 3), (0, 6), (5, 0)] {
+            let mut input = vec![1.0; 3 * rows * cols];
+            input[rows * cols + ny * cols + nx] = f32::NAN;
+            let x = FeatureMap::from_nchw(&input, [1, 3, rows, cols], 1).unwrap();
+            for (path, method) in paths_and_methods(g) {
+                let conv =
+                    PackedConv::with_method(g, &weight, None, &[0.0; 5], path, method).unwrap();
+                let out = conv.forward(&x, None, true, 0).unwrap().to_nhwc();
+                for (i, v) in out.chunks(5).enumerate() {
+                    let (oy, ox) = (i / cols, i % cols);
+                    let inside = oy.abs_diff(ny) <= 1 && ox.abs_diff(nx) <= 1;
+                    let nan = v.iter().all(|v| v.is_nan());
+                    let finite = v.iter().all(|v| v.is_finite());
+                    assert!(
+                        if inside { nan } else { finite },
+                        "{path:?} {method:?} {oy},{ox}"
+                    );
                 }
             }
         }
@@ -634,8 +685,9 @@ mod conv {
         let weight = rng.uniform(20 * 40 * 9, -0.5, 0.5);
         let input = rng.uniform(2 * 40 * 6 * 7, -1.0, 1.0);
         let x = FeatureMap::from_nchw(&input, [2, 40, 6, 7], 1).unwrap();
-        for path in paths() {
-            let conv = PackedConv::new(g, &weight, &[0.25; 20], path).unwrap();
+        for (path, method) in paths_and_methods(g) {
+            let conv =
+                PackedConv::with_method(g, &weight, None, &[0.25; 20], path, method).unwrap();
             let fresh = conv.forward(&x, None, true, 1).unwrap();
             for floats in [50_000, 2_000, 10] {
                 let nan = vec![f32::NAN; floats];
@@ -643,7 +695,10 @@ mod conv {
                 let mut buffers = MapBuffers::default();
                 buffers.recycle(garbage);
                 let reused = conv.forward_with(&x, None, true, 1, &mut buffers).unwrap();
-                assert_eq!(reused, fresh, "{path:?}, {floats} recycled floats");
+                assert_eq!(
+                    reused, fresh,
+                    "{path:?} {method:?}, {floats} recycled floats"
+                );
             }
         }
     }

@@ -1,0 +1,366 @@
+//! Winograd's F(2x2, 3x3) for 3x3 convolutions of stride 1 and padding 1 (Lavin and Gray,
+//! "Fast Algorithms for Convolutional Neural Networks", 2016).
+//!
+//! Each 2x2 block of outputs comes from the 4x4 block of inputs around it: the input block is
+//! transformed (`B^T d B`), each of its 16 points is multiplied by that point's transformed
+//! weights (`G g G^T`, `[cout, cin]`, made when the weights are packed), and the 16 products are
+//! transformed back (`A^T m A`). That is 16 multiply-adds per input and output channel for 4
+//! outputs instead of 36, in 16 dense products that the kernel path's tile computes at full
+//! width whatever the map's size. The transforms add and subtract only (the weight transform's
+//! halves are exact), so the result differs from the direct convolution by rounding alone.
+//!
+//! A task takes a group of blocks through the three steps with its data in a scratch buffer of
+//! its thread.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use super::{ConvGeometry, FeatureMap, PackedConv, SharedOutput};
+use crate::isa::{KernelPath, Vectorized};
+
+/// Points of a transformed block (4 x 4).
+const POINTS: usize = 16;
+
+/// Blocks a task takes through the transforms and products: four of the widest tile's rows
+/// of pixels (48 on AVX-512), whose transformed inputs and products (16 points each) stay in
+/// a core's L2 for the backbone's channel counts.
+const TILES_PER_GROUP: usize = 4;
+
+thread_local! {
+    /// Each thread's scratch: a group's transformed inputs, products and partial sums.
+    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A 3x3 convolution of stride 1 and padding 1 as F(2x2, 3x3): the product of each point of
+/// the transformed blocks, `cin -> cout` without bias.
+#[derive(Clone, Debug)]
+pub(super) struct Winograd {
+    points: Vec<PackedConv>,
+    /// The path the transforms are compiled for.
+    path: KernelPath,
+}
+
+impl Winograd {
+    /// The transformed weights of `weight` `[cout, cin, 3, 3]` (row-major), each output
+    /// channel `co` multiplied by `scale[co]`, packed for `path`.
+    pub(super) fn new(
+        g: ConvGeometry,
+        weight: &[f32],
+        scale: Option<&[f32]>,
+        path: KernelPath,
+    ) -> Option<Self> {
+        let (cin, cout) = (g.cin, g.cout);
+        // `u[point][co][ci]`, the point `4 * a + b` of `G w G^T`.
+        let mut u = vec![0f32; POINTS * cout * cin];
+        let per_channel: Vec<[f32; POINTS]> = (0..cout * cin)
+            .into_par_iter()
+            .map(|i| {
+                let s = scale.map_or(1.0, |s| s[i / cin]);
+                transform_weights(&weight[i * 9..][..9], s)
+            })
+            .collect();
+        for (i, t) in per_channel.iter().enumerate() {
+            for (point, &v) in t.iter().enumerate() {
+                u[point * cout * cin + i] = v;
+            }
+        }
+        let product = ConvGeometry {
+            cin,
+            cout,
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+        };
+        let zero = vec![0.0; cout];
+        let points = u
+            .chunks_exact(cout * cin)
+            .map(|w| PackedConv::new(product, w, &zero, path))
+            .collect::<Option<Vec<_>>>()?;
+        Some(Self { points, path })
+    }
+
+    /// `relu?(conv(x) + bias + residual?)` into `out` (its interior, every value written):
+    /// the checks of [`PackedConv::forward_with`] passed, `x`'s border is at least 1.
+    pub(super) fn forward<X: AsRef<[f32]> + Sync>(
+        &self,
+        x: &FeatureMap<X>,
+        residual: Option<&FeatureMap<&[f32]>>,
+        bias: &[f32],
+        relu: bool,
+        out: &mut FeatureMap,
+    ) {
+        let (rows, cols) = (x.rows, x.cols);
+        let (block_rows, block_cols) = (rows.div_ceil(2), cols.div_ceil(2));
+        let blocks = x.batch * block_rows * block_cols;
+        let group = TILES_PER_GROUP * self.points[0].kernel().max_pixels;
+        let shared = SharedOutput(out.data.as_mut_ptr());
+        let out_map = &*out;
+        (0..blocks.div_ceil(group))
+            .into_par_iter()
+            .for_each(|task| {
+                let first = task * group;
+                let count = group.min(blocks - first);
+                let place = |i: usize| {
+                    let block = first + i;
+                    let (b, by, bx) = (
+                        block / (block_rows * block_cols),
+                        block / block_cols % block_rows,
+                        block % block_cols,
+                    );
+                    (b, 2 * by, 2 * bx)
+                };
+                let group = Group {
+                    x,
+                    count,
+                    place: &place,
+                };
+                SCRATCH.with_borrow_mut(|scratch| {
+                    let (cin, cout) = (x.channels, out_map.channels);
+                    let (v_len, m_len) = (POINTS * count * cin, POINTS * count * cout);
+                    scratch.resize(v_len + m_len + POINTS * cin.max(cout) + cin, 0.0);
+                    let (v, rest) = scratch.split_at_mut(v_len);
+                    let (m, rest) = rest.split_at_mut(m_len);
+                    let (partial, zeros) = rest.split_at_mut(POINTS * cin.max(cout));
+                    zeros.fill(0.0);
+                    self.path.vectorize(TransformInputs {
+                        group: &group,
+                        zeros,
+                        partial: &mut partial[..POINTS * cin],
+                        v,
+                    });
+                    for (point, product) in self.points.iter().enumerate() {
+                        product
+                            .dense_rows(
+                                &v[point * count * cin..][..count * cin],
+                                &mut m[point * count * cout..][..count * cout],
+                                None,
+                                false,
+                            )
+                            .expect("a 1x1 product of the group's rows");
+                    }
+                    self.path.vectorize(TransformOutputs {
+                        group: &group,
+                        m,
+                        sums: partial,
+                        residual,
+                        bias,
+                        relu,
+                        out: out_map,
+                        dst: &shared,
+                    });
+                });
+            });
+    }
+}
+
+/// `G w G^T` of one 3x3 kernel `w` (row-major) times `scale`, as 16 points row-major, with
+/// `G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]]`.
+fn transform_weights(w: &[f32], scale: f32) -> [f32; POINTS] {
+    let g = |a: f32, b: f32, c: f32| [a, 0.5 * (a + b + c), 0.5 * (a - b + c), c];
+    // Down the columns, then along the rows.
+    let cols: [[f32; 4]; 3] = std::array::from_fn(|j| g(w[j], w[3 + j], w[6 + j]));
+    let mut out = [0f32; POINTS];
+    for a in 0..4 {
+        let row = g(cols[0][a], cols[1][a], cols[2][a]);
+        for (b, &v) in row.iter().enumerate() {
+            out[4 * a + b] = v * scale;
+        }
+    }
+    out
+}
+
+/// A task's blocks: `place(i)` is block `i`'s sample and first output row and column.
+struct Group<'a, X, P> {
+    x: &'a FeatureMap<X>,
+    count: usize,
+    place: &'a P,
+}
+
+impl<X: AsRef<[f32]>, P: Fn(usize) -> (usize, usize, usize)> Group<'_, X, P> {
+    /// `B^T d B` of block `i`'s 4x4 inputs into `v[point][i][..]`, with
+    /// `B^T = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]`; an input past the
+    /// map's border reads `zeros`. `partial` holds the 16 channel rows between the passes.
+    #[inline(always)]
+    fn transform_input(&self, i: usize, zeros: &[f32], partial: &mut [f32], v: &mut [f32]) {
+        let x = self.x;
+        let (c, data) = (x.channels, x.data.as_ref());
+        let (b, y0, x0) = (self.place)(i);
+        // The block's inputs start one pixel up and left of its outputs; the border (at least
+        // one pixel) holds the padding, and rows or columns past it read zeros.
+        let input = |r: usize, col: usize| -> &[f32] {
+            let (iy, ix) = (y0 + r, x0 + col);
+            if iy > x.rows + x.pad || ix > x.cols + x.pad {
+                zeros
+            } else {
+                let at = x.at(b, iy as isize - 1, ix as isize - 1);
+                &data[at..at + c]
+            }
+        };
+        // Down each column (`t[col][r]` in `partial`), then along each row into the points.
+        for col in 0..4 {
+            let d = [input(0, col), input(1, col), input(2, col), input(3, col)];
+            combine(four_mut(partial, 4 * col * c, c, c), d);
+        }
+        let n = self.count;
+        for r in 0..4 {
+            let t = |col: usize| &partial[(4 * col + r) * c..][..c];
+            let t = [t(0), t(1), t(2), t(3)];
+            combine(four_mut(v, (4 * r * n + i) * c, n * c, c), t);
+        }
+    }
+
+    /// `A^T m A` of each block's products (`m` `[point][block][cout]`) plus `bias` and the
+    /// residual, with the ReLU, written to the block's outputs inside the map, with
+    /// `A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]`; `sums` (8 channel rows) holds the partial sums.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn write_out(
+        &self,
+        m: &[f32],
+        sums: &mut [f32],
+        residual: Option<&FeatureMap<&[f32]>>,
+        bias: &[f32],
+        relu: bool,
+        out: &FeatureMap,
+        dst: &SharedOutput,
+    ) {
+        let (n, c) = (self.count, out.channels);
+        for i in 0..n {
+            let (b, y0, x0) = (self.place)(i);
+            let point = |p: usize| &m[(p * n + i) * c..][..c];
+            // Along each row of points (`s[r][k]`), then down the rows into the outputs.
+            for r in 0..4 {
+                let (s0, s1) = sums[r * 2 * c..][..2 * c].split_at_mut(c);
+                let (m0, m1, m2, m3) = (
+                    point(4 * r),
+                    point(4 * r + 1),
+                    point(4 * r + 2),
+                    point(4 * r + 3),
+                );
+                for (((s0, s1), (&a, &b)), (&p, &q)) in s0
+                    .iter_mut()
+                    .zip(s1)
+                    .zip(m0.iter().zip(m1))
+                    .zip(m2.iter().zip(m3))
+                {
+                    *s0 = a + b + p;
+                    *s1 = b - p - q;
+                }
+            }
+            for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                let (oy, ox) = (y0 + dy, x0 + dx);
+                if oy >= out.rows || ox >= out.cols {
+                    continue;
+                }
+                let s = |r: usize| &sums[(r * 2 + dx) * c..][..c];
+                let (s0, s1, s2, s3) = (s(0), s(1), s(2), s(3));
+                let at = out.at(b, oy as isize, ox as isize);
+                let res = residual.map(|r| {
+                    let at = r.at(b.min(r.batch - 1), oy as isize, ox as isize);
+                    &r.data[at..at + c]
+                });
+                assert!(at + c <= out.data.len());
+                // SAFETY: `at..at + c` is inside the output (asserted), and only this task
+                // writes this block's pixels.
+                let o = unsafe { std::slice::from_raw_parts_mut(dst.at(at), c) };
+                for (co, o) in o.iter_mut().enumerate() {
+                    let y = if dy == 0 {
+                        s0[co] + s1[co] + s2[co]
+                    } else {
+                        s1[co] - s2[co] - s3[co]
+                    };
+                    let v = y + bias[co] + res.map_or(0.0, |r| r[co]);
+                    // `v < 0` is false for NaN: NaN stays NaN, as PyTorch's ReLU keeps it.
+                    *o = if relu && v < 0.0 { 0.0 } else { v };
+                }
+            }
+        }
+    }
+}
+
+/// `out = B^T d` along one axis of a block, channel by channel: `d0 - d2`, `d1 + d2`,
+/// `d2 - d1`, `d1 - d3`.
+#[inline(always)]
+fn combine([o0, o1, o2, o3]: [&mut [f32]; 4], [d0, d1, d2, d3]: [&[f32]; 4]) {
+    let c = o0.len();
+    let lens = [
+        o1.len(),
+        o2.len(),
+        o3.len(),
+        d0.len(),
+        d1.len(),
+        d2.len(),
+        d3.len(),
+    ];
+    assert!(lens.iter().all(|&l| l == c));
+    for j in 0..c {
+        let (a, b, e, f) = (d0[j], d1[j], d2[j], d3[j]);
+        o0[j] = a - e;
+        o1[j] = b + e;
+        o2[j] = e - b;
+        o3[j] = b - f;
+    }
+}
+
+/// The input transform of a group's blocks, as work for [`KernelPath::vectorize`].
+struct TransformInputs<'a, X, P> {
+    group: &'a Group<'a, X, P>,
+    zeros: &'a [f32],
+    partial: &'a mut [f32],
+    v: &'a mut [f32],
+}
+
+impl<X: AsRef<[f32]>, P: Fn(usize) -> (usize, usize, usize)> Vectorized
+    for TransformInputs<'_, X, P>
+{
+    type Output = ();
+
+    #[inline(always)]
+    fn run<const FMA: bool>(self) {
+        for i in 0..self.group.count {
+            self.group
+                .transform_input(i, self.zeros, self.partial, self.v);
+        }
+    }
+}
+
+/// The output transform of a group's blocks, as work for [`KernelPath::vectorize`].
+struct TransformOutputs<'a, X, P> {
+    group: &'a Group<'a, X, P>,
+    m: &'a [f32],
+    sums: &'a mut [f32],
+    residual: Option<&'a FeatureMap<&'a [f32]>>,
+    bias: &'a [f32],
+    relu: bool,
+    out: &'a FeatureMap,
+    dst: &'a SharedOutput,
+}
+
+impl<X: AsRef<[f32]>, P: Fn(usize) -> (usize, usize, usize)> Vectorized
+    for TransformOutputs<'_, X, P>
+{
+    type Output = ();
+
+    #[inline(always)]
+    fn run<const FMA: bool>(self) {
+        self.group.write_out(
+            self.m,
+            self.sums,
+            self.residual,
+            self.bias,
+            self.relu,
+            self.out,
+            self.dst,
+        );
+    }
+}
+
+/// The four slices of `len` floats at `start`, `start + stride`, ... of `s` (`stride >= len`).
+#[inline(always)]
+fn four_mut(s: &mut [f32], start: usize, stride: usize, len: usize) -> [&mut [f32]; 4] {
+    let (a, s) = s[start..].split_at_mut(stride);
+    let (b, s) = s.split_at_mut(stride);
+    let (c, d) = s.split_at_mut(stride);
+    [&mut a[..len], &mut b[..len], &mut c[..len], &mut d[..len]]
+}
