@@ -51,20 +51,19 @@ impl Winograd {
         path: KernelPath,
     ) -> Option<Self> {
         let (cin, cout) = (g.cin, g.cout);
-        // `u[point][co][ci]`, the point `4 * a + b` of `G w G^T`.
-        let mut u = vec![0f32; POINTS * cout * cin];
-        let per_channel: Vec<[f32; POINTS]> = (0..cout * cin)
-            .into_par_iter()
-            .map(|i| {
-                let s = scale.map_or(1.0, |s| s[i / cin]);
-                transform_weights(&weight[i * 9..][..9], s)
-            })
-            .collect();
-        for (i, t) in per_channel.iter().enumerate() {
-            for (point, &v) in t.iter().enumerate() {
-                u[point * cout * cin + i] = v;
-            }
-        }
+        // `G w G^T` of every kernel, `[co][point][ci]`: one output channel's rows per task.
+        let mut rows = vec![0f32; cout * POINTS * cin];
+        rows.par_chunks_mut(POINTS * cin)
+            .enumerate()
+            .for_each(|(co, rows)| {
+                let s = scale.map_or(1.0, |s| s[co]);
+                for ci in 0..cin {
+                    let points = transform_weights(&weight[(co * cin + ci) * 9..][..9], s);
+                    for (point, &v) in points.iter().enumerate() {
+                        rows[point * cin + ci] = v;
+                    }
+                }
+            });
         let product = ConvGeometry {
             cin,
             cout,
@@ -73,9 +72,17 @@ impl Winograd {
             padding: 0,
         };
         let zero = vec![0.0; cout];
-        let points = u
-            .chunks_exact(cout * cin)
-            .map(|w| PackedConv::new(product, w, &zero, path))
+        // Each point's `[cout, cin]` product, packed.
+        let points = (0..POINTS)
+            .into_par_iter()
+            .map(|point| {
+                let w: Vec<f32> = rows
+                    .chunks_exact(POINTS * cin)
+                    .flat_map(|r| &r[point * cin..][..cin])
+                    .copied()
+                    .collect();
+                PackedConv::new(product, &w, &zero, path)
+            })
             .collect::<Option<Vec<_>>>()?;
         Some(Self { points, path })
     }
