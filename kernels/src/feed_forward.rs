@@ -66,11 +66,21 @@ impl FeedForward {
         if !input.len().is_multiple_of(d) {
             return None;
         }
-        // Whole tiles, at most TILES_PER_CHUNK of them, and a chunk for every thread when the
-        // tokens are few (a decoder's queries).
-        let tile = self.up.kernel().max_pixels;
-        let per_thread = (input.len() / d).div_ceil(rayon::current_num_threads());
-        let chunk = per_thread.div_ceil(tile).clamp(1, TILES_PER_CHUNK) * tile;
+        // Whole tiles, at most TILES_PER_CHUNK of them, in a number of chunks that the threads
+        // share evenly when the tokens are few (a decoder's 140 queries: four chunks of 36 on
+        // two threads, not three of 60).
+        let (tile, tokens, threads) = (
+            self.up.kernel().max_pixels,
+            input.len() / d,
+            rayon::current_num_threads(),
+        );
+        let chunks = tokens.div_ceil(TILES_PER_CHUNK * tile).max(1);
+        let chunks = if chunks < 4 * threads {
+            chunks.next_multiple_of(threads)
+        } else {
+            chunks
+        };
+        let chunk = tokens.div_ceil(chunks).div_ceil(tile).max(1) * tile;
         let mut out = input.to_vec();
         out.par_chunks_mut(chunk * d).try_for_each(|tokens| {
             SCRATCH.with_borrow_mut(|scratch| self.chunk(tokens, scratch))
