@@ -27,6 +27,7 @@
 
 #![deny(unsafe_op_in_unsafe_fn)]
 
+mod attention;
 pub mod conv;
 mod feed_forward;
 mod isa;
@@ -37,6 +38,7 @@ pub mod naive;
 mod norm;
 mod sampling;
 
+pub use attention::{attention, AttentionShape};
 pub use feed_forward::FeedForward;
 pub use isa::{mul_add, Isa, KernelPath, PathError, Vectorized, BASELINE_FMA, KERNELS_VAR};
 pub use mask::apply_view_mask;

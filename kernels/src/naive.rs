@@ -281,3 +281,43 @@ pub fn linear(x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
         })
         .collect()
 }
+
+/// `softmax(q k^T / sqrt(Dh)) v` per sample and head in f64, from `qk` `[B, L, 2d]` (each
+/// token's query then key) and `v` `[B, L, d]`; `[B, L, d]`.
+pub fn attention(qk: &[f32], v: &[f32], shape: crate::AttentionShape) -> Vec<f32> {
+    let crate::AttentionShape {
+        batch,
+        len,
+        heads,
+        head_dim: dh,
+    } = shape;
+    let d = heads * dh;
+    let mut out = vec![0f32; batch * len * d];
+    for b in 0..batch {
+        let at = |i: usize, c: usize| b * len * 2 * d + i * 2 * d + c;
+        for h in 0..heads {
+            for i in 0..len {
+                let scores: Vec<f64> = (0..len)
+                    .map(|j| {
+                        (0..dh)
+                            .map(|c| {
+                                qk[at(i, h * dh + c)] as f64 * qk[at(j, d + h * dh + c)] as f64
+                            })
+                            .sum::<f64>()
+                            / (dh as f64).sqrt()
+                    })
+                    .collect();
+                let max = scores.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let exp: Vec<f64> = scores.iter().map(|s| (s - max).exp()).collect();
+                let total: f64 = exp.iter().sum();
+                for c in 0..dh {
+                    let sum: f64 = (0..len)
+                        .map(|j| exp[j] / total * v[(b * len + j) * d + h * dh + c] as f64)
+                        .sum();
+                    out[(b * len + i) * d + h * dh + c] = sum as f32;
+                }
+            }
+        }
+    }
+    out
+}

@@ -458,6 +458,37 @@ fn mask_keeps_everything_when_all_logits_are_positive() {
     assert!(max_diff(&run_mask(&w, &logits, d), &w) <= 1e-7);
 }
 
+/// Self-attention against its f64 twin: one token and one head, a decoder's 14 queries of 8
+/// heads of 16 channels, odd head widths; scores of a few units (logits that a max-free
+/// softmax would overflow are in the last case).
+#[test]
+fn attention_matches_naive() {
+    use raptr_kernels::{attention, AttentionShape};
+    let mut rng = Rng(17);
+    for (batch, len, heads, head_dim, spread) in [
+        (1, 1, 1, 1, 1.0),
+        (2, 14, 8, 16, 2.0),
+        (3, 10, 2, 5, 2.0),
+        (1, 7, 3, 4, 60.0),
+    ] {
+        let shape = AttentionShape {
+            batch,
+            len,
+            heads,
+            head_dim,
+        };
+        let d = heads * head_dim;
+        let qk = rng.uniform(batch * len * 2 * d, -spread, spread);
+        let v = rng.uniform(batch * len * d, -1.0, 1.0);
+        let want = naive::attention(&qk, &v, shape);
+        for path in paths() {
+            let got = attention(&qk, &v, shape, path).unwrap();
+            assert!(max_diff(&got, &want) < 1e-5, "{shape:?} {path:?}");
+        }
+        assert!(attention(&qk[1..], &v, shape, paths()[0]).is_none());
+    }
+}
+
 /// The fused feed-forward block and LayerNorm against the naive norm and products, on a
 /// width that is not a multiple of any register (tails), token counts below one tile, within
 /// one chunk and over several, and a NaN token that stays NaN without touching the others.

@@ -1,10 +1,9 @@
 //! The small layers the blocks are built from, each loaded from its weight scope.
 
-use candle_core::{Tensor, D};
-use candle_nn::ops::softmax_last_dim;
+use candle_core::Tensor;
 
 use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
-use raptr_kernels::KernelPath;
+use raptr_kernels::{attention, AttentionShape, KernelPath};
 
 use crate::error::{Error, Result};
 use crate::weights::{with_host_f32, Scope};
@@ -259,47 +258,57 @@ pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<
 /// `nn.MultiheadAttention(d, M, batch_first=True)` without masks or dropout.
 #[derive(Clone, Debug)]
 pub(crate) struct MultiheadAttention {
-    q: Linear,
-    k: Linear,
+    /// The query and key projections as one product (both read the same input).
+    qk: Linear,
     v: Linear,
     out: Linear,
     heads: usize,
+    kernels: KernelPath,
 }
 
 impl MultiheadAttention {
     pub(crate) fn load(vb: &Scope, d: usize, heads: usize) -> Result<Self> {
         let w = vb.get(&[3 * d, d], "in_proj_weight");
         let b = vb.get(&[3 * d], "in_proj_bias");
-        let part = |i: usize| -> Result<Linear> {
+        let rows = |first: usize, count: usize| -> Result<Linear> {
             Linear::from_parts(
-                &w.narrow(0, i * d, d)?,
-                &b.narrow(0, i * d, d)?,
+                &w.narrow(0, first * d, count * d)?,
+                &b.narrow(0, first * d, count * d)?,
                 vb.kernels(),
             )
         };
         Ok(Self {
-            q: part(0)?,
-            k: part(1)?,
-            v: part(2)?,
+            qk: rows(0, 2)?,
+            v: rows(2, 1)?,
             out: Linear::load(&vb.pp("out_proj"), d, d)?,
             heads,
+            kernels: vb.kernels(),
         })
     }
 
     /// `query_key` `[B, L, d]` (queries and keys), `value` `[B, L, d]`.
     pub(crate) fn forward(&self, query_key: &Tensor, value: &Tensor) -> Result<Tensor> {
-        let (b, l, d) = query_key.dims3()?;
-        let dh = d / self.heads;
-        let split = |x: Tensor| -> Result<Tensor> {
-            Ok(x.reshape((b, l, self.heads, dh))?
-                .transpose(1, 2)?
-                .contiguous()?)
+        let (batch, len, d) = query_key.dims3()?;
+        let shape = AttentionShape {
+            batch,
+            len,
+            heads: self.heads,
+            head_dim: d / self.heads,
         };
-        let q = (split(self.q.forward(query_key)?)? * (1.0 / (dh as f64).sqrt()))?;
-        let k = split(self.k.forward(query_key)?)?;
-        let v = split(self.v.forward(value)?)?;
-        let att = softmax_last_dim(&q.matmul(&k.transpose(D::Minus2, D::Minus1)?)?)?;
-        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?;
-        self.out.forward(&y)
+        let qk = self.qk.forward(query_key)?;
+        let v = self.v.forward(value)?;
+        let y = with_host_f32(&qk, |qk| {
+            with_host_f32(&v, |v| attention(qk, v, shape, self.kernels))
+        })??
+        .ok_or_else(|| {
+            Error::Input(format!(
+                "self-attention of {:?} and {:?} with {} heads",
+                query_key.dims(),
+                value.dims(),
+                self.heads
+            ))
+        })?;
+        self.out
+            .forward(&Tensor::from_vec(y, (batch, len, d), query_key.device())?)
     }
 }
