@@ -600,6 +600,8 @@ mod conv {
             (8, 20, 7, 1, 3, 9, long),
             (40, 20, 3, 1, 1, 5, long),
             (300, 33, 3, 2, 1, 5, 9),
+            // Winograd's 2x2 blocks in many groups (300 blocks) on every path.
+            (6, 10, 3, 1, 1, 20, 30),
         ] {
             let g = ConvGeometry {
                 cin,
