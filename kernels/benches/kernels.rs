@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use raptr_kernels::conv::{ConvGeometry, FeatureMap, MapBuffers, PackedConv};
+use raptr_kernels::conv::{ConvGeometry, ConvMethod, FeatureMap, MapBuffers, PackedConv};
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
 /// The kernel path of `RAPTR_KERNELS` (the best one when unset).
@@ -50,27 +50,35 @@ fn convolutions(c: &mut Criterion) {
             stride,
             padding: kernel / 2,
         };
-        let conv = PackedConv::new(
-            g,
-            &values(cout * cin * kernel * kernel, 1),
-            &values(cout, 2),
-            path(),
-        )
-        .unwrap();
         let data = values(2 * cin * rows * cols, 3);
         let x = FeatureMap::from_nchw(&data, [2, cin, rows, cols], kernel / 2).unwrap();
         let (r, cc) = g.output(rows, cols).unwrap();
+        // Throughput in the direct method's multiply-adds, whatever the method.
         let flops = 2 * 2 * cout * r * cc * cin * kernel * kernel;
         group.throughput(Throughput::Elements(flops as u64));
-        group.bench_function(name, |b| {
-            let mut buffers = MapBuffers::default();
-            b.iter(|| {
-                let y = conv
-                    .forward_with(&x, None, true, kernel / 2, &mut buffers)
-                    .unwrap();
-                buffers.recycle(y);
-            })
-        });
+        let mut methods = vec![ConvMethod::Direct];
+        if ConvMethod::winograd_fits(g) {
+            methods.push(ConvMethod::Winograd);
+        }
+        for method in methods {
+            let weight = values(cout * cin * kernel * kernel, 1);
+            let conv = PackedConv::with_method(g, &weight, None, &values(cout, 2), path(), method)
+                .unwrap();
+            let chosen = if ConvMethod::fastest(g) == method {
+                ", the model's"
+            } else {
+                ""
+            };
+            group.bench_function(format!("{name} ({method:?}{chosen})"), |b| {
+                let mut buffers = MapBuffers::default();
+                b.iter(|| {
+                    let y = conv
+                        .forward_with(&x, None, true, kernel / 2, &mut buffers)
+                        .unwrap();
+                    buffers.recycle(y);
+                })
+            });
+        }
     }
     group.finish();
 }
