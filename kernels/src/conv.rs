@@ -1,6 +1,7 @@
 //! The backbone's convolution: NHWC activations with a zero border, weights packed once (with
-//! BatchNorm folded in by the caller), a direct convolution with no im2col, and bias, residual
-//! and ReLU fused into the write of the output.
+//! BatchNorm folded in by the caller), a direct convolution with no im2col (or Winograd's
+//! F(2x2, 3x3), [`ConvMethod`]), and bias, residual and ReLU fused into the write of the
+//! output.
 //!
 //! candle's CPU `conv2d` copies the input to NHWC and re-flattens the kernel on every call. Here
 //! the activations stay NHWC from the stem to the last level, each map carrying the zero border
@@ -255,7 +256,8 @@ pub enum ConvMethod {
     /// Every tap and input channel, the weights packed as they are.
     Direct,
     /// Winograd's F(2x2, 3x3), for 3x3 convolutions of stride 1 and padding 1: 2.25x fewer
-    /// multiply-adds, the same result up to rounding.
+    /// multiply-adds, the same result up to rounding for finite inputs (an infinite input can
+    /// give NaN where the direct method gives an infinity).
     Winograd,
 }
 
@@ -267,8 +269,10 @@ impl ConvMethod {
 
     /// The faster method for `g`: Winograd's where it fits and its transformed weights (16
     /// points of `cin x cout`, 1.8x the direct method's) stay in a core's L2 cache, at most
-    /// 1 MiB. Measured on the backbone's shapes (Xeon, AVX-512, 2 threads): 1.3-1.6x the
-    /// direct method at 64 and 128 channels, even at 256, half its speed at 512.
+    /// 1 MiB. Measured on the backbone's shapes (Xeon, 2 threads, `cargo bench -p
+    /// raptr-kernels`): 1.35-1.4x the direct method at 64 and 128 channels on AVX-512, 1.5-1.7x
+    /// on AVX2; at 256 and 512 channels (4 and 16 MiB) the gain is within the noise with warm
+    /// weights, and they come from L3 in the model. NEON and the portable path: unmeasured.
     pub fn fastest(g: ConvGeometry) -> Self {
         const MAX_WEIGHT_FLOATS: usize = (1 << 20) / 4;
         if Self::winograd_fits(g) && 16 * g.cin * g.cout <= MAX_WEIGHT_FLOATS {
@@ -315,7 +319,8 @@ impl SharedOutput {
 
 impl PackedConv {
     /// Packs `weight` `[cout, cin, k, k]` (row-major) and `bias` `[cout]` for the kernels of
-    /// `path`; `None` when the lengths do not fit the geometry.
+    /// `path`, computed by [`ConvMethod::fastest`]; `None` when the lengths do not fit the
+    /// geometry.
     pub fn new(
         geometry: ConvGeometry,
         weight: &[f32],
@@ -664,8 +669,8 @@ struct TileAt<'r> {
     residual: Option<&'r [f32]>,
 }
 
-/// A run of packed weight rows that a task's tiles go through together: whole taps when a
-/// tap's channels fit a panel, else part of one tap's channels.
+/// A run of packed weight rows that a task's tiles go through together: whole kernel rows when
+/// a row's channels (`k * cin`) fit a panel, else part of one row's channels.
 #[derive(Clone)]
 struct Panel {
     taps: std::ops::Range<usize>,

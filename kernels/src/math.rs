@@ -1,6 +1,6 @@
 //! Element-wise math written so that loops over it vectorise (no calls into libm).
 
-/// `e^x` to within 2 ulp for `x` in [-87, 88] (the result saturates outside: about 1.2e-38
+/// `e^x` to within 2 ulp for `x` in [-87, 88] (the result saturates outside: about 1.6e-38
 /// below, 1.7e38 above); NaN stays NaN. Cody-Waite range reduction `x = n ln 2 + r` with
 /// `|r| <= ln 2 / 2`, then Cephes' degree-6 polynomial for `e^r`, then `2^n` built in the
 /// exponent bits. Plain arithmetic, so that a loop of it vectorises on every kernel path.

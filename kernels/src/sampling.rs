@@ -346,8 +346,8 @@ impl DeformSampling {
             return out;
         }
         let refs = match points {
-            Points::Projected { refs, .. } => refs,
-            Points::Given { .. } => 1,
+            Points::Projected { refs, .. } => Some(refs),
+            Points::Given { .. } => None,
         };
         let table = PointTable::new(self, p, refs);
         let chunks = table.chunks.len();
@@ -494,8 +494,9 @@ struct PointTable {
     points: usize,
     /// The points in runs of [`LANES`], the last padded with points that read entry 0.
     chunks: Vec<PointLanes>,
-    /// Per location entry `[S, P, C]`: the reference coordinate it starts from (an index into
-    /// a query's `[R, C]` reference points) and the level's size along its axis.
+    /// Per location entry `[S, P, C]` of a projected call (none for given points): the
+    /// reference coordinate it starts from (an index into a query's `[R, C]` reference points)
+    /// and the level's size along its axis.
     reference_at: Vec<usize>,
     extent: Vec<f32>,
 }
@@ -523,9 +524,9 @@ struct TapLanes {
 }
 
 impl PointTable {
-    /// The table of `sampler`'s calls with `p` points per level and `refs` reference points a
-    /// query (a multiple of which `p` is).
-    fn new(sampler: &DeformSampling, p: usize, refs: usize) -> Self {
+    /// The table of `sampler`'s calls with `p` points per level and, for projected points,
+    /// `refs` reference points a query (a multiple of which `p` is).
+    fn new(sampler: &DeformSampling, p: usize, refs: Option<usize>) -> Self {
         let (s, c, v) = (sampler.levels(), sampler.loc_dim, sampler.views.len());
         let padding = PointLanes {
             cols: [1.0; LANES],
@@ -552,13 +553,16 @@ impl PointTable {
                 }
             }
         }
-        let per_ref = (p / refs.max(1)).max(1);
         let (mut reference_at, mut extent) = (Vec::new(), Vec::new());
-        for extents in &sampler.extents {
-            for point in 0..p {
-                for (axis, &e) in extents.iter().enumerate() {
-                    reference_at.push(point / per_ref * c + axis);
-                    extent.push(e);
+        if let Some(refs) = refs {
+            // `p` is a positive multiple of `refs` (checked with the call's shapes).
+            let per_ref = (p / refs.max(1)).max(1);
+            for extents in &sampler.extents {
+                for point in 0..p {
+                    for (axis, &e) in extents.iter().enumerate() {
+                        reference_at.push(point / per_ref * c + axis);
+                        extent.push(e);
+                    }
                 }
             }
         }
@@ -682,8 +686,8 @@ fn project(
     }
 }
 
-/// The value a row reads: one sample's tokens of `token_stride` floats, the row's head
-/// starting `head` floats into each.
+/// The value a row reads: one sample's tokens of `token_stride` floats, the row's head's
+/// channels starting `head` floats into each.
 struct Value<'a> {
     data: &'a [f32],
     token_stride: usize,

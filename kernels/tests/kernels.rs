@@ -613,28 +613,50 @@ mod conv {
             let weight = rng.uniform(cout * cin * kernel * kernel, -0.5, 0.5);
             let bias = rng.uniform(cout, -0.5, 0.5);
             let input = rng.uniform(2 * cin * rows * cols, -1.0, 1.0);
-            let want = naive::conv2d(
-                &input,
-                2,
-                (cin, rows, cols),
-                &weight,
-                &bias,
-                (cout, kernel),
-                stride,
-                padding,
-            );
+            let direct = |weight: &[f32]| {
+                let (shape, kernel_shape) = ((cin, rows, cols), (cout, kernel));
+                naive::conv2d(
+                    &input,
+                    2,
+                    shape,
+                    weight,
+                    &bias,
+                    kernel_shape,
+                    stride,
+                    padding,
+                )
+            };
+            let want = direct(&weight);
             let (out_rows, out_cols) = g.output(rows, cols).unwrap();
             let out_shape = [2, out_rows, out_cols, cout];
             let residual = rng.uniform(want.len(), -1.0, 1.0);
-            let expect: Vec<f32> = want
+            // relu(conv + residual), a residual of one sample (NCHW) added to both.
+            let fused = |want: &[f32], residual: &[f32]| -> Vec<f32> {
+                let r = |i: usize| residual[i % residual.len()];
+                want.iter()
+                    .enumerate()
+                    .map(|(i, a)| (a + r(i)).max(0.0))
+                    .collect()
+            };
+            let expect = fused(&want, &residual);
+            // The model's path: BatchNorm's scale folded in as the weights are packed, and a
+            // residual of batch 1 that both samples add.
+            let scale = rng.uniform(cout, 0.5, 1.5);
+            let scaled: Vec<f32> = weight
                 .iter()
-                .zip(&residual)
-                .map(|(a, r)| (a + r).max(0.0))
+                .enumerate()
+                .map(|(i, w)| w * scale[i / (cin * kernel * kernel)])
                 .collect();
-            // A border wider than the padding, and one output border, change nothing.
+            let want_scaled = direct(&scaled);
+            let first = &residual[..residual.len() / 2];
+            let expect_scaled = fused(&want_scaled, first);
+            // A border wider than the padding (input and residual), and one output border,
+            // change nothing.
             for pad in [padding, padding + 2] {
                 let x = FeatureMap::from_nchw(&input, [2, cin, rows, cols], pad).unwrap();
-                let res = FeatureMap::from_nchw(&residual, [2, cout, out_rows, out_cols], 1);
+                let res_pad = pad - padding + 1;
+                let res = FeatureMap::from_nchw(&residual, [2, cout, out_rows, out_cols], res_pad);
+                let res1 = FeatureMap::from_nchw(first, [1, cout, out_rows, out_cols], 1);
                 for (kernel, method) in paths_and_methods(g) {
                     let conv =
                         PackedConv::with_method(g, &weight, None, &bias, kernel, method).unwrap();
@@ -647,6 +669,21 @@ mod conv {
                     let got = nchw(&fused.to_nhwc(), out_shape);
                     let diff = max_diff(&got, &expect);
                     assert!(diff < 1e-5, "{g:?} {kernel:?} {method:?} fused");
+                    let conv =
+                        PackedConv::with_method(g, &weight, Some(&scale), &bias, kernel, method)
+                            .unwrap();
+                    let fused = conv
+                        .forward(&x, res1.as_ref().map(FeatureMap::view), true, 0)
+                        .unwrap();
+                    let got = nchw(&fused.to_nhwc(), out_shape);
+                    let diff = max_diff(&got, &expect_scaled);
+                    // The scale makes outputs up to ~24 (300 x 9-term f32 sums): within 1e-6
+                    // of the largest output (at least 1).
+                    let top = expect_scaled.iter().fold(1f32, |m, v| m.max(v.abs()));
+                    assert!(
+                        diff < 1e-6 * top,
+                        "{g:?} {kernel:?} {method:?} scaled, batch-1 residual: {diff} of {top}"
+                    );
                 }
             }
         }

@@ -6,8 +6,11 @@
 //! weights (`G g G^T`, `[cout, cin]`, made when the weights are packed), and the 16 products are
 //! transformed back (`A^T m A`). That is 16 multiply-adds per input and output channel for 4
 //! outputs instead of 36, in 16 dense products that the kernel path's tile computes at full
-//! width whatever the map's size. The transforms add and subtract only (the weight transform's
-//! halves are exact), so the result differs from the direct convolution by rounding alone.
+//! width whatever the map's size. The transforms add, subtract and (the weights') halve, so
+//! for finite inputs the result differs from the direct convolution by rounding alone; an
+//! infinite input becomes +inf at some transformed points and -inf at others, whose sum in the
+//! output transform is NaN where the direct method gives an infinity. A NaN reaches exactly
+//! the outputs whose 3x3 window holds it, as in the direct method.
 //!
 //! A task takes a group of blocks through the three steps with its data in a scratch buffer of
 //! its thread.
@@ -22,9 +25,9 @@ use crate::isa::{KernelPath, Vectorized};
 /// Points of a transformed block (4 x 4).
 const POINTS: usize = 16;
 
-/// Blocks a task takes through the transforms and products: four of the widest tile's rows
-/// of pixels (48 on AVX-512), whose transformed inputs and products (16 points each) stay in
-/// a core's L2 for the backbone's channel counts.
+/// Most blocks a task takes through the transforms and products: four of the widest tile's
+/// rows of pixels (48 on AVX-512); at 128 channels their transformed inputs and products
+/// (16 points each, 768 KiB) and the transformed weights (1 MiB) share a core's 2 MiB L2.
 const TILES_PER_GROUP: usize = 4;
 
 thread_local! {
@@ -100,7 +103,11 @@ impl Winograd {
         let (rows, cols) = (x.rows, x.cols);
         let (block_rows, block_cols) = (rows.div_ceil(2), cols.div_ceil(2));
         let blocks = x.batch * block_rows * block_cols;
-        let group = TILES_PER_GROUP * self.points[0].kernel().max_pixels;
+        // Groups of whole tiles, at most TILES_PER_GROUP of them, and at least four tasks a
+        // thread when the blocks are few (a small map).
+        let tile = self.points[0].kernel().max_pixels;
+        let per_task = blocks.div_ceil(4 * rayon::current_num_threads());
+        let group = per_task.div_ceil(tile).clamp(1, TILES_PER_GROUP) * tile;
         let shared = SharedOutput(out.data.as_mut_ptr());
         let out_map = &*out;
         (0..blocks.div_ceil(group))
