@@ -103,10 +103,11 @@ impl Winograd {
         let (rows, cols) = (x.rows, x.cols);
         let (block_rows, block_cols) = (rows.div_ceil(2), cols.div_ceil(2));
         let blocks = x.batch * block_rows * block_cols;
-        // Groups of whole tiles, at most TILES_PER_GROUP of them, and at least four tasks a
-        // thread when the blocks are few (a small map).
+        // Groups of whole tiles, at most TILES_PER_GROUP of them, and a task for every thread
+        // when the blocks are few (a small map); no smaller, since each group reads every
+        // point's weights.
         let tile = self.points[0].kernel().max_pixels;
-        let per_task = blocks.div_ceil(4 * rayon::current_num_threads());
+        let per_task = blocks.div_ceil(rayon::current_num_threads());
         let group = per_task.div_ceil(tile).clamp(1, TILES_PER_GROUP) * tile;
         let shared = SharedOutput(out.data.as_mut_ptr());
         let out_map = &*out;
