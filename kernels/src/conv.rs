@@ -16,6 +16,7 @@
 mod winograd;
 
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 use crate::isa::{KernelPath, Vectorized};
 use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
@@ -387,31 +388,37 @@ impl PackedConv {
                 winograd: Some(Box::new(Winograd::new(g, weight, scale, path)?)),
             });
         }
-        let mut packed = vec![Line([0.0; LINE]); blocks * taps * g.cin * block / LINE];
-        let floats = as_floats_mut(&mut packed);
+        let lines = blocks * taps * g.cin * block / LINE;
+        let mut packed: Vec<Line> = Vec::with_capacity(lines);
         // One block of output channels at a time: its source rows ([cin, k, k] per channel)
-        // stay in cache while every (tap, input channel) row of the block is written whole.
-        floats
+        // stay in cache while every (tap, input channel) row of the block is written whole,
+        // its padding lanes as zeros. Every float is written once, by the threads in parallel
+        // (zeroing the memory first would fault all its pages in on one thread).
+        uninit_floats(packed.spare_capacity_mut())
             .par_chunks_mut(taps * g.cin * block)
             .enumerate()
             .for_each(|(blk, rows)| {
                 let first = blk * block;
                 let lanes = block.min(g.cout - first);
                 let src = &weight[first * g.cin * taps..][..lanes * g.cin * taps];
+                let scale = scale.map(|s| &s[first..first + lanes]);
                 for ci in 0..g.cin {
                     for tap in 0..taps {
-                        let row = &mut rows[(tap * g.cin + ci) * block..][..lanes];
-                        for (lane, w) in row.iter_mut().enumerate() {
-                            *w = src[(lane * g.cin + ci) * taps + tap];
+                        let row = &mut rows[(tap * g.cin + ci) * block..][..block];
+                        let (used, padding) = row.split_at_mut(lanes);
+                        for (lane, w) in used.iter_mut().enumerate() {
+                            let value = src[(lane * g.cin + ci) * taps + tap];
+                            w.write(scale.map_or(value, |s| value * s[lane]));
                         }
-                        if let Some(scale) = scale {
-                            row.iter_mut()
-                                .zip(&scale[first..first + lanes])
-                                .for_each(|(w, s)| *w *= s);
-                        }
+                        padding.iter_mut().for_each(|w| {
+                            w.write(0.0);
+                        });
                     }
                 }
             });
+        // SAFETY: the chunks above cover the `lines * LINE` floats of the capacity, and each
+        // of their rows was written whole (used lanes and padding).
+        unsafe { packed.set_len(lines) };
         Some(Self {
             geometry,
             kernel,
@@ -718,9 +725,9 @@ fn as_floats(lines: &[Line]) -> &[f32] {
     unsafe { std::slice::from_raw_parts(lines.as_ptr().cast(), lines.len() * LINE) }
 }
 
-/// The packed lines as floats, mutably.
-fn as_floats_mut(lines: &mut [Line]) -> &mut [f32] {
-    // SAFETY: as `as_floats`, and the borrow is unique.
+/// Lines not yet written, as floats not yet written.
+fn uninit_floats(lines: &mut [MaybeUninit<Line>]) -> &mut [MaybeUninit<f32>] {
+    // SAFETY: as `as_floats` (`MaybeUninit` has its type's layout), and the borrow is unique.
     unsafe { std::slice::from_raw_parts_mut(lines.as_mut_ptr().cast(), lines.len() * LINE) }
 }
 
