@@ -156,6 +156,16 @@ impl Layers {
     }
 }
 
+/// Runs `work` on one of `pool`'s threads, or of rayon's global pool without one: the kernels'
+/// parallel loops inside then start where their workers are, instead of each being handed over
+/// from (and waited for on) a thread outside the pool.
+fn on_pool<T: Send>(pool: Option<&rayon::ThreadPool>, work: impl FnOnce() -> T + Send) -> T {
+    match pool {
+        Some(pool) => pool.install(work),
+        None => rayon::scope(|_| work()),
+    }
+}
+
 impl Model {
     /// Builds the model from a weight file, checking every tensor against the config: missing,
     /// unexpected and mis-shaped tensors are reported together.
@@ -231,7 +241,13 @@ impl Model {
             None => None,
         };
         let kernels = store.kernels();
-        let layers = Layers::load(&cfg, &store)?;
+        // On the pool the model runs on: the packing's parallel loops then run on its threads
+        // without handing each one over from the calling thread.
+        let (layers, store) = on_pool(pool.as_deref(), || {
+            let layers = Layers::load(&cfg, &store);
+            (layers, store)
+        });
+        let layers = layers?;
         store.finish(path).map_err(|e| match e {
             Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
                 problems.push(format!(
@@ -278,12 +294,9 @@ impl Model {
             .map_or_else(rayon::current_num_threads, |p| p.current_num_threads())
     }
 
-    /// Runs `work` on the model's own pool, when it has one.
+    /// Runs `work` on the model's pool ([`on_pool`]).
     fn in_pool<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
-        match &self.pool {
-            Some(pool) => pool.install(work),
-            None => work(),
-        }
+        on_pool(self.pool.as_deref(), work)
     }
 
     /// Runs the model on preprocessed heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]`.
