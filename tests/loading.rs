@@ -32,7 +32,10 @@ fn config_with(change: impl FnOnce(&mut serde_json::Value)) -> String {
 #[test]
 fn every_offending_tensor_is_named() {
     let (mut tensors, cfg) = fixture_tensors("tiny");
-    tensors.retain(|(n, _)| n != "encoder.layers.0.norm1.weight");
+    // Defects in the backbone and after it, which load on different threads.
+    tensors.retain(|(n, _)| {
+        n != "encoder.layers.0.norm1.weight" && n != "backbone.layer2.0.bn1.running_var"
+    });
     tensors.push((
         "decoder.extra.weight".into(),
         Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
@@ -57,6 +60,14 @@ fn every_offending_tensor_is_named() {
         err.contains("pose_decoder.class_head.weight: shape [2, 32], expected [1, 32]"),
         "{err}"
     );
+    assert!(
+        err.contains("missing tensor backbone.layer2.0.bn1.running_var"),
+        "{err}"
+    );
+    // The same list, in the same order, however the threads ran.
+    for _ in 0..4 {
+        assert_eq!(load_err(&path), err);
+    }
 }
 
 #[test]

@@ -132,17 +132,35 @@ impl Layers {
     fn load(cfg: &Config, store: &Store) -> Result<Self> {
         let root = store.root();
         let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
-        let backbone = Backbone::load(&root.pp("backbone"), cfg)?;
-        let input_proj = [2 * w, 4 * w, 8 * w]
-            .iter()
-            .enumerate()
-            .map(|(i, &c)| InputProj::load(&root.pp("input_proj").pp(i), c, d))
-            .collect::<Result<Vec<_>>>()?;
-        let level_embed: Vec<Vec<f32>> = root.get(&[s, d], "level_embed").to_vec2()?;
-        let hor = ViewGeometry::new(Config::level_shapes(cfg.hor_shape), &level_embed, d)?;
-        let ver = ViewGeometry::new(Config::level_shapes(cfg.ver_shape), &level_embed, d)?;
-        let encoder = Encoder::load(&root.pp("encoder"), cfg, &hor, &ver)?;
-        let decoder_geometry = DecoderGeometry::new(&hor, &ver, root.kernels())?;
+        // The backbone (three quarters of the weights) beside everything after it.
+        let (backbone, rest) = root.join(
+            || Backbone::load(&root.pp("backbone"), cfg),
+            || -> Result<_> {
+                let input_proj = [2 * w, 4 * w, 8 * w]
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &c)| InputProj::load(&root.pp("input_proj").pp(i), c, d))
+                    .collect::<Result<Vec<_>>>()?;
+                let level_embed: Vec<Vec<f32>> = root.get(&[s, d], "level_embed").to_vec2()?;
+                let hor = ViewGeometry::new(Config::level_shapes(cfg.hor_shape), &level_embed, d)?;
+                let ver = ViewGeometry::new(Config::level_shapes(cfg.ver_shape), &level_embed, d)?;
+                let encoder = Encoder::load(&root.pp("encoder"), cfg, &hor, &ver)?;
+                let decoder_geometry = DecoderGeometry::new(&hor, &ver, root.kernels())?;
+                let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), cfg)?;
+                let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), cfg)?;
+                Ok((
+                    input_proj,
+                    hor,
+                    ver,
+                    encoder,
+                    decoder_geometry,
+                    pose_decoder,
+                    joint_decoder,
+                ))
+            },
+        );
+        let backbone = backbone?;
+        let (input_proj, hor, ver, encoder, decoder_geometry, pose_decoder, joint_decoder) = rest?;
         Ok(Self {
             backbone,
             input_proj,
@@ -150,8 +168,8 @@ impl Layers {
             ver,
             encoder,
             decoder_geometry,
-            pose_decoder: PoseDecoder::load(&root.pp("pose_decoder"), cfg)?,
-            joint_decoder: JointDecoder::load(&root.pp("joint_decoder"), cfg)?,
+            pose_decoder,
+            joint_decoder,
         })
     }
 }

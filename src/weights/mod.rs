@@ -4,12 +4,11 @@
 pub(crate) mod onnx;
 mod stored;
 
-use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Display;
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use candle_core::{CpuStorage, DType, Device, Storage, Tensor};
 use raptr_kernels::KernelPath;
@@ -176,18 +175,19 @@ impl WeightFile {
 /// Hands tensors to the model's constructors and keeps account: a tensor asked for that is
 /// missing or mis-shaped, and a tensor never asked for, are all reported together by
 /// [`Store::finish`]. While building, a defective tensor is stood in for by zeros of the expected
-/// shape so that the build goes on and finds every other defect; `finish` then fails.
+/// shape so that the build goes on and finds every other defect; `finish` then fails. Layers
+/// may be built on several threads at once ([`Scope::join`]).
 pub(crate) struct Store {
     tensors: HashMap<String, StoredTensor>,
     /// The kernel path the weights are packed for.
     kernels: KernelPath,
     /// When set, every tensor asked for is drawn at random from this generator state instead.
-    random: Option<RefCell<u64>>,
-    used: RefCell<BTreeSet<String>>,
-    problems: RefCell<Vec<String>>,
+    random: Option<Mutex<u64>>,
+    used: Mutex<BTreeSet<String>>,
+    problems: Mutex<Vec<String>>,
     /// Every tensor asked for, in order, with its shape.
     #[cfg(feature = "onnx")]
-    requests: RefCell<Vec<(String, Vec<usize>)>>,
+    requests: Mutex<Vec<(String, Vec<usize>)>>,
 }
 
 impl Store {
@@ -196,17 +196,17 @@ impl Store {
             tensors,
             kernels,
             random: None,
-            used: RefCell::default(),
-            problems: RefCell::default(),
+            used: Mutex::default(),
+            problems: Mutex::default(),
             #[cfg(feature = "onnx")]
-            requests: RefCell::default(),
+            requests: Mutex::default(),
         }
     }
 
     /// A store that makes up seeded random weights of whatever shape is asked for.
     pub(crate) fn random(seed: u64, kernels: KernelPath) -> Self {
         Self {
-            random: Some(RefCell::new(seed | 1)),
+            random: Some(Mutex::new(seed | 1)),
             ..Self::new(HashMap::new(), kernels)
         }
     }
@@ -227,13 +227,15 @@ impl Store {
     /// config the model was built from.
     #[cfg(feature = "onnx")]
     pub(crate) fn requests(&self) -> Vec<(String, Vec<usize>)> {
-        self.requests.borrow().clone()
+        locked(&self.requests).clone()
     }
 
-    /// All problems found, unexpected tensors included; `Ok` when there are none.
+    /// All problems found (in the order of their text, whichever thread found them first),
+    /// unexpected tensors included; `Ok` when there are none.
     pub(crate) fn finish(self, path: &Path) -> Result<()> {
-        let used = self.used.into_inner();
-        let mut problems = self.problems.into_inner();
+        let used = into_inner(self.used);
+        let mut problems = into_inner(self.problems);
+        problems.sort();
         let mut unexpected: Vec<&String> =
             self.tensors.keys().filter(|k| !used.contains(*k)).collect();
         unexpected.sort();
@@ -279,6 +281,20 @@ impl<'a> Scope<'a> {
         }
     }
 
+    /// `(a(), b())`, on two threads for a weight file; in this order for random weights, whose
+    /// draws (and the list of tensors asked for) follow the order of the requests.
+    pub(crate) fn join<A: Send, B: Send>(
+        &self,
+        a: impl FnOnce() -> A + Send,
+        b: impl FnOnce() -> B + Send,
+    ) -> (A, B) {
+        if self.store.random.is_some() {
+            (a(), b())
+        } else {
+            rayon::join(a, b)
+        }
+    }
+
     /// Whether the store holds `prefix.name` (never, for random weights).
     pub(crate) fn has(&self, name: &str) -> bool {
         self.store.tensors.contains_key(&self.pp(name).prefix)
@@ -315,15 +331,12 @@ impl<'a> Scope<'a> {
     fn lookup(&self, shape: &[usize], name: &str) -> Lookup<'a> {
         let full = self.pp(name).prefix;
         #[cfg(feature = "onnx")]
-        self.store
-            .requests
-            .borrow_mut()
-            .push((full.clone(), shape.to_vec()));
+        locked(&self.store.requests).push((full.clone(), shape.to_vec()));
         if let Some(state) = &self.store.random {
-            return Lookup::StandIn(random_tensor(&full, shape, &mut state.borrow_mut()));
+            return Lookup::StandIn(random_tensor(&full, shape, &mut locked(state)));
         }
         let found = self.store.tensors.get(&full);
-        self.store.used.borrow_mut().insert(full.clone());
+        locked(&self.store.used).insert(full.clone());
         match found {
             Some(t) if t.dims() == shape => {
                 if !t.with_f32(all_finite).unwrap_or(false) {
@@ -343,7 +356,7 @@ impl<'a> Scope<'a> {
     }
 
     fn problem(&self, problem: String) {
-        self.store.problems.borrow_mut().push(problem);
+        locked(&self.store.problems).push(problem);
     }
 }
 
@@ -397,6 +410,21 @@ fn all_finite(values: &[f32]) -> bool {
             bad | u32::from(x.to_bits() & EXPONENT == EXPONENT)
         }) == 0
     })
+}
+
+/// The value behind `mutex`; a thread that panicked holding it leaves nothing half-done (each
+/// holder only pushes or inserts).
+fn locked<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    mutex
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The value in `mutex`, as [`locked`].
+fn into_inner<T>(mutex: Mutex<T>) -> T {
+    mutex
+        .into_inner()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 fn zeros(shape: &[usize]) -> Tensor {
