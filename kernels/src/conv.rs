@@ -22,6 +22,10 @@ use crate::isa::{KernelPath, Vectorized};
 use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
 use winograd::Winograd;
 
+/// Source values of each output channel that packing stages at a time: 64 bytes, one cache
+/// line of every channel's row.
+const PACK_SPAN: usize = 16;
+
 /// Tiles that one parallel task computes (of one or more output rows).
 const TILES_PER_TASK: usize = 8;
 
@@ -390,26 +394,37 @@ impl PackedConv {
         }
         let lines = blocks * taps * g.cin * block / LINE;
         let mut packed: Vec<Line> = Vec::with_capacity(lines);
-        // One block of output channels at a time: its source rows ([cin, k, k] per channel)
-        // stay in cache while every (tap, input channel) row of the block is written whole,
-        // its padding lanes as zeros. Every float is written once, by the threads in parallel
-        // (zeroing the memory first would fault all its pages in on one thread).
+        // One block of output channels at a time, in spans of its source rows ([cin, k, k]
+        // per channel): a span of every channel's row is read whole into a transposed stage
+        // (in the L1 cache), which then gives each of the span's (tap, input channel) rows of
+        // the block whole, its padding lanes as zeros. Every float is written once, by the
+        // threads in parallel (zeroing the memory first would fault its pages in on one
+        // thread).
+        let row_len = taps * g.cin;
         uninit_floats(packed.spare_capacity_mut())
-            .par_chunks_mut(taps * g.cin * block)
+            .par_chunks_mut(row_len * block)
             .enumerate()
             .for_each(|(blk, rows)| {
                 let first = blk * block;
                 let lanes = block.min(g.cout - first);
-                let src = &weight[first * g.cin * taps..][..lanes * g.cin * taps];
+                let src = &weight[first * row_len..][..lanes * row_len];
                 let scale = scale.map(|s| &s[first..first + lanes]);
-                for ci in 0..g.cin {
-                    for tap in 0..taps {
+                let mut stage = vec![0.0f32; PACK_SPAN * block];
+                for start in (0..row_len).step_by(PACK_SPAN) {
+                    let span = PACK_SPAN.min(row_len - start);
+                    for (lane, channel) in src.chunks_exact(row_len).enumerate() {
+                        let factor = scale.map(|s| s[lane]);
+                        for (i, &value) in channel[start..start + span].iter().enumerate() {
+                            stage[i * block + lane] = factor.map_or(value, |f| value * f);
+                        }
+                    }
+                    for (i, staged) in stage.chunks_exact(block).take(span).enumerate() {
+                        let (ci, tap) = ((start + i) / taps, (start + i) % taps);
                         let row = &mut rows[(tap * g.cin + ci) * block..][..block];
                         let (used, padding) = row.split_at_mut(lanes);
-                        for (lane, w) in used.iter_mut().enumerate() {
-                            let value = src[(lane * g.cin + ci) * taps + tap];
-                            w.write(scale.map_or(value, |s| value * s[lane]));
-                        }
+                        used.iter_mut().zip(staged).for_each(|(w, &v)| {
+                            w.write(v);
+                        });
                         padding.iter_mut().for_each(|w| {
                             w.write(0.0);
                         });
