@@ -176,7 +176,8 @@ impl Layers {
 
 /// Runs `work` on one of `pool`'s threads, or of rayon's global pool without one: the kernels'
 /// parallel loops inside then start where their workers are, instead of each being handed over
-/// from (and waited for on) a thread outside the pool.
+/// from (and waited for on) a thread outside the pool. For the load, whose many small packings
+/// each paid that hand-over.
 fn on_pool<T: Send>(pool: Option<&rayon::ThreadPool>, work: impl FnOnce() -> T + Send) -> T {
     match pool {
         Some(pool) => pool.install(work),
@@ -312,9 +313,14 @@ impl Model {
             .map_or_else(rayon::current_num_threads, |p| p.current_num_threads())
     }
 
-    /// Runs `work` on the model's pool ([`on_pool`]).
+    /// Runs `work` on the model's own pool, when it has one; else on the calling thread (on
+    /// one of the global pool's, the forward pass's memory would come from glibc's arenas of
+    /// those threads: peak RSS 163 -> 180-240 MiB for hiber, no faster).
     fn in_pool<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
-        on_pool(self.pool.as_deref(), work)
+        match &self.pool {
+            Some(pool) => pool.install(work),
+            None => work(),
+        }
     }
 
     /// Runs the model on preprocessed heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]`.
