@@ -242,6 +242,9 @@ def main() -> None:
     np.savez(work / "input.npz", hor=hor, ver=ver)
     total_flops, backbone_flops = flops(model, torch.from_numpy(hor), torch.from_numpy(ver))
     del model
+    # The files just written reach the disk before any runtime loads them: raptr, timed first,
+    # would otherwise load while the kernel writes back the freshly exported files.
+    os.sync()
 
     env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads), OMP_NUM_THREADS=str(args.threads))
     env.pop("RAPTR_KERNELS", None)
