@@ -444,6 +444,26 @@ impl PackedConv {
         })
     }
 
+    /// The 1x1 product `cin -> cout` without bias whose weights `weight` are packed for
+    /// `kernel` as [`PackedConv::with_method`] packs them (Winograd's point products).
+    fn product(cin: usize, cout: usize, kernel: ConvKernel, weight: Vec<Line>) -> Self {
+        let block = kernel.block;
+        Self {
+            geometry: ConvGeometry {
+                cin,
+                cout,
+                kernel: 1,
+                stride: 1,
+                padding: 0,
+            },
+            kernel,
+            weight,
+            bias: vec![0.0; cout.div_ceil(block) * block],
+            panels: panels(1, cin, block),
+            winograd: None,
+        }
+    }
+
     /// How the convolution computes its sums.
     pub fn method(&self) -> ConvMethod {
         match self.winograd {

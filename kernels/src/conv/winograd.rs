@@ -16,11 +16,13 @@
 //! its thread.
 
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::{ConvGeometry, FeatureMap, PackedConv, SharedOutput};
+use super::{uninit_floats, ConvGeometry, FeatureMap, PackedConv, SharedOutput};
 use crate::isa::{KernelPath, Vectorized};
+use crate::microkernel::{ConvKernel, Line, LINE};
 
 /// Points of a transformed block (4 x 4).
 const POINTS: usize = 16;
@@ -54,39 +56,49 @@ impl Winograd {
         path: KernelPath,
     ) -> Option<Self> {
         let (cin, cout) = (g.cin, g.cout);
-        // `G w G^T` of every kernel, `[co][point][ci]`: one output channel's rows per task.
-        let mut rows = vec![0f32; cout * POINTS * cin];
-        rows.par_chunks_mut(POINTS * cin)
+        let kernel = ConvKernel::of(path);
+        let block = kernel.block;
+        let blocks = cout.div_ceil(block);
+        let lines = blocks * cin * block / LINE;
+        // Each point's `[cout, cin]` product packed as the direct method packs a 1x1
+        // convolution, written straight from `G w G^T` of every kernel: a task per block of
+        // output channels transforms each of its kernels once and writes the 16 points into
+        // the 16 products' rows of that block (`rows[block][point]`), padding lanes as zeros.
+        let mut packed: Vec<Vec<Line>> = (0..POINTS).map(|_| Vec::with_capacity(lines)).collect();
+        let mut rows: Vec<Vec<&mut [MaybeUninit<f32>]>> =
+            (0..blocks).map(|_| Vec::with_capacity(POINTS)).collect();
+        for point in &mut packed {
+            let chunks = uninit_floats(point.spare_capacity_mut()).chunks_exact_mut(cin * block);
+            rows.iter_mut().zip(chunks).for_each(|(r, c)| r.push(c));
+        }
+        rows.into_par_iter()
             .enumerate()
-            .for_each(|(co, rows)| {
-                let s = scale.map_or(1.0, |s| s[co]);
-                for ci in 0..cin {
-                    let points = transform_weights(&weight[(co * cin + ci) * 9..][..9], s);
-                    for (point, &v) in points.iter().enumerate() {
-                        rows[point * cin + ci] = v;
+            .for_each(|(blk, mut points)| {
+                let first = blk * block;
+                for lane in 0..block {
+                    let co = first + lane;
+                    for ci in 0..cin {
+                        let values = if co < cout {
+                            let s = scale.map_or(1.0, |s| s[co]);
+                            transform_weights(&weight[(co * cin + ci) * 9..][..9], s)
+                        } else {
+                            [0.0; POINTS]
+                        };
+                        for (point, v) in points.iter_mut().zip(values) {
+                            point[ci * block + lane].write(v);
+                        }
                     }
                 }
             });
-        let product = ConvGeometry {
-            cin,
-            cout,
-            kernel: 1,
-            stride: 1,
-            padding: 0,
-        };
-        let zero = vec![0.0; cout];
-        // Each point's `[cout, cin]` product, packed.
-        let points = (0..POINTS)
-            .into_par_iter()
-            .map(|point| {
-                let w: Vec<f32> = rows
-                    .chunks_exact(POINTS * cin)
-                    .flat_map(|r| &r[point * cin..][..cin])
-                    .copied()
-                    .collect();
-                PackedConv::new(product, &w, &zero, path)
+        let points = packed
+            .into_iter()
+            .map(|mut weight| {
+                // SAFETY: the tasks above wrote every lane of every input channel of every
+                // block of this point's `lines * LINE` floats.
+                unsafe { weight.set_len(lines) };
+                PackedConv::product(cin, cout, kernel, weight)
             })
-            .collect::<Option<Vec<_>>>()?;
+            .collect();
         Some(Self { points, path })
     }
 
