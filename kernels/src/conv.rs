@@ -273,13 +273,14 @@ impl ConvMethod {
     }
 
     /// The faster method for `g`: Winograd's where it fits and its transformed weights (16
-    /// points of `cin x cout`, 1.8x the direct method's) stay in a core's L2 cache, at most
-    /// 1 MiB. Measured on the backbone's shapes (Xeon, 2 threads, `cargo bench -p
-    /// raptr-kernels`): 1.35-1.4x the direct method at 64 and 128 channels on AVX-512, 1.5-1.7x
-    /// on AVX2; at 256 and 512 channels (4 and 16 MiB) the gain is within the noise with warm
-    /// weights, and they come from L3 in the model. NEON and the portable path: unmeasured.
+    /// points of `cin x cout`, 1.8x the direct method's) are at most 4 MiB. Measured on the
+    /// backbone's shapes (Xeon, 2 threads, `cargo bench -p raptr-kernels`): 1.35-1.4x the
+    /// direct method at 64 and 128 channels on AVX-512, 1.5-1.7x on AVX2, 1.33x at 256 channels
+    /// on AVX-512 (hiber's backbone 46.7 -> 41.8 ms, median of 10 alternating runs); at 512
+    /// channels (16 MiB, read once per pass from L3 for a 5x7 map) it is 1.8x slower. NEON and
+    /// the portable path: unmeasured.
     pub fn fastest(g: ConvGeometry) -> Self {
-        const MAX_WEIGHT_FLOATS: usize = (1 << 20) / 4;
+        const MAX_WEIGHT_FLOATS: usize = (4 << 20) / 4;
         if Self::winograd_fits(g) && 16 * g.cin * g.cout <= MAX_WEIGHT_FLOATS {
             Self::Winograd
         } else {

@@ -29,7 +29,8 @@ const POINTS: usize = 16;
 
 /// Most blocks a task takes through the transforms and products: four of the widest tile's
 /// rows of pixels (48 on AVX-512); at 128 channels their transformed inputs and products
-/// (16 points each, 768 KiB) and the transformed weights (1 MiB) share a core's 2 MiB L2.
+/// (16 points each, 768 KiB) and the transformed weights (1 MiB) share a core's 2 MiB L2 (at
+/// 256 channels the weights, 4 MiB, come from L3).
 const TILES_PER_GROUP: usize = 4;
 
 thread_local! {
