@@ -132,8 +132,9 @@ impl Layers {
     fn load(cfg: &Config, store: &Store) -> Result<Self> {
         let root = store.root();
         let (w, d, s) = (cfg.backbone_width, cfg.d_model, cfg.num_levels);
-        // The backbone (three quarters of the weights) beside everything after it.
-        let (backbone, rest) = root.join(
+        // The backbone (three quarters of the weights) beside everything after it, which
+        // comes back as the model waiting for its backbone.
+        let (backbone, with_backbone) = root.join(
             || Backbone::load(&root.pp("backbone"), cfg),
             || -> Result<_> {
                 let input_proj = [2 * w, 4 * w, 8 * w]
@@ -148,7 +149,8 @@ impl Layers {
                 let decoder_geometry = DecoderGeometry::new(&hor, &ver, root.kernels())?;
                 let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), cfg)?;
                 let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), cfg)?;
-                Ok((
+                Ok(move |backbone| Self {
+                    backbone,
                     input_proj,
                     hor,
                     ver,
@@ -156,21 +158,11 @@ impl Layers {
                     decoder_geometry,
                     pose_decoder,
                     joint_decoder,
-                ))
+                })
             },
         );
         let backbone = backbone?;
-        let (input_proj, hor, ver, encoder, decoder_geometry, pose_decoder, joint_decoder) = rest?;
-        Ok(Self {
-            backbone,
-            input_proj,
-            hor,
-            ver,
-            encoder,
-            decoder_geometry,
-            pose_decoder,
-            joint_decoder,
-        })
+        Ok(with_backbone?(backbone))
     }
 }
 
