@@ -22,8 +22,8 @@ use crate::isa::{KernelPath, Vectorized};
 use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
 use winograd::Winograd;
 
-/// Source values of each output channel that packing stages at a time: 64 bytes, one cache
-/// line of every channel's row.
+/// Source values of each output channel that packing stages at a time: 64 bytes of every
+/// channel's row (a cache line's worth; two lines where the row is not 64-byte aligned).
 const PACK_SPAN: usize = 16;
 
 /// Tiles that one parallel task computes (of one or more output rows).
@@ -390,7 +390,7 @@ impl PackedConv {
                 weight: Vec::new(),
                 bias: padded_bias,
                 panels: Vec::new(),
-                winograd: Some(Box::new(Winograd::new(g, weight, scale, path)?)),
+                winograd: Some(Box::new(Winograd::new(g, weight, scale, path))),
             });
         }
         let lines = blocks * taps * g.cin * block / LINE;
@@ -402,7 +402,7 @@ impl PackedConv {
         // threads in parallel (zeroing the memory first would fault its pages in on one
         // thread).
         let row_len = taps * g.cin;
-        uninit_floats(packed.spare_capacity_mut())
+        uninit_floats(&mut packed.spare_capacity_mut()[..lines])
             .par_chunks_mut(row_len * block)
             .enumerate()
             .for_each(|(blk, rows)| {

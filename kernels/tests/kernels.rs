@@ -602,6 +602,8 @@ mod conv {
             (300, 33, 3, 2, 1, 5, 9),
             // Winograd's 2x2 blocks in many groups (300 blocks) on every path.
             (6, 10, 3, 1, 1, 20, 30),
+            // Output channels over one block of every path and not a whole number of blocks.
+            (9, 40, 3, 1, 1, 6, 7),
         ] {
             let g = ConvGeometry {
                 cin,

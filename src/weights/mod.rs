@@ -185,7 +185,8 @@ pub(crate) struct Store {
     random: Option<Mutex<u64>>,
     used: Mutex<BTreeSet<String>>,
     problems: Mutex<Vec<String>>,
-    /// Every tensor asked for, in order, with its shape.
+    /// Every tensor asked for, with its shape: in the model's order for random weights (built
+    /// in order), the threads' interleaving of it otherwise.
     #[cfg(feature = "onnx")]
     requests: Mutex<Vec<(String, Vec<usize>)>>,
 }
@@ -231,7 +232,7 @@ impl Store {
     }
 
     /// All problems found (in the order of their text, whichever thread found them first),
-    /// unexpected tensors included; `Ok` when there are none.
+    /// then the unexpected tensors; `Ok` when there are none.
     pub(crate) fn finish(self, path: &Path) -> Result<()> {
         let used = into_inner(self.used);
         let mut problems = into_inner(self.problems);
@@ -412,8 +413,8 @@ fn all_finite(values: &[f32]) -> bool {
     })
 }
 
-/// The value behind `mutex`; a thread that panicked holding it leaves nothing half-done (each
-/// holder only pushes or inserts).
+/// The value behind `mutex`; a thread that panicked holding it leaves nothing half-done (a
+/// holder pushes, inserts, or steps the random generator, whose every state is valid).
 fn locked<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     mutex
         .lock()

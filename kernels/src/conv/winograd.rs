@@ -55,7 +55,7 @@ impl Winograd {
         weight: &[f32],
         scale: Option<&[f32]>,
         path: KernelPath,
-    ) -> Option<Self> {
+    ) -> Self {
         let (cin, cout) = (g.cin, g.cout);
         let kernel = ConvKernel::of(path);
         let block = kernel.block;
@@ -69,7 +69,8 @@ impl Winograd {
         let mut rows: Vec<Vec<&mut [MaybeUninit<f32>]>> =
             (0..blocks).map(|_| Vec::with_capacity(POINTS)).collect();
         for point in &mut packed {
-            let chunks = uninit_floats(point.spare_capacity_mut()).chunks_exact_mut(cin * block);
+            let chunks = uninit_floats(&mut point.spare_capacity_mut()[..lines])
+                .chunks_exact_mut(cin * block);
             rows.iter_mut().zip(chunks).for_each(|(r, c)| r.push(c));
         }
         rows.into_par_iter()
@@ -100,7 +101,7 @@ impl Winograd {
                 PackedConv::product(cin, cout, kernel, weight)
             })
             .collect();
-        Some(Self { points, path })
+        Self { points, path }
     }
 
     /// `relu?(conv(x) + bias + residual?)` into `out` (its interior, every value written):
