@@ -167,9 +167,9 @@ impl Layers {
 }
 
 /// Runs `work` on one of `pool`'s threads, or without one in the rayon pool the caller is a
-/// worker of (the global pool when it is none): the kernels' parallel loops inside then start where their workers are, instead of each being handed over
-/// from (and waited for on) a thread outside the pool. For the load, whose many small packings
-/// each paid that hand-over.
+/// worker of (the global pool when it is none): the kernels' parallel loops inside then start
+/// where their workers are, instead of each being handed over from (and waited for on) a
+/// thread outside the pool. The load uses it: its many small packings each paid that hand-over.
 fn on_pool<T: Send>(pool: Option<&rayon::ThreadPool>, work: impl FnOnce() -> T + Send) -> T {
     match pool {
         Some(pool) => pool.install(work),
@@ -252,8 +252,6 @@ impl Model {
             None => None,
         };
         let kernels = store.kernels();
-        // On the pool the model runs on: the packing's parallel loops then run on its threads
-        // without handing each one over from the calling thread.
         let layers = on_pool(pool.as_deref(), || Layers::load(&cfg, &store))?;
         store.finish(path).map_err(|e| match e {
             Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
