@@ -11,7 +11,9 @@
 //! a tile sees a row of taps as one tap of `k * cin` channels. A block's weights are read in
 //! panels of at most 16 KiB (whole kernel rows, or part of one row's channels), each panel
 //! going through all of a task's tiles while it sits in the L1 cache; a later panel adds to
-//! what the earlier ones wrote.
+//! what the earlier ones wrote. While the tiles go through one panel they hint the next into
+//! the L2 cache, a share each: a layer whose weights outgrow the L2 cache (512 channels: 9 MiB)
+//! would otherwise wait on the L3 cache at the start of every panel.
 
 mod winograd;
 
@@ -612,7 +614,13 @@ impl PackedConv {
             let (first, last) = (i == 0, i + 1 == self.panels.len());
             let start = (panel.taps.start * products.channels + panel.channels.start) * block;
             let len = panel.taps.len() * panel.channels.len() * block;
-            for tile in (0..count).map(&tile_at) {
+            // The weights read after this panel's (the next panel, or the next block's
+            // first), their rows shared out over the tiles to be hinted into the cache.
+            let ahead = &block_weights[start + len..];
+            let ahead = &ahead[..len.min(ahead.len())];
+            let ahead_per_tile = (ahead.len() / block).div_ceil(count) * block;
+            for (n, tile) in (0..count).map(&tile_at).enumerate() {
+                let from = (n * ahead_per_tile).min(ahead.len());
                 let input = TileInput {
                     input: products.input,
                     base: tile.base + panel.channels.start,
@@ -620,6 +628,7 @@ impl PackedConv {
                     taps: &products.taps[panel.taps.clone()],
                     channels: panel.channels.len(),
                     weights: &block_weights[start..][..len],
+                    prefetch: &ahead[from..(from + ahead_per_tile).min(ahead.len())],
                 };
                 assert!(tile.at + (tile.pixels - 1) * g.cout + lanes <= out_len);
                 let output = TileOutput {

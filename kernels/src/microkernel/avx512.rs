@@ -2,7 +2,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{accumulate, by_pixels, Lanes, TileInput, TileOutput};
+use super::{accumulate, by_pixels, each_pixel, Lanes, TileInput, TileOutput};
 
 /// AVX-512 registers of 16 floats.
 struct Avx512;
@@ -30,6 +30,11 @@ impl Lanes for Avx512 {
         // SAFETY: the caller runs on AVX-512F.
         unsafe { _mm512_fmadd_ps(x, w, acc) }
     }
+    #[inline(always)]
+    unsafe fn prefetch(p: *const f32) {
+        // SAFETY: a hint that reads nothing; the caller keeps `p` in an allocation.
+        unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast()) }
+    }
 }
 
 /// # Safety
@@ -54,23 +59,27 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
     // SAFETY: the caller has AVX-512F and checked the reads.
     let acc = unsafe { accumulate::<Avx512, PIXELS, 2>(t) };
-    // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its second operand when
-    // either is NaN), and a store masked to the block's real channels. A half with no real
-    // channel is skipped whole: its address may lie past the output.
+    // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its
+    // second operand when either is NaN), and a store masked to the block's real channels,
+    // pixel by pixel (the accumulators stay in registers). A half with no real channel is
+    // skipped whole: its address may lie past the output.
     let zero = _mm512_setzero_ps();
-    for half in 0..2 {
-        let lanes = out.lanes.saturating_sub(16 * half).min(16);
-        if lanes == 0 {
-            break;
-        }
-        let mask = ((1u32 << lanes) - 1) as u16;
-        // SAFETY: `bias` holds the block's 32 floats.
-        let bias = out.bias.map_or(zero, |b| unsafe {
+    let lanes = [out.lanes.min(16), out.lanes.saturating_sub(16).min(16)];
+    // SAFETY: `bias` holds the block's 32 floats.
+    let bias: [__m512; 2] = std::array::from_fn(|half| {
+        out.bias.map_or(zero, |b| unsafe {
             _mm512_loadu_ps(b.as_ptr().add(16 * half))
-        });
-        for (p, a) in acc.iter().enumerate() {
+        })
+    });
+    // Pixel by pixel, unrolled (a loop would keep the accumulators on the stack).
+    let write = |p: usize, a: &[__m512; 2]| {
+        for half in 0..2 {
+            if lanes[half] == 0 {
+                continue;
+            }
+            let mask = ((1u32 << lanes[half]) - 1) as u16;
             let at = p * out.step + 16 * half;
-            let mut v = _mm512_add_ps(a[half], bias);
+            let mut v = _mm512_add_ps(a[half], bias[half]);
             if let Some(r) = out.residual {
                 // SAFETY: the caller checked `(pixels - 1) * step + lanes <= r.len()`, and
                 // the mask reads only this half's real lanes.
@@ -89,5 +98,6 @@ unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
             // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes.
             unsafe { _mm512_mask_storeu_ps(out.dst.add(at), mask, v) };
         }
-    }
+    };
+    each_pixel!(write, acc, [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]);
 }

@@ -36,6 +36,10 @@ pub(crate) struct TileInput<'a> {
     pub(crate) channels: usize,
     /// Starts 64-byte aligned.
     pub(crate) weights: &'a [f32],
+    /// Packed rows that a later tile reads, hinted into the L2 cache one row (of `block`
+    /// floats) beside each of this tile's first rows, so that the later tile does not wait
+    /// on the L3 cache; may be empty.
+    pub(crate) prefetch: &'a [f32],
 }
 
 /// Where a tile writes: `relu?(acc + bias + residual? + dst?)` for pixel `p`, channel
@@ -151,6 +155,12 @@ pub(crate) trait Lanes {
     /// # Safety
     /// As [`Lanes::zero`].
     unsafe fn fma(x: Self::V, w: Self::V, acc: Self::V) -> Self::V;
+    /// Hints the cache line at `p` into the L2 cache (nothing where the path has no hint).
+    ///
+    /// # Safety
+    /// As [`Lanes::zero`], and `p` points into an allocation.
+    #[inline(always)]
+    unsafe fn prefetch(_p: *const f32) {}
 }
 
 /// The accumulators of a tile of `PIXELS` pixels by `REGS` registers of output channels: every
@@ -163,14 +173,24 @@ pub(crate) trait Lanes {
 pub(crate) unsafe fn accumulate<L: Lanes, const PIXELS: usize, const REGS: usize>(
     t: &TileInput,
 ) -> [[L::V; REGS]; PIXELS] {
-    // SAFETY: forwarded from the caller.
+    // SAFETY: forwarded from the caller; the hints stay inside `t.prefetch`.
     unsafe {
         let mut acc = [[L::zero(); REGS]; PIXELS];
         let mut w = t.weights.as_ptr();
         let input = t.input.as_ptr().add(t.base);
+        let row_len = REGS * L::WIDTH;
+        let mut ahead = t.prefetch.as_ptr();
+        let mut ahead_rows = t.prefetch.len() / row_len;
         for &tap in t.taps {
             let x = input.add(tap);
             for ci in 0..t.channels {
+                if ahead_rows > 0 {
+                    for line in (0..row_len).step_by(LINE) {
+                        L::prefetch(ahead.add(line));
+                    }
+                    ahead = ahead.add(row_len);
+                    ahead_rows -= 1;
+                }
                 let mut row = [L::zero(); REGS];
                 for (r, reg) in row.iter_mut().enumerate() {
                     *reg = L::load(w.add(r * L::WIDTH));
@@ -198,3 +218,15 @@ macro_rules! by_pixels {
     };
 }
 pub(crate) use by_pixels;
+
+/// Calls `$write(p, &$acc[p])` for each pixel `p` of the listed ones that `$acc` holds, one
+/// call after another (a tile's epilogue as straight code: looped, its accumulators would be
+/// stored to the stack first).
+macro_rules! each_pixel {
+    ($write:ident, $acc:ident, [$($p:literal),+]) => {
+        $(if let Some(a) = $acc.get($p) {
+            $write($p, a);
+        })+
+    };
+}
+pub(crate) use each_pixel;
