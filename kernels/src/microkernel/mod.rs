@@ -36,9 +36,9 @@ pub(crate) struct TileInput<'a> {
     pub(crate) channels: usize,
     /// Starts 64-byte aligned.
     pub(crate) weights: &'a [f32],
-    /// Packed rows that a later tile reads, hinted into the L2 cache one row (of `block`
-    /// floats) beside each of this tile's first rows, so that the later tile does not wait
-    /// on the L3 cache; may be empty.
+    /// Packed weights that a later tile reads, hinted into the L2 cache a cache line beside
+    /// each of this tile's first rows (as many as it has), so that the later tile does not
+    /// wait on the L3 cache; may be empty.
     pub(crate) prefetch: &'a [f32],
 }
 
@@ -178,18 +178,17 @@ pub(crate) unsafe fn accumulate<L: Lanes, const PIXELS: usize, const REGS: usize
         let mut acc = [[L::zero(); REGS]; PIXELS];
         let mut w = t.weights.as_ptr();
         let input = t.input.as_ptr().add(t.base);
-        let row_len = REGS * L::WIDTH;
+        // One hint a row, from the first (measured: a row's whole block at a time stalls on
+        // the line fill buffers, and spreading the hints over every row costs the loop more).
         let mut ahead = t.prefetch.as_ptr();
-        let mut ahead_rows = t.prefetch.len() / row_len;
+        let mut ahead_lines = t.prefetch.len() / LINE;
         for &tap in t.taps {
             let x = input.add(tap);
             for ci in 0..t.channels {
-                if ahead_rows > 0 {
-                    for line in (0..row_len).step_by(LINE) {
-                        L::prefetch(ahead.add(line));
-                    }
-                    ahead = ahead.add(row_len);
-                    ahead_rows -= 1;
+                if ahead_lines > 0 {
+                    L::prefetch(ahead);
+                    ahead = ahead.add(LINE);
+                    ahead_lines -= 1;
                 }
                 let mut row = [L::zero(); REGS];
                 for (r, reg) in row.iter_mut().enumerate() {
