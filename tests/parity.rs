@@ -70,32 +70,55 @@ fn preprocessing_matches_reference() {
     }
 }
 
+/// Runs fixture `name`'s reference input through `model` and checks every stage against the
+/// reference.
+fn assert_stages_match(name: &str, model: &Model) {
+    let g = golden(name);
+    let (_, stages) = model
+        .forward_with_stages(&tensor(&g["pre.hor"]), &tensor(&g["pre.ver"]))
+        .unwrap();
+    let name = format!("{name} ({})", model.kernels());
+    let mut checked = 0;
+    for (key, want) in g.iter().filter(|(k, _)| is_model_stage(k)) {
+        let got = stages
+            .get(key)
+            .unwrap_or_else(|| panic!("{name}: the engine has no stage {key}"));
+        assert_eq!(got.elem_count(), want.len(), "{name} {key}: size");
+        let want: Vec<f64> = want.iter().copied().collect();
+        let (err, scale) = max_abs_error(&values(got), &want);
+        let tol = STAGE_TOL * scale.max(1.0);
+        assert!(
+            err <= tol,
+            "{name} {key}: max error {err:.3e} > {tol:.1e} (scale {scale:.2})"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 20, "{name}: only {checked} stages compared");
+}
+
 #[test]
 fn every_stage_matches_reference() {
     for (name, kernels) in fixtures_on_every_path() {
-        let g = golden(name);
         let model = fixture_model(name, kernels);
         assert_eq!(model.kernels(), kernels);
-        let (_, stages) = model
-            .forward_with_stages(&tensor(&g["pre.hor"]), &tensor(&g["pre.ver"]))
-            .unwrap();
-        let mut checked = 0;
-        for (key, want) in g.iter().filter(|(k, _)| is_model_stage(k)) {
-            let got = stages
-                .get(key)
-                .unwrap_or_else(|| panic!("{name}: the engine has no stage {key}"));
-            assert_eq!(got.elem_count(), want.len(), "{name} {key}: size");
-            let name = format!("{name} ({kernels})");
-            let want: Vec<f64> = want.iter().copied().collect();
-            let (err, scale) = max_abs_error(&values(got), &want);
-            let tol = STAGE_TOL * scale.max(1.0);
-            assert!(
-                err <= tol,
-                "{name} {key}: max error {err:.3e} > {tol:.1e} (scale {scale:.2})"
-            );
-            checked += 1;
-        }
-        assert!(checked >= 20, "{name}: only {checked} stages compared");
+        assert_stages_match(name, &model);
+    }
+}
+
+/// The backbone keeps its maps' memory from one pass for the next: a pass after one on other
+/// inputs (a batch of two, the reference input negated and tripled, so larger maps of other
+/// values) still matches the reference at every stage.
+#[test]
+fn a_pass_after_another_matches_reference() {
+    for (name, kernels) in fixtures_on_every_path() {
+        let g = golden(name);
+        let model = fixture_model(name, kernels);
+        let other = |x: candle_core::Tensor| {
+            candle_core::Tensor::cat(&[&x.neg().unwrap(), &(x * 3.0).unwrap()], 0).unwrap()
+        };
+        let (hor, ver) = (other(tensor(&g["pre.hor"])), other(tensor(&g["pre.ver"])));
+        model.forward(&hor, &ver).unwrap();
+        assert_stages_match(name, &model);
     }
 }
 

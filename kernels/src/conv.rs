@@ -19,6 +19,7 @@ mod winograd;
 
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
+use std::sync::Mutex;
 
 use crate::isa::{KernelPath, Vectorized};
 use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
@@ -86,15 +87,22 @@ impl FeatureMap {
 
     /// Copies `data` `[batch, channels, rows, cols]` (NCHW, row-major) into a map with a border
     /// of `pad`; `None` when the length does not match.
-    pub fn from_nchw(
+    pub fn from_nchw(data: &[f32], dims: [usize; 4], pad: usize) -> Option<Self> {
+        Self::from_nchw_with(data, dims, pad, &mut MapBuffers::default())
+    }
+
+    /// [`FeatureMap::from_nchw`] into memory from `buffers` where one is large enough.
+    pub fn from_nchw_with(
         data: &[f32],
         [batch, channels, rows, cols]: [usize; 4],
         pad: usize,
+        buffers: &mut MapBuffers,
     ) -> Option<Self> {
         if data.len() != batch * channels * rows * cols {
             return None;
         }
-        let mut map = Self::zeros(batch, rows, cols, channels, pad);
+        // Every interior value is written below.
+        let mut map = Self::reusing(buffers, [batch, rows, cols, channels], pad);
         let row_stride = map.row_stride();
         map.data
             .par_chunks_mut(row_stride)
@@ -254,6 +262,61 @@ impl MapBuffers {
             .filter(|&i| self.0[i].capacity() >= len)
             .min_by_key(|&i| self.0[i].capacity());
         fitting.map_or_else(|| vec![0.0; len], |i| self.0.swap_remove(i))
+    }
+}
+
+/// [`MapBuffers`] kept from one forward pass to the next (a model's), up to a budget, so
+/// that a stream of passes faults no fresh pages in (a 4 KiB page fault costs microseconds,
+/// and the first touch of a fresh map doubled the stem's time): a pass takes them and gives
+/// them back at its end. Passes at the same time each take what is there (the first all of
+/// it, the others nothing), and what comes back is kept only where nothing is, so the store
+/// holds at most `budget` bytes, the smallest buffers first. A clone starts empty.
+#[derive(Debug)]
+pub struct SparedBuffers {
+    kept: Mutex<MapBuffers>,
+    budget: usize,
+}
+
+impl Clone for SparedBuffers {
+    fn clone(&self) -> Self {
+        Self::new(self.budget)
+    }
+}
+
+impl SparedBuffers {
+    /// A store of at most `budget` bytes.
+    pub fn new(budget: usize) -> Self {
+        Self {
+            kept: Mutex::default(),
+            budget,
+        }
+    }
+
+    /// The kept buffers (none if another pass holds them).
+    pub fn take(&self) -> MapBuffers {
+        std::mem::take(&mut *self.lock())
+    }
+
+    /// Keeps the smallest of `buffers` within the budget for the next pass, unless another
+    /// pass gave its own back first.
+    pub fn give_back(&self, mut buffers: MapBuffers) {
+        let mut kept = self.lock();
+        if kept.0.is_empty() {
+            buffers.0.sort_by_key(Vec::capacity);
+            let mut bytes = 0;
+            buffers.0.retain(|b| {
+                bytes += b.capacity() * size_of::<f32>();
+                bytes <= self.budget
+            });
+            *kept = buffers;
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, MapBuffers> {
+        // A pass that panicked left whole buffers behind: the store is still sound.
+        self.kept
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 }
 
@@ -792,10 +855,18 @@ fn row_tiles(cols: usize, max: usize) -> Vec<(usize, usize)> {
 }
 
 /// `MaxPool2d(3, stride 2, padding 1)` with -inf padding, as torchvision's ResNet stem, on the
-/// kernels of `path`; the output has a zero border of `out_pad`. NaN wins, as in PyTorch.
-pub fn max_pool_3x3_s2(x: &FeatureMap, out_pad: usize, path: KernelPath) -> FeatureMap {
+/// kernels of `path`; the output has a zero border of `out_pad`, in memory from `buffers`
+/// where one is large enough. NaN wins, as in PyTorch.
+pub fn max_pool_3x3_s2(
+    x: &FeatureMap,
+    out_pad: usize,
+    path: KernelPath,
+    buffers: &mut MapBuffers,
+) -> FeatureMap {
     let (out_rows, out_cols) = (x.rows.div_ceil(2), x.cols.div_ceil(2));
-    let mut out = FeatureMap::zeros(x.batch, out_rows, out_cols, x.channels, out_pad);
+    // Every interior value is written below.
+    let dims = [x.batch, out_rows, out_cols, x.channels];
+    let mut out = FeatureMap::reusing(buffers, dims, out_pad);
     let (c, padded_rows) = (x.channels, out_rows + 2 * out_pad);
     let row_stride = out.row_stride();
     if out.data.is_empty() {

@@ -563,7 +563,10 @@ fn feed_forward_matches_naive_norms_and_products() {
 
 mod conv {
     use super::{max_diff, paths, Rng};
-    use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, ConvMethod, FeatureMap, PackedConv};
+    use raptr_kernels::conv::{
+        max_pool_3x3_s2, ConvGeometry, ConvMethod, FeatureMap, MapBuffers, PackedConv,
+        SparedBuffers,
+    };
     use raptr_kernels::{naive, KernelPath};
 
     /// `[B, H, W, C]` -> `[B, C, H, W]`.
@@ -742,10 +745,10 @@ mod conv {
 
     /// `y = weight * x + bias` on one channel.
     /// A map written into recycled memory (here full of NaN, larger and smaller than needed)
-    /// is the map written into fresh zeros: interior overwritten, border zero.
+    /// is the map written into fresh zeros: interior overwritten, border zero (a
+    /// convolution's output, an input copy, a max-pool).
     #[test]
     fn recycled_memory_gives_the_same_map() {
-        use raptr_kernels::conv::MapBuffers;
         let mut rng = Rng(5);
         let g = ConvGeometry {
             cin: 40,
@@ -771,8 +774,63 @@ mod conv {
                     reused, fresh,
                     "{path:?} {method:?}, {floats} recycled floats"
                 );
+                // The input copy and the max-pool, into the same kind of memory.
+                let garbage = |buffers: &mut MapBuffers| {
+                    let nan = FeatureMap::from_nhwc(vec![f32::NAN; floats], [1, 1, 1, floats]);
+                    buffers.recycle(nan.unwrap());
+                };
+                garbage(&mut buffers);
+                let copied = FeatureMap::from_nchw_with(&input, [2, 40, 6, 7], 1, &mut buffers);
+                assert_eq!(
+                    copied.as_ref(),
+                    Some(&x),
+                    "{path:?}, {floats} recycled floats"
+                );
+                let pooled = max_pool_3x3_s2(&x, 1, path, &mut MapBuffers::default());
+                garbage(&mut buffers);
+                let reused = max_pool_3x3_s2(&x, 1, path, &mut buffers);
+                assert_eq!(
+                    reused, pooled,
+                    "{path:?} max-pool, {floats} recycled floats"
+                );
             }
         }
+    }
+
+    /// A store of spare buffers gives back what it kept, keeps the smallest within its
+    /// budget, and keeps nothing over what another pass gave back first.
+    #[test]
+    fn spared_buffers_keep_one_pass_within_the_budget() {
+        let map = |floats: usize| FeatureMap::from_nhwc(vec![1.0; floats], [1, 1, 1, floats]);
+        let pass = |sizes: &[usize]| {
+            let mut buffers = MapBuffers::default();
+            for &n in sizes {
+                buffers.recycle(map(n).unwrap());
+            }
+            buffers
+        };
+        // What a map of `floats` finds in `buffers`: the length of the memory it reuses, or
+        // none when it would allocate.
+        let reused = |buffers: &mut MapBuffers, floats: usize| {
+            let data =
+                FeatureMap::from_nchw_with(&vec![0.5; floats], [1, 1, 1, floats], 0, buffers);
+            let y = data.unwrap().into_nhwc();
+            (y.capacity() != floats).then_some(y.capacity())
+        };
+        let spare = SparedBuffers::new(4 * 1000);
+        spare.give_back(pass(&[900, 100, 5000]));
+        // 100 + 900 floats fit 4000 bytes; 5000 floats do not.
+        let mut kept = spare.take();
+        assert_eq!(reused(&mut kept, 50), Some(100));
+        assert_eq!(reused(&mut kept, 50), Some(900));
+        assert_eq!(reused(&mut kept, 50), None);
+        // Taken, the store is empty; a second pass giving back after the first keeps nothing.
+        assert_eq!(reused(&mut spare.take(), 50), None);
+        spare.give_back(pass(&[100]));
+        spare.give_back(pass(&[200]));
+        let mut kept = spare.take();
+        assert_eq!(reused(&mut kept, 50), Some(100));
+        assert_eq!(reused(&mut kept, 50), None);
     }
 
     fn affine(weight: f32, bias: f32) -> (ConvGeometry, PackedConv) {
@@ -859,7 +917,7 @@ mod conv {
     fn max_pool_pads_with_minus_infinity() {
         let x = FeatureMap::from_nchw(&[-1., -2., -3., -4., -5., -6.], [1, 1, 2, 3], 0).unwrap();
         for path in paths() {
-            let y = max_pool_3x3_s2(&x, 1, path);
+            let y = max_pool_3x3_s2(&x, 1, path, &mut MapBuffers::default());
             assert_eq!((y.rows(), y.cols()), (1, 2));
             assert_eq!(y.to_nhwc(), vec![-1.0, -2.0], "{path}");
         }
@@ -869,7 +927,7 @@ mod conv {
     fn max_pool_keeps_nan_as_pytorch() {
         let x = FeatureMap::from_nchw(&[1., f32::NAN, 3., 4., 5., 6.], [1, 1, 2, 3], 0).unwrap();
         for path in paths() {
-            let y = max_pool_3x3_s2(&x, 0, path).to_nhwc();
+            let y = max_pool_3x3_s2(&x, 0, path, &mut MapBuffers::default()).to_nhwc();
             assert!(y[0].is_nan(), "{path}: {y:?}");
             assert!(y[1].is_nan(), "{path}: {y:?}");
         }

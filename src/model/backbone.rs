@@ -1,7 +1,9 @@
 //! ResNet-18 backbone (contract section 3) with BatchNorm folded into the convolutions.
 
 use candle_core::{Device, Tensor};
-use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, MapBuffers, PackedConv};
+use raptr_kernels::conv::{
+    max_pool_3x3_s2, ConvGeometry, FeatureMap, MapBuffers, PackedConv, SparedBuffers,
+};
 use raptr_kernels::KernelPath;
 
 use super::nn::load_conv_bn;
@@ -94,7 +96,13 @@ pub(crate) struct Backbone {
     layers: Vec<Vec<BasicBlock>>,
     /// The kernel path of the max-pool (the convolutions carry their own).
     kernels: KernelPath,
+    /// The maps' memory between passes.
+    spare: SparedBuffers,
 }
+
+/// Bytes of map memory the backbone keeps between passes: all of a batch-1 pass at hiber's
+/// size (both views' maps, about 12 MiB), the smaller maps of a larger batch.
+const SPARE_BYTES: usize = 16 << 20;
 
 impl Backbone {
     pub(crate) fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
@@ -121,6 +129,7 @@ impl Backbone {
             stem,
             layers,
             kernels: vb.kernels(),
+            spare: SparedBuffers::new(SPARE_BYTES),
         })
     }
 
@@ -128,15 +137,15 @@ impl Backbone {
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
         let (b, t, rows, cols) = x.dims4()?;
         let stem_pad = self.stem.geometry().padding;
+        // Each map's memory serves a later one of this pass, and the next pass's.
+        let mut buffers = self.spare.take();
         let input = with_host_f32(x, |data| {
-            FeatureMap::from_nchw(data, [b, t, rows, cols], stem_pad)
+            FeatureMap::from_nchw_with(data, [b, t, rows, cols], stem_pad, &mut buffers)
                 .expect("the length of a [B, T, D, L] tensor")
         })?;
-        // Each map's memory serves a later one of this pass.
-        let mut buffers = MapBuffers::default();
         // The max-pool clips its windows itself, so the stem's output needs no border.
         let stem = run(&self.stem, &input, None, true, 0, &mut buffers)?;
-        let mut x = max_pool_3x3_s2(&stem, BORDER, self.kernels);
+        let mut x = max_pool_3x3_s2(&stem, BORDER, self.kernels, &mut buffers);
         buffers.recycle(stem);
         buffers.recycle(input);
         let mut levels = Vec::with_capacity(3);
@@ -149,6 +158,8 @@ impl Backbone {
                 levels.push(Tensor::from_vec(x.to_nhwc(), shape, &Device::Cpu)?);
             }
         }
+        buffers.recycle(x);
+        self.spare.give_back(buffers);
         Ok(levels)
     }
 }
