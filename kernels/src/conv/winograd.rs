@@ -293,15 +293,22 @@ impl<X: AsRef<[f32]>, P: Fn(usize) -> (usize, usize, usize)> Group<'_, X, P> {
                 // SAFETY: `at..at + c` is inside the output (asserted), and only this task
                 // writes this block's pixels.
                 let o = unsafe { std::slice::from_raw_parts_mut(dst.at(at), c) };
-                for (co, o) in o.iter_mut().enumerate() {
-                    let y = if dy == 0 {
-                        s0[co] + s1[co] + s2[co]
-                    } else {
-                        s1[co] - s2[co] - s3[co]
-                    };
-                    let v = y + bias[co] + res.map_or(0.0, |r| r[co]);
-                    // `v < 0` is false for NaN: NaN stays NaN, as PyTorch's ReLU keeps it.
-                    *o = if relu && v < 0.0 { 0.0 } else { v };
+                // Branch-free passes over the channels (zipped slices: no bounds checks), so
+                // that each vectorises.
+                let rows = o.iter_mut().zip(s0.iter().zip(s1)).zip(s2.iter().zip(s3));
+                if dy == 0 {
+                    rows.for_each(|((o, (&a, &b)), (&e, _))| *o = a + b + e);
+                } else {
+                    rows.for_each(|((o, (_, &b)), (&e, &f))| *o = b - e - f);
+                }
+                // `v < 0` is false for NaN: NaN stays NaN, as PyTorch's ReLU keeps it.
+                let out = |o: &mut f32, v: f32| *o = if relu && v < 0.0 { 0.0 } else { v };
+                match res {
+                    Some(res) => o
+                        .iter_mut()
+                        .zip(bias.iter().zip(res))
+                        .for_each(|(o, (&b, &r))| out(o, *o + b + r)),
+                    None => o.iter_mut().zip(bias).for_each(|(o, &b)| out(o, *o + b)),
                 }
             }
         }
