@@ -104,6 +104,9 @@ impl FeatureMap {
         // Every interior value is written below.
         let mut map = Self::reusing(buffers, [batch, rows, cols, channels], pad);
         let row_stride = map.row_stride();
+        if map.data.is_empty() {
+            return Some(map);
+        }
         map.data
             .par_chunks_mut(row_stride)
             .enumerate()
@@ -150,6 +153,10 @@ impl FeatureMap {
             return self;
         }
         let row_stride = self.row_stride();
+        if row_stride == 0 {
+            // No channels: no data.
+            return self;
+        }
         for (i, row) in self.data.chunks_mut(row_stride).enumerate() {
             let y = i % (rows + 2 * pad);
             if y < pad || y >= rows + pad {
@@ -245,8 +252,9 @@ fn padded_len([batch, rows, cols, channels]: [usize; 4], pad: usize) -> usize {
     batch * (rows + 2 * pad) * (cols + 2 * pad) * channels
 }
 
-/// The memory of maps a forward pass no longer needs, for its next maps: reused, a map needs
-/// no fresh pages faulted in and no zeroing of the interior that its convolution overwrites.
+/// The memory of maps a forward pass no longer needs, for its next maps (and, through
+/// [`SparedBuffers`], the next pass's): reused, a map needs no fresh pages faulted in and no
+/// zeroing of the interior that its convolution overwrites.
 #[derive(Debug, Default)]
 pub struct MapBuffers(Vec<Vec<f32>>);
 
@@ -313,7 +321,8 @@ impl SparedBuffers {
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, MapBuffers> {
-        // A pass that panicked left whole buffers behind: the store is still sound.
+        // Nothing runs under the lock that could panic, but a poisoned store would still
+        // hold whole buffers.
         self.kept
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -677,11 +686,14 @@ impl PackedConv {
             let (first, last) = (i == 0, i + 1 == self.panels.len());
             let start = (panel.taps.start * products.channels + panel.channels.start) * block;
             let len = panel.taps.len() * panel.channels.len() * block;
-            // The weights read after this panel's (the next panel, or the next block's
-            // first), their rows shared out over the tiles to be hinted into the cache.
+            // The weights packed after this panel's (the next panel, or for the last the
+            // next block's first, which a 1x1 product reads next on this thread and a
+            // convolution's next task may), their rows shared out over the tiles to be
+            // hinted into the cache. A tile hints one line a row at most: on AVX-512 (two
+            // lines a row) a task of one tile hints half of the next panel.
             let ahead = &block_weights[start + len..];
             let ahead = &ahead[..len.min(ahead.len())];
-            let ahead_per_tile = (ahead.len() / block).div_ceil(count) * block;
+            let ahead_per_tile = (ahead.len() / block).div_ceil(count.max(1)) * block;
             for (n, tile) in (0..count).map(&tile_at).enumerate() {
                 let from = (n * ahead_per_tile).min(ahead.len());
                 let input = TileInput {

@@ -797,6 +797,17 @@ mod conv {
         }
     }
 
+    /// Maps without channels are empty maps, not panics (an input copy, a max-pool).
+    #[test]
+    fn maps_without_channels_are_empty() {
+        let x = FeatureMap::from_nchw(&[], [1, 0, 3, 4], 1).unwrap();
+        assert!(x.to_nhwc().is_empty());
+        for path in paths() {
+            let y = max_pool_3x3_s2(&x, 1, path, &mut MapBuffers::default());
+            assert_eq!((y.rows(), y.cols(), y.channels()), (2, 2, 0));
+        }
+    }
+
     /// A store of spare buffers gives back what it kept, keeps the smallest within its
     /// budget, and keeps nothing over what another pass gave back first.
     #[test]

@@ -255,6 +255,8 @@ impl<X: AsRef<[f32]>, P: Fn(usize) -> (usize, usize, usize)> Group<'_, X, P> {
         dst: &SharedOutput,
     ) {
         let (n, c) = (self.count, out.channels);
+        // The zipped passes below stop at the shortest row.
+        assert_eq!(bias.len(), c, "a bias for every output channel");
         for i in 0..n {
             let (b, y0, x0) = (self.place)(i);
             let point = |p: usize| &m[(p * n + i) * c..][..c];

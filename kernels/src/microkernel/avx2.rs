@@ -50,6 +50,8 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 /// As [`tile`].
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
+    // The epilogue's `each_pixel!` list covers every pixel of the tile.
+    const { assert!(PIXELS <= 6) };
     // SAFETY: the caller has AVX2 and FMA and checked the reads.
     let acc = unsafe { accumulate::<Avx2, PIXELS, 2>(t) };
     // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its

@@ -57,6 +57,8 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 /// As [`tile`].
 #[target_feature(enable = "avx512f")]
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
+    // The epilogue's `each_pixel!` list covers every pixel of the tile.
+    const { assert!(PIXELS <= 12) };
     // SAFETY: the caller has AVX-512F and checked the reads.
     let acc = unsafe { accumulate::<Avx512, PIXELS, 2>(t) };
     // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its

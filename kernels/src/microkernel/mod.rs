@@ -36,9 +36,9 @@ pub(crate) struct TileInput<'a> {
     pub(crate) channels: usize,
     /// Starts 64-byte aligned.
     pub(crate) weights: &'a [f32],
-    /// Packed weights that a later tile reads, hinted into the L2 cache a cache line beside
-    /// each of this tile's first rows (as many as it has), so that the later tile does not
-    /// wait on the L3 cache; may be empty.
+    /// Packed weights read after this tile's panel (by this task's tiles or another task's),
+    /// hinted into the L2 cache a cache line beside each of this tile's first rows (one line
+    /// a row at most), so that their reader does not wait on the L3 cache; may be empty.
     pub(crate) prefetch: &'a [f32],
 }
 
