@@ -304,13 +304,13 @@ impl<X: AsRef<[f32]>, P: Fn(usize) -> (usize, usize, usize)> Group<'_, X, P> {
                     rows.for_each(|((o, (_, &b)), (&e, &f))| *o = b - e - f);
                 }
                 // `v < 0` is false for NaN: NaN stays NaN, as PyTorch's ReLU keeps it.
-                let out = |o: &mut f32, v: f32| *o = if relu && v < 0.0 { 0.0 } else { v };
+                let store = |o: &mut f32, v: f32| *o = if relu && v < 0.0 { 0.0 } else { v };
                 match res {
                     Some(res) => o
                         .iter_mut()
                         .zip(bias.iter().zip(res))
-                        .for_each(|(o, (&b, &r))| out(o, *o + b + r)),
-                    None => o.iter_mut().zip(bias).for_each(|(o, &b)| out(o, *o + b)),
+                        .for_each(|(o, (&b, &r))| store(o, *o + b + r)),
+                    None => o.iter_mut().zip(bias).for_each(|(o, &b)| store(o, *o + b)),
                 }
             }
         }
