@@ -3,7 +3,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{accumulate, by_pixels, each_pixel, Lanes, TileInput, TileOutput};
+use super::{accumulate, by_pixels, write_out, Lanes, MaskedLanes, TileInput, TileOutput};
 
 /// AVX registers of 8 floats, with FMA.
 struct Avx2;
@@ -38,6 +38,60 @@ impl Lanes for Avx2 {
     }
 }
 
+/// The first `n` of 8 lanes: their count (a full register is stored unmasked: masked stores
+/// are slow on AMD's cores) and the mask of `vmaskmovps`.
+#[derive(Clone, Copy)]
+struct Mask {
+    lanes: usize,
+    bits: __m256i,
+}
+
+impl MaskedLanes for Avx2 {
+    type Mask = Mask;
+    #[inline(always)]
+    unsafe fn mask(n: usize) -> Mask {
+        // SAFETY: the caller runs on AVX2.
+        let bits = unsafe {
+            let index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), index)
+        };
+        Mask { lanes: n, bits }
+    }
+    #[inline(always)]
+    unsafe fn add(a: __m256, b: __m256) -> __m256 {
+        // SAFETY: the caller runs on AVX2.
+        unsafe { _mm256_add_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn relu(v: __m256) -> __m256 {
+        // SAFETY: the caller runs on AVX2. vmaxps returns its second operand when either is
+        // NaN.
+        unsafe { _mm256_max_ps(_mm256_setzero_ps(), v) }
+    }
+    #[inline(always)]
+    unsafe fn load_masked(p: *const f32, mask: Mask) -> __m256 {
+        // SAFETY: the caller vouches for the lanes of `mask` at `p`, all the load reads.
+        unsafe {
+            if mask.lanes == 8 {
+                _mm256_loadu_ps(p)
+            } else {
+                _mm256_maskload_ps(p, mask.bits)
+            }
+        }
+    }
+    #[inline(always)]
+    unsafe fn store_masked(p: *mut f32, mask: Mask, v: __m256) {
+        // SAFETY: the caller vouches for the lanes of `mask` at `p`, all the store writes.
+        unsafe {
+            if mask.lanes == 8 {
+                _mm256_storeu_ps(p, v);
+            } else {
+                _mm256_maskstore_ps(p, mask.bits, v);
+            }
+        }
+    }
+}
+
 /// # Safety
 /// As [`super::TileFn`]: the CPU has AVX2 and FMA, `pixels` is 1 to 6 and every access is in
 /// bounds.
@@ -50,55 +104,6 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 /// As [`tile`].
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
-    // The epilogue's `each_pixel!` list covers every pixel of the tile.
-    const { assert!(PIXELS <= 6) };
-    // SAFETY: the caller has AVX2 and FMA and checked the reads.
-    let acc = unsafe { accumulate::<Avx2, PIXELS, 2>(t) };
-    // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its
-    // second operand when either is NaN), and a store of the block's real channels (masked
-    // where a half has fewer than 8), pixel by pixel. A half with no real channel is skipped
-    // whole: its address may lie past the output.
-    let zero = _mm256_setzero_ps();
-    let lanes = [out.lanes.min(8), out.lanes.saturating_sub(8).min(8)];
-    let lane_index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let masks = lanes.map(|l| _mm256_cmpgt_epi32(_mm256_set1_epi32(l as i32), lane_index));
-    // SAFETY: `bias` holds the block's 16 floats.
-    let bias: [__m256; 2] = std::array::from_fn(|half| {
-        out.bias.map_or(zero, |b| unsafe {
-            _mm256_loadu_ps(b.as_ptr().add(8 * half))
-        })
-    });
-    // Pixel by pixel, unrolled (a loop would keep the accumulators on the stack).
-    let write = |p: usize, a: &[__m256; 2]| {
-        for half in 0..2 {
-            if lanes[half] == 0 {
-                continue;
-            }
-            let (at, mask) = (p * out.step + 8 * half, masks[half]);
-            let mut v = _mm256_add_ps(a[half], bias[half]);
-            if let Some(r) = out.residual {
-                // SAFETY: the caller checked `(pixels - 1) * step + lanes <= r.len()`, and
-                // the mask reads only this half's real lanes.
-                v = _mm256_add_ps(v, unsafe { _mm256_maskload_ps(r.as_ptr().add(at), mask) });
-            }
-            if out.accumulate {
-                // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes, which
-                // the mask reads.
-                v = _mm256_add_ps(v, unsafe { _mm256_maskload_ps(out.dst.add(at), mask) });
-            }
-            if out.relu {
-                v = _mm256_max_ps(zero, v);
-            }
-            // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes (all 8 for
-            // the unmasked store).
-            unsafe {
-                if lanes[half] == 8 {
-                    _mm256_storeu_ps(out.dst.add(at), v);
-                } else {
-                    _mm256_maskstore_ps(out.dst.add(at), mask, v);
-                }
-            }
-        }
-    };
-    each_pixel!(write, acc, [0, 1, 2, 3, 4, 5]);
+    // SAFETY: the caller has AVX2 and FMA, checked the reads and vouches for the writes.
+    unsafe { write_out::<Avx2, PIXELS, 2>(accumulate::<Avx2, PIXELS, 2>(t), out) }
 }

@@ -2,7 +2,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{accumulate, by_pixels, each_pixel, Lanes, TileInput, TileOutput};
+use super::{accumulate, by_pixels, write_out, Lanes, MaskedLanes, TileInput, TileOutput};
 
 /// AVX-512 registers of 16 floats.
 struct Avx512;
@@ -37,6 +37,35 @@ impl Lanes for Avx512 {
     }
 }
 
+impl MaskedLanes for Avx512 {
+    type Mask = __mmask16;
+    #[inline(always)]
+    unsafe fn mask(n: usize) -> __mmask16 {
+        ((1u32 << n) - 1) as u16
+    }
+    #[inline(always)]
+    unsafe fn add(a: __m512, b: __m512) -> __m512 {
+        // SAFETY: the caller runs on AVX-512F.
+        unsafe { _mm512_add_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn relu(v: __m512) -> __m512 {
+        // SAFETY: the caller runs on AVX-512F. vmaxps returns its second operand when either
+        // is NaN.
+        unsafe { _mm512_max_ps(_mm512_setzero_ps(), v) }
+    }
+    #[inline(always)]
+    unsafe fn load_masked(p: *const f32, mask: __mmask16) -> __m512 {
+        // SAFETY: the caller vouches for the lanes of `mask` at `p`, all the load reads.
+        unsafe { _mm512_maskz_loadu_ps(mask, p) }
+    }
+    #[inline(always)]
+    unsafe fn store_masked(p: *mut f32, mask: __mmask16, v: __m512) {
+        // SAFETY: the caller vouches for the lanes of `mask` at `p`, all the store writes.
+        unsafe { _mm512_mask_storeu_ps(p, mask, v) }
+    }
+}
+
 /// # Safety
 /// As [`super::TileFn`]: the CPU has AVX-512F, `pixels` is 1 to 12 and every access is in
 /// bounds.
@@ -57,49 +86,6 @@ pub(super) unsafe fn tile(pixels: usize, t: &TileInput, out: &TileOutput) {
 /// As [`tile`].
 #[target_feature(enable = "avx512f")]
 unsafe fn tile_n<const PIXELS: usize>(t: &TileInput, out: &TileOutput) {
-    // The epilogue's `each_pixel!` list covers every pixel of the tile.
-    const { assert!(PIXELS <= 12) };
-    // SAFETY: the caller has AVX-512F and checked the reads.
-    let acc = unsafe { accumulate::<Avx512, PIXELS, 2>(t) };
-    // Bias, residual, an earlier panel's sum, ReLU (max(0, v) keeps NaN: vmaxps returns its
-    // second operand when either is NaN), and a store masked to the block's real channels,
-    // pixel by pixel (the accumulators stay in registers). A half with no real channel is
-    // skipped whole: its address may lie past the output.
-    let zero = _mm512_setzero_ps();
-    let lanes = [out.lanes.min(16), out.lanes.saturating_sub(16).min(16)];
-    // SAFETY: `bias` holds the block's 32 floats.
-    let bias: [__m512; 2] = std::array::from_fn(|half| {
-        out.bias.map_or(zero, |b| unsafe {
-            _mm512_loadu_ps(b.as_ptr().add(16 * half))
-        })
-    });
-    // Pixel by pixel, unrolled (a loop would keep the accumulators on the stack).
-    let write = |p: usize, a: &[__m512; 2]| {
-        for half in 0..2 {
-            if lanes[half] == 0 {
-                continue;
-            }
-            let mask = ((1u32 << lanes[half]) - 1) as u16;
-            let at = p * out.step + 16 * half;
-            let mut v = _mm512_add_ps(a[half], bias[half]);
-            if let Some(r) = out.residual {
-                // SAFETY: the caller checked `(pixels - 1) * step + lanes <= r.len()`, and
-                // the mask reads only this half's real lanes.
-                v = _mm512_add_ps(v, unsafe {
-                    _mm512_maskz_loadu_ps(mask, r.as_ptr().add(at))
-                });
-            }
-            if out.accumulate {
-                // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes, which
-                // the mask reads.
-                v = _mm512_add_ps(v, unsafe { _mm512_maskz_loadu_ps(mask, out.dst.add(at)) });
-            }
-            if out.relu {
-                v = _mm512_max_ps(zero, v);
-            }
-            // SAFETY: the caller vouches for `dst + p * step + lane`, lane < lanes.
-            unsafe { _mm512_mask_storeu_ps(out.dst.add(at), mask, v) };
-        }
-    };
-    each_pixel!(write, acc, [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]);
+    // SAFETY: the caller has AVX-512F, checked the reads and vouches for the writes.
+    unsafe { write_out::<Avx512, PIXELS, 2>(accumulate::<Avx512, PIXELS, 2>(t), out) }
 }

@@ -163,6 +163,35 @@ pub(crate) trait Lanes {
     unsafe fn prefetch(_p: *const f32) {}
 }
 
+/// The operations a tile's epilogue needs beyond [`Lanes`]: sums, the ReLU, and loads and
+/// stores of the first `n` lanes of a register, which touch no memory past them (a block's
+/// last register may have fewer real channels than lanes).
+pub(crate) trait MaskedLanes: Lanes {
+    /// The first `n` lanes of a register, `n` from 1 to `WIDTH`.
+    type Mask: Copy;
+    /// # Safety
+    /// As [`Lanes::zero`].
+    unsafe fn mask(n: usize) -> Self::Mask;
+    /// # Safety
+    /// As [`Lanes::zero`].
+    unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+    /// `max(0, v)`, NaN kept (PyTorch's ReLU keeps NaN).
+    ///
+    /// # Safety
+    /// As [`Lanes::zero`].
+    unsafe fn relu(v: Self::V) -> Self::V;
+    /// `p[lane]` for the lanes of `mask`, zero in the others.
+    ///
+    /// # Safety
+    /// As [`Lanes::zero`], and the lanes of `mask` at `p` are readable (no alignment).
+    unsafe fn load_masked(p: *const f32, mask: Self::Mask) -> Self::V;
+    /// Writes the lanes of `mask` of `v` to `p`, and nothing else.
+    ///
+    /// # Safety
+    /// As [`Lanes::zero`], and the lanes of `mask` at `p` are writable (no alignment).
+    unsafe fn store_masked(p: *mut f32, mask: Self::Mask, v: Self::V);
+}
+
 /// The accumulators of a tile of `PIXELS` pixels by `REGS` registers of output channels: every
 /// tap and input channel's broadcast input times its packed weight row, summed.
 ///
@@ -218,14 +247,99 @@ macro_rules! by_pixels {
 }
 pub(crate) use by_pixels;
 
-/// Calls `$write(p, &$acc[p])` for each pixel `p` of the listed ones that `$acc` holds, one
-/// call after another (a tile's epilogue as straight code: looped, its accumulators would be
-/// stored to the stack first).
+/// Calls `$epilogue.write(p, &$acc[p])` for each pixel `p` of the listed ones that `$acc`
+/// holds, one call after another (a tile's epilogue as straight code: looped, its
+/// accumulators would be stored to the stack first).
 macro_rules! each_pixel {
-    ($write:ident, $acc:ident, [$($p:literal),+]) => {
+    ($epilogue:ident, $acc:ident, [$($p:literal),+]) => {
         $(if let Some(a) = $acc.get($p) {
-            $write($p, a);
+            $epilogue.write($p, a);
         })+
     };
 }
-pub(crate) use each_pixel;
+
+/// Writes a tile's sums as [`TileOutput`] says, `relu?(acc + bias + residual? + dst?)`, pixel
+/// by pixel with the accumulators in registers (unrolled by `each_pixel!`).
+///
+/// # Safety
+/// The instruction set of `L` runs on this CPU; `out.bias` holds `REGS * WIDTH` floats, and
+/// the residual and `dst` (as [`ConvKernel::tile`] requires) are readable and writable at
+/// `p * out.step + lane` for `p < PIXELS`, `lane < out.lanes`.
+#[inline(always)]
+pub(crate) unsafe fn write_out<L: MaskedLanes, const PIXELS: usize, const REGS: usize>(
+    acc: [[L::V; REGS]; PIXELS],
+    out: &TileOutput,
+) {
+    // The `each_pixel!` list below covers every pixel of the tile.
+    const { assert!(PIXELS <= 12) };
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        let epilogue = Epilogue::<L, REGS>::new(out);
+        each_pixel!(epilogue, acc, [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]);
+    }
+}
+
+/// What every pixel of a tile's epilogue shares: its output, each register's real lanes
+/// and mask, and the bias.
+struct Epilogue<'a, L: MaskedLanes, const REGS: usize> {
+    out: &'a TileOutput<'a>,
+    lanes: [usize; REGS],
+    masks: [L::Mask; REGS],
+    bias: [L::V; REGS],
+}
+
+impl<'a, L: MaskedLanes, const REGS: usize> Epilogue<'a, L, REGS> {
+    /// # Safety
+    /// The instruction set of `L` runs on this CPU, and `out.bias` holds `REGS * WIDTH`
+    /// floats.
+    #[inline(always)]
+    unsafe fn new(out: &'a TileOutput<'a>) -> Self {
+        let lanes: [usize; REGS] =
+            std::array::from_fn(|r| out.lanes.saturating_sub(r * L::WIDTH).min(L::WIDTH));
+        // SAFETY: forwarded from the caller.
+        unsafe {
+            let full = L::mask(L::WIDTH);
+            Self {
+                out,
+                lanes,
+                masks: lanes.map(|n| L::mask(n.max(1))),
+                bias: std::array::from_fn(|r| {
+                    out.bias.map_or(L::zero(), |b| {
+                        L::load_masked(b.as_ptr().add(r * L::WIDTH), full)
+                    })
+                }),
+            }
+        }
+    }
+
+    /// Writes pixel `p`'s registers `a`. A register with no real channel is skipped whole:
+    /// its address may lie past the output.
+    ///
+    /// # Safety
+    /// As [`write_out`], for pixel `p`.
+    #[inline(always)]
+    unsafe fn write(&self, p: usize, a: &[L::V; REGS]) {
+        let out = self.out;
+        for (r, &acc) in a.iter().enumerate() {
+            if self.lanes[r] == 0 {
+                continue;
+            }
+            let (at, mask) = (p * out.step + r * L::WIDTH, self.masks[r]);
+            // SAFETY: the caller vouches for the lanes of `mask` at `at` in the residual and
+            // the output.
+            unsafe {
+                let mut v = L::add(acc, self.bias[r]);
+                if let Some(res) = out.residual {
+                    v = L::add(v, L::load_masked(res.as_ptr().add(at), mask));
+                }
+                if out.accumulate {
+                    v = L::add(v, L::load_masked(out.dst.add(at), mask));
+                }
+                if out.relu {
+                    v = L::relu(v);
+                }
+                L::store_masked(out.dst.add(at), mask, v);
+            }
+        }
+    }
+}
