@@ -166,6 +166,7 @@ pub(crate) trait Lanes {
 /// The operations a tile's epilogue needs beyond [`Lanes`]: sums, the ReLU, and loads and
 /// stores of the first `n` lanes of a register, which touch no memory past them (a block's
 /// last register may have fewer real channels than lanes).
+#[cfg(target_arch = "x86_64")]
 pub(crate) trait MaskedLanes: Lanes {
     /// The first `n` lanes of a register, `n` from 1 to `WIDTH`.
     type Mask: Copy;
@@ -250,6 +251,7 @@ pub(crate) use by_pixels;
 /// Calls `$epilogue.write(p, &$acc[p])` for each pixel `p` of the listed ones that `$acc`
 /// holds, one call after another (a tile's epilogue as straight code: looped, its
 /// accumulators would be stored to the stack first).
+#[cfg(target_arch = "x86_64")]
 macro_rules! each_pixel {
     ($epilogue:ident, $acc:ident, [$($p:literal),+]) => {
         $(if let Some(a) = $acc.get($p) {
@@ -259,12 +261,14 @@ macro_rules! each_pixel {
 }
 
 /// Writes a tile's sums as [`TileOutput`] says, `relu?(acc + bias + residual? + dst?)`, pixel
-/// by pixel with the accumulators in registers (unrolled by `each_pixel!`).
+/// by pixel with the accumulators in registers (unrolled by `each_pixel!`): the AVX-512 and
+/// AVX2 tiles' epilogue (NEON has no masked loads and stores; its tile writes through a buffer).
 ///
 /// # Safety
 /// The instruction set of `L` runs on this CPU; `out.bias` holds `REGS * WIDTH` floats, and
 /// the residual and `dst` (as [`ConvKernel::tile`] requires) are readable and writable at
 /// `p * out.step + lane` for `p < PIXELS`, `lane < out.lanes`.
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 pub(crate) unsafe fn write_out<L: MaskedLanes, const PIXELS: usize, const REGS: usize>(
     acc: [[L::V; REGS]; PIXELS],
@@ -281,6 +285,7 @@ pub(crate) unsafe fn write_out<L: MaskedLanes, const PIXELS: usize, const REGS: 
 
 /// What every pixel of a tile's epilogue shares: its output, each register's real lanes
 /// and mask, and the bias.
+#[cfg(target_arch = "x86_64")]
 struct Epilogue<'a, L: MaskedLanes, const REGS: usize> {
     out: &'a TileOutput<'a>,
     lanes: [usize; REGS],
@@ -288,6 +293,7 @@ struct Epilogue<'a, L: MaskedLanes, const REGS: usize> {
     bias: [L::V; REGS],
 }
 
+#[cfg(target_arch = "x86_64")]
 impl<'a, L: MaskedLanes, const REGS: usize> Epilogue<'a, L, REGS> {
     /// # Safety
     /// The instruction set of `L` runs on this CPU, and `out.bias` holds `REGS * WIDTH`
