@@ -133,10 +133,8 @@ impl FeatureMap {
         pad: usize,
     ) -> Self {
         let len = padded_len([batch, rows, cols, channels], pad);
-        let mut buffer = buffers.take(len);
-        buffer.resize(len, 0.0);
         let map = Self {
-            data: buffer,
+            data: buffers.take_floats(len),
             batch,
             rows,
             cols,
@@ -261,7 +259,20 @@ pub struct MapBuffers(Vec<Vec<f32>>);
 impl MapBuffers {
     /// Keeps `map`'s memory for a later map.
     pub fn recycle(&mut self, map: FeatureMap) {
-        self.0.push(map.data);
+        self.keep(map.data);
+    }
+
+    /// Keeps `buffer`'s memory for a later map or buffer.
+    pub fn keep(&mut self, buffer: Vec<f32>) {
+        self.0.push(buffer);
+    }
+
+    /// `len` floats in the smallest kept buffer that holds them (else fresh zeros), their
+    /// values whatever that memory held: for a caller that writes every one.
+    pub fn take_floats(&mut self, len: usize) -> Vec<f32> {
+        let mut buffer = self.take(len);
+        buffer.resize(len, 0.0);
+        buffer
     }
 
     /// The smallest kept buffer that holds `len` floats, else a fresh one of zeros.

@@ -62,30 +62,35 @@ impl FeedForward {
     /// The block on every token of `input` `[tokens, d]` (row-major); `None` when the length
     /// is not a multiple of `d`.
     pub fn forward(&self, input: &[f32]) -> Option<Vec<f32>> {
+        let mut out = input.to_vec();
+        self.apply(&mut out)?;
+        Some(out)
+    }
+
+    /// [`FeedForward::forward`] in place on `tokens` `[tokens, d]`.
+    pub fn apply(&self, tokens: &mut [f32]) -> Option<()> {
         let d = self.dim();
-        if !input.len().is_multiple_of(d) {
+        if !tokens.len().is_multiple_of(d) {
             return None;
         }
         // Whole tiles, at most TILES_PER_CHUNK of them, in a number of chunks that the threads
         // share evenly when the tokens are few (a decoder's 140 queries: four chunks of 36 on
         // two threads, not three of 60).
-        let (tile, tokens, threads) = (
+        let (tile, count, threads) = (
             self.up.kernel().max_pixels,
-            input.len() / d,
+            tokens.len() / d,
             rayon::current_num_threads(),
         );
-        let chunks = tokens.div_ceil(TILES_PER_CHUNK * tile).max(1);
+        let chunks = count.div_ceil(TILES_PER_CHUNK * tile).max(1);
         let chunks = if chunks < 4 * threads {
             chunks.next_multiple_of(threads)
         } else {
             chunks
         };
-        let chunk = tokens.div_ceil(chunks).div_ceil(tile).max(1) * tile;
-        let mut out = input.to_vec();
-        out.par_chunks_mut(chunk * d).try_for_each(|tokens| {
-            SCRATCH.with_borrow_mut(|scratch| self.chunk(tokens, scratch))
-        })?;
-        Some(out)
+        let chunk = count.div_ceil(chunks).div_ceil(tile).max(1) * tile;
+        tokens
+            .par_chunks_mut(chunk * d)
+            .try_for_each(|tokens| SCRATCH.with_borrow_mut(|scratch| self.chunk(tokens, scratch)))
     }
 
     /// The block on `tokens` in place, with `scratch` for the hidden activations.

@@ -221,6 +221,50 @@ impl DeformSampling {
         self.run_projected(value, projected, reference, true)
     }
 
+    /// [`DeformSampling::forward_projected`] (`masked`: its masked form) on row-major slices,
+    /// each with its dims, written into `out` `[Bq, Q, M * Dh]` (every value): for a caller
+    /// that keeps its buffers from one call to the next.
+    pub fn projected_into(
+        &self,
+        (value, value_dims): (&[f32], &[usize]),
+        (projected, projected_dims): (&[f32], &[usize]),
+        (reference, reference_dims): (&[f32], &[usize]),
+        masked: bool,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let (dims, refs) =
+            self.projected_dims(value_dims, projected_dims, reference_dims, masked)?;
+        let lengths = [
+            ("value", value.len(), value_dims.iter().product()),
+            (
+                "projection",
+                projected.len(),
+                projected_dims.iter().product(),
+            ),
+            (
+                "reference",
+                reference.len(),
+                reference_dims.iter().product(),
+            ),
+            ("output", out.len(), dims.output_shape().elem_count()),
+        ];
+        for (what, len, want) in lengths {
+            if len != want {
+                candle_core::bail!("deform sampling: {what} holds {len} values, its dims {want}");
+            }
+        }
+        let points = Points::Projected {
+            projected,
+            features: projected_dims[2],
+            reference,
+            shared_reference: reference_dims[0] == 1,
+            refs,
+            masked,
+        };
+        self.run_into(dims, value, points, out);
+        Ok(())
+    }
+
     fn run_projected(
         &self,
         value: &Tensor,
@@ -339,11 +383,17 @@ impl DeformSampling {
     }
 
     fn run(&self, dims: SamplingShape, value: &[f32], points: Points) -> Vec<f32> {
+        let mut out = vec![0f32; dims.output_shape().elem_count()];
+        self.run_into(dims, value, points, &mut out);
+        out
+    }
+
+    /// Writes every value of `out` (`[Bq, Q, M * Dh]`, as `dims` says).
+    fn run_into(&self, dims: SamplingShape, value: &[f32], points: Points, out: &mut [f32]) {
         let (s, v, p, c) = (self.levels(), self.views.len(), dims.points, dims.loc_dim);
         let head_dim = dims.head_dim;
-        let mut out = vec![0f32; dims.query_batch * dims.queries * dims.heads * head_dim];
         if out.is_empty() {
-            return out;
+            return;
         }
         let refs = match points {
             Points::Projected { refs, .. } => Some(refs),
@@ -375,7 +425,6 @@ impl DeformSampling {
                     acc,
                 })
             });
-        out
     }
 
     /// One (query, head) row `row = (bq * Q + q) * M + m` of the output: its points (given,
@@ -821,19 +870,17 @@ impl CustomOp3 for Projected<'_> {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (dims, refs) =
+        let (dims, _) =
             self.sampler
                 .projected_dims(l1.dims(), l2.dims(), l3.dims(), self.masked)?;
-        let points = Points::Projected {
-            projected: f32_slice(s2, l2, "deform sampling projection")?,
-            features: l2.dims()[2],
-            reference: f32_slice(s3, l3, "deform sampling reference")?,
-            shared_reference: l3.dims()[0] == 1,
-            refs,
-            masked: self.masked,
-        };
-        let value = f32_slice(s1, l1, "deform sampling value")?;
-        let out = self.sampler.run(dims, value, points);
+        let mut out = vec![0f32; dims.output_shape().elem_count()];
+        self.sampler.projected_into(
+            (f32_slice(s1, l1, "deform sampling value")?, l1.dims()),
+            (f32_slice(s2, l2, "deform sampling projection")?, l2.dims()),
+            (f32_slice(s3, l3, "deform sampling reference")?, l3.dims()),
+            self.masked,
+            &mut out,
+        )?;
         Ok((CpuStorage::F32(out), dims.output_shape()))
     }
 }

@@ -396,6 +396,26 @@ fn wrong_shapes_are_errors() {
             .to_string();
         assert!(err.contains("reference"), "{bad:?}: {err}");
     }
+    // The slice entry: every output value written (over NaN), lengths held to their dims.
+    let value = vec![1f32; op.tokens() * 2 * 3];
+    let (projected, reference) = (vec![0f32; 2 * 4 * 60], vec![0.5f32; 4 * 2 * 3]);
+    let value_dims = [1, op.tokens(), 2, 3];
+    let run = |value: &[f32], out: &mut [f32]| {
+        op.projected_into(
+            (value, &value_dims),
+            (&projected, &[2, 4, 60]),
+            (&reference, &[1, 4, 2, 3]),
+            false,
+            out,
+        )
+    };
+    let mut out = vec![f32::NAN; 2 * 4 * 6];
+    run(&value, &mut out).unwrap();
+    assert!(out.iter().all(|v| v.is_finite()), "{out:?}");
+    let err = run(&value[1..], &mut out).unwrap_err().to_string();
+    assert!(err.contains("value holds"), "{err}");
+    let err = run(&value, &mut out[1..]).unwrap_err().to_string();
+    assert!(err.contains("output holds"), "{err}");
 }
 
 fn mask_case(logits: Vec<f32>, seed: u64) -> (Vec<f32>, Vec<f32>, [usize; 6]) {

@@ -1,13 +1,14 @@
 //! Cross-view deformable encoder (contract section 4).
 
 use candle_core::Tensor;
+use raptr_kernels::conv::{MapBuffers, SparedBuffers};
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
 use super::nn::{FeedForward, Linear};
 use super::position::ViewGeometry;
 use crate::config::Config;
 use crate::error::Result;
-use crate::weights::Scope;
+use crate::weights::{with_host_f32, Scope};
 
 /// Deformable DETR's multi-scale deformable attention.
 #[derive(Clone, Debug)]
@@ -90,6 +91,51 @@ impl MsDeformAttn {
         let out = view.sampler.forward_projected(&v, &projected, &reference)?;
         self.output_proj.forward_fused(&out, Some(x), false)
     }
+
+    /// [`Self::forward`] of both views stacked (`x` `[2B, n, d]` as `[hor; ver]`, row-major),
+    /// each sampling the other (`value` `[ver; hor]`) laid out as `view`, with every buffer
+    /// from `buffers` and given back to it but the result's.
+    fn forward_stacked(
+        &self,
+        (x, batch): (&[f32], usize),
+        pos_projected: &Tensor,
+        reference: &Tensor,
+        view: &ValueView,
+        buffers: &mut MapBuffers,
+    ) -> Result<Vec<f32>> {
+        let (d, m) = (self.value_proj.dims().0, self.heads);
+        let (tokens, half) = (x.len() / (batch * d).max(1), x.len() / 2);
+        let mut swapped = buffers.take_floats(x.len());
+        swapped[..half].copy_from_slice(&x[half..]);
+        swapped[half..].copy_from_slice(&x[..half]);
+        let value = self
+            .value_proj
+            .forward_rows((&swapped, batch), None, false, buffers)?;
+        buffers.keep(swapped);
+        // Offsets and logits in one product; softmax and locations happen in the kernel.
+        let projected = with_host_f32(pos_projected, |pos| {
+            self.query_proj
+                .forward_rows((x, batch), Some((pos, 1)), false, buffers)
+        })??;
+        let mut sampled = buffers.take_floats(x.len());
+        let features = projected.len() / (batch * tokens).max(1);
+        with_host_f32(reference, |r| {
+            view.sampler.projected_into(
+                (&value, &[batch, tokens, m, d / m]),
+                (&projected, &[batch, tokens, features]),
+                (r, &[1, tokens, 1, 2]),
+                false,
+                &mut sampled,
+            )
+        })??;
+        buffers.keep(value);
+        buffers.keep(projected);
+        let out =
+            self.output_proj
+                .forward_rows((&sampled, batch), Some((x, batch)), false, buffers)?;
+        buffers.keep(sampled);
+        Ok(out)
+    }
 }
 
 /// One encoder layer: both views attend to each other, then a residual LayerNorm and FFN.
@@ -126,7 +172,16 @@ pub(crate) struct Encoder {
     layers: Vec<EncoderLayer>,
     hor_values: ValueView,
     ver_values: ValueView,
+    /// The stacked layers' buffers between passes.
+    spare: SparedBuffers,
 }
+
+/// What sees each encoder layer's output: the layer's index and both views' tokens.
+pub(crate) type LayerRecorder<'a> = &'a mut dyn FnMut(usize, &Tensor, &Tensor);
+
+/// Bytes of buffers the stacked encoder keeps between passes: all of a batch-1 pass at hiber's
+/// size (about 5 MiB), the smaller ones of a larger batch.
+const SPARE_BYTES: usize = 8 << 20;
 
 impl Encoder {
     pub(crate) fn load(
@@ -142,17 +197,19 @@ impl Encoder {
             layers,
             hor_values: ValueView::new(&hor.levels, vb.kernels())?,
             ver_values: ValueView::new(&ver.levels, vb.kernels())?,
+            spare: SparedBuffers::new(SPARE_BYTES),
         })
     }
 
-    /// Runs every layer on the tokens `[B, n_v, d]` of both views; `record` sees each layer's output.
+    /// Runs every layer on the tokens `[B, n_v, d]` of both views; `record`, when given, sees
+    /// each layer's output.
     pub(crate) fn forward(
         &self,
         mut x_hor: Tensor,
         mut x_ver: Tensor,
         hor: &ViewGeometry,
         ver: &ViewGeometry,
-        mut record: impl FnMut(usize, &Tensor, &Tensor),
+        mut record: Option<LayerRecorder>,
     ) -> Result<(Tensor, Tensor)> {
         if hor.levels == ver.levels {
             return self.forward_stacked(x_hor, x_ver, hor, record);
@@ -175,37 +232,57 @@ impl Encoder {
             )?;
             x_hor = layer.residual(&a_hor)?;
             x_ver = layer.residual(&a_ver)?;
-            record(i, &x_hor, &x_ver);
+            if let Some(record) = record.as_mut() {
+                record(i, &x_hor, &x_ver);
+            }
         }
         Ok((x_hor, x_ver))
     }
 
     /// The same layers when both views have one geometry: the views are stacked along the batch
-    /// (`[hor; ver]` attending to `[ver; hor]`), halving the number of operations.
+    /// (`[hor; ver]` attending to `[ver; hor]`), halving the number of operations. The
+    /// layers run on buffers kept from one pass to the next (fresh memory each pass faulted
+    /// about 2000 pages in: a layer's 5 MiB of intermediates, freed and trimmed by the
+    /// allocator at its end); only the result, and each layer's output when recorded, become
+    /// tensors.
     fn forward_stacked(
         &self,
         x_hor: Tensor,
         x_ver: Tensor,
         geom: &ViewGeometry,
-        mut record: impl FnMut(usize, &Tensor, &Tensor),
+        mut record: Option<LayerRecorder>,
     ) -> Result<(Tensor, Tensor)> {
-        let b = x_hor.dim(0)?;
-        let mut x = Tensor::cat(&[&x_hor, &x_ver], 0)?;
+        let dims = x_hor.dims3()?;
+        let (b, half) = (dims.0, x_hor.elem_count());
+        let mut buffers = self.spare.take();
+        let mut x = buffers.take_floats(2 * half);
+        with_host_f32(&x_hor, |h| x[..half].copy_from_slice(h))?;
+        with_host_f32(&x_ver, |v| x[half..].copy_from_slice(v))?;
+        let halves = |x: &[f32]| -> Result<(Tensor, Tensor)> {
+            let device = x_hor.device();
+            Ok((
+                Tensor::from_slice(&x[..half], dims, device)?,
+                Tensor::from_slice(&x[half..], dims, device)?,
+            ))
+        };
         for (i, layer) in self.layers.iter().enumerate() {
-            let swapped = Tensor::cat(&[x.narrow(0, b, b)?, x.narrow(0, 0, b)?], 0)?;
-            let a = layer.cross_attn.forward(
-                &x,
+            let mut y = layer.cross_attn.forward_stacked(
+                (&x, 2 * b),
                 &layer.hor_pos,
                 &geom.reference,
-                &swapped,
                 &self.hor_values,
+                &mut buffers,
             )?;
-            x = layer.residual(&a)?;
-            record(i, &x.narrow(0, 0, b)?, &x.narrow(0, b, b)?);
+            layer.ffn.apply(&mut y)?;
+            buffers.keep(std::mem::replace(&mut x, y));
+            if let Some(record) = record.as_mut() {
+                let (h, v) = halves(&x)?;
+                record(i, &h, &v);
+            }
         }
-        Ok((
-            x.narrow(0, 0, b)?.contiguous()?,
-            x.narrow(0, b, b)?.contiguous()?,
-        ))
+        let out = halves(&x)?;
+        buffers.keep(x);
+        self.spare.give_back(buffers);
+        Ok(out)
     }
 }

@@ -97,6 +97,9 @@ pub fn read_onnx(
     crate::weights::onnx::read_onnx(path.as_ref(), config, &ModelContract)
 }
 
+/// What sees each recorded stage's output, by the stage's name.
+type StageRecorder<'a> = &'a mut dyn FnMut(String, &Tensor);
+
 /// The contract as the model defines it: the tensors its layers ask for, its sine positions.
 #[cfg(feature = "onnx")]
 struct ModelContract;
@@ -364,7 +367,7 @@ impl Model {
     /// Stage 2: input projection and the cross-view encoder; returns the memory
     /// `[B, n_hor + n_ver, d]` of both views.
     pub fn encode(&self, levels: &[Vec<Tensor>; 2]) -> Result<Tensor> {
-        self.in_pool(|| self.encode_recorded(levels, &mut |_, _| {}))
+        self.in_pool(|| self.encode_recorded(levels, None))
     }
 
     /// Stage 3: the pose decoder on the memory; returns `(joints [B, N, K, 3], score logits [B, N])`.
@@ -386,11 +389,18 @@ impl Model {
         })
     }
 
+    /// Stage 2, each step's output given to `put` when there is one.
     fn encode_recorded(
         &self,
         levels: &[Vec<Tensor>; 2],
-        put: &mut dyn FnMut(String, &Tensor),
+        mut put: Option<StageRecorder>,
     ) -> Result<Tensor> {
+        let recording = put.is_some();
+        let mut put = |name: String, t: &Tensor| {
+            if let Some(put) = put.as_mut() {
+                put(name, t);
+            }
+        };
         let mut tokens = Vec::with_capacity(2);
         for ((view, geom), levels) in [("hor", &self.layers.hor), ("ver", &self.layers.ver)]
             .into_iter()
@@ -416,10 +426,10 @@ impl Model {
             tokens[1].clone(),
             &self.layers.hor,
             &self.layers.ver,
-            |i, h, v| {
+            recording.then_some(&mut |i, h: &Tensor, v: &Tensor| {
                 put(format!("enc.{i}.hor"), h);
                 put(format!("enc.{i}.ver"), v);
-            },
+            }),
         )?;
         Ok(Tensor::cat(&[&x_hor, &x_ver], 1)?)
     }
@@ -434,12 +444,16 @@ impl Model {
                 ver.dim(0)?
             )));
         }
+        let recording = stages.is_some();
         let mut put = |name: String, t: &Tensor| {
             if let Some(st) = stages.as_mut() {
                 st.insert(name, t.clone());
             }
         };
-        let memory = self.encode_recorded(&self.backbone_levels(&hor, &ver)?, &mut put)?;
+        let memory = self.encode_recorded(
+            &self.backbone_levels(&hor, &ver)?,
+            recording.then_some(&mut put),
+        )?;
         let poses = self.layers.pose_decoder.forward(
             &memory,
             &self.layers.decoder_geometry,

@@ -2,7 +2,7 @@
 
 use candle_core::Tensor;
 
-use raptr_kernels::conv::{ConvGeometry, FeatureMap, PackedConv};
+use raptr_kernels::conv::{ConvGeometry, FeatureMap, MapBuffers, PackedConv};
 use raptr_kernels::{attention, AttentionShape, KernelPath};
 
 use crate::error::{Error, Result};
@@ -67,6 +67,12 @@ impl Linear {
         self.forward_fused(x, None, false)
     }
 
+    /// `(d_in, d_out)`.
+    pub(crate) fn dims(&self) -> (usize, usize) {
+        let g = self.0.geometry();
+        (g.cin, g.cout)
+    }
+
     /// `x W^T` without the bias.
     pub(crate) fn without_bias(&self) -> Self {
         Self(self.0.without_bias())
@@ -86,43 +92,63 @@ impl Linear {
         if let Some(last) = out_dims.last_mut() {
             *last = g.cout;
         }
-        // [B, 1, rows per B, channels]: a map whose batch the residual may broadcast over,
-        // borrowing the tensor's data.
-        let shape = |t: &Tensor, channels: usize| -> Result<[usize; 4]> {
-            let batch = if t.rank() >= 3 { t.dim(0)? } else { 1 };
-            Ok([
-                batch,
-                1,
-                t.elem_count() / (batch * channels).max(1),
-                channels,
-            ])
-        };
-        let misfit = |what: &str, t: &Tensor| {
+        let batch = |t: &Tensor| -> Result<usize> { Ok(if t.rank() >= 3 { t.dim(0)? } else { 1 }) };
+        let x_batch = batch(x)?;
+        let y = with_host_f32(x, |xd| -> Result<Vec<f32>> {
+            let mut buffers = MapBuffers::default();
+            match residual {
+                None => self.forward_rows((xd, x_batch), None, relu, &mut buffers),
+                Some(r) => {
+                    let r_batch = batch(r)?;
+                    with_host_f32(r, |rd| {
+                        self.forward_rows((xd, x_batch), Some((rd, r_batch)), relu, &mut buffers)
+                    })?
+                }
+            }
+        })??;
+        Ok(Tensor::from_vec(y, out_dims, x.device())?)
+    }
+
+    /// `relu?(x W^T + b + residual?)` on the rows of `x` `[batch, rows, d_in]` (row-major,
+    /// with its batch), in memory from `buffers`; `residual` `[batch or 1, rows, d_out]`,
+    /// with its batch (1: every sample adds it).
+    pub(crate) fn forward_rows(
+        &self,
+        (x, batch): (&[f32], usize),
+        residual: Option<(&[f32], usize)>,
+        relu: bool,
+        buffers: &mut MapBuffers,
+    ) -> Result<Vec<f32>> {
+        let g = self.0.geometry();
+        let misfit = |what: &str, len: usize, batch: usize| {
             Error::Input(format!(
-                "a linear of {} inputs to {out_dims:?}: {what} {:?} does not fit",
-                g.cin,
-                t.dims()
+                "a linear of {} inputs to {} outputs: {what} of {len} values in a batch of \
+                 {batch} does not fit",
+                g.cin, g.cout
             ))
         };
-        let y = with_host_f32(x, |xd| -> Result<FeatureMap> {
-            let x_map =
-                FeatureMap::from_nhwc(xd, shape(x, g.cin)?).ok_or_else(|| misfit("input", x))?;
-            let Some(r) = residual else {
-                return self
-                    .0
-                    .forward(&x_map, None, relu, 0)
-                    .ok_or_else(|| misfit("input", x));
-            };
-            let r_shape = shape(r, g.cout)?;
-            with_host_f32(r, |rd| {
-                let r_map =
-                    FeatureMap::from_nhwc(rd, r_shape).ok_or_else(|| misfit("residual", r))?;
-                self.0
-                    .forward(&x_map, Some(r_map), relu, 0)
-                    .ok_or_else(|| misfit("residual", r))
-            })?
-        })??;
-        Ok(Tensor::from_vec(y.into_nhwc(), out_dims, x.device())?)
+        // [B, 1, rows per B, channels]: a map whose batch the residual may broadcast over.
+        fn map(data: &[f32], batch: usize, channels: usize) -> Option<FeatureMap<&[f32]>> {
+            let rows = data.len() / (batch * channels).max(1);
+            FeatureMap::from_nhwc(data, [batch, 1, rows, channels])
+        }
+        let x_map = map(x, batch, g.cin).ok_or_else(|| misfit("input", x.len(), batch))?;
+        let r_map = match residual {
+            Some((r, r_batch)) => {
+                Some(map(r, r_batch, g.cout).ok_or_else(|| misfit("residual", r.len(), r_batch))?)
+            }
+            None => None,
+        };
+        let what = if residual.is_some() {
+            "residual"
+        } else {
+            "input"
+        };
+        let y = self
+            .0
+            .forward_with(&x_map, r_map, relu, 0, buffers)
+            .ok_or_else(|| misfit(what, x.len(), batch))?;
+        Ok(y.into_nhwc())
     }
 }
 
@@ -180,6 +206,17 @@ impl FeedForward {
         )
         .ok_or_else(|| Error::Input(format!("a feed-forward block {d} -> {ffn_dim} -> {d}")))?;
         Ok(Self(block))
+    }
+
+    /// The block in place on `tokens` `[.., d]` (row-major).
+    pub(crate) fn apply(&self, tokens: &mut [f32]) -> Result<()> {
+        self.0.apply(tokens).ok_or_else(|| {
+            Error::Input(format!(
+                "a feed-forward block: {} values are not whole tokens of {}",
+                tokens.len(),
+                self.0.dim()
+            ))
+        })
     }
 
     /// The block on the tokens of `x` `[.., d]`.
