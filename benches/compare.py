@@ -1,7 +1,7 @@
 """raptr against PyTorch eager, ONNX Runtime and OpenVINO on the same weights and input.
 
     pip install torch torchvision safetensors onnx onnxruntime openvino threadpoolctl
-    python benches/compare.py [--preset hiber] [--threads 2] [--iterations 20] [--kernels PATH]
+    python benches/compare.py [--preset hiber] [--threads 2] [--iterations 20] [--rounds 3] [--kernels PATH]
 
 `--kernels avx512|avx2|neon|portable` picks raptr's kernel path (default: the fastest this CPU
 runs). With `--kernels avx2` the peers are capped to AVX2 where they allow it (PyTorch through
@@ -13,6 +13,9 @@ Exports one random-init model (seed 0) to safetensors and ONNX, builds raptr's t
 checks that all agree with PyTorch (metric radar joints within 1e-3 m), and prints a table:
 median latency at batch 1, throughput at batch 8, weight load time, peak RSS, and raptr's ratio to
 each peer, with the machine's cores and ISA, the measured sgemm rate and the model's FLOP count.
+Every runtime runs once a round, the rounds (`--rounds`, 3) one after another, and each figure
+is its median over the rounds (the sgemm rate: the best), so that a slow phase of a noisy machine
+falls on all runtimes alike; raptr's ratio to the fastest peer is also printed round by round.
 Nothing is hard-coded: every figure comes from this run.
 """
 
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -199,6 +203,16 @@ def flops(model, hor, ver) -> tuple[float, float]:
     return total, counter.get_total_flops()
 
 
+def median_of(runs: list[dict]) -> dict:
+    """Each numeric figure's median over `runs` (the rounds); any other value from the first."""
+    def median(k, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return v
+        values = [r[k] for r in runs]
+        return statistics.median_low(values) if isinstance(v, int) else statistics.median(values)
+    return {k: median(k, v) for k, v in runs[0].items()}
+
+
 def metric(joints):
     import numpy as np
 
@@ -212,6 +226,9 @@ def main() -> None:
     p.add_argument("--preset", default="hiber")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--iterations", type=int, default=20)
+    p.add_argument("--rounds", type=int, default=3,
+                   help="rounds of every runtime, one after another (each figure is the median "
+                        "over the rounds, so that no runtime alone draws a slow phase)")
     p.add_argument("--kernels", default=None,
                    help="raptr's kernel path (avx512, avx2, neon, portable); default: the best")
     p.add_argument("--run", nargs=4, metavar=("RUNTIME", "WORKDIR", "THREADS", "ITERATIONS"),
@@ -255,29 +272,37 @@ def main() -> None:
     raptr_env = dict(env, RAPTR_KERNELS=args.kernels) if args.kernels else env
     subprocess.run(["cargo", "build", "--release", "--quiet", "--example", "timing"], cwd=ROOT,
                    check=True)
-    results = {}
-    raptr_out = subprocess.run(
-        [str(ROOT / "target/release/examples/timing"), str(work / "model.safetensors"),
-         str(work / "input.npz"), str(args.iterations), str(work / "joints-raptr.npy")],
-        env=raptr_env, capture_output=True, text=True)
-    if raptr_out.returncode != 0:
-        sys.exit(f"raptr failed: {raptr_out.stderr.strip()}")
-    results["raptr"] = json.loads(raptr_out.stdout.strip().splitlines()[-1])
+    # Every runtime once a round, the rounds one after another: a slow phase of the machine
+    # then falls on all of them alike, and each figure is the median over the rounds.
+    rounds = []
     sgemm, sgemm_src = float("nan"), "not measured"
-    for name in [*RUNNERS, "sgemm"]:
-        try:
-            out = subprocess.run([sys.executable, __file__, "--run", name, str(work),
-                                  str(args.threads), str(args.iterations)],
-                                 env=dict(peer_env, **AVX2_CAPS.get(name, {})) if capped else peer_env,
-                                 check=True, capture_output=True, text=True)
-            r = json.loads(out.stdout.strip().splitlines()[-1])
-            if name == "sgemm":
-                sgemm, sgemm_src = r["gflops"], r["source"]
-            else:
-                results[name] = r
-        except (subprocess.CalledProcessError, ValueError) as e:
-            err = getattr(e, "stderr", "") or str(e)
-            print(f"{name}: failed: {err.strip().splitlines()[-1] if err.strip() else e}")
+    for _ in range(args.rounds):
+        this_round = {}
+        raptr_out = subprocess.run(
+            [str(ROOT / "target/release/examples/timing"), str(work / "model.safetensors"),
+             str(work / "input.npz"), str(args.iterations), str(work / "joints-raptr.npy")],
+            env=raptr_env, capture_output=True, text=True)
+        if raptr_out.returncode != 0:
+            sys.exit(f"raptr failed: {raptr_out.stderr.strip()}")
+        this_round["raptr"] = json.loads(raptr_out.stdout.strip().splitlines()[-1])
+        for name in [*RUNNERS, "sgemm"]:
+            try:
+                out = subprocess.run([sys.executable, __file__, "--run", name, str(work),
+                                      str(args.threads), str(args.iterations)],
+                                     env=dict(peer_env, **AVX2_CAPS.get(name, {})) if capped else peer_env,
+                                     check=True, capture_output=True, text=True)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                if name == "sgemm":
+                    if math.isnan(sgemm) or r["gflops"] > sgemm:
+                        sgemm, sgemm_src = r["gflops"], r["source"]
+                else:
+                    this_round[name] = r
+            except (subprocess.CalledProcessError, ValueError) as e:
+                err = getattr(e, "stderr", "") or str(e)
+                print(f"{name}: failed: {err.strip().splitlines()[-1] if err.strip() else e}")
+        rounds.append(this_round)
+    results = {name: median_of([r[name] for r in rounds if name in r])
+               for name in ["raptr", *RUNNERS] if any(name in r for r in rounds)}
 
     want = metric(np.load(work / "joints-pytorch.npy"))
     for name in results:
@@ -294,6 +319,10 @@ def main() -> None:
     print(f"preset {args.preset}: {total_flops / 1e9:.2f} GFLOP per sample "
           f"(backbone, both views: {backbone_flops / 1e9:.2f}); best sgemm here: {sgemm:.0f} GFLOP/s "
           f"({sgemm_src})\n")
+    per_round = [r["raptr"]["latency_ms_b1"] / min(r[n]["latency_ms_b1"] for n in RUNNERS if n in r)
+                 for r in rounds if any(n in r for n in RUNNERS)]
+    print(f"{args.rounds} rounds, each figure their median; raptr over the round's fastest peer, "
+          f"round by round: {', '.join(f'{x:.3f}' for x in per_round)}\n")
     print("| runtime | latency b1 (ms) | throughput b8 (/s) | load (ms) | peak RSS (MiB) | "
           "max joint diff vs PyTorch (m) | raptr latency ratio |")
     print("|---|---|---|---|---|---|---|")
