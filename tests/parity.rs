@@ -105,6 +105,35 @@ fn every_stage_matches_reference() {
     }
 }
 
+/// Levels of the two views from batches of different sizes are an error, not a panic (the
+/// stacked encoder copies both views into buffers of the horizontal one's size), and a pass
+/// after it still matches the reference.
+#[test]
+fn levels_of_different_batches_are_an_error() {
+    for (name, kernels) in fixtures_on_every_path() {
+        let g = golden(name);
+        let model = fixture_model(name, kernels);
+        let (hor, ver) = (tensor(&g["pre.hor"]), tensor(&g["pre.ver"]));
+        let two = |x: &candle_core::Tensor| candle_core::Tensor::cat(&[x, x], 0).unwrap();
+        let [hor_levels, _] = model.backbone_levels(&hor, &ver).unwrap();
+        let [_, ver_levels] = model.backbone_levels(&two(&hor), &two(&ver)).unwrap();
+        let err = model
+            .encode(&[hor_levels, ver_levels])
+            .unwrap_err()
+            .to_string();
+        // Views of one geometry go through the stacked encoder, which names the views; the
+        // others fail on the sampler's shapes.
+        let stacked = model.config().hor_shape == model.config().ver_shape;
+        let named = if stacked {
+            "vertical view"
+        } else {
+            "Shape mismatch"
+        };
+        assert!(err.contains(named), "{name}: {err}");
+        assert_stages_match(name, &model);
+    }
+}
+
 /// The backbone keeps its maps' memory from one pass for the next: a pass after one on other
 /// inputs (a batch of two, the reference input negated and tripled, so larger maps of other
 /// values) still matches the reference at every stage.

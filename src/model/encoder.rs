@@ -7,7 +7,7 @@ use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 use super::nn::{FeedForward, Linear};
 use super::position::ViewGeometry;
 use crate::config::Config;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::weights::{with_host_f32, Scope};
 
 /// Deformable DETR's multi-scale deformable attention.
@@ -253,6 +253,13 @@ impl Encoder {
         mut record: Option<LayerRecorder>,
     ) -> Result<(Tensor, Tensor)> {
         let dims = x_hor.dims3()?;
+        if x_ver.dims3()? != dims {
+            return Err(Error::Input(format!(
+                "encoder: the vertical view's tokens {:?} differ from the horizontal's {:?}",
+                x_ver.dims(),
+                x_hor.dims()
+            )));
+        }
         let (b, half) = (dims.0, x_hor.elem_count());
         let mut buffers = self.spare.take();
         let mut x = buffers.take_floats(2 * half);
