@@ -234,6 +234,8 @@ def main() -> None:
     p.add_argument("--run", nargs=4, metavar=("RUNTIME", "WORKDIR", "THREADS", "ITERATIONS"),
                    help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.rounds < 1:
+        p.error("--rounds must be at least 1")
     if args.run:
         name, work, threads, iterations = args.run
         runner = run_sgemm if name == "sgemm" else RUNNERS[name]
@@ -276,7 +278,7 @@ def main() -> None:
     # then falls on all of them alike, and each figure is the median over the rounds.
     rounds = []
     sgemm, sgemm_src = float("nan"), "not measured"
-    for _ in range(args.rounds):
+    for round_no in range(1, args.rounds + 1):
         this_round = {}
         raptr_out = subprocess.run(
             [str(ROOT / "target/release/examples/timing"), str(work / "model.safetensors"),
@@ -299,7 +301,8 @@ def main() -> None:
                     this_round[name] = r
             except (subprocess.CalledProcessError, ValueError) as e:
                 err = getattr(e, "stderr", "") or str(e)
-                print(f"{name}: failed: {err.strip().splitlines()[-1] if err.strip() else e}")
+                print(f"{name}: failed in round {round_no}: "
+                      f"{err.strip().splitlines()[-1] if err.strip() else e}")
         rounds.append(this_round)
     results = {name: median_of([r[name] for r in rounds if name in r])
                for name in ["raptr", *RUNNERS] if any(name in r for r in rounds)}
@@ -321,8 +324,9 @@ def main() -> None:
           f"({sgemm_src})\n")
     per_round = [r["raptr"]["latency_ms_b1"] / min(r[n]["latency_ms_b1"] for n in RUNNERS if n in r)
                  for r in rounds if any(n in r for n in RUNNERS)]
-    print(f"{args.rounds} rounds, each figure their median; raptr over the round's fastest peer, "
-          f"round by round: {', '.join(f'{x:.3f}' for x in per_round)}\n")
+    print(f"{args.rounds} rounds, each figure its median over the rounds it ran in (a failed "
+          f"round is named above); raptr over that round's fastest peer, round by round: "
+          f"{', '.join(f'{x:.3f}' for x in per_round)}\n")
     print("| runtime | latency b1 (ms) | throughput b8 (/s) | load (ms) | peak RSS (MiB) | "
           "max joint diff vs PyTorch (m) | raptr latency ratio |")
     print("|---|---|---|---|---|---|---|")
