@@ -270,17 +270,12 @@ impl MapBuffers {
     /// `len` floats in the smallest kept buffer that holds them (else fresh zeros), their
     /// values whatever that memory held: for a caller that writes every one.
     pub fn take_floats(&mut self, len: usize) -> Vec<f32> {
-        let mut buffer = self.take(len);
-        buffer.resize(len, 0.0);
-        buffer
-    }
-
-    /// The smallest kept buffer that holds `len` floats, else a fresh one of zeros.
-    fn take(&mut self, len: usize) -> Vec<f32> {
         let fitting = (0..self.0.len())
             .filter(|&i| self.0[i].capacity() >= len)
             .min_by_key(|&i| self.0[i].capacity());
-        fitting.map_or_else(|| vec![0.0; len], |i| self.0.swap_remove(i))
+        let mut buffer = fitting.map_or_else(|| vec![0.0; len], |i| self.0.swap_remove(i));
+        buffer.resize(len, 0.0);
+        buffer
     }
 }
 
