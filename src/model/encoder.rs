@@ -201,8 +201,9 @@ impl Encoder {
         })
     }
 
-    /// Runs every layer on the tokens `[B, n_v, d]` of both views; `record`, when given, sees
-    /// each layer's output.
+    /// Runs every layer on the tokens `[B, n_v, d]` of both views; returns the memory
+    /// `[B, n_hor + n_ver, d]` (each sample's horizontal tokens, then its vertical ones).
+    /// `record`, when given, sees each layer's output.
     pub(crate) fn forward(
         &self,
         mut x_hor: Tensor,
@@ -210,7 +211,7 @@ impl Encoder {
         hor: &ViewGeometry,
         ver: &ViewGeometry,
         mut record: Option<LayerRecorder>,
-    ) -> Result<(Tensor, Tensor)> {
+    ) -> Result<Tensor> {
         if hor.levels == ver.levels {
             return self.forward_stacked(x_hor, x_ver, hor, record);
         }
@@ -236,7 +237,7 @@ impl Encoder {
                 record(i, &x_hor, &x_ver);
             }
         }
-        Ok((x_hor, x_ver))
+        Ok(Tensor::cat(&[&x_hor, &x_ver], 1)?)
     }
 
     /// The same layers when both views have one geometry: the views are stacked along the batch
@@ -251,7 +252,7 @@ impl Encoder {
         x_ver: Tensor,
         geom: &ViewGeometry,
         mut record: Option<LayerRecorder>,
-    ) -> Result<(Tensor, Tensor)> {
+    ) -> Result<Tensor> {
         let dims = x_hor.dims3()?;
         if x_ver.dims3()? != dims {
             return Err(Error::Input(format!(
@@ -287,9 +288,20 @@ impl Encoder {
                 record(i, &h, &v);
             }
         }
-        let out = halves(&x)?;
+        // The memory: each sample's horizontal tokens, then its vertical ones.
+        let per_sample = (half / b.max(1)).max(1);
+        let (hor_rows, ver_rows) = x.split_at(half);
+        let mut memory = Vec::with_capacity(x.len());
+        for (h, v) in hor_rows.chunks(per_sample).zip(ver_rows.chunks(per_sample)) {
+            memory.extend_from_slice(h);
+            memory.extend_from_slice(v);
+        }
         buffers.keep(x);
         self.spare.give_back(buffers);
-        Ok(out)
+        Ok(Tensor::from_vec(
+            memory,
+            (b, 2 * dims.1, dims.2),
+            x_hor.device(),
+        )?)
     }
 }

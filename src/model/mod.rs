@@ -421,7 +421,7 @@ impl Model {
             put(format!("pos.{view}"), &geom.pos);
             tokens.push(Tensor::cat(&flat, 1)?);
         }
-        let (x_hor, x_ver) = self.layers.encoder.forward(
+        self.layers.encoder.forward(
             tokens[0].clone(),
             tokens[1].clone(),
             &self.layers.hor,
@@ -430,8 +430,7 @@ impl Model {
                 put(format!("enc.{i}.hor"), h);
                 put(format!("enc.{i}.ver"), v);
             }),
-        )?;
-        Ok(Tensor::cat(&[&x_hor, &x_ver], 1)?)
+        )
     }
 
     fn run(&self, hor: &Tensor, ver: &Tensor, stages: &mut Option<Stages>) -> Result<ModelOutput> {
