@@ -7,8 +7,9 @@
 use std::path::{Path, PathBuf};
 
 use raptr::coords::AxisRange;
-use raptr::radar::capture::{decode_frame, encode_frame, UDP_HEADER_BYTES};
+use raptr::radar::capture::{decode_frame, encode_frame};
 use raptr::radar::description::SPEED_OF_LIGHT;
+use raptr::radar::udp::{REORDER_WINDOW, UDP_HEADER_BYTES};
 use raptr::radar::Complex32;
 use raptr::radar::{
     simulate_frame, Dca1000Reader, Grid, HeatmapChain, LaneLayout, PacketGap, RadarDescription,
@@ -393,14 +394,8 @@ fn lost_udp_packets_are_reported_and_spoil_only_their_frames() {
     let data = 40;
     let mut all = packets(&stream, data);
     let read = |packets: &[Vec<u8>]| {
-        let bytes = packets.concat();
-        let mut reader =
-            UdpReader::new(bytes.as_slice(), "dump", &radar, UDP_HEADER_BYTES + data).unwrap();
-        let mut frames = Vec::new();
-        while let Some(f) = reader.next_frame().unwrap() {
-            frames.push(f);
-        }
-        (frames, reader.gaps().to_vec())
+        let (frames, gaps, _) = read_dump(packets, &radar, data);
+        (frames, gaps)
     };
     let whole = |i: usize| {
         UdpFrame::Complete(
@@ -456,11 +451,84 @@ fn lost_udp_packets_are_reported_and_spoil_only_their_frames() {
         err.contains("more than its 1 missing packets can hold"),
         "{err}"
     );
-    // A repeated packet is an error naming it.
-    let mut repeated = packets(&stream, data);
-    repeated.insert(3, repeated[2].clone());
-    let err = first_error(&repeated.concat(), &radar, data);
-    assert!(err.contains("out of order or repeated"), "{err}");
+}
+
+/// Two neighbouring packets swapped were refused ("packets out of order or repeated"): each
+/// packet is placed by its byte count, reordering within the window is undone, identical
+/// duplicates are dropped, and only conflicting data is an error.
+#[test]
+fn udp_packets_reordered_or_repeated_are_put_back_in_place() {
+    let radar = small(LaneLayout::TwoLane);
+    let frame_bytes = radar.frame_bytes();
+    // Whole packets only (a dump's packets are all full but its last), and more of them than
+    // the window holds.
+    let stream: Vec<u8> = (0..20 * frame_bytes).map(|i| (i * 7 % 251) as u8).collect();
+    let data = 48;
+    assert!(stream.len().is_multiple_of(data) && stream.len() / data > REORDER_WINDOW + 1);
+    let read = |packets: &[Vec<u8>]| read_dump(packets, &radar, data);
+    let (whole, none, _) = read(&packets(&stream, data));
+    assert!(none.is_empty());
+    assert_eq!(whole.len(), 20);
+    // Neighbours swapped, one packet moved back by the whole window less one, duplicates next
+    // to their original and further away: the same frames, no gap.
+    let mut mixed = packets(&stream, data);
+    mixed.swap(2, 3);
+    let moved = mixed.remove(1);
+    mixed.insert(REORDER_WINDOW, moved);
+    let copy = mixed[5].clone();
+    mixed.insert(6, copy);
+    let copy = mixed[0].clone();
+    mixed.insert(9, copy);
+    let (frames, gaps, counts) = read(&mixed);
+    assert!(gaps.is_empty(), "{gaps:?}");
+    assert_eq!(frames, whole);
+    assert_eq!((counts.duplicates, counts.late), (2, 0));
+    // A packet further back than the window: its bytes are declared lost when the window
+    // fills, and it is dropped as late when it comes.
+    let mut late = packets(&stream, data);
+    let moved = late.remove(0);
+    late.insert(REORDER_WINDOW + 1, moved);
+    let (frames, gaps, counts) = read(&late);
+    assert_eq!(gaps.len(), 1);
+    assert_eq!(
+        (gaps[0].missing_packets, gaps[0].missing_bytes),
+        (1, data as u64)
+    );
+    assert!(matches!(frames[0], UdpFrame::Incomplete { index: 0, .. }));
+    assert_eq!(&frames[1..], &whole[1..]);
+    assert_eq!(counts.late, 1);
+    // The same bytes with other data, or the same sequence number for other bytes, conflict.
+    let mut conflicting = packets(&stream, data);
+    let mut other = conflicting[2].clone();
+    other[UDP_HEADER_BYTES] ^= 1;
+    conflicting.insert(4, other);
+    let err = first_error(&conflicting.concat(), &radar, data);
+    assert!(
+        err.contains("differs from the data already received"),
+        "{err}"
+    );
+    let mut conflicting = packets(&stream, data);
+    let mut other = conflicting[6].clone();
+    other[..4].copy_from_slice(&conflicting[5][..4]);
+    conflicting[6] = other;
+    let err = first_error(&conflicting.concat(), &radar, data);
+    assert!(err.contains("older than data already placed"), "{err}");
+}
+
+/// Every frame of a dump of `packets` of `data` bytes each, its gaps and its packet counts.
+fn read_dump(
+    packets: &[Vec<u8>],
+    radar: &RadarDescription,
+    data: usize,
+) -> (Vec<UdpFrame>, Vec<PacketGap>, raptr::radar::PacketCounts) {
+    let bytes = packets.concat();
+    let mut reader =
+        UdpReader::new(bytes.as_slice(), "dump", radar, UDP_HEADER_BYTES + data).unwrap();
+    let mut frames = Vec::new();
+    while let Some(f) = reader.next_frame().unwrap() {
+        frames.push(f);
+    }
+    (frames, reader.gaps().to_vec(), reader.counts().clone())
 }
 
 /// The error that reading a UDP dump of `data`-byte packets ends with.

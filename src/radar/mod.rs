@@ -3,7 +3,9 @@
 //! - [`description`]: the radar (ADC samples, chirps, TDM-MIMO array, waveform, lane layout) and
 //!   the chain's settings, from JSON;
 //! - [`grid`]: the metric depth x lateral grid of each view, from a calibration's axes;
-//! - [`capture`]: DCA1000 `.bin` files and raw UDP packet dumps, frame by frame;
+//! - [`capture`]: DCA1000 `.bin` files, frame by frame;
+//! - [`udp`]: the DCA1000's UDP packets reassembled by their byte counts (reordering within a
+//!   window, duplicates dropped, loss reported), and dumps of them read frame by frame;
 //! - [`chain`]: clutter removal, range, Doppler and angle FFTs, resampling onto the grid;
 //! - [`simulate`]: the beat signal of moving point reflectors, for tests and demos.
 
@@ -12,11 +14,13 @@ pub mod chain;
 pub mod description;
 pub mod grid;
 pub mod simulate;
+pub mod udp;
 
-pub use capture::{Dca1000Reader, PacketGap, RawFrame, UdpFrame, UdpReader};
+pub use capture::{Dca1000Reader, RawFrame};
 pub use chain::{HeatmapChain, PolarMap};
 pub use description::{LaneLayout, Processing, RadarDescription, Window};
 pub use grid::{Grid, View};
 /// A complex sample (rustfft's `Complex<f32>`).
 pub use rustfft::num_complex::Complex32;
 pub use simulate::{simulate_frame, Reflector};
+pub use udp::{PacketCounts, PacketGap, Reassembler, UdpFrame, UdpReader};

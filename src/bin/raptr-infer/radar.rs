@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use raptr::data::stacked_positions;
-use raptr::radar::capture::{encode_frame, UDP_PACKET_BYTES};
+use raptr::radar::capture::encode_frame;
+use raptr::radar::udp::UDP_PACKET_BYTES;
 use raptr::radar::{
     simulate_frame, Dca1000Reader, Grid, HeatmapChain, RadarDescription, RawFrame, Reflector,
     UdpFrame, UdpReader, View,
