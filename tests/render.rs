@@ -287,9 +287,103 @@ fn render_draws_a_synthetic_sample_with_its_labels() {
     let svg = dir.join("figure.svg");
     let o = render(&input, &poses, &svg, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(std::fs::read_to_string(&svg)
-        .unwrap()
-        .contains("(white: labels)"));
+    // The title says predicted and labelled apart ("2 people" beside 3 labelled was ambiguous).
+    let svg = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        svg.contains(" predicted, ") && svg.contains(" labelled (white)"),
+        "the title"
+    );
+}
+
+/// `render` refused to run without `--poses`: it draws the input and its labels alone.
+#[test]
+fn render_draws_an_input_alone() {
+    let dir = scratch("alone");
+    let input = synth(&dir, "1", "5").join("00000.npz");
+    let svg = dir.join("alone.svg");
+    let o = run(&[
+        "render",
+        input.to_str().unwrap(),
+        "-o",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.contains("input alone, ") && text.contains(" labelled (white)"));
+    // --weights and --calib choose how to read it; beside --poses they are refused.
+    let poses = dir.join("poses.json");
+    infer(&input, &poses);
+    let o = render(
+        &input,
+        &poses,
+        &svg,
+        &["--calib", "weights/fixtures/calib.json"],
+    );
+    assert_eq!(o.status.code(), Some(2));
+}
+
+/// The vertical view put height along the horizontal axis (a standing person lay down): it is
+/// a side view, depth across and height up.
+#[test]
+fn the_vertical_view_is_a_side_view() {
+    let calib = mmvr_calibration();
+    let (hor, ver) = (noise(256, 128, 1), noise(256, 128, 2));
+    let people = [spread_person(17, &calib)];
+    let (_, layout) = render_rgb(&scene(&hor, &ver, &calib, &people)).unwrap();
+    let head = layout.map_pixel(View::Vertical, [1.0, 1.5, 4.0]);
+    let feet = layout.map_pixel(View::Vertical, [1.0, -1.0, 4.0]);
+    assert_eq!(head.0, feet.0, "one depth, one column");
+    assert!(
+        head.1 < feet.1,
+        "the head above the feet: {head:?} {feet:?}"
+    );
+    let near = layout.map_pixel(View::Vertical, [1.0, 0.0, 2.0]);
+    let far = layout.map_pixel(View::Vertical, [1.0, 0.0, 6.0]);
+    assert!(
+        near.0 < far.0 && near.1 == far.1,
+        "depth across: {near:?} {far:?}"
+    );
+    // The horizontal view stays a view from above: x across, depth up.
+    let left = layout.map_pixel(View::Horizontal, [-0.5, 0.0, 4.0]);
+    let right = layout.map_pixel(View::Horizontal, [3.0, 0.0, 4.0]);
+    let far = layout.map_pixel(View::Horizontal, [1.0, 0.0, 7.0]);
+    let near = layout.map_pixel(View::Horizontal, [1.0, 0.0, 1.0]);
+    assert!(left.0 < right.0 && far.1 < near.1);
+}
+
+/// Joints outside the camera image were drawn on its edge: they are left out, with their
+/// bones.
+#[test]
+fn joints_outside_the_camera_image_are_not_drawn() {
+    let calib = mmvr_calibration();
+    let camera = calib.camera.clone().unwrap();
+    // A point of the radar's field of view that the camera does not see.
+    let outside = (0..50)
+        .flat_map(|i| (0..50).map(move |j| [i as f64 / 49.0, 0.5, 0.05 + j as f64 / 55.0]))
+        .map(|u| calib.to_radar(u))
+        .find(|&p| {
+            calib.to_image(p).is_some_and(|[u, v]| {
+                !(0.0..=camera.width as f64).contains(&u)
+                    || !(0.0..=camera.height as f64).contains(&v)
+            })
+        })
+        .expect("the radar sees wider than the camera");
+    let people = [Person {
+        joints: vec![outside; 17],
+        score: 0.9,
+    }];
+    let (hor, ver) = (noise(256, 128, 1), noise(256, 128, 2));
+    let (rgb, layout) = render_rgb(&scene(&hor, &ver, &calib, &people)).unwrap();
+    assert_eq!(layout.panels, 4);
+    let panel = layout.width as i32 / 4;
+    let drawn = (3 * panel..layout.width as i32)
+        .flat_map(|x| (0..layout.height as i32).map(move |y| (x, y)))
+        .filter(|&at| pixel(&rgb, &layout, at) == POSE_COLOURS[0])
+        .count();
+    assert_eq!(drawn, 0, "pixels of the pose's colour on the image plane");
+    // The same joints are drawn in the maps.
+    let at = layout.map_pixel(View::Horizontal, outside);
+    assert_eq!(pixel(&rgb, &layout, at), POSE_COLOURS[0]);
 }
 
 #[test]
@@ -348,5 +442,41 @@ fn eval_plots_writes_png_and_svg() {
         );
         let svg = std::fs::read_to_string(plots.join(format!("{stem}.svg"))).unwrap();
         assert!(svg.starts_with("<svg"), "{stem}.svg");
+    }
+}
+
+/// `eval --plots` threw the run away when nothing matched (`render: no labelled person was
+/// matched`, exit 2, no table, no report): the table and the report are written, the plots
+/// without data left out and named.
+#[test]
+fn eval_plots_without_matches_keep_the_table_and_the_report() {
+    let dir = scratch("plots-unmatched");
+    let data = synth(&dir, "2", "6");
+    let plots = dir.join("plots");
+    let report = dir.join("report.json");
+    // Threshold 1: no pose is reported, so no labelled person is matched.
+    let o = run(&[
+        "eval",
+        data.to_str().unwrap(),
+        "--threshold",
+        "1",
+        "-q",
+        "-o",
+        report.to_str().unwrap(),
+        "--plots",
+        plots.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("MPJPE"));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert!(json["report"].is_object(), "{json}");
+    for stem in ["per_joint_mpjpe", "error_vs_depth", "error_cdf"] {
+        assert!(
+            stderr(&o).contains(&format!("{stem} left out: no labelled person was matched")),
+            "{}",
+            stderr(&o)
+        );
+        assert!(!plots.join(format!("{stem}.png")).exists());
     }
 }

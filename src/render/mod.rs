@@ -4,6 +4,7 @@
 //! has a camera. Figures are drawn by plotters into memory (PNG or SVG), so that a caller can
 //! write them atomically; [`plots`] draws the evaluation's plots.
 
+mod glyphs;
 pub mod plots;
 
 use std::ops::Range;
@@ -13,6 +14,7 @@ use ndarray::ArrayView2;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
+use self::glyphs::Glyphs;
 use crate::coords::Calibration;
 use crate::error::{Error, Result};
 use crate::eval::Labels;
@@ -29,10 +31,19 @@ pub const POSE_COLOURS: [(u8, u8, u8); 6] = [
     (230, 0, 230),
     (0, 200, 255),
     (120, 255, 60),
-    (255, 255, 255),
+    (255, 110, 180),
 ];
 /// Colour of the labels: skeletons, boxes and keypoints.
 pub const LABEL_COLOUR: (u8, u8, u8) = (255, 255, 255);
+// A prediction is never drawn in the labels' colour.
+const _: () = {
+    let mut i = 0;
+    while i < POSE_COLOURS.len() {
+        let c = POSE_COLOURS[i];
+        assert!(!(c.0 == LABEL_COLOUR.0 && c.1 == LABEL_COLOUR.1 && c.2 == LABEL_COLOUR.2));
+        i += 1;
+    }
+};
 
 /// Radius, in pixels, of a drawn joint.
 pub const JOINT_RADIUS: i32 = 4;
@@ -116,10 +127,21 @@ pub struct Scene<'a> {
 /// One of the two heatmap views.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum View {
-    /// Depth x lateral x.
+    /// Depth x lateral x, seen from above: x across, depth up (the far row at the top).
     Horizontal,
-    /// Depth x lateral y.
+    /// Depth x lateral y, seen from the side: depth across (near at the left), height up.
     Vertical,
+}
+
+impl View {
+    /// The radar axes along the panel's columns and rows: `(across, up)` (0 = x, 1 = y,
+    /// 2 = depth).
+    fn axes(self) -> (usize, usize) {
+        match self {
+            View::Horizontal => (0, 2),
+            View::Vertical => (2, 1),
+        }
+    }
 }
 
 /// Where a figure put its heatmaps: enough to find the pixel of a metric point.
@@ -139,24 +161,24 @@ pub struct Layout {
 struct MapArea {
     columns: Range<i32>,
     rows: Range<i32>,
-    lateral: (f64, f64),
-    depth: (f64, f64),
-    /// Radar axis of the map's lateral coordinate (0 = x, 1 = y).
-    axis: usize,
+    /// Metric range along the columns (left to right) and the rows (bottom to top).
+    across: (f64, f64),
+    up: (f64, f64),
 }
 
 impl Layout {
     /// The pixel `(column, row)` where metric radar point `radar` lands in `view`'s map.
     pub fn map_pixel(&self, view: View, radar: [f64; 3]) -> (i32, i32) {
         let m = &self.maps[view as usize];
+        let (across, up) = view.axes();
         let along = |v: f64, (lo, hi): (f64, f64), px: &Range<i32>, flip: bool| {
             let f = (v - lo) / (hi - lo);
             let f = if flip { 1.0 - f } else { f };
             px.start + (f * (px.end - px.start) as f64).round() as i32
         };
         (
-            along(radar[m.axis], m.lateral, &m.columns, false),
-            along(radar[2], m.depth, &m.rows, true),
+            along(radar[across], m.across, &m.columns, false),
+            along(radar[up], m.up, &m.rows, true),
         )
     }
 }
@@ -190,7 +212,7 @@ pub fn render_rgb(scene: &Scene) -> Result<(Vec<u8>, Layout)> {
     register_font()?;
     let (w, h, _) = figure_size(scene);
     let mut buf = vec![0u8; (w * h * 3) as usize];
-    let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+    let root = Glyphs(BitMapBackend::with_buffer(&mut buf, (w, h))).into_drawing_area();
     let layout = draw_on(root, |root| draw(root, scene))?;
     Ok((buf, layout))
 }
@@ -286,25 +308,29 @@ fn draw_map<DB: DrawingBackend>(
     view: View,
 ) -> Result<MapArea> {
     let axes = &scene.calibration.axes;
-    let (map, axis, name, caption) = match view {
-        View::Horizontal => (&scene.hor, 0, "x", "horizontal view"),
-        View::Vertical => (&scene.ver, 1, "y", "vertical view"),
+    let (map, lateral_axis, caption) = match view {
+        View::Horizontal => (&scene.hor, 0, "horizontal view (from above)"),
+        View::Vertical => (&scene.ver, 1, "vertical view (from the side)"),
     };
-    let lateral_range = if axis == 0 { axes.x } else { axes.y };
-    let lateral = sorted(lateral_range.0, lateral_range.1);
-    let depth = sorted(axes.z.0, axes.z.1);
+    let (across_axis, up_axis) = view.axes();
+    let range = |axis: usize| {
+        let r = [axes.x, axes.y, axes.z][axis];
+        sorted(r.0, r.1)
+    };
+    let (across, up) = (range(across_axis), range(up_axis));
+    let name = |axis: usize| ["x (m)", "y (m)", "depth (m)"][axis];
     let mut chart = ChartBuilder::on(area)
         .caption(caption, (FAMILY, 16))
         .margin(12)
         .x_label_area_size(36)
         .y_label_area_size(44)
-        .build_cartesian_2d(lateral.0..lateral.1, depth.0..depth.1)
+        .build_cartesian_2d(across.0..across.1, up.0..up.1)
         .map_err(draw_error)?;
     chart
         .configure_mesh()
         .disable_mesh()
-        .x_desc(format!("{name} (m)"))
-        .y_desc("depth (m)")
+        .x_desc(name(across_axis))
+        .y_desc(name(up_axis))
         .label_style((FAMILY, 12))
         .draw()
         .map_err(draw_error)?;
@@ -312,9 +338,8 @@ fn draw_map<DB: DrawingBackend>(
     let placed = MapArea {
         columns: columns.clone(),
         rows: rows.clone(),
-        lateral,
-        depth,
-        axis,
+        across,
+        up,
     };
     // The heatmap, resampled (nearest cell) to the plotting area's pixels.
     let (w, h) = (columns.len() as u32, rows.len() as u32);
@@ -322,15 +347,15 @@ fn draw_map<DB: DrawingBackend>(
     let (d, l) = map.dim();
     let mut pixels = Vec::with_capacity((w * h * 3) as usize);
     for r in 0..h {
-        let z = depth.1 - (r as f64 + 0.5) / h as f64 * (depth.1 - depth.0);
+        let v = up.1 - (r as f64 + 0.5) / h as f64 * (up.1 - up.0);
         for c in 0..w {
-            let v = lateral.0 + (c as f64 + 0.5) / w as f64 * (lateral.1 - lateral.0);
+            let a = across.0 + (c as f64 + 0.5) / w as f64 * (across.1 - across.0);
             let mut radar = [0.0; 3];
-            radar[axis] = v;
-            radar[2] = z;
+            radar[across_axis] = a;
+            radar[up_axis] = v;
             let u = scene.calibration.to_normalized(radar);
             let cell = |u: f64, n: usize| ((u * n as f64).floor().max(0.0) as usize).min(n - 1);
-            let value = logs[[cell(u[2], d), cell(u[axis], l)]];
+            let value = logs[[cell(u[2], d), cell(u[lateral_axis], l)]];
             let colour = if value.is_finite() && hi > lo {
                 ViridisRGB::get_color((value - lo) / (hi - lo))
             } else {
@@ -339,17 +364,22 @@ fn draw_map<DB: DrawingBackend>(
             pixels.extend_from_slice(&[colour.0, colour.1, colour.2]);
         }
     }
-    let image = BitMapElement::with_owned_buffer((lateral.0, depth.1), (w, h), pixels)
+    let image = BitMapElement::with_owned_buffer((across.0, up.1), (w, h), pixels)
         .ok_or_else(|| Error::Render("heatmap image of the wrong size".into()))?;
     chart
         .draw_series(std::iter::once(image))
         .map_err(draw_error)?;
-    let project = |p: &[f64; 3]| (p[axis], p[2]);
+    let project = |p: &[f64; 3]| (p[across_axis], p[up_axis]);
     if let Some(labels) = scene.labels {
         let white = rgb(LABEL_COLOUR);
         for b in &labels.boxes {
             let (c, s) = (b.centre, b.size);
-            let corner = |sign: f64| (c[axis] + sign * s[axis] / 2.0, c[2] + sign * s[2] / 2.0);
+            let corner = |sign: f64| {
+                (
+                    c[across_axis] + sign * s[across_axis] / 2.0,
+                    c[up_axis] + sign * s[up_axis] / 2.0,
+                )
+            };
             chart
                 .draw_series(std::iter::once(Rectangle::new(
                     [corner(-1.0), corner(1.0)],
@@ -358,12 +388,14 @@ fn draw_map<DB: DrawingBackend>(
                 .map_err(draw_error)?;
         }
         for joints in &labels.joints {
-            draw_skeleton_2d(&mut chart, joints, project, white, false)?;
+            let points: Vec<_> = joints.iter().map(|j| Some(project(j))).collect();
+            draw_skeleton_2d(&mut chart, &points, white, false)?;
         }
     }
     for (i, person) in scene.predicted.iter().enumerate() {
         let colour = rgb(POSE_COLOURS[i % POSE_COLOURS.len()]);
-        draw_skeleton_2d(&mut chart, &person.joints, project, colour, true)?;
+        let points: Vec<_> = person.joints.iter().map(|j| Some(project(j))).collect();
+        draw_skeleton_2d(&mut chart, &points, colour, true)?;
         let top = person
             .joints
             .iter()
@@ -386,21 +418,20 @@ fn draw_map<DB: DrawingBackend>(
     Ok(placed)
 }
 
-/// Bones as lines, then joints as dots (filled for predictions, rings for labels).
+/// Bones as lines, then joints as dots (filled for predictions, rings for labels). A joint
+/// that is `None` (outside the image, or not visible) is left out with its bones.
 fn draw_skeleton_2d<DB: DrawingBackend, CT: CoordTranslate<From = (f64, f64)>>(
     chart: &mut ChartContext<DB, CT>,
-    joints: &[[f64; 3]],
-    project: impl Fn(&[f64; 3]) -> (f64, f64),
+    points: &[Option<(f64, f64)>],
     colour: RGBColor,
     filled: bool,
 ) -> Result<()> {
-    for &(a, b) in bones(joints.len()) {
-        chart
-            .draw_series(LineSeries::new(
-                [project(&joints[a]), project(&joints[b])],
-                colour.stroke_width(2),
-            ))
-            .map_err(draw_error)?;
+    for &(a, b) in bones(points.len()) {
+        if let (Some(p), Some(q)) = (points[a], points[b]) {
+            chart
+                .draw_series(LineSeries::new([p, q], colour.stroke_width(2)))
+                .map_err(draw_error)?;
+        }
     }
     let style = if filled {
         colour.filled()
@@ -409,9 +440,10 @@ fn draw_skeleton_2d<DB: DrawingBackend, CT: CoordTranslate<From = (f64, f64)>>(
     };
     chart
         .draw_series(
-            joints
+            points
                 .iter()
-                .map(|j| Circle::new(project(j), JOINT_RADIUS, style)),
+                .flatten()
+                .map(|&p| Circle::new(p, JOINT_RADIUS, style)),
         )
         .map_err(draw_error)?;
     Ok(())
@@ -435,11 +467,31 @@ fn draw_3d<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, scene: &Scene) -> 
         p.scale = 0.85;
         p.into_matrix()
     });
+    // Four labels an axis, so that the corner where the axes meet stays clear, and each axis
+    // named at its far end.
     chart
         .configure_axes()
         .label_style((FAMILY, 11))
+        .x_labels(4)
+        .y_labels(4)
+        .z_labels(4)
         .draw()
         .map_err(draw_error)?;
+    // Beside the middle of the edges that carry the tick labels (x along the far depth, depth
+    // along the last x, y up the first x and far depth), clear of the labels.
+    let name_style = (FAMILY, 13).into_font().color(&BLACK);
+    let mid = |(lo, hi): (f64, f64)| (lo + hi) / 2.0;
+    let names = [
+        ("x (m)", (mid(x), y.0, z.1), (-44, 22)),
+        ("depth (m)", (x.1, y.0, mid(z)), (22, 22)),
+        ("y (m)", (x.0, mid(y), z.1), (-60, -6)),
+    ];
+    for (name, at, offset) in names {
+        let label = EmptyElement::at(at) + Text::new(name, offset, name_style.clone());
+        chart
+            .draw_series(std::iter::once(label))
+            .map_err(draw_error)?;
+    }
     let mut skeleton = |joints: &[[f64; 3]], colour: RGBColor| -> Result<()> {
         for &(a, b) in bones(joints.len()) {
             let (p, q) = (joints[a], joints[b]);
@@ -502,9 +554,9 @@ fn draw_image_plane<DB: DrawingBackend>(
         .plotting_area()
         .fill(&RGBColor(30, 30, 30))
         .map_err(draw_error)?;
-    // Image rows grow downwards.
-    let flip = |[u, v]: [f64; 2]| [u, h - v, 0.0];
-    let onto = |p: &[f64; 3]| (p[0], p[1]);
+    // Image rows grow downwards; a point outside the image is not drawn (nor its bones).
+    let onto =
+        |[u, v]: [f64; 2]| ((0.0..=w).contains(&u) && (0.0..=h).contains(&v)).then_some((u, h - v));
     if let Some(labels) = scene.labels {
         let white = rgb(LABEL_COLOUR);
         for b in &labels.image_boxes {
@@ -516,31 +568,21 @@ fn draw_image_plane<DB: DrawingBackend>(
                 .map_err(draw_error)?;
         }
         for kp in &labels.keypoints {
-            let visible: Vec<[f64; 3]> = kp.iter().map(|k| flip([k[0], k[1]])).collect();
-            if kp.iter().all(|k| k[2] > 0.0) {
-                draw_skeleton_2d(&mut chart, &visible, onto, white, false)?;
-            } else {
-                let shown = kp.iter().zip(&visible).filter(|(k, _)| k[2] > 0.0);
-                chart
-                    .draw_series(
-                        shown.map(|(_, p)| {
-                            Circle::new(onto(p), JOINT_RADIUS, white.stroke_width(2))
-                        }),
-                    )
-                    .map_err(draw_error)?;
-            }
+            let visible: Vec<_> = kp
+                .iter()
+                .map(|k| onto([k[0], k[1]]).filter(|_| k[2] > 0.0))
+                .collect();
+            draw_skeleton_2d(&mut chart, &visible, white, false)?;
         }
     }
     for (i, person) in scene.predicted.iter().enumerate() {
-        let pixels: Option<Vec<[f64; 3]>> = person
+        let pixels: Vec<_> = person
             .joints
             .iter()
-            .map(|&j| calib.to_image(j).map(flip))
+            .map(|&j| calib.to_image(j).and_then(onto))
             .collect();
-        if let Some(pixels) = pixels {
-            let colour = rgb(POSE_COLOURS[i % POSE_COLOURS.len()]);
-            draw_skeleton_2d(&mut chart, &pixels, onto, colour, true)?;
-        }
+        let colour = rgb(POSE_COLOURS[i % POSE_COLOURS.len()]);
+        draw_skeleton_2d(&mut chart, &pixels, colour, true)?;
     }
     Ok(())
 }

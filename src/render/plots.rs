@@ -4,8 +4,9 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
+use super::glyphs::Glyphs;
 use super::{draw_error, draw_on, encode_png, register_font, FAMILY};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::eval::{EvalReport, MatchedPerson};
 
 /// Size of every plot, pixels.
@@ -31,35 +32,49 @@ impl Plot {
     }
 }
 
-/// Every plot of `report` as `(file name, bytes)`: `per_joint_mpjpe`, `error_vs_depth` and
-/// `error_cdf`, each `.png` and `.svg`. A report without matched people has nothing to plot:
-/// an error says so. Without joint labels (MMVR) the error is the box-centre distance and the
-/// per-joint plot is left out.
-pub fn eval_plots(report: &EvalReport) -> Result<Vec<(String, Vec<u8>)>> {
-    if report.matches.is_empty() {
-        return Err(Error::Render(
-            "no labelled person was matched: there is no error to plot".into(),
-        ));
-    }
-    register_font()?;
-    let mut files = Vec::new();
+/// The evaluation's figures, and the plots left out for want of data.
+#[derive(Debug, Default)]
+pub struct EvalPlots {
+    /// `(file name, bytes)` of every plot drawn, each as `.png` and `.svg`.
+    pub files: Vec<(String, Vec<u8>)>,
+    /// `(plot name, why)` of every plot left out.
+    pub left_out: Vec<(&'static str, &'static str)>,
+}
+
+/// Every plot of `report`: `per_joint_mpjpe`, `error_vs_depth` and `error_cdf`, each `.png`
+/// and `.svg`. A plot without data is left out and named in [`EvalPlots::left_out`]: all of
+/// them when no labelled person was matched, the per-joint plot without joint labels (MMVR,
+/// whose error is the box-centre distance).
+pub fn eval_plots(report: &EvalReport) -> Result<EvalPlots> {
+    let mut plots = EvalPlots::default();
     for plot in Plot::ALL {
-        if matches!(plot, Plot::PerJoint) && report.mpjpe.count == 0 {
+        let why = if report.matches.is_empty() {
+            Some("no labelled person was matched")
+        } else if matches!(plot, Plot::PerJoint) && report.mpjpe.count == 0 {
+            Some("the labels have no joints")
+        } else {
+            None
+        };
+        if let Some(why) = why {
+            plots.left_out.push((plot.stem(), why));
             continue;
         }
+        register_font()?;
         let mut rgb = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
-        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
+        let root = Glyphs(BitMapBackend::with_buffer(&mut rgb, SIZE)).into_drawing_area();
         draw_on(root, |root| draw(root, plot, report))?;
-        files.push((
+        plots.files.push((
             format!("{}.png", plot.stem()),
             encode_png(&rgb, SIZE.0, SIZE.1)?,
         ));
         let mut svg = String::new();
         let root = SVGBackend::with_string(&mut svg, SIZE).into_drawing_area();
         draw_on(root, |root| draw(root, plot, report))?;
-        files.push((format!("{}.svg", plot.stem()), svg.into_bytes()));
+        plots
+            .files
+            .push((format!("{}.svg", plot.stem()), svg.into_bytes()));
     }
-    Ok(files)
+    Ok(plots)
 }
 
 /// What the error of a matched person is: MPJPE, or the box-centre distance without joints.
@@ -93,9 +108,10 @@ fn draw<DB: DrawingBackend>(
                 .margin(12)
                 .x_label_area_size(44)
                 .y_label_area_size(110)
+                // plotters' integer ranges include their end: one row a joint.
                 .build_cartesian_2d(
                     0.0..top(&mut values.iter().copied()),
-                    (0..n).into_segmented(),
+                    (0..n.saturating_sub(1)).into_segmented(),
                 )
                 .map_err(draw_error)?;
             let names = &report.joint_names;

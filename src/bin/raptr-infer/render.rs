@@ -11,7 +11,7 @@ use raptr::render::{render_png, render_svg, Person, Scene};
 use raptr::{Config, SampleError};
 use serde::Deserialize;
 
-use crate::args::{file_sha256, usage, InputInfo};
+use crate::args::{file_sha256, load_calibration, load_weights, usage, InputInfo};
 use crate::output::{report_samples, write_atomic};
 use crate::Failure;
 
@@ -21,9 +21,16 @@ pub struct RenderArgs {
     /// The input .npz the poses were estimated from.
     #[arg(value_name = "INPUT")]
     pub input: PathBuf,
-    /// The poses: a raptr-infer report (--format json or jsonl) of INPUT.
+    /// The poses: a raptr-infer report (--format json or jsonl) of INPUT, whose header gives
+    /// the config and calibration. Without it, INPUT and its labels are drawn alone.
     #[arg(long, value_name = "FILE")]
-    pub poses: PathBuf,
+    pub poses: Option<PathBuf>,
+    /// Without --poses: the weight file whose config reads INPUT (default: the bundled model).
+    #[arg(long, value_name = "FILE", conflicts_with = "poses")]
+    pub weights: Option<PathBuf>,
+    /// Without --poses: the calibration to draw with (default: the bundled one).
+    #[arg(long, value_name = "FILE", conflicts_with = "poses")]
+    pub calib: Option<PathBuf>,
     /// The figure: .png or .svg.
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
@@ -114,8 +121,91 @@ pub fn render(args: RenderArgs) -> Result<(), Failure> {
             )))
         }
     };
-    let (head, entries) = read_report(&args.poses)?;
-    let poses_name = args.poses.display();
+    let file = args.input.display().to_string();
+    let (config, calibration, outcome) = match &args.poses {
+        Some(poses) => poses_of(&args, poses)?,
+        None => {
+            let (weights, _) = load_weights(args.weights.as_deref(), None)?;
+            (
+                weights.config,
+                load_calibration(args.calib.as_deref())?,
+                None,
+            )
+        }
+    };
+    let mut reader = HeatmapReader::open(&args.input, &config)?;
+    check_sample(args.sample, &file, reader.len())?;
+    let mut skipped = 0;
+    let maps = loop {
+        let batch = reader
+            .next_batch(1)?
+            .expect("the file holds more than --sample samples");
+        if skipped == args.sample {
+            break batch;
+        }
+        skipped += 1;
+    };
+    let predicted: Vec<Person> = match &outcome {
+        Some(Ok(poses)) => poses
+            .iter()
+            .map(|p| Person {
+                joints: p.joints.iter().map(|j| j.radar).collect(),
+                score: p.score,
+            })
+            .collect(),
+        _ => Vec::new(),
+    };
+    let labels = read_labels(&args, &config, &calibration)?;
+    let last = config.num_frames - 1;
+    let labelled = labels
+        .as_ref()
+        .map(|l| format!(", {} labelled (white)", l.joints.len().max(l.boxes.len())))
+        .unwrap_or_default();
+    let title = match &outcome {
+        Some(Err(e)) => format!("{file} sample {}: failed ({e})", args.sample),
+        Some(Ok(_)) => format!(
+            "{file} sample {}: {} predicted{labelled}",
+            args.sample,
+            predicted.len()
+        ),
+        None => format!("{file} sample {}: input alone{labelled}", args.sample),
+    };
+    let scene = Scene {
+        hor: maps.hor.slice(s![0, last, .., ..]),
+        ver: maps.ver.slice(s![0, last, .., ..]),
+        calibration: &calibration,
+        predicted: &predicted,
+        labels: labels.as_ref(),
+        title,
+    };
+    let bytes = if svg {
+        render_svg(&scene)?.0.into_bytes()
+    } else {
+        render_png(&scene)?.0
+    };
+    write_atomic(&args.output, |out| Ok(out.write_all(&bytes)?)).map_err(Failure::bad_input)?;
+    Ok(())
+}
+
+/// Refuses a `--sample` beyond the `samples` of `file`.
+fn check_sample(sample: usize, file: &str, samples: usize) -> Result<(), Failure> {
+    if sample < samples {
+        return Ok(());
+    }
+    Err(usage(format!(
+        "--sample {sample}: {file} has {samples} samples (0 to {})",
+        samples.saturating_sub(1)
+    )))
+}
+
+/// A sample's poses or error, when a report was given.
+type Outcome = Option<Result<Vec<PoseEntry>, SampleError>>;
+
+/// What a poses report says of INPUT's sample: the config and calibration of its header, and
+/// the sample's poses or error. Refused when the report holds the poses of other inputs.
+fn poses_of(args: &RenderArgs, poses: &Path) -> Result<(Config, Calibration, Outcome), Failure> {
+    let (head, entries) = read_report(poses)?;
+    let poses_name = poses.display();
     let config = Config::from_json(&head.config.to_string())
         .map_err(|e| usage(format!("--poses {poses_name}: its header's {e}")))?;
     let calibration = Calibration::from_json(&head.calibration.to_string())
@@ -136,28 +226,9 @@ pub fn render(args: RenderArgs) -> Result<(), Failure> {
             args.input.display()
         ))
     })?;
-    if args.sample >= info.samples {
-        return Err(usage(format!(
-            "--sample {}: {} has {} samples (0 to {})",
-            args.sample,
-            args.input.display(),
-            info.samples,
-            info.samples - 1
-        )));
-    }
-    let mut reader = HeatmapReader::open(&args.input, &config)?;
-    let mut skipped = 0;
-    let maps = loop {
-        let batch = reader
-            .next_batch(1)?
-            .expect("the file holds more than --sample samples");
-        if skipped == args.sample {
-            break batch;
-        }
-        skipped += 1;
-    };
+    check_sample(args.sample, &args.input.display().to_string(), info.samples)?;
     let entry = entries
-        .iter()
+        .into_iter()
         .find(|e| e.file == info.file && e.index == args.sample)
         .ok_or_else(|| {
             usage(format!(
@@ -165,41 +236,11 @@ pub fn render(args: RenderArgs) -> Result<(), Failure> {
                 args.sample, info.file
             ))
         })?;
-    let predicted: Vec<Person> = entry
-        .poses
-        .iter()
-        .flatten()
-        .map(|p| Person {
-            joints: p.joints.iter().map(|j| j.radar).collect(),
-            score: p.score,
-        })
-        .collect();
-    let labels = read_labels(&args, &config, &calibration)?;
-    let last = config.num_frames - 1;
-    let title = match &entry.error {
-        Some(e) => format!("{} sample {}: failed ({e})", info.file, args.sample),
-        None => format!(
-            "{} sample {}: {} people (white: labels)",
-            info.file,
-            args.sample,
-            predicted.len()
-        ),
+    let outcome = match entry.error {
+        Some(e) => Err(e),
+        None => Ok(entry.poses.unwrap_or_default()),
     };
-    let scene = Scene {
-        hor: maps.hor.slice(s![0, last, .., ..]),
-        ver: maps.ver.slice(s![0, last, .., ..]),
-        calibration: &calibration,
-        predicted: &predicted,
-        labels: labels.as_ref(),
-        title,
-    };
-    let bytes = if svg {
-        render_svg(&scene)?.0.into_bytes()
-    } else {
-        render_png(&scene)?.0
-    };
-    write_atomic(&args.output, |out| Ok(out.write_all(&bytes)?)).map_err(Failure::bad_input)?;
-    Ok(())
+    Ok((config, calibration, Some(outcome)))
 }
 
 /// The labels of `--labels`, or INPUT's own when it holds raptr's label arrays.
