@@ -199,6 +199,25 @@ fn framed(ids: &[usize], hor_shape: [u32; 2]) -> Vec<u8> {
     bytes
 }
 
+/// `raptr-infer stream` listening with `extra` flags, its stderr past the line that says
+/// where, and a connection to it.
+fn listening(
+    extra: &[&str],
+) -> (
+    std::process::Child,
+    std::io::BufReader<std::process::ChildStderr>,
+    std::net::TcpStream,
+) {
+    use std::io::BufRead;
+    let mut child = stream_command(extra).spawn().unwrap();
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    stderr.read_line(&mut line).unwrap();
+    let addr = line.trim().rsplit(' ').next().unwrap().to_string();
+    let socket = std::net::TcpStream::connect(&addr).unwrap();
+    (child, stderr, socket)
+}
+
 fn stream_command(extra: &[&str]) -> std::process::Command {
     let weights =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/fixtures/tiny/model.safetensors");
@@ -282,15 +301,10 @@ fn the_stream_command_prints_a_line_per_frame_and_skips_stale_windows() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("horizontal view is [32, 50]"), "{err}");
 
-    // Over TCP, on loopback; other addresses need --listen-any.
-    let mut child = stream_command(&["--listen", "127.0.0.1:0"])
-        .spawn()
-        .unwrap();
-    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
-    let mut line = String::new();
-    stderr.read_line(&mut line).unwrap();
-    let addr = line.trim().rsplit(' ').next().unwrap().to_string();
-    let mut socket = std::net::TcpStream::connect(&addr).unwrap();
+    // Over TCP, on loopback, the lines sent to standard output with `--output -`; other
+    // addresses need --listen-any.
+    // Its stderr stays open (a closed one would fail its messages).
+    let (child, _stderr, mut socket) = listening(&["--listen", "127.0.0.1:0", "--output", "-"]);
     socket.write_all(&framed(&[0, 1], [32, 48])).unwrap();
     drop(socket);
     let out = child.wait_with_output().unwrap();
@@ -299,4 +313,139 @@ fn the_stream_command_prints_a_line_per_frame_and_skips_stale_windows() {
     let out = stream_command(&["--listen", "0.0.0.0:0"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--listen-any"));
+}
+
+/// Runs `raptr-infer stream` (tiny model, every query) with `extra` flags on `input`.
+fn stream_on(input: &[u8], extra: &[&str]) -> std::process::Output {
+    use std::io::Write;
+    let mut child = stream_command(extra).spawn().unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    // The command may end before it read everything (an error): a closed pipe is fine here.
+    let _ = stdin.write_all(input);
+    drop(stdin);
+    child.wait_with_output().unwrap()
+}
+
+/// One valid frame then garbage lost the valid frame's line in 7 of 20 runs (the error
+/// overtook it): the frames read before an input error are always inferred and written.
+#[test]
+fn a_valid_frame_before_bad_input_always_gets_its_line() {
+    let mut input = framed(&[0], [32, 48]);
+    input.extend(b"XXXX");
+    input.extend([0u8; 32]);
+    for _ in 0..12 {
+        let out = stream_on(&input, &["-q"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 1, "{err}");
+        assert!(lines[0]["poses"].is_array(), "{}", lines[0]);
+        assert!(
+            err.contains("reading standard input: frame 1: starts with \"XXXX\", not \"RPF1\""),
+            "{err}"
+        );
+        assert!(!err.contains("writing"), "{err}");
+    }
+}
+
+/// A truncated frame was reported as "writing standard output: ...", a wrong magic as
+/// `[82, 80, 70, 49]`, an empty input as "latency p50 NaN ms".
+#[test]
+fn input_errors_name_the_input_the_frame_and_what_was_expected() {
+    let whole = framed(&[0, 1], [32, 48]);
+    let out = stream_on(&whole[..whole.len() - 100], &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(
+            "reading standard input: frame 1: the input ends inside frame id 1's vertical view"
+        ),
+        "{err}"
+    );
+    assert!(!err.contains("writing standard output"), "{err}");
+    assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 1);
+    let out = stream_on(&whole[..20], &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("frame 0: the input ends inside the frame header (20 of its 36 bytes"),
+        "{err}"
+    );
+    let out = stream_on(&[], &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("0 frames received") && !err.contains("NaN"),
+        "{err}"
+    );
+}
+
+/// A recording replayed from a file inferred 2 of 20 frames and counted the skipped ones in
+/// its frames/s; `--every-frame` infers every window, as the library's stream does.
+#[test]
+fn every_frame_infers_every_window_of_a_replay() {
+    let ids: Vec<usize> = (0..10).collect();
+    let out = stream_on(&framed(&ids, [32, 48]), &["--every-frame"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("10 frames received (10 inferred, 0 skipped as stale)")
+            && err.contains("windows/s inferred"),
+        "{err}"
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let mut stream = PoseStream::new(estimator(), every_query()).unwrap();
+    for (i, line) in lines.iter().enumerate() {
+        let (h, v) = frame(i);
+        let want = stream.push(i as u64, h.view(), v.view()).unwrap();
+        assert_eq!(line["frame_id"], i as u64);
+        assert_eq!(
+            line["poses"],
+            serde_json::to_value(want.outcome.unwrap()).unwrap()
+        );
+    }
+    assert_eq!(lines.len(), 10);
+    // Options of batch runs are not offered.
+    for flag in ["--skip-bad", "--batch-size"] {
+        let out = stream_on(&[], &[flag, "2"]);
+        assert_eq!(out.status.code(), Some(2));
+        assert!(String::from_utf8_lossy(&out.stderr).contains(flag));
+    }
+}
+
+/// `--listen localhost:7000` was "invalid socket address syntax", the lines went to the
+/// server's standard output, and an expired `--read-timeout` was a "writing" error.
+#[test]
+fn a_listening_stream_resolves_names_and_answers_on_the_connection() {
+    use std::io::{Read, Write};
+    let (child, mut stderr, mut socket) =
+        listening(&["--listen", "localhost:0", "--read-timeout", "0.5"]);
+    socket.write_all(&framed(&[0, 1], [32, 48])).unwrap();
+    // Nothing more: the server's read times out after its lines went back.
+    let mut answer = String::new();
+    socket.read_to_string(&mut answer).unwrap();
+    let mut err = String::new();
+    stderr.read_to_string(&mut err).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(out.stdout.is_empty());
+    let ids: Vec<u64> = answer
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["frame_id"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(ids, [0, 1]);
+    assert!(
+        err.contains("reading the connection from ")
+            && err.contains("frame 2: no byte arrived for 0.5 s (--read-timeout)"),
+        "{err}"
+    );
 }
