@@ -15,6 +15,12 @@
 #define RAPTR_ABI_VERSION 2
 
 /*
+ The most worker threads `raptr_model_load` takes (`raptr::MAX_THREADS`); more is refused
+ with `RAPTR_INVALID_ARGUMENT` before the weights are read.
+ */
+#define RAPTR_MAX_THREADS 1024
+
+/*
  What a call did.
  */
 typedef enum RaptrStatus {
@@ -135,7 +141,7 @@ const char *raptr_last_error(void);
  Loads a weight file (`.safetensors`, or `.onnx` when the library is built with its `onnx`
  feature; otherwise an `.onnx` file is refused saying so) and a calibration JSON into `*out`,
  the model running on its own pool of `threads` workers (0: the process's shared pool, one
- worker per core). On failure `*out` is NULL. Thread-safe.
+ worker per core; at most `RAPTR_MAX_THREADS`). On failure `*out` is NULL. Thread-safe.
 
  # Safety
  `weights` and `calibration` are NUL-terminated strings; `out` points to writable storage.

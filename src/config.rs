@@ -35,17 +35,19 @@ impl Preprocess {
 
     /// Checks that the values are usable; `view` names the view in the error.
     pub fn check(&self, view: &str) -> Result<()> {
-        if self.std.is_finite()
-            && self.std != 0.0
-            && self.mean.is_finite()
-            && self.nan_fill.is_finite()
-        {
-            Ok(())
-        } else {
-            Err(Error::Config(format!(
-                "`preprocess.{view}` needs finite values and a non-zero std"
-            )))
+        if !(self.std.is_finite() && self.mean.is_finite() && self.nan_fill.is_finite()) {
+            return Err(Error::Config(format!(
+                "`preprocess.{view}` needs finite values (mean {}, std {}, nan_fill {})",
+                self.mean, self.std, self.nan_fill
+            )));
         }
+        if self.std <= 0.0 {
+            return Err(Error::Config(format!(
+                "`preprocess.{view}` has std {}: a standard deviation is positive",
+                self.std
+            )));
+        }
+        Ok(())
     }
 
     /// Applies the preprocessing in place; returns the fraction of the values that were not

@@ -163,6 +163,10 @@ pub struct Calibration {
     pub camera: Option<Camera>,
 }
 
+/// How far `R Rᵀ` of a calibration's rotation may be from the identity (rounding of a rotation
+/// written with a few decimals).
+pub const ORTHONORMAL_TOLERANCE: f64 = 1e-4;
+
 impl Calibration {
     /// Parses and checks a calibration JSON.
     pub fn from_json(json: &str) -> Result<Self> {
@@ -172,12 +176,20 @@ impl Calibration {
         Ok(calib)
     }
 
-    /// Reads a calibration file.
+    /// Reads a calibration file: [`Error::Io`] when it cannot be read, [`Error::Calibration`]
+    /// naming the file when it is not UTF-8 or not a valid calibration.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| Error::Calibration(format!("{}: cannot read: {e}", path.display())))?;
-        Self::from_json(&text).map_err(|e| Error::Calibration(format!("{}: {e}", path.display())))
+        let bytes = std::fs::read(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let in_file = |m: String| Error::Calibration(format!("{}: {m}", path.display()));
+        let text = String::from_utf8(bytes).map_err(|e| in_file(format!("not UTF-8: {e}")))?;
+        Self::from_json(&text).map_err(|e| match e {
+            Error::Calibration(m) => in_file(m),
+            other => other,
+        })
     }
 
     fn validate(&self) -> Result<()> {
@@ -205,8 +217,20 @@ impl Calibration {
                 {
                     return bad(format!("`{name}` has a non-finite value"));
                 }
-                if t.matrix().try_inverse().is_none() {
+                let r = t.matrix();
+                if r.try_inverse().is_none() {
                     return bad(format!("`{name}.R` is singular"));
+                }
+                // A rotation (or, between frames of opposite handedness, a rotation with a
+                // reflection): orthonormal, so that it keeps lengths.
+                let off = (r * r.transpose() - nalgebra::Matrix3::identity()).amax();
+                // Finite: every value was checked finite above.
+                if off > ORTHONORMAL_TOLERANCE {
+                    return bad(format!(
+                        "`{name}.R` is not a rotation: R times its transpose is off the identity \
+                         by {off:.3e} (more than {ORTHONORMAL_TOLERANCE:e}), so it would scale or \
+                         shear distances"
+                    ));
                 }
             }
         }

@@ -9,7 +9,7 @@ use serde::Serialize;
 use crate::config::{Preprocess, ViewPreprocess};
 use crate::coords::Calibration;
 use crate::error::{Error, Result, SampleError, SampleErrorKind};
-use crate::model::{Model, ModelOutput};
+use crate::model::{LoadOptions, Model, ModelOutput};
 
 /// Per-call choices of [`Estimator::infer`].
 #[derive(Clone, Debug)]
@@ -152,6 +152,16 @@ impl Estimator {
             calibration,
             preprocess,
         }
+    }
+
+    /// The bundled demo model with MMVR's calibration ([`crate::bundled`]), on `options`: runs
+    /// with no file beside it. Trained on synthetic scenes only: its poses of real radar data
+    /// mean nothing.
+    pub fn bundled(options: &LoadOptions) -> Result<Self> {
+        Ok(Self::new(
+            Model::from_weights_with(crate::bundled::weights()?, options)?,
+            crate::bundled::calibration()?,
+        ))
     }
 
     /// Loads a weight file and a calibration file.

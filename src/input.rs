@@ -153,6 +153,12 @@ impl ViewStream {
         let samples = match *shape.as_slice() {
             [t, d, l] if t == frames && [d, l] == map => 1,
             [b, t, d, l] if t == frames && [d, l] == map && b > 0 => b,
+            [0, t, d, l] if t == frames && [d, l] == map => {
+                return Err(format!(
+                    "key `{key}` has shape {shape:?}: a batch of B = 0 samples (B must be at \
+                     least 1)"
+                ))
+            }
             _ => {
                 return Err(format!(
                     "key `{key}` has shape {shape:?}, expected {expected}"

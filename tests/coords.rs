@@ -96,6 +96,35 @@ fn bad_calibrations_are_errors() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("singular"), "{err}");
+    // `diag(2, ...)` doubled world x silently: a matrix that is no rotation is refused, and
+    // one rounded to a few decimals is not.
+    let mut scaling = good.clone();
+    scaling["radar_to_world"]["R"] = serde_json::json!([[2, 0, 0], [0, 0, 1], [0, -1, 0]]);
+    let err = Calibration::from_json(&scaling.to_string())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("`radar_to_world.R` is not a rotation"),
+        "{err}"
+    );
+    let mut sheared = good.clone();
+    sheared["radar_to_camera"]["R"] = serde_json::json!([[1, 0.01, 0], [0, -1, 0], [0, 0, -1]]);
+    let err = Calibration::from_json(&sheared.to_string())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("`radar_to_camera.R` is not a rotation"),
+        "{err}"
+    );
+    let c = 0.6f64.cos();
+    let s = 0.6f64.sin();
+    let mut rounded = good.clone();
+    rounded["radar_to_world"]["R"] = serde_json::json!([
+        [(c * 1e5).round() / 1e5, -(s * 1e5).round() / 1e5, 0],
+        [(s * 1e5).round() / 1e5, (c * 1e5).round() / 1e5, 0],
+        [0, 0, -1]
+    ]);
+    Calibration::from_json(&rounded.to_string()).unwrap();
     let mut no_camera = good.clone();
     no_camera.as_object_mut().unwrap().remove("camera");
     let err = Calibration::from_json(&no_camera.to_string())

@@ -25,6 +25,11 @@ use raptr::{
 /// The version of this ABI: raised whenever a signature or a struct changes.
 pub const RAPTR_ABI_VERSION: u32 = 2;
 
+/// The most worker threads `raptr_model_load` takes (`raptr::MAX_THREADS`); more is refused
+/// with `RAPTR_INVALID_ARGUMENT` before the weights are read.
+pub const RAPTR_MAX_THREADS: usize = 1024;
+const _: () = assert!(RAPTR_MAX_THREADS == raptr::MAX_THREADS);
+
 /// What a call did.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -208,7 +213,7 @@ pub extern "C" fn raptr_last_error() -> *const c_char {
 /// Loads a weight file (`.safetensors`, or `.onnx` when the library is built with its `onnx`
 /// feature; otherwise an `.onnx` file is refused saying so) and a calibration JSON into `*out`,
 /// the model running on its own pool of `threads` workers (0: the process's shared pool, one
-/// worker per core). On failure `*out` is NULL. Thread-safe.
+/// worker per core; at most `RAPTR_MAX_THREADS`). On failure `*out` is NULL. Thread-safe.
 ///
 /// # Safety
 /// `weights` and `calibration` are NUL-terminated strings; `out` points to writable storage.

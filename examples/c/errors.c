@@ -31,12 +31,22 @@ int main(void) {
     CHECK(raptr_model_load(NULL, calibration, 0, &model) == RAPTR_NULL_ARGUMENT);
     CHECK(raptr_model_load(calibration, calibration, 0, &model) == RAPTR_BAD_WEIGHTS);
     CHECK(raptr_model_load(weights, weights, 0, &model) == RAPTR_BAD_CALIBRATION);
-    /* The default build has no ONNX reader (the `onnx` feature): an .onnx file says so. */
+    /* A calibration file that cannot be read is an I/O failure, not a bad calibration. */
+    CHECK(raptr_model_load(weights, "no/such/calib.json", 0, &model) == RAPTR_IO);
+    CHECK(strstr(raptr_last_error(), "no/such/calib.json") != NULL);
+    /* More workers than RAPTR_MAX_THREADS is refused before anything is read. */
+    CHECK(raptr_model_load(weights, calibration, RAPTR_MAX_THREADS + 1, &model) ==
+          RAPTR_INVALID_ARGUMENT);
+    CHECK(raptr_model_load(weights, calibration, 100000, &model) == RAPTR_INVALID_ARGUMENT);
+    CHECK(strstr(raptr_last_error(), "1024") != NULL);
+    CHECK(model == NULL);
+    /* An .onnx file that is no ONNX model (or, in a build without the `onnx` feature, any
+     * .onnx file) is refused as bad weights naming the file. */
     const char *onnx = "target/raptr-errors-example.onnx";
     FILE *f = fopen(onnx, "w");
     CHECK(f != NULL && fputs("not read", f) >= 0 && fclose(f) == 0);
     CHECK(raptr_model_load(onnx, calibration, 0, &model) == RAPTR_BAD_WEIGHTS);
-    CHECK(strstr(raptr_last_error(), "no ONNX support") != NULL);
+    CHECK(strstr(raptr_last_error(), onnx) != NULL);
     remove(onnx);
     CHECK(raptr_model_load(weights, calibration, 0, NULL) == RAPTR_NULL_ARGUMENT);
 

@@ -56,6 +56,23 @@ pub struct LoadOptions {
     pub threads: Option<usize>,
 }
 
+/// The most worker threads a model's own pool may have ([`LoadOptions::threads`]): more is
+/// refused before anything is loaded.
+pub const MAX_THREADS: usize = 1024;
+
+impl LoadOptions {
+    /// Checks the options' ranges: `threads` within 1..=[`MAX_THREADS`].
+    pub fn validate(&self) -> Result<()> {
+        match self.threads {
+            Some(0) => Err(Error::Options("threads must be at least 1".into())),
+            Some(n) if n > MAX_THREADS => Err(Error::Options(format!(
+                "threads {n} is more than the {MAX_THREADS} a model's pool may have"
+            ))),
+            _ => Ok(()),
+        }
+    }
+}
+
 impl Default for LoadOptions {
     fn default() -> Self {
         Self {
@@ -244,8 +261,8 @@ impl Model {
         unmapped_initializers: &[String],
         opts: &LoadOptions,
     ) -> Result<Self> {
+        opts.validate()?;
         let pool = match opts.threads {
-            Some(0) => return Err(Error::Options("threads must be at least 1".into())),
             Some(n) => Some(Arc::new(
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(n)
@@ -282,6 +299,7 @@ impl Model {
 
     /// [`Model::load`] with the given options.
     pub fn load_with(path: impl AsRef<std::path::Path>, opts: &LoadOptions) -> Result<Self> {
+        opts.validate()?;
         Self::from_weights_with(Self::read_weights(path)?, opts)
     }
 

@@ -100,16 +100,15 @@ impl WeightFile {
             path: path.to_path_buf(),
             problems: vec![problem],
         };
-        let (_, meta) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
+        let (_, meta) =
+            SafeTensors::read_metadata(bytes).map_err(|e| fail(not_safetensors(bytes, e)))?;
         let json = meta
             .metadata()
             .as_ref()
             .and_then(|m| m.get(CONFIG_KEY))
             .ok_or_else(|| fail(format!("the header metadata has no `{CONFIG_KEY}`")))?;
         let config = Config::from_json(json).map_err(config_of(path))?;
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| fail(format!("not a safetensors file: {e}")))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| fail(not_safetensors(bytes, e)))?;
         // Copies (of what cannot stay in the map) in parallel: for a large file, copies and
         // their page faults are most of the load.
         let read: Vec<std::result::Result<(String, DType, StoredTensor), String>> = st
@@ -447,4 +446,18 @@ pub(crate) fn with_host_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Resul
         .to_dtype(DType::F32)?
         .flatten_all()?
         .to_vec1::<f32>()?))
+}
+
+/// Why `bytes` are not a safetensors file, naming what they look like instead when it is a
+/// PyTorch checkpoint (a zip archive, or a pickle) or an ONNX file's protobuf.
+fn not_safetensors(bytes: &[u8], e: safetensors::SafeTensorError) -> String {
+    let looks_like = if bytes.starts_with(b"PK\x03\x04") || bytes.starts_with(&[0x80]) {
+        ": it looks like a PyTorch checkpoint (.pth/.pt); convert it with \
+         `python weights/export.py --checkpoint FILE` (weights/README.md)"
+    } else if bytes.starts_with(&[0x08]) {
+        ": it looks like an ONNX model; name it `.onnx`"
+    } else {
+        ""
+    };
+    format!("not a safetensors file ({e}){looks_like}")
 }
