@@ -362,7 +362,7 @@ fn a_failed_sample_stops_the_run_or_with_skip_bad_is_an_entry_with_its_error() {
         ];
         let o = run(&[&args[..], extra].concat());
         assert!(o.status.success(), "{extra:?}: {}", stderr(&o));
-        assert!(stderr(&o).contains("1 samples failed"), "{}", stderr(&o));
+        assert!(stderr(&o).contains("1 sample failed;"), "{}", stderr(&o));
         String::from_utf8(o.stdout).unwrap()
     };
     let json: serde_json::Value = serde_json::from_str(&skip(&[])).unwrap();
@@ -700,6 +700,7 @@ fn bad_usage_and_bad_model_files_exit_2() {
         assert!(!out.exists());
     }
     assert!(run(&["--help"]).status.success());
+    rough_messages(&dir, i, o, &w);
     // Each cause once: the message of an I/O error already quotes what the system said.
     for args in [
         vec!["/nonexistent/in.npz", "-o", o],
@@ -1015,7 +1016,8 @@ fn outputs_that_are_not_regular_files_are_written_in_place() {
 }
 
 /// `raptr-infer eval DIR | true` panicked (`failed printing to stdout: Broken pipe`), and so
-/// did a full disk on standard output.
+/// did a full disk on standard output; later `inspect ... | head -1` panicked (exit 101) and
+/// `eval --save-predictions - | head -2` exited 2 with `Broken pipe`.
 #[test]
 fn every_subcommand_handles_a_closed_or_full_stdout() {
     let dir = scratch("stdout");
@@ -1026,9 +1028,18 @@ fn every_subcommand_handles_a_closed_or_full_stdout() {
     let input = dir.join("tiny.npz");
     tiny_input(&input, None);
     let w = tiny_weights();
-    let commands: [Vec<&str>; 2] = [
+    let bundled = repo("weights/bundled/model.safetensors");
+    let commands: [Vec<&str>; 4] = [
         vec!["eval", data.to_str().unwrap(), "-q"],
         vec![input.to_str().unwrap(), "--weights", &w, "-o", "-"],
+        vec!["inspect", bundled.to_str().unwrap()],
+        vec![
+            "eval",
+            data.to_str().unwrap(),
+            "--save-predictions",
+            "-",
+            "-q",
+        ],
     ];
     for args in &commands {
         let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"))
@@ -1129,4 +1140,118 @@ fn inspect_shows_the_onnx_mapping_and_the_refusals() {
         "{}",
         stderr(&o)
     );
+}
+
+/// Messages that were unclear or missing: a `.pth` given as weights said `header too large`,
+/// `--onnx-config` beside safetensors weights was ignored, an empty batch did not say B = 0
+/// was the problem, a missing calibration file was "calibration: ...: cannot read" and an
+/// invalid one said "calibration" twice.
+fn rough_messages(dir: &Path, i: &str, o: &str, w: &str) {
+    // A PyTorch checkpoint is a zip archive.
+    let pth = dir.join("model.pth");
+    std::fs::write(&pth, b"PK\x03\x04\x14\x00\x00\x00\x08\x00 not safetensors").unwrap();
+    let empty = dir.join("empty.npz");
+    write_npz(
+        &empty,
+        &[
+            ("hor", &[0, 4, 32, 48], Data::F32(vec![])),
+            ("ver", &[0, 4, 32, 40], Data::F32(vec![])),
+        ],
+        false,
+    );
+    let bad_calib = dir.join("bad-calib.json");
+    std::fs::write(&bad_calib, "{ not json").unwrap();
+    let p = pth.display().to_string();
+    let e = empty.display().to_string();
+    let c = bad_calib.display().to_string();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec![i, "-o", o, "--weights", &p],
+            "it looks like a PyTorch checkpoint (.pth/.pt); convert it with `python weights/export.py",
+        ),
+        (
+            vec![i, "-o", o, "--weights", w, "--onnx-config", i],
+            "is for .onnx weights",
+        ),
+        (
+            vec![&e, "-o", o, "--weights", w],
+            "a batch of B = 0 samples (B must be at least 1)",
+        ),
+        (
+            vec![i, "-o", o, "--weights", w, "--calib", "/nonexistent/calib.json"],
+            "/nonexistent/calib.json: No such file or directory",
+        ),
+    ];
+    for (args, want) in cases {
+        let r = run(&args);
+        let err = stderr(&r);
+        assert_eq!(r.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: expected {want:?} in {err}");
+    }
+    let err = stderr(&run(&[i, "-o", o, "--weights", w, "--calib", &c]));
+    assert_eq!(err.matches("calibration").count(), 1, "{err}");
+    assert!(err.contains("bad-calib.json: invalid JSON"), "{err}");
+    // A negative std was taken silently.
+    let negative = dir.join("negative-std.json");
+    std::fs::write(
+        &negative,
+        r#"{"hor": {"log": true, "nan_fill": 0, "mean": 0, "std": -1},
+            "ver": {"log": true, "nan_fill": 0, "mean": 0, "std": 1}}"#,
+    )
+    .unwrap();
+    let r = run(&[
+        i,
+        "-o",
+        o,
+        "--weights",
+        w,
+        "--preprocess",
+        negative.to_str().unwrap(),
+    ]);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(
+        stderr(&r).contains("`preprocess.hor` has std -1: a standard deviation is positive"),
+        "{}",
+        stderr(&r)
+    );
+}
+
+/// `--threads 100000` started 5,000 threads and loaded the machine past 1,000; above
+/// `raptr::MAX_THREADS` (1024) it is refused before anything is read.
+#[test]
+fn threads_beyond_the_ceiling_are_refused_at_once() {
+    let dir = scratch("threads");
+    let input = dir.join("in.npz");
+    tiny_input(&input, None);
+    let i = input.to_str().unwrap();
+    let w = tiny_weights();
+    let started = std::time::Instant::now();
+    for (threads, want) in [
+        ("100000", "--threads 100000 is more than the 1024"),
+        ("1025", "--threads 1025 is more than the 1024"),
+        ("0", "--threads must be at least 1"),
+    ] {
+        for args in [
+            vec![i, "-o", "-", "--weights", &w, "--threads", threads],
+            vec!["stream", "--weights", &w, "--threads", threads],
+        ] {
+            let o = run(&args);
+            assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+            assert!(stderr(&o).contains(want), "{args:?}: {}", stderr(&o));
+        }
+    }
+    assert!(started.elapsed().as_secs() < 30, "refused at once");
+    assert_eq!(raptr::MAX_THREADS, 1024);
+    let over = raptr::LoadOptions {
+        threads: Some(raptr::MAX_THREADS + 1),
+        ..Default::default()
+    };
+    let err = raptr::Model::load_with(&w, &over).unwrap_err();
+    assert!(matches!(err, raptr::Error::Options(_)), "{err}");
+    // At the ceiling a pool is made.
+    let most = raptr::LoadOptions {
+        threads: Some(2),
+        ..Default::default()
+    };
+    assert_eq!(raptr::Model::load_with(&w, &most).unwrap().threads(), 2);
 }

@@ -6,17 +6,10 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use raptr::config::ViewPreprocess;
 use raptr::coords::Calibration;
 use raptr::weights::WeightFile;
-use raptr::{Estimator, InferOptions, KernelPath, LoadOptions, Model, KERNELS_VAR};
+use raptr::{bundled, Estimator, InferOptions, KernelPath, LoadOptions, Model, KERNELS_VAR};
 use sha2::{Digest, Sha256};
 
 use crate::Failure;
-
-/// The bundled demo model: trained on synthetic scenes only (README, "The bundled demo model").
-const BUNDLED_MODEL: &[u8] = include_bytes!("../../../weights/bundled/model.safetensors");
-/// The bundled calibration: MMVR's axes, camera intrinsics and RETR's extrinsics (R79, t79).
-const BUNDLED_CALIBRATION: &str = include_str!("../../../weights/fixtures/calib.json");
-/// HIBER's axes (5 cm cells, the radar at row 160); no camera.
-const HIBER_CALIBRATION: &str = include_str!("../../../weights/fixtures/calib-hiber.json");
 
 /// Output formats.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -107,6 +100,9 @@ pub struct InferArgs {
     /// The model and how to run it.
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Batches and failed samples.
+    #[command(flatten)]
+    pub batch: BatchArgs,
 }
 
 /// The model, its calibration and how to run it.
@@ -144,19 +140,13 @@ pub struct ModelArgs {
         allow_negative_numbers = true
     )]
     pub max_non_finite: f64,
-    /// Report a failed sample (unreadable, non-finite) with its error and go on; without it the
-    /// first failed sample stops the run (exit 2) and no output is written.
-    #[arg(long)]
-    pub skip_bad: bool,
     /// Report at most this many poses per sample (highest scores first).
     #[arg(long, value_name = "N")]
     pub max_people: Option<usize>,
-    /// Worker threads of the model's own pool (default: rayon's global pool, all cores).
+    /// Worker threads of the model's own pool, 1 to 1024 (default: rayon's global pool, all
+    /// cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
-    /// Samples per forward pass.
-    #[arg(long, default_value_t = 8, value_name = "N")]
-    pub batch_size: usize,
     /// Kernel path: avx512, avx2, neon or portable (default: $RAPTR_KERNELS, else the fastest
     /// this CPU runs). A path this CPU cannot run is refused.
     #[arg(long, value_name = "PATH")]
@@ -164,6 +154,28 @@ pub struct ModelArgs {
     /// No progress bar.
     #[arg(short, long)]
     pub quiet: bool,
+}
+
+/// How a run over many samples goes: batches, and what a failed sample does.
+#[derive(Debug, Args)]
+pub struct BatchArgs {
+    /// Report a failed sample (unreadable, non-finite) with its error and go on; without it the
+    /// first failed sample stops the run (exit 2) and no output is written.
+    #[arg(long)]
+    pub skip_bad: bool,
+    /// Samples per forward pass.
+    #[arg(long, default_value_t = 8, value_name = "N")]
+    pub batch_size: usize,
+}
+
+impl BatchArgs {
+    /// The batch size, checked.
+    pub fn batch_size(&self) -> Result<usize, Failure> {
+        match self.batch_size {
+            0 => Err(usage("--batch-size must be at least 1".into())),
+            n => Ok(n),
+        }
+    }
 }
 
 /// `synth`: a labelled synthetic dataset.
@@ -222,6 +234,9 @@ pub struct EvalArgs {
     /// The model and how to run it.
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Batches and failed samples.
+    #[command(flatten)]
+    pub batch: BatchArgs,
 }
 
 /// `eval-merge`: shard reports into one.
@@ -346,10 +361,18 @@ pub fn load_weights(
 ) -> Result<(WeightFile, WeightsInfo), Failure> {
     match path {
         Some(path) => {
-            let wf = if path
+            let onnx = path
                 .extension()
-                .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
-            {
+                .is_some_and(|e| e.eq_ignore_ascii_case("onnx"));
+            if let (false, Some(config)) = (onnx, onnx_config) {
+                return Err(usage(format!(
+                    "--onnx-config {} is for .onnx weights; {} is read as safetensors, whose \
+                     config is in its own header",
+                    config.display(),
+                    path.display()
+                )));
+            }
+            let wf = if onnx {
                 read_onnx_weights(path, onnx_config)?
             } else {
                 WeightFile::read_safetensors(path)?
@@ -365,13 +388,12 @@ pub fn load_weights(
             ))
         }
         None => {
-            let wf = WeightFile::from_bytes(BUNDLED_MODEL, "<bundled demo model>".as_ref())?;
             let info = WeightsInfo {
-                path: "<bundled demo model>".into(),
-                sha256: sha256(BUNDLED_MODEL),
+                path: bundled::MODEL_NAME.into(),
+                sha256: sha256(bundled::MODEL),
                 dtypes: vec!["f32".into()],
             };
-            Ok((wf, info))
+            Ok((bundled::weights()?, info))
         }
     }
 }
@@ -380,17 +402,16 @@ pub fn load_weights(
 pub fn load_calibration(path: Option<&Path>) -> Result<Calibration, Failure> {
     Ok(match path {
         Some(path) => Calibration::load(path)?,
-        None => Calibration::from_json(BUNDLED_CALIBRATION)?,
+        None => bundled::calibration()?,
     })
 }
 
 /// The bundled calibration of a dataset layout: HIBER's for `hiber`, MMVR's otherwise.
 pub fn bundled_calibration(layout: &str) -> Result<Calibration, Failure> {
-    let json = match layout {
-        "hiber" => HIBER_CALIBRATION,
-        _ => BUNDLED_CALIBRATION,
-    };
-    Ok(Calibration::from_json(json)?)
+    Ok(match layout {
+        "hiber" => bundled::hiber_calibration()?,
+        _ => bundled::calibration()?,
+    })
 }
 
 impl ModelArgs {
@@ -414,25 +435,23 @@ impl ModelArgs {
                 return Err(usage(format!("{flag} {shown} must be within [0, 1]")));
             }
         }
-        if self.batch_size == 0 {
-            return Err(usage("--batch-size must be at least 1".into()));
-        }
-        if self.threads == Some(0) {
-            return Err(usage("--threads must be at least 1".into()));
-        }
-        let (weight_file, weights) =
-            load_weights(self.weights.as_deref(), self.onnx_config.as_deref())?;
         let kernels = match &self.kernels {
             Some(name) => KernelPath::from_name(name).map_err(|e| usage(format!("--kernels: {e}"))),
             None => KernelPath::from_env().map_err(|e| usage(format!("{KERNELS_VAR}: {e}"))),
         }?;
-        let model = Model::from_weights_with(
-            weight_file,
-            &LoadOptions {
-                kernels,
-                threads: self.threads,
-            },
-        )?;
+        let load_options = LoadOptions {
+            kernels,
+            threads: self.threads,
+        };
+        // Before any file is read: `--threads 100000` is refused at once.
+        // The library's messages name the option (`threads ...`): here it is a flag.
+        load_options.validate().map_err(|e| match e {
+            raptr::Error::Options(m) => usage(format!("--{m}")),
+            other => other.into(),
+        })?;
+        let (weight_file, weights) =
+            load_weights(self.weights.as_deref(), self.onnx_config.as_deref())?;
+        let model = Model::from_weights_with(weight_file, &load_options)?;
         let mut estimator = Estimator::new(model, load_calibration(self.calib.as_deref())?);
         if let Some(path) = &self.preprocess {
             let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
@@ -473,12 +492,20 @@ impl Settings {
                 .output
                 .expect("clap requires --output without a subcommand"),
             format: args.format,
-            batch_size: args.model.batch_size,
+            batch_size: args.batch.batch_size()?,
             options,
-            skip_bad: args.model.skip_bad,
+            skip_bad: args.batch.skip_bad,
             quiet: args.model.quiet,
             estimator,
             weights,
         })
+    }
+}
+
+/// `n` with its noun, singular or plural: `1 sample`, `2 samples`.
+pub fn count(n: usize, noun: &str) -> String {
+    match n {
+        1 => format!("1 {noun}"),
+        _ => format!("{n} {noun}s"),
     }
 }

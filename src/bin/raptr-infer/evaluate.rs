@@ -297,6 +297,7 @@ fn read_predictions(path: &Path, source: &Source, dir: &Path) -> Result<SavedPre
 
 /// `eval`: batched inference (or saved predictions) over a dataset shard, then the metrics.
 pub fn eval(args: EvalArgs) -> Result<(), Failure> {
+    let batch_size = args.batch.batch_size()?;
     let source = Source::open(&args.dataset, args.split.as_deref())?;
     let (shard, shards) = args
         .shard
@@ -314,7 +315,7 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         .collect();
     let mut failed = Vec::new();
     let mut skip_or_fail = |name: &str, error: SampleError| -> Result<(), Failure> {
-        if args.model.skip_bad {
+        if args.batch.skip_bad {
             eprintln!("raptr-infer: skipping {name}: {error}");
             failed.push(FailedSample {
                 sample: name.into(),
@@ -394,10 +395,16 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
             Ok(poses) => serde_json::json!({"file": file, "index": 0, "poses": poses}),
             Err(e) => serde_json::json!({"file": file, "index": 0, "error": e}),
         };
-        writeln!(out, "{entry}").map_err(Failure::bad_input)
+        writeln!(out, "{entry}").map_err(|e| {
+            let shown = match args.save_predictions.as_deref() {
+                Some(p) if p != Path::new("-") => p.display().to_string(),
+                _ => "standard output".into(),
+            };
+            Failure::bad_input(anyhow::Error::new(e).context(format!("writing {shown}")))
+        })
     };
     let mut run = |mut sink: Option<&mut dyn Write>| -> Result<(), Failure> {
-        for chunk in samples.chunks(args.model.batch_size.max(1)) {
+        for chunk in samples.chunks(batch_size) {
             match (&weights, &predictions) {
                 (_, Some(saved)) => {
                     for s in chunk {
@@ -508,10 +515,6 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         _ => run(None)?,
     }
     progress.finish_and_clear();
-    #[cfg(feature = "render")]
-    if let Some(dir) = &args.plots {
-        write_plots(&report, dir)?;
-    }
     let out = EvalOutput {
         dataset: args.dataset.display().to_string(),
         identity,
@@ -521,19 +524,28 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         failed,
         report,
     };
-    finish(&out, args.output.as_deref())
+    // The table and the report first: plots that cannot be drawn never lose them.
+    finish(&out, args.output.as_deref())?;
+    #[cfg(feature = "render")]
+    if let Some(dir) = &args.plots {
+        write_plots(&out.report, dir)?;
+    }
+    Ok(())
 }
 
 /// Writes the evaluation's plots into `dir` (created), each file atomically.
 #[cfg(feature = "render")]
 fn write_plots(report: &EvalReport, dir: &Path) -> Result<(), Failure> {
-    let files = raptr::render::plots::eval_plots(report)?;
+    let plots = raptr::render::plots::eval_plots(report)?;
     std::fs::create_dir_all(dir).map_err(|source| raptr::Error::Io {
         path: dir.to_path_buf(),
         source,
     })?;
-    for (name, bytes) in files {
+    for (name, bytes) in plots.files {
         write_atomic(&dir.join(name), |w| Ok(w.write_all(&bytes)?)).map_err(Failure::bad_input)?;
+    }
+    for (plot, why) in plots.left_out {
+        eprintln!("raptr-infer: --plots: {plot} left out: {why}");
     }
     Ok(())
 }
@@ -553,9 +565,8 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
         if !out.failed.is_empty() {
             writeln!(
                 w,
-                "\n{} samples failed and were left out (listed with their errors in the JSON \
-                 report)",
-                out.failed.len()
+                "\n{} failed and were left out (listed with their errors in the JSON report)",
+                crate::args::count(out.failed.len(), "sample")
             )?;
         }
         Ok(())

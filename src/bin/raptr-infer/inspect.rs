@@ -1,12 +1,13 @@
 //! `raptr-infer inspect WEIGHTS`: what a weight file holds and how raptr reads it.
 
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::Args;
 use raptr::Model;
 
 use crate::args::load_weights;
+use crate::output::write_atomic;
 use crate::Failure;
 
 /// `inspect` options.
@@ -52,8 +53,11 @@ pub fn inspect(args: InspectArgs) -> Result<(), Failure> {
             weights.unmapped_initializers.join(", ")
         );
     }
-    print!("{out}");
+    let print = |text: &str| {
+        write_atomic(Path::new("-"), |w| Ok(w.write_all(text.as_bytes())?))
+            .map_err(Failure::bad_input)
+    };
+    print(&out)?;
     Model::from_weights(weights)?;
-    println!("loads: yes");
-    Ok(())
+    print("loads: yes\n")
 }

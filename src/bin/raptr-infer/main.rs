@@ -58,6 +58,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader of standard output went away (`| head`): a quiet end, whichever
+        // subcommand wrote.
+        Err(f) if output::is_broken_pipe(&f.error) => ExitCode::SUCCESS,
         Err(f) => {
             eprintln!("raptr-infer: error: {}", message(&f.error));
             ExitCode::from(f.code)
@@ -128,7 +131,10 @@ fn infer(settings: Settings) -> Result<(), Failure> {
         }
     })?;
     if failed > 0 {
-        eprintln!("raptr-infer: {failed} samples failed; the report gives each one's error");
+        eprintln!(
+            "raptr-infer: {} failed; the report gives each one's error",
+            args::count(failed, "sample")
+        );
     }
     Ok(())
 }

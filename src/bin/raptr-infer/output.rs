@@ -333,12 +333,18 @@ fn name_output(e: anyhow::Error, what: String) -> anyhow::Error {
     }
 }
 
-fn is_broken_pipe(e: &anyhow::Error) -> bool {
-    e.downcast_ref::<std::io::Error>()
-        .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
-        || e.downcast_ref::<serde_json::Error>()
-            .and_then(|j| j.io_error_kind())
-            == Some(std::io::ErrorKind::BrokenPipe)
+/// Whether `e`, or any of its causes, is a closed pipe: the reader went away (`| head`), which
+/// ends the output quietly.
+pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|cause| {
+        cause
+            .downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            || cause
+                .downcast_ref::<serde_json::Error>()
+                .and_then(|j| j.io_error_kind())
+                == Some(std::io::ErrorKind::BrokenPipe)
+    })
 }
 
 /// The header and sample entries of a raptr-infer report, JSON (`{header fields...,
