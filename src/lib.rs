@@ -3,11 +3,13 @@
 //! [`config`] is the model's contract in types; [`model`] the forward pass, with one module per
 //! block of the paper (backbone, input projection, positions, encoder, pseudo-3D attention, the
 //! decoder layer, pose and joint decoders); [`weights`] the weight sources (safetensors, ONNX,
-//! the store that checks them); [`estimator`] and [`stream`] the embedding API; [`coords`]
+//! the store that checks them); [`estimator`] and [`stream`] the embedding API, [`bundled`] the
+//! demo model and calibrations compiled in; [`coords`]
 //! normalised, metric, world, camera and image coordinates. Apart from the model: input files
 //! ([`input`]), NumPy arrays ([`npy`]), datasets ([`data`], [`dataset`], [`synth`]), metrics ([`eval`]), the radar front
 //! end ([`radar`]) and figures ([`render`]).
 
+pub mod bundled;
 pub mod config;
 pub mod coords;
 pub mod data;
@@ -37,6 +39,16 @@ pub use config::{Config, Preprocess};
 pub use coords::Calibration;
 pub use error::{Error, Result, SampleError, SampleErrorKind};
 pub use estimator::{Estimator, InferOptions, InferOptionsBuilder, Joint, Pose, SampleOutcome};
-pub use model::{LoadOptions, Model, ModelOutput, Stages};
+pub use model::{LoadOptions, Model, ModelOutput, Stages, MAX_THREADS};
 pub use raptr_kernels::{Isa, KernelPath, PathError, KERNELS_VAR};
 pub use stream::{PoseStream, WindowPoses};
+
+/// The README's Rust example runs as a doc test, so that the front page stays true.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+struct ReadmeExample;
+
+/// Any Rust block of the library guide compiles and runs as a doc test.
+#[cfg(doctest)]
+#[doc = include_str!("../docs/library.md")]
+struct LibraryGuide;

@@ -1,30 +1,37 @@
-//! The README's library example is `examples/readme.rs` (which `cargo test` builds), word for
-//! word.
+//! The front page's examples stay true: its Rust example is a doc test of the library
+//! (`src/lib.rs`), and its C example is `examples/c/readme.c` word for word, which `.ci/run`
+//! builds and runs.
 
 use std::path::Path;
 
 #[test]
-fn the_readme_library_example_is_the_one_that_builds() {
+fn the_readme_c_example_is_the_one_that_builds() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    let section = readme
-        .split("## Library")
+    let block = readme
+        .split("## C ABI")
         .nth(1)
-        .expect("a Library section");
-    let block = section
-        .split("```rust\n")
-        .nth(1)
+        .and_then(|section| section.split("```c\n").nth(1))
         .and_then(|b| b.split("```").next())
-        .expect("a rust code block");
-    let example = std::fs::read_to_string(root.join("examples/readme.rs")).unwrap();
-    let body = example
-        .split("// README: begin\n")
-        .nth(1)
-        .and_then(|b| b.split("    // README: end").next())
-        .expect("the markers");
-    let unindented: String = body
-        .lines()
-        .map(|l| format!("{}\n", l.strip_prefix("    ").unwrap_or(l)))
-        .collect();
-    assert_eq!(unindented, block, "README.md and examples/readme.rs differ");
+        .expect("a C code block in the C ABI section");
+    let example = std::fs::read_to_string(root.join("examples/c/readme.c")).unwrap();
+    assert_eq!(block, example, "README.md and examples/c/readme.c differ");
+}
+
+#[test]
+fn the_front_page_stays_a_front_page() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    assert!(
+        readme.len() < 12 * 1024,
+        "README.md is {} bytes",
+        readme.len()
+    );
+    // Every page it links to exists.
+    for link in readme.split("](").skip(1) {
+        let target = link.split([')', '#']).next().unwrap();
+        if !target.starts_with("http") {
+            assert!(root.join(target).exists(), "README links to {target}");
+        }
+    }
 }
