@@ -12,7 +12,7 @@
 /*
  The version of this ABI: raised whenever a signature or a struct changes.
  */
-#define RAPTR_ABI_VERSION 2
+#define RAPTR_ABI_VERSION 3
 
 /*
  The most worker threads `raptr_model_load` takes (`raptr::MAX_THREADS`); more is refused
@@ -74,6 +74,11 @@ typedef enum RaptrStatus {
    A panic was caught at the boundary (a bug).
    */
   RAPTR_PANIC = 11,
+  /*
+   The frame entered the window, but one frame of its window is unusable (too many
+   non-finite values, or constant, as a dropped frame): every window holding it fails.
+   */
+  RAPTR_BAD_FRAME = 12,
 } RaptrStatus;
 
 /*

@@ -50,24 +50,44 @@ impl Preprocess {
         Ok(())
     }
 
-    /// Applies the preprocessing in place; returns the fraction of the values that were not
-    /// finite after the log (and so were replaced by the fill), 0 for no values.
-    pub fn apply(&self, data: &mut [f32]) -> f64 {
+    /// Applies the preprocessing in place to one frame; returns what it saw of the frame's
+    /// values after the log: how many were not finite (and so were replaced by the fill) and
+    /// whether the finite ones are all equal.
+    pub fn apply(&self, data: &mut [f32]) -> FrameStats {
         let scale = 1.0 / self.std;
         let mut non_finite = 0;
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
         for x in data.iter_mut() {
             let mut v = *x;
             if self.log {
                 v = v.ln();
             }
-            if !v.is_finite() {
+            if v.is_finite() {
+                lo = lo.min(v);
+                hi = hi.max(v);
+            } else {
                 v = self.nan_fill;
                 non_finite += 1;
             }
             *x = (v - self.mean) * scale;
         }
-        non_finite as f64 / data.len().max(1) as f64
+        FrameStats {
+            non_finite: non_finite as f64 / data.len().max(1) as f64,
+            // With no finite value at all, the fraction alone judges the frame.
+            constant: lo == hi,
+        }
     }
+}
+
+/// What preprocessing saw of one frame of one view.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrameStats {
+    /// The fraction of its values that were not finite after the log, 0 for no values.
+    pub non_finite: f64,
+    /// Whether it has finite values (after the log) and they are all equal: as a dropped frame
+    /// arrives from many capture tools (all zeros without a log; under a log all zeros are not
+    /// finite, and `non_finite` judges them, as it judges an all-NaN frame).
+    pub constant: bool,
 }
 
 /// The preprocessing of both views.

@@ -73,6 +73,10 @@ pub enum SampleErrorKind {
     /// Too many of a view's values are not finite after the log
     /// ([`crate::InferOptions::max_non_finite`]).
     NonFiniteInput,
+    /// One frame of a view is unusable although the view as a whole is not: more of its values
+    /// than [`crate::InferOptions::max_non_finite`] are not finite after the log, or it is
+    /// constant (a dropped frame). The message names the view and the frame.
+    BadFrame,
     /// The model's output for the sample is not finite.
     NonFiniteOutput,
     /// The sample could not be read: a missing or malformed file or label.

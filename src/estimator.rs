@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 use ndarray::Array4;
 use serde::Serialize;
 
-use crate::config::{Preprocess, ViewPreprocess};
+use crate::config::{FrameStats, Preprocess, ViewPreprocess};
 use crate::coords::Calibration;
 use crate::error::{Error, Result, SampleError, SampleErrorKind};
 use crate::model::{LoadOptions, Model, ModelOutput};
@@ -225,42 +225,38 @@ impl Estimator {
         opts: &InferOptions,
     ) -> Result<Vec<SampleOutcome>> {
         opts.validate()?;
-        let (hor_tensor, hor_non_finite) = prepare(hor, &preprocess.hor)?;
-        let (ver_tensor, ver_non_finite) = prepare(ver, &preprocess.ver)?;
+        let (hor_tensor, hor_frames) = prepare(hor, &preprocess.hor)?;
+        let (ver_tensor, ver_frames) = prepare(ver, &preprocess.ver)?;
         self.infer_prepared(
             &hor_tensor,
             &ver_tensor,
-            [&hor_non_finite, &ver_non_finite],
+            [&hor_frames, &ver_frames],
+            &|k| format!("frame {k}"),
             opts,
         )
     }
 
-    /// Preprocessed inputs `[B, T, D, L]` -> per sample its outcome; `non_finite` holds, per
-    /// view and sample, the fraction of values that were not finite after the log.
+    /// Preprocessed inputs `[B, T, D, L]` -> per sample its outcome; `frames` holds, per view,
+    /// what preprocessing saw of each of the `B * T` frames, `frame_name(k)` names frame `k` of
+    /// a sample in errors.
     pub(crate) fn infer_prepared(
         &self,
         hor: &Tensor,
         ver: &Tensor,
-        non_finite: [&[f64]; 2],
+        frames: [&[FrameStats]; 2],
+        frame_name: &dyn Fn(usize) -> String,
         opts: &InferOptions,
     ) -> Result<Vec<SampleOutcome>> {
         let out = self.model.forward(hor, ver)?;
         let mut outcomes = self.poses(&out, opts)?;
-        let views = [("horizontal", non_finite[0]), ("vertical", non_finite[1])];
+        let t = self.model.config().num_frames;
         for (b, outcome) in outcomes.iter_mut().enumerate() {
-            for (view, fractions) in &views {
-                if fractions[b] > opts.max_non_finite {
-                    *outcome = Err(SampleError::new(
-                        SampleErrorKind::NonFiniteInput,
-                        format!(
-                            "the {view} view has {:.1}% values that are not finite after the \
-                             log (at most {}% allowed)",
-                            100.0 * fractions[b],
-                            100.0 * opts.max_non_finite
-                        ),
-                    ));
-                    break;
-                }
+            let views = [("horizontal", frames[0]), ("vertical", frames[1])];
+            let failed = views.iter().find_map(|(view, stats)| {
+                input_error(view, &stats[b * t..(b + 1) * t], frame_name, opts)
+            });
+            if let Some(e) = failed {
+                *outcome = Err(e);
             }
         }
         Ok(outcomes)
@@ -330,16 +326,53 @@ impl Estimator {
     }
 }
 
-/// Preprocesses raw maps `[B, ...]` into the model's input; also returns, per sample, the
-/// fraction of its values that were not finite after the log.
-fn prepare(x: &Array4<f32>, pre: &Preprocess) -> Result<(Tensor, Vec<f64>)> {
+/// Why one view of a sample (its T `frames`) cannot give poses, if it cannot: more of its
+/// values than `max_non_finite` are not finite after the log ([`SampleErrorKind::NonFiniteInput`]),
+/// or, the view being usable as a whole, one frame is ([`SampleErrorKind::BadFrame`]): more of
+/// that frame's values are not finite, or it is constant, as a dropped frame arrives.
+fn input_error(
+    view: &str,
+    frames: &[FrameStats],
+    frame_name: &dyn Fn(usize) -> String,
+    opts: &InferOptions,
+) -> Option<SampleError> {
+    let allowed = 100.0 * opts.max_non_finite;
+    let whole = frames.iter().map(|f| f.non_finite).sum::<f64>() / frames.len().max(1) as f64;
+    if whole > opts.max_non_finite {
+        return Some(SampleError::new(
+            SampleErrorKind::NonFiniteInput,
+            format!(
+                "the {view} view has {:.1}% values that are not finite after the log (at most \
+                 {allowed}% allowed)",
+                100.0 * whole
+            ),
+        ));
+    }
+    let (k, bad) = frames
+        .iter()
+        .enumerate()
+        .find(|(_, f)| f.non_finite > opts.max_non_finite || f.constant)?;
+    let what = if bad.non_finite > opts.max_non_finite {
+        format!(
+            "has {:.1}% values that are not finite after the log (at most {allowed}% allowed)",
+            100.0 * bad.non_finite
+        )
+    } else {
+        "is constant (every value equal): a dropped frame".into()
+    };
+    Some(SampleError::new(
+        SampleErrorKind::BadFrame,
+        format!("{} of the {view} view {what}", frame_name(k)),
+    ))
+}
+
+/// Preprocesses raw maps `[B, T, D, L]` into the model's input; also returns what it saw of
+/// each of the `B * T` frames.
+fn prepare(x: &Array4<f32>, pre: &Preprocess) -> Result<(Tensor, Vec<FrameStats>)> {
     let mut data: Vec<f32> = x.iter().copied().collect();
-    let per_sample = (data.len() / x.shape()[0].max(1)).max(1);
-    let non_finite = data
-        .chunks_mut(per_sample)
-        .map(|sample| pre.apply(sample))
-        .collect();
-    Ok((Tensor::from_vec(data, x.shape(), &Device::Cpu)?, non_finite))
+    let per_frame = (x.shape()[2] * x.shape()[3]).max(1);
+    let frames = data.chunks_mut(per_frame).map(|f| pre.apply(f)).collect();
+    Ok((Tensor::from_vec(data, x.shape(), &Device::Cpu)?, frames))
 }
 
 /// `[B, N, K, 3]` as nested vectors.

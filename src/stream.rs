@@ -10,6 +10,7 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor};
 use ndarray::ArrayView2;
 
+use crate::config::FrameStats;
 use crate::data::stacked_positions;
 use crate::error::{Error, Result};
 use crate::estimator::{Estimator, InferOptions, SampleOutcome};
@@ -19,8 +20,8 @@ struct Frame {
     id: u64,
     /// The horizontal and the vertical view, preprocessed.
     views: [Vec<f32>; 2],
-    /// Per view, the fraction of values that were not finite after the log.
-    non_finite: [f64; 2],
+    /// Per view, what preprocessing saw of it.
+    stats: [FrameStats; 2],
 }
 
 /// The poses of the window that ends at a pushed frame.
@@ -182,15 +183,15 @@ impl PoseStream {
         let pre = self.estimator.preprocess();
         let prepare = |view: ArrayView2<f32>, p: &crate::config::Preprocess| {
             let mut data: Vec<f32> = view.iter().copied().collect();
-            let non_finite = p.apply(&mut data);
-            (data, non_finite)
+            let stats = p.apply(&mut data);
+            (data, stats)
         };
-        let (hor, hor_bad) = prepare(hor, &pre.hor);
-        let (ver, ver_bad) = prepare(ver, &pre.ver);
+        let (hor, hor_stats) = prepare(hor, &pre.hor);
+        let (ver, ver_stats) = prepare(ver, &pre.ver);
         let frame = Frame {
             id: frame_id,
             views: [hor, ver],
-            non_finite: [hor_bad, ver_bad],
+            stats: [hor_stats, ver_stats],
         };
         // The window ending at the new frame: a gap starts a new one; a full one drops its
         // oldest frame.
@@ -217,23 +218,25 @@ impl PoseStream {
         let cfg = self.estimator.model().config();
         let t = cfg.num_frames;
         let positions = stacked_positions(window.len() - 1, t);
-        let stack = |view: usize, [d, l]: [usize; 2]| -> Result<(Tensor, f64)> {
+        let stack = |view: usize, [d, l]: [usize; 2]| -> Result<(Tensor, Vec<FrameStats>)> {
             let mut data = Vec::with_capacity(t * d * l);
-            let mut non_finite = 0.0;
             for &p in &positions {
                 data.extend_from_slice(&window[p].views[view]);
-                non_finite += window[p].non_finite[view] / t as f64;
             }
-            Ok((
-                Tensor::from_vec(data, (1, t, d, l), &Device::Cpu)?,
-                non_finite,
-            ))
+            let stats = positions.iter().map(|&p| window[p].stats[view]).collect();
+            Ok((Tensor::from_vec(data, (1, t, d, l), &Device::Cpu)?, stats))
         };
-        let (hor, hor_bad) = stack(0, cfg.hor_shape)?;
-        let (ver, ver_bad) = stack(1, cfg.ver_shape)?;
-        let mut outcomes =
-            self.estimator
-                .infer_prepared(&hor, &ver, [&[hor_bad], &[ver_bad]], &self.options)?;
+        let (hor, hor_stats) = stack(0, cfg.hor_shape)?;
+        let (ver, ver_stats) = stack(1, cfg.ver_shape)?;
+        // A bad frame is named by its id: every window that holds it fails.
+        let name = |k: usize| format!("frame id {}", window[positions[k]].id);
+        let mut outcomes = self.estimator.infer_prepared(
+            &hor,
+            &ver,
+            [&hor_stats, &ver_stats],
+            &name,
+            &self.options,
+        )?;
         Ok(outcomes.remove(0))
     }
 }

@@ -72,9 +72,12 @@ fn a_non_finite_view_fails_its_sample_and_no_other() {
     assert_eq!(outcomes[0], clean[0]);
     assert_eq!(outcomes[2], clean[2]);
 
-    // A view whose values overflow the model (f32 max) fails its sample at the output.
+    // A view whose values overflow the model (near f32 max) fails its sample at the output.
+    // (Varied: a constant frame is a dropped one, a bad frame before the model runs.)
     let mut huge = clean_hor.clone();
-    huge.slice_mut(s![2, .., .., ..]).fill(3.0e38);
+    for (n, v) in huge.slice_mut(s![2, .., .., ..]).iter_mut().enumerate() {
+        *v = 3.0e38 - 1.0e36 * (n % 7) as f32;
+    }
     let outcomes = est.infer(&huge, &ver, &every_query()).unwrap();
     assert_eq!(
         error_kind(&outcomes[2]),
@@ -89,16 +92,15 @@ fn zeros_negatives_and_infinities_count_after_the_log() {
     let est = estimator_with_log();
     let (hor, clean_ver) = maps(2);
     let per_sample = 4 * 32 * 40;
-    // Sample 0: 40% of the vertical view is 0, -1 or +inf (every one non-finite after the log).
+    // Sample 0: 40% of each frame of the vertical view is 0, -1 or +inf (every one non-finite
+    // after the log): 40% of the view, and of every frame (the limit holds per frame too).
     let mut ver = clean_ver.clone();
     let bad = [0.0, -1.0, f32::INFINITY];
-    for (n, v) in ver
-        .slice_mut(s![0, .., .., ..])
-        .iter_mut()
-        .take(per_sample * 2 / 5)
-        .enumerate()
-    {
-        *v = bad[n % 3];
+    let per_frame = per_sample / 4;
+    for (n, v) in ver.slice_mut(s![0, .., .., ..]).iter_mut().enumerate() {
+        if n % per_frame < per_frame * 2 / 5 {
+            *v = bad[n % 3];
+        }
     }
     let lenient = est.infer(&hor, &ver, &every_query()).unwrap();
     assert!(lenient[0].is_ok(), "40% is within the default 50%");
@@ -125,11 +127,16 @@ fn zeros_negatives_and_infinities_count_after_the_log() {
 fn exactly_the_limit_passes_and_one_more_value_fails() {
     let est = estimator_with_log();
     let (mut hor, ver) = maps(1);
-    let half = hor.len() / 2;
-    hor.iter_mut().take(half).for_each(|v| *v = 0.0);
+    // Half of every frame (the limit holds for the view and for each frame).
+    let per_frame = hor.len() / 4;
+    for (n, v) in hor.iter_mut().enumerate() {
+        if n % per_frame < per_frame / 2 {
+            *v = 0.0;
+        }
+    }
     let outcomes = est.infer(&hor, &ver, &every_query()).unwrap();
     assert!(outcomes[0].is_ok(), "exactly 50% is allowed");
-    hor.iter_mut().nth(half).map(|v| *v = 0.0).unwrap();
+    hor.iter_mut().nth(per_frame / 2).map(|v| *v = 0.0).unwrap();
     let outcomes = est.infer(&hor, &ver, &every_query()).unwrap();
     assert_eq!(
         error_kind(&outcomes[0]),
@@ -215,4 +222,44 @@ fn the_options_builder_checks_ranges() {
             other => panic!("{what}: {other:?}"),
         }
     }
+}
+
+/// One dropped frame of the horizontal view (all NaN, or all zero as many capture tools send
+/// it) made a confident phantom person (score 0.733 on the bundled sample): 25% of the view is
+/// within the 50% a view may have, but the frame is unusable, and the sample fails naming it.
+#[test]
+fn a_dropped_frame_fails_its_sample_naming_the_view_and_the_frame() {
+    let est = estimator_with_log();
+    let (clean_hor, ver) = maps(2);
+    let clean = est.infer(&clean_hor, &ver, &every_query()).unwrap();
+    for dropped in [f32::NAN, 0.0] {
+        let mut hor = clean_hor.clone();
+        hor.slice_mut(s![1, 3, .., ..]).fill(dropped);
+        let outcomes = est.infer(&hor, &ver, &every_query()).unwrap();
+        let e = outcomes[1].as_ref().unwrap_err();
+        assert_eq!(e.kind, SampleErrorKind::BadFrame, "{dropped}: {e}");
+        assert!(
+            e.message
+                .contains("frame 3 of the horizontal view has 100.0% values"),
+            "{e}"
+        );
+        assert_eq!(outcomes[0], clean[0], "the other sample keeps its poses");
+    }
+    // Without a log, an all-zero frame is finite but constant: dropped all the same.
+    let est = estimator();
+    let mut ver0 = ver.clone();
+    ver0.slice_mut(s![0, 1, .., ..]).fill(0.0);
+    let e = est
+        .infer(&clean_hor, &ver0, &every_query())
+        .unwrap()
+        .remove(0)
+        .unwrap_err();
+    assert_eq!(e.kind, SampleErrorKind::BadFrame);
+    assert!(
+        e.message
+            .contains("frame 1 of the vertical view is constant"),
+        "{e}"
+    );
+    let json = serde_json::to_value(&e).unwrap();
+    assert_eq!(json["kind"], "bad_frame");
 }

@@ -157,9 +157,22 @@ fn a_non_finite_window_fails_alone() {
     let got = stream.push(0, h.view(), v.view()).unwrap();
     let kind = got.outcome.as_ref().err().map(|e| e.kind);
     assert_eq!(kind, Some(SampleErrorKind::NonFiniteInput));
-    // Stacked [1, 1, 0, 1], a quarter of the window is NaN: within the default 50%.
-    let (h, v) = frame(1);
-    assert!(stream.push(1, h.view(), v.view()).unwrap().outcome.is_ok());
+    // Stacked [1, 1, 0, 1], a quarter of the window is NaN: within the 50% a window may have,
+    // but one of its frames is unusable (a NaN frame gave poses at 0.733 in the three windows
+    // holding it): every window holding frame 0 fails naming it, the first without it works.
+    for i in 1..4 {
+        let (h, v) = frame(i);
+        let got = stream.push(i as u64, h.view(), v.view()).unwrap();
+        let e = got.outcome.unwrap_err();
+        assert_eq!(e.kind, SampleErrorKind::BadFrame, "window {i}: {e}");
+        assert!(
+            e.message
+                .contains("frame id 0 of the horizontal view has 100.0%"),
+            "{e}"
+        );
+    }
+    let (h, v) = frame(4);
+    assert!(stream.push(4, h.view(), v.view()).unwrap().outcome.is_ok());
 }
 
 #[test]

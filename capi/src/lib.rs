@@ -23,7 +23,7 @@ use raptr::{
 };
 
 /// The version of this ABI: raised whenever a signature or a struct changes.
-pub const RAPTR_ABI_VERSION: u32 = 2;
+pub const RAPTR_ABI_VERSION: u32 = 3;
 
 /// The most worker threads `raptr_model_load` takes (`raptr::MAX_THREADS`); more is refused
 /// with `RAPTR_INVALID_ARGUMENT` before the weights are read.
@@ -60,6 +60,9 @@ pub enum RaptrStatus {
     RaptrInternal = 10,
     /// A panic was caught at the boundary (a bug).
     RaptrPanic = 11,
+    /// The frame entered the window, but one frame of its window is unusable (too many
+    /// non-finite values, or constant, as a dropped frame): every window holding it fails.
+    RaptrBadFrame = 12,
 }
 
 /// The shapes a model expects.
@@ -376,6 +379,7 @@ pub unsafe extern "C" fn raptr_stream_push(
             let status = match e.kind {
                 SampleErrorKind::NonFiniteInput => RaptrStatus::RaptrNonFiniteInput,
                 SampleErrorKind::NonFiniteOutput => RaptrStatus::RaptrNonFiniteOutput,
+                SampleErrorKind::BadFrame => RaptrStatus::RaptrBadFrame,
                 _ => RaptrStatus::RaptrSampleFailed,
             };
             Failure(status, format!("frame {frame_id}: {e}"))

@@ -56,8 +56,9 @@ int main(void) {
     CHECK(raptr_model_info(model, &info) == RAPTR_OK);
     size_t hor_len = info.hor_rows * info.hor_cols, ver_len = info.ver_rows * info.ver_cols;
     float *hor = calloc(hor_len, sizeof(float)), *ver = calloc(ver_len, sizeof(float));
-    for (size_t i = 0; i < hor_len; i++) hor[i] = 1e7f;
-    for (size_t i = 0; i < ver_len; i++) ver[i] = 1e7f;
+    /* Varied raw power: a constant frame is a dropped one (RAPTR_BAD_FRAME below). */
+    for (size_t i = 0; i < hor_len; i++) hor[i] = 1e7f * (1.0f + (float)(i % 97) / 97.0f);
+    for (size_t i = 0; i < ver_len; i++) ver[i] = 1e7f * (1.0f + (float)(i % 89) / 89.0f);
 
     RaptrStream *stream = NULL;
     CHECK(raptr_stream_new(model, 2.0f, &stream) == RAPTR_INVALID_ARGUMENT);
@@ -100,9 +101,33 @@ int main(void) {
           RAPTR_NON_FINITE_INPUT);
     CHECK(result == NULL);
     CHECK(strstr(raptr_last_error(), "frame 7") != NULL);
-    for (size_t i = 0; i < hor_len; i++) hor[i] = 1e7f;
-    CHECK(raptr_stream_push(stream, 8, hor, hor_len, ver, ver_len, &result) == RAPTR_OK);
+    for (size_t i = 0; i < hor_len; i++) hor[i] = 1e7f * (1.0f + (float)(i % 97) / 97.0f);
+    /* Frame 7 is still in the next window: a bad frame there fails it too, naming frame 7. */
+    CHECK(raptr_stream_push(stream, 8, hor, hor_len, ver, ver_len, &result) == RAPTR_BAD_FRAME);
+    CHECK(strstr(raptr_last_error(), "frame id 7") != NULL);
+    CHECK(raptr_stream_reset(stream) == RAPTR_OK);
+    CHECK(raptr_stream_push(stream, 9, hor, hor_len, ver, ver_len, &result) == RAPTR_OK);
     raptr_result_free(result);
+
+    /* A dropped frame (all zeros) fails every window that holds it, naming it, and not the
+     * stream: the windows after it are usable again. */
+    CHECK(raptr_stream_reset(stream) == RAPTR_OK);
+    for (uint64_t id = 10; id < 13; id++) {
+        CHECK(raptr_stream_push(stream, id, hor, hor_len, ver, ver_len, &result) == RAPTR_OK);
+        raptr_result_free(result);
+    }
+    float *dropped = calloc(hor_len, sizeof(float));
+    CHECK(raptr_stream_push(stream, 13, dropped, hor_len, ver, ver_len, &result) ==
+          RAPTR_BAD_FRAME);
+    CHECK(strstr(raptr_last_error(), "frame id 13 of the horizontal view") != NULL);
+    for (uint64_t id = 14; id < 17; id++) {
+        CHECK(raptr_stream_push(stream, id, hor, hor_len, ver, ver_len, &result) ==
+              RAPTR_BAD_FRAME);
+        CHECK(strstr(raptr_last_error(), "frame id 13") != NULL);
+    }
+    CHECK(raptr_stream_push(stream, 17, hor, hor_len, ver, ver_len, &result) == RAPTR_OK);
+    raptr_result_free(result);
+    free(dropped);
 
     CHECK(raptr_result_count(NULL) == 0);
     CHECK(raptr_result_json(NULL) == NULL);
