@@ -116,6 +116,23 @@ impl MmvrSegment {
             .collect())
     }
 
+    /// The files position `index` reads: the radar files of its T stacked frames (each once,
+    /// oldest first), then its labelled frame's `_pose.npz` and `_bbox.npz`.
+    pub fn frame_files(&self, index: usize, t: usize) -> Result<Vec<PathBuf>> {
+        let mut frames = self.stack(index, t)?;
+        let labelled = self.frames[index];
+        frames.sort_unstable();
+        frames.dedup();
+        let mut files: Vec<PathBuf> = frames
+            .iter()
+            .map(|f| self.dir.join(format!("{f:05}_radar.npz")))
+            .collect();
+        for kind in ["pose", "bbox"] {
+            files.push(self.dir.join(format!("{labelled:05}_{kind}.npz")));
+        }
+        Ok(files)
+    }
+
     /// Reads frame `frame` of the segment.
     pub fn frame(&self, frame: u32) -> Result<MmvrFrame> {
         read_frame(&self.dir, frame)
@@ -329,11 +346,7 @@ impl HiberSequence {
     }
 
     fn view_frames(&self, view: &str, file: u32) -> Result<Array2Pair> {
-        let path = self
-            .dir
-            .join(format!("{view}_HEATMAPS"))
-            .join(&self.name)
-            .join(format!("{file:04}.npy"));
+        let path = self.heatmap_path(view, file);
         let (shape, data) = read_npy(&path)?;
         match *shape.as_slice() {
             [2, rows, cols] => Ok(Array2Pair::from_frames_first(rows, cols, data)),
@@ -352,24 +365,7 @@ impl HiberSequence {
     /// radar frames `2n` and `2n + 1`); a frame before the sequence's start, or in a file that
     /// is missing, is replaced by that last frame.
     pub fn heatmaps(&self, index: usize, t: usize) -> Result<(Array4<f32>, Array4<f32>)> {
-        let Some(&file) = self.files.get(index) else {
-            return Err(Error::Input(format!(
-                "{}: no heatmap file at position {index} (the sequence has {})",
-                self.name,
-                self.files.len()
-            )));
-        };
-        let last = 2 * file as usize + 1;
-        let present = |frame: usize| {
-            u32::try_from(frame / 2).is_ok_and(|f| self.files.binary_search(&f).is_ok())
-        };
-        let frames: Vec<usize> = (0..t)
-            .map(|k| {
-                last.checked_sub(t - 1 - k)
-                    .filter(|&f| present(f))
-                    .unwrap_or(last)
-            })
-            .collect();
+        let frames = self.stacked_frames(index, t)?;
         let mut out = Vec::with_capacity(2);
         for view in ["HORIZONTAL", "VERTICAL"] {
             let mut files = std::collections::BTreeMap::new();
@@ -395,6 +391,51 @@ impl HiberSequence {
         }
         let ver = out.pop().expect("two views");
         Ok((out.pop().expect("two views"), ver))
+    }
+
+    /// The frames (two a heatmap file) that position `index` stacks, oldest first: the T
+    /// frames ending at its file's last, a missing one replaced by that last frame.
+    fn stacked_frames(&self, index: usize, t: usize) -> Result<Vec<usize>> {
+        let Some(&file) = self.files.get(index) else {
+            return Err(Error::Input(format!(
+                "{}: no heatmap file at position {index} (the sequence has {})",
+                self.name,
+                self.files.len()
+            )));
+        };
+        let last = 2 * file as usize + 1;
+        let present = |frame: usize| {
+            u32::try_from(frame / 2).is_ok_and(|f| self.files.binary_search(&f).is_ok())
+        };
+        Ok((0..t)
+            .map(|k| {
+                last.checked_sub(t - 1 - k)
+                    .filter(|&f| present(f))
+                    .unwrap_or(last)
+            })
+            .collect())
+    }
+
+    /// The heatmap files position `index` reads (both views, each file once, oldest first).
+    pub fn frame_files(&self, index: usize, t: usize) -> Result<Vec<PathBuf>> {
+        let mut numbers: Vec<u32> = self
+            .stacked_frames(index, t)?
+            .into_iter()
+            .map(|f| (f / 2) as u32)
+            .collect();
+        numbers.dedup();
+        Ok(["HORIZONTAL", "VERTICAL"]
+            .iter()
+            .flat_map(|view| numbers.iter().map(move |&n| self.heatmap_path(view, n)))
+            .collect())
+    }
+
+    /// Heatmap file `file` of `view` (`HORIZONTAL` or `VERTICAL`).
+    fn heatmap_path(&self, view: &str, file: u32) -> PathBuf {
+        self.dir
+            .join(format!("{view}_HEATMAPS"))
+            .join(&self.name)
+            .join(format!("{file:04}.npy"))
     }
 
     /// An annotation of the sequence: `"2DPOSE"`, `"3DPOSE"`, `"BOUNDINGBOX/HORIZONTAL"` or

@@ -45,6 +45,11 @@ pub struct DatasetInfo {
     pub joint_names: Vec<String>,
     /// The calibration the labels were made with.
     pub calibration: Calibration,
+    /// SHA-256 of each sample file, in index order: an evaluation checks every sample it reads
+    /// against it, and the dataset's identity covers them (empty in a dataset written before
+    /// they were recorded).
+    #[serde(default)]
+    pub sample_sha256: Vec<String>,
 }
 
 /// A dataset folder in raptr's layout.
@@ -67,6 +72,14 @@ impl Dataset {
         })?;
         let info: DatasetInfo = serde_json::from_str(&text)
             .map_err(|e| Error::Input(format!("{}: {e}", meta.display())))?;
+        if !(info.sample_sha256.is_empty() || info.sample_sha256.len() == info.samples) {
+            return Err(Error::Input(format!(
+                "{}: {} sample digests for {} samples",
+                meta.display(),
+                info.sample_sha256.len(),
+                info.samples
+            )));
+        }
         if info.format != FORMAT {
             return Err(Error::Input(format!(
                 "{}: format {:?}, expected {FORMAT:?}",
@@ -440,6 +453,48 @@ impl Source {
                     })
                 })
                 .collect(),
+        }
+    }
+
+    /// The files sample `s` is read from, stacking `t` frames: raptr's sample file; MMVR's
+    /// radar files of the stacked frames and the labelled frame's label files; HIBER's heatmap
+    /// files of both views.
+    pub fn sample_files(&self, s: &SampleRef, t: usize) -> Result<Vec<PathBuf>> {
+        match self {
+            Source::Raptr(d) => Ok(vec![d.sample_path(s.position)]),
+            Source::Mmvr(segments) => segments[s.part].frame_files(s.position, t),
+            Source::Hiber(seqs) => seqs[s.part].sequence.frame_files(s.position, t),
+        }
+    }
+
+    /// SHA-256 of the bytes of sample `s`'s files ([`Source::sample_files`], one after
+    /// another). In raptr's layout it must be the digest `dataset.json` records for the
+    /// sample: a sample that changed since it was written is an error.
+    pub fn sample_sha256(&self, s: &SampleRef, t: usize) -> Result<String> {
+        let digest = crate::digest::files_sha256(&self.sample_files(s, t)?)?;
+        if let Source::Raptr(d) = self {
+            if let Some(recorded) = d.info.sample_sha256.get(s.position) {
+                if *recorded != digest {
+                    return Err(Error::Input(format!(
+                        "{}: its SHA-256 is {digest}, dataset.json records {recorded}: the \
+                         sample is not the one the dataset was written with",
+                        s.name
+                    )));
+                }
+            }
+        }
+        Ok(digest)
+    }
+
+    /// A digest of the whole dataset's content where the dataset records one (raptr's layout:
+    /// the SHA-256 of its recorded sample digests); `None` for MMVR and HIBER, whose content a
+    /// shard knows only for the samples it reads.
+    pub fn content_sha256(&self) -> Option<String> {
+        match self {
+            Source::Raptr(d) if !d.info.sample_sha256.is_empty() => Some(crate::digest::sha256(
+                d.info.sample_sha256.join("\n").as_bytes(),
+            )),
+            _ => None,
         }
     }
 

@@ -79,14 +79,20 @@ impl HeatmapReader {
         let path = path.as_ref();
         let fail = |msg: String| Error::Input(format!("{}: {msg}", path.display()));
         let names = NpzFile::open(path)?.names();
-        let Some((hk, vk)) = VIEW_KEYS
+        let mut pairs = VIEW_KEYS
             .iter()
-            .find(|(h, v)| names.iter().any(|n| n == h) && names.iter().any(|n| n == v))
-        else {
+            .filter(|(h, v)| names.iter().any(|n| n == h) && names.iter().any(|n| n == v));
+        let Some(&(hk, vk)) = pairs.next() else {
             return Err(fail(format!(
                 "no heatmap keys: expected `hor` and `ver`, or `hm_hori` and `hm_vert`; found {names:?}"
             )));
         };
+        if let Some((other_h, other_v)) = pairs.next() {
+            return Err(fail(format!(
+                "holds both `{hk}`/`{vk}` and `{other_h}`/`{other_v}`: which pair to read is \
+                 ambiguous (keep one pair in the file)"
+            )));
+        }
         let hor = ViewStream::open(path, hk, cfg.num_frames, cfg.hor_shape).map_err(&fail)?;
         let ver = ViewStream::open(path, vk, cfg.num_frames, cfg.ver_shape).map_err(&fail)?;
         if hor.samples != ver.samples {
@@ -107,6 +113,11 @@ impl HeatmapReader {
     /// Number of samples in the file.
     pub fn len(&self) -> usize {
         self.samples
+    }
+
+    /// The archive keys the views are read from: `[horizontal, vertical]`.
+    pub fn keys(&self) -> [&str; 2] {
+        [&self.hor.key, &self.ver.key]
     }
 
     /// Whether the file holds no sample (never: opening refuses that).

@@ -14,6 +14,7 @@ pub mod config;
 pub mod coords;
 pub mod data;
 pub mod dataset;
+pub mod digest;
 pub mod error;
 pub mod estimator;
 pub mod eval;

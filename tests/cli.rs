@@ -614,7 +614,10 @@ fn nan_and_inf_never_reach_the_output() {
 fn huge_values_are_an_error_not_nan_in_the_output() {
     let dir = scratch("huge");
     let input = dir.join("huge.npz");
-    let hor = vec![3.0e38f32; 4 * 32 * 48];
+    // Varied (a constant frame is a dropped one, refused before the model runs).
+    let hor: Vec<f32> = (0..4 * 32 * 48)
+        .map(|n| 3.0e38 - 1.0e36 * (n % 7) as f32)
+        .collect();
     let ver = values(4 * 32 * 40, 2);
     write_npz(
         &input,
@@ -1254,4 +1257,250 @@ fn threads_beyond_the_ceiling_are_refused_at_once() {
         ..Default::default()
     };
     assert_eq!(raptr::Model::load_with(&w, &most).unwrap().threads(), 2);
+}
+
+/// The bundled sample with frame 3 of its horizontal view all NaN (or all zero, as a dropped
+/// frame arrives) exited 0 with one pose at score 0.733, where the intact sample gives none.
+#[test]
+fn a_dropped_frame_fails_its_sample() {
+    let dir = scratch("dropped-frame");
+    let bytes = std::fs::read(repo("weights/bundled/sample-mmvr-00383.f32")).unwrap();
+    let floats: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    let (hor, ver) = floats.split_at(256 * 128);
+    let stack = |frame: &[f32]| frame.repeat(4);
+    for (name, dropped) in [("nan", f32::NAN), ("zero", 0.0)] {
+        let mut h = stack(hor);
+        h[3 * 256 * 128..].fill(dropped);
+        let input = dir.join(format!("{name}.npz"));
+        write_npz(
+            &input,
+            &[
+                ("hor", &[1, 4, 256, 128], Data::F32(h)),
+                ("ver", &[1, 4, 256, 128], Data::F32(stack(ver))),
+            ],
+            false,
+        );
+        let o = run(&[input.to_str().unwrap(), "-o", "-"]);
+        assert_eq!(o.status.code(), Some(2), "{name}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("sample 0: frame 3 of the horizontal view has 100.0% values"),
+            "{name}: {}",
+            stderr(&o)
+        );
+        let o = run(&[input.to_str().unwrap(), "-o", "-", "--skip-bad"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(report["samples"][0]["error"]["kind"], "bad_frame");
+        validate_schema(&report);
+    }
+}
+
+/// `raptr-infer same.npz -o same.npz` exited 0 and left JSON where the heatmaps were: an output
+/// that is one of the inputs (the same file, through links too) is refused by every command
+/// that writes, and the input is left as it was.
+#[test]
+fn an_output_that_is_an_input_is_refused() {
+    let dir = scratch("output-is-input");
+    let input = dir.join("same.npz");
+    tiny_input(&input, None);
+    let before = std::fs::read(&input).unwrap();
+    let link = dir.join("link.npz");
+    std::os::unix::fs::symlink(&input, &link).unwrap();
+    let data = dir.join("synth");
+    assert!(run(&["synth", "-n", "1", "-o", data.to_str().unwrap()])
+        .status
+        .success());
+    let sample = data.join("00000.npz");
+    let sample_before = std::fs::read(&sample).unwrap();
+    let (i, l, w) = (
+        input.to_str().unwrap(),
+        link.to_str().unwrap(),
+        tiny_weights(),
+    );
+    let s = sample.to_str().unwrap();
+    let d = data.to_str().unwrap();
+    let radar = dir.join("radar.json");
+    std::fs::copy(repo("weights/radar/iwr1843.json"), &radar).unwrap();
+    let radar_before = std::fs::read(&radar).unwrap();
+    let radar = radar.display().to_string();
+    let cases: Vec<Vec<&str>> = vec![
+        vec![i, "--weights", &w, "-o", i],
+        vec![i, "--weights", &w, "-o", l],
+        vec!["render", i, "--weights", &w, "-o", l],
+        vec!["eval", d, "-o", s],
+        vec!["eval", d, "--save-predictions", s],
+        vec![
+            "heatmaps", "--hor", i, "--ver", i, "--radar", &radar, "-o", &radar,
+        ],
+    ];
+    for args in cases {
+        let o = run(&args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("writing it would destroy it"),
+            "{}",
+            stderr(&o)
+        );
+    }
+    assert_eq!(std::fs::read(&input).unwrap(), before);
+    assert_eq!(std::fs::read(&sample).unwrap(), sample_before);
+    assert_eq!(std::fs::read(&radar).unwrap(), radar_before);
+}
+
+/// `raptr-infer ok.npz text.npz ok.npz --skip-bad -o -` exited 2 with nothing although
+/// --skip-bad promises to skip unreadable inputs, as `eval --skip-bad` does: the unreadable
+/// file gets an entry with its error and the others their poses.
+#[test]
+fn skip_bad_skips_an_unreadable_input() {
+    let dir = scratch("skip-unreadable");
+    let good = dir.join("ok.npz");
+    tiny_input(&good, None);
+    let text = dir.join("text.npz");
+    std::fs::write(&text, "not an archive").unwrap();
+    let (g, t, w) = (
+        good.to_str().unwrap(),
+        text.to_str().unwrap(),
+        tiny_weights(),
+    );
+    let o = run(&[g, t, g, "--weights", &w, "-o", "-"]);
+    assert_eq!(o.status.code(), Some(2), "without --skip-bad the run stops");
+    assert!(o.stdout.is_empty());
+    let o = run(&[
+        g,
+        t,
+        g,
+        "--weights",
+        &w,
+        "-o",
+        "-",
+        "--skip-bad",
+        "--threshold",
+        "0",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    validate_schema(&report);
+    let samples = report["samples"].as_array().unwrap();
+    assert_eq!(samples.len(), 3);
+    assert!(samples[0]["poses"].is_array() && samples[2]["poses"].is_array());
+    assert_eq!(samples[1]["file"], t);
+    assert_eq!(samples[1]["error"]["kind"], "unreadable");
+    assert_eq!(report["summary"]["failed"], 1);
+    assert_eq!(samples[0]["poses"], samples[2]["poses"]);
+}
+
+/// An `.npz` with both `hor`/`ver` and `hm_hori`/`hm_vert` (different data) was read through
+/// `hor`/`ver` without a word, and a CSV had no row for a sample without poses, so that
+/// "processed, nobody found" looked like "not processed".
+#[test]
+fn ambiguous_keys_are_refused_and_every_sample_has_a_csv_row() {
+    let dir = scratch("keys-and-rows");
+    let both = dir.join("both.npz");
+    let (h, v) = (4 * 32 * 48, 4 * 32 * 40);
+    write_npz(
+        &both,
+        &[
+            ("hor", &[4, 32, 48], Data::F32(values(h, 1))),
+            ("ver", &[4, 32, 40], Data::F32(values(v, 2))),
+            ("hm_hori", &[4, 32, 48], Data::F32(values(h, 3))),
+            ("hm_vert", &[4, 32, 40], Data::F32(values(v, 4))),
+        ],
+        false,
+    );
+    let w = tiny_weights();
+    let o = run(&[both.to_str().unwrap(), "--weights", &w, "-o", "-"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("which pair to read is ambiguous"),
+        "{}",
+        stderr(&o)
+    );
+    // The header says which keys were read.
+    let input = dir.join("in.npz");
+    tiny_input(&input, Some(3));
+    let i = input.to_str().unwrap();
+    let o = run(&[i, "--weights", &w, "-o", "-"]);
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        report["inputs"][0]["keys"],
+        serde_json::json!(["hor", "ver"])
+    );
+    validate_schema(&report);
+    // Threshold 1: nobody is found, and each of the 3 samples still has its row.
+    let o = run(&[
+        i,
+        "--weights",
+        &w,
+        "-o",
+        "-",
+        "--format",
+        "csv",
+        "--threshold",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let rows: Vec<Vec<&str>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 3, "{text}");
+    for (n, row) in rows.iter().enumerate() {
+        assert_eq!(row.len(), 20, "{text}");
+        assert_eq!((row[0], row[1]), (i, n.to_string().as_str()));
+        assert!(row[2..].iter().all(|c| c.is_empty()), "{text}");
+    }
+}
+
+/// SIGINT, SIGTERM or SIGHUP during a long run with `-o sig/out.json` left `sig/.tmpXXXX`
+/// behind: the temporary file is removed, nothing is left, the exit is non-zero.
+#[test]
+fn a_signal_leaves_no_partial_output() {
+    let dir = scratch("signals");
+    let input = dir.join("in.npz");
+    tiny_input(&input, Some(8));
+    let w = tiny_weights();
+    for signal in ["INT", "TERM", "HUP"] {
+        let out_dir = dir.join(signal);
+        std::fs::create_dir_all(&out_dir).unwrap();
+        let out = out_dir.join("out.json");
+        // Long enough to be interrupted: the same input many times, one thread.
+        let mut args = vec![input.to_str().unwrap(); 400];
+        args.extend([
+            "--weights",
+            &w,
+            "--threads",
+            "1",
+            "-q",
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        let child = std::process::Command::new(env!("CARGO_BIN_EXE_raptr-infer"))
+            .args(&args)
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Wait for the temporary file to appear (the header is written at once).
+        let started = std::time::Instant::now();
+        while std::fs::read_dir(&out_dir).unwrap().count() == 0 {
+            assert!(
+                started.elapsed().as_secs() < 60,
+                "no temporary file appeared"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        let killed = std::process::Command::new("kill")
+            .args([format!("-{signal}"), child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(killed.success());
+        let o = child.wait_with_output().unwrap();
+        assert!(!o.status.success(), "SIG{signal}: the run must not succeed");
+        let left: Vec<_> = std::fs::read_dir(&out_dir).unwrap().collect();
+        assert!(left.is_empty(), "SIG{signal} left {left:?}: {}", stderr(&o));
+    }
 }

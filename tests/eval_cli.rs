@@ -515,3 +515,137 @@ fn saved_predictions_score_mmvr_again_without_the_model() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// `eval -o -` printed the report and then the table on standard output (`json.load`: "Extra
+/// data"), and `--save-predictions -` mixed JSON lines with the table: when a machine-readable
+/// output goes to standard output, the table goes to standard error.
+#[test]
+fn machine_readable_stdout_holds_nothing_else() {
+    let dir = scratch("stdout-json");
+    let data = synth(&dir, "3");
+    let d = data.to_str().unwrap();
+    let o = run(&["eval", d, "-q", "-o", "-"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON document");
+    assert!(report["report"].is_object());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("MPJPE"));
+    let o = run(&["eval", d, "-q", "--save-predictions", "-"]);
+    assert!(o.status.success());
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.lines().count() > 1);
+    for line in stdout.lines() {
+        serde_json::from_str::<serde_json::Value>(line).expect("every line JSON");
+    }
+    assert!(String::from_utf8_lossy(&o.stderr).contains("MPJPE"));
+    // Without a machine-readable stdout the table stays there.
+    let o = run(&["eval", d, "-q"]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("MPJPE"));
+}
+
+/// A dataset's identity was a hash of its sample names alone, so that every `synth -n N`
+/// output had the same one: seed 4's predictions scored against seed 3's labels (MPJPE 164.5 cm
+/// where 12.4 is right) and shards of the two merged. Now dataset.json records each sample's
+/// SHA-256, the identity covers them, predictions carry the digest of their inputs, and each is
+/// checked.
+#[test]
+fn datasets_of_equal_names_and_other_content_are_told_apart() {
+    let dir = scratch("identity");
+    let (s3, s4) = (synth(&dir, "3"), synth(&dir, "4"));
+    let (d3, d4) = (s3.to_str().unwrap(), s4.to_str().unwrap());
+    let path = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let refused = |args: &[&str], want: &str| {
+        let o = run(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: expected {want:?} in {err}");
+    };
+    // An inference report of seed 4's samples, scored against seed 3's labels.
+    let inputs: Vec<String> = (0..SAMPLES)
+        .map(|i| s4.join(format!("{i:05}.npz")).display().to_string())
+        .collect();
+    let mut args: Vec<&str> = inputs.iter().map(String::as_str).collect();
+    let s4_report = path("s4.json");
+    args.extend(["-q", "-o", &s4_report]);
+    ok(&args);
+    ok(&["eval", d4, "-q", "--predictions", &s4_report]);
+    refused(
+        &["eval", d3, "-q", "--predictions", &s4_report],
+        "predictions of another dataset",
+    );
+    // Saved predictions, whose header names their dataset.
+    let saved = path("s4.jsonl");
+    ok(&["eval", d4, "-q", "--save-predictions", &saved]);
+    ok(&["eval", d4, "-q", "--predictions", &saved]);
+    refused(
+        &["eval", d3, "-q", "--predictions", &saved],
+        "its header names another dataset",
+    );
+    // Shards of the two do not merge.
+    ok(&["eval", d3, "-q", "--shard", "0/2", "-o", &path("a.json")]);
+    ok(&["eval", d4, "-q", "--shard", "1/2", "-o", &path("b.json")]);
+    refused(
+        &["eval-merge", &path("a.json"), &path("b.json")],
+        "another dataset",
+    );
+    // A sample that changed since synth wrote it is refused.
+    std::fs::copy(s4.join("00001.npz"), s3.join("00001.npz")).unwrap();
+    refused(
+        &["eval", d3, "-q"],
+        "is not the one the dataset was written with",
+    );
+}
+
+/// A shard at --threshold 0.1 merged with shards at 0.5 (spurious 40 instead of 8): a report
+/// records the settings that change its numbers, and a merge refuses a mismatch, naming it.
+#[test]
+fn shards_of_other_settings_do_not_merge() {
+    let dir = scratch("settings");
+    let data = synth(&dir, "6");
+    let d = data.to_str().unwrap();
+    let path = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    ok(&[
+        "eval",
+        d,
+        "-q",
+        "--shard",
+        "0/2",
+        "--threshold",
+        "0.1",
+        "-o",
+        &path("a.json"),
+    ]);
+    ok(&["eval", d, "-q", "--shard", "1/2", "-o", &path("b.json")]);
+    let o = run(&["eval-merge", &path("a.json"), &path("b.json")]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--threshold differs: Some(0.5) here, Some(0.1)"),
+        "{err}"
+    );
+    ok(&[
+        "eval",
+        d,
+        "-q",
+        "--shard",
+        "0/2",
+        "--max-people",
+        "1",
+        "-o",
+        &path("c.json"),
+    ]);
+    let o = run(&["eval-merge", &path("c.json"), &path("b.json")]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--max-people differs"));
+    // The kernel path and the batch size change nothing beyond rounding: those merge.
+    ok(&[
+        "eval",
+        d,
+        "-q",
+        "--shard",
+        "0/2",
+        "--batch-size",
+        "1",
+        "-o",
+        &path("d.json"),
+    ]);
+    ok(&["eval-merge", &path("d.json"), &path("b.json")]);
+}

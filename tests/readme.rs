@@ -35,3 +35,24 @@ fn the_front_page_stays_a_front_page() {
         }
     }
 }
+
+/// README dated its figures by the round of work that produced them ("the eighth session"):
+/// the front page and the guide state figures by date, commit, CPU and command.
+#[test]
+fn figures_are_dated_by_date_and_commit_not_by_rounds_of_work() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut pages = vec![root.join("README.md")];
+    for entry in std::fs::read_dir(root.join("docs")).unwrap() {
+        pages.push(entry.unwrap().path());
+    }
+    for page in pages {
+        let text = std::fs::read_to_string(&page).unwrap().to_lowercase();
+        for word in ["session", "round of work"] {
+            assert!(
+                !text.contains(word),
+                "{} speaks of a {word}",
+                page.display()
+            );
+        }
+    }
+}

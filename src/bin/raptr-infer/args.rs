@@ -7,7 +7,6 @@ use raptr::config::ViewPreprocess;
 use raptr::coords::Calibration;
 use raptr::weights::WeightFile;
 use raptr::{bundled, Estimator, InferOptions, KernelPath, LoadOptions, Model, KERNELS_VAR};
-use sha2::{Digest, Sha256};
 
 use crate::Failure;
 
@@ -278,6 +277,10 @@ pub struct InputInfo {
     pub hor_shape: [usize; 3],
     /// `[T, D, H]` of one sample.
     pub ver_shape: [usize; 3],
+    /// The archive keys read: `[horizontal, vertical]` (`hor`, `ver` or `hm_hori`,
+    /// `hm_vert`); empty in reports written before they were recorded.
+    #[serde(default)]
+    pub keys: Vec<String>,
 }
 
 impl InputInfo {
@@ -290,26 +293,14 @@ impl InputInfo {
             samples: reader.len(),
             hor_shape: [cfg.num_frames, cfg.hor_shape[0], cfg.hor_shape[1]],
             ver_shape: [cfg.num_frames, cfg.ver_shape[0], cfg.ver_shape[1]],
+            keys: reader.keys().map(str::to_string).to_vec(),
         })
     }
 }
 
-/// SHA-256 of a file's bytes, read in blocks.
+/// SHA-256 of a file's bytes.
 pub fn file_sha256(path: &Path) -> Result<String, Failure> {
-    use std::io::Read;
-    let io = |source| raptr::Error::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut file = std::fs::File::open(path).map_err(io)?;
-    let mut digest = Sha256::new();
-    let mut block = vec![0u8; 1 << 16];
-    loop {
-        match file.read(&mut block).map_err(io)? {
-            0 => return Ok(hex(&digest.finalize())),
-            n => digest.update(&block[..n]),
-        }
-    }
+    Ok(raptr::digest::file_sha256(path)?)
 }
 
 /// Validated settings of one inference run.
@@ -330,15 +321,6 @@ pub struct Settings {
 /// A bad-usage failure (exit 2) with this message.
 pub fn usage(msg: String) -> Failure {
     Failure::bad_input(anyhow::anyhow!(msg))
-}
-
-fn sha256(bytes: &[u8]) -> String {
-    hex(&Sha256::digest(bytes))
-}
-
-/// Bytes (a digest) as lowercase hexadecimal.
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 #[cfg(feature = "onnx")]
@@ -390,7 +372,7 @@ pub fn load_weights(
         None => {
             let info = WeightsInfo {
                 path: bundled::MODEL_NAME.into(),
-                sha256: sha256(bundled::MODEL),
+                sha256: raptr::digest::sha256(bundled::MODEL),
                 dtypes: vec!["f32".into()],
             };
             Ok((bundled::weights()?, info))
@@ -415,6 +397,19 @@ pub fn bundled_calibration(layout: &str) -> Result<Calibration, Failure> {
 }
 
 impl ModelArgs {
+    /// The files these flags name: weights, their ONNX config, calibration, preprocessing.
+    pub fn files(&self) -> impl Iterator<Item = &Path> {
+        [
+            &self.weights,
+            &self.onnx_config,
+            &self.calib,
+            &self.preprocess,
+        ]
+        .into_iter()
+        .flatten()
+        .map(PathBuf::as_path)
+    }
+
     /// Checks the flags, loads the model (on its own pool of `--threads` workers), calibration
     /// and preprocessing.
     pub fn load(&self) -> Result<(Estimator, InferOptions, WeightsInfo), Failure> {
@@ -477,20 +472,34 @@ impl ModelArgs {
 impl Settings {
     /// Resolves the inference flags.
     pub fn resolve(args: InferArgs) -> Result<Self, Failure> {
+        let output = args
+            .output
+            .expect("clap requires --output without a subcommand");
+        crate::output::refuse_input_as_output(
+            "-o",
+            &output,
+            args.inputs
+                .iter()
+                .map(PathBuf::as_path)
+                .chain(args.model.files()),
+        )?;
         let (estimator, mut options, weights) = args.model.load()?;
         options.initial_poses = args.initial_poses;
         let cfg = estimator.model().config();
-        let input_infos = args
-            .inputs
-            .iter()
-            .map(|p| InputInfo::of(p, cfg))
-            .collect::<Result<_, _>>()?;
+        // With --skip-bad an unreadable input is left out of the header; its entry in the
+        // report says why (as `eval --skip-bad` lists an unreadable sample).
+        let mut input_infos = Vec::new();
+        for path in &args.inputs {
+            match InputInfo::of(path, cfg) {
+                Ok(info) => input_infos.push(info),
+                Err(_) if args.batch.skip_bad => {}
+                Err(e) => return Err(e),
+            }
+        }
         Ok(Self {
             inputs: args.inputs,
             input_infos,
-            output: args
-                .output
-                .expect("clap requires --output without a subcommand"),
+            output,
             format: args.format,
             batch_size: args.batch.batch_size()?,
             options,

@@ -2,10 +2,12 @@
 
 use std::collections::HashMap;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use ndarray::{concatenate, Axis};
+use raptr::config::ViewPreprocess;
 use raptr::dataset::{write_sample, DatasetInfo, SampleRef, Source, FORMAT};
+use raptr::digest::hex;
 use raptr::eval::{EvalReport, Labels, Prediction};
 use raptr::input::Heatmaps;
 use raptr::synth::SceneSpec;
@@ -14,10 +16,10 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::args::{
-    bundled_calibration, hex, load_calibration, load_weights, usage, EvalArgs, MergeArgs,
+    bundled_calibration, file_sha256, load_calibration, load_weights, usage, EvalArgs, MergeArgs,
     SynthArgs, WeightsInfo,
 };
-use crate::output::{report_samples, write_atomic};
+use crate::output::{refuse_input_as_output, report_samples, write_atomic};
 use crate::{progress_bar, Failure};
 
 /// What `eval -o` writes and `eval-merge` reads.
@@ -31,16 +33,82 @@ pub struct EvalOutput {
     pub weights: Option<WeightsInfo>,
     /// The predictions file, with --predictions.
     pub predictions: Option<String>,
+    /// Everything besides the weights and the dataset that changes the numbers: shards merge
+    /// only when it is the same (the kernel path and the batch size are left out: they change
+    /// results by rounding alone, within 1e-5).
+    pub settings: EvalSettings,
     /// The shards covered (`"i/n"`), `["0/1"]` for a whole run.
     pub shards: Vec<String>,
+    /// Per entry of `shards`, the SHA-256 of what that shard read: each sample's key and the
+    /// SHA-256 of its files, one a line.
+    pub content_sha256: Vec<String>,
     /// Samples that failed and were left out (with --skip-bad).
     pub failed: Vec<FailedSample>,
     /// The metrics, as sums and counts.
     pub report: EvalReport,
 }
 
-/// What identifies a dataset wherever it lies: its layout, sample count and a digest of its
-/// sample names (relative to the dataset folder, in the evaluation's order).
+/// The settings of an evaluation that change its numbers. The inference options are those of
+/// the model's run (absent when saved predictions are scored).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalSettings {
+    /// `--threshold`.
+    pub threshold: Option<f32>,
+    /// `--max-people`.
+    pub max_people: Option<usize>,
+    /// `--max-non-finite`.
+    pub max_non_finite: Option<f64>,
+    /// The calibration the labels and poses were placed with.
+    pub calibration: Calibration,
+    /// `--preprocess`, which replaces the model's (per recording day) preprocessing.
+    pub preprocess: Option<ViewPreprocess>,
+    /// SHA-256 of the `--split` file, when one kept part of the dataset.
+    pub split_sha256: Option<String>,
+}
+
+impl EvalSettings {
+    /// The first setting in which `other` differs, named with both values.
+    fn difference(&self, other: &Self) -> Option<String> {
+        let show = |v: &dyn std::fmt::Debug| format!("{v:?}");
+        let fields = [
+            ("--threshold", show(&self.threshold), show(&other.threshold)),
+            (
+                "--max-people",
+                show(&self.max_people),
+                show(&other.max_people),
+            ),
+            (
+                "--max-non-finite",
+                show(&self.max_non_finite),
+                show(&other.max_non_finite),
+            ),
+            (
+                "the calibration",
+                show(&self.calibration),
+                show(&other.calibration),
+            ),
+            (
+                "--preprocess",
+                show(&self.preprocess),
+                show(&other.preprocess),
+            ),
+            (
+                "the --split file (SHA-256)",
+                show(&self.split_sha256),
+                show(&other.split_sha256),
+            ),
+        ];
+        fields
+            .into_iter()
+            .find(|(_, a, b)| a != b)
+            .map(|(name, a, b)| format!("{name} differs: {b} here, {a} in the first report"))
+    }
+}
+
+/// What identifies a dataset wherever it lies: its layout, sample count, a digest of its
+/// sample names (relative to the dataset folder, in the evaluation's order) and, where the
+/// dataset records its samples' digests (raptr's layout), a digest of its content.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct DatasetIdentity {
     /// `raptr`, `mmvr` or `hiber`.
@@ -49,6 +117,10 @@ pub struct DatasetIdentity {
     pub samples: usize,
     /// SHA-256 of the sample names, one a line.
     pub sha256: String,
+    /// SHA-256 of the sample digests `dataset.json` records, one a line (raptr's layout; `None`
+    /// for MMVR and HIBER, whose shards record the digest of what they read instead).
+    #[serde(default)]
+    pub content_sha256: Option<String>,
 }
 
 impl DatasetIdentity {
@@ -64,6 +136,7 @@ impl DatasetIdentity {
             layout: source.layout().into(),
             samples: samples.len(),
             sha256: hex(&digest.finalize()),
+            content_sha256: source.content_sha256(),
         }
     }
 }
@@ -117,6 +190,7 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
     let [d, w] = cfg.hor_shape;
     let h = cfg.ver_shape[1];
     let (t, k) = (cfg.num_frames, cfg.num_joints);
+    let mut sample_sha256 = Vec::with_capacity(args.count);
     for i in 0..args.count {
         let scene = spec.render(args.seed, i as u64, &calib);
         let joints: Vec<Vec<[f64; 3]>> = scene.joints.iter().map(|p| p.to_vec()).collect();
@@ -154,6 +228,7 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
             },
             k,
         )?;
+        sample_sha256.push(raptr::digest::file_sha256(&path)?);
     }
     let info = DatasetInfo {
         format: FORMAT.into(),
@@ -163,6 +238,7 @@ pub fn synth(args: SynthArgs) -> Result<(), Failure> {
         ver_shape: cfg.ver_shape,
         joint_names: cfg.joint_names.clone(),
         calibration: calib,
+        sample_sha256,
     };
     write_atomic(&args.output.join("dataset.json"), |out| {
         Ok(serde_json::to_writer_pretty(out, &info)?)
@@ -207,6 +283,11 @@ type SavedOutcome = Result<Vec<Prediction>, SampleError>;
 struct SavedPredictions {
     config: Option<raptr::Config>,
     by_key: HashMap<String, SavedOutcome>,
+    /// The SHA-256 of the input each prediction was made from, where the file says: a saved
+    /// line's `sha256`, or the report header's entry for the sample's file.
+    input_sha256: HashMap<String, String>,
+    /// The dataset the header names (`eval --save-predictions` writes it).
+    dataset: Option<DatasetIdentity>,
 }
 
 /// How saved predictions name a dataset sample: in raptr's layout its number (`NNNNN`, from
@@ -243,13 +324,34 @@ fn read_predictions(path: &Path, source: &Source, dir: &Path) -> Result<SavedPre
         ),
         None => None,
     };
+    let dataset = match header.get("dataset") {
+        Some(d) => Some(
+            serde_json::from_value::<DatasetIdentity>(d.clone())
+                .map_err(|e| fail(format!("its header's dataset: {e}")))?,
+        ),
+        None => None,
+    };
+    // An inference report's header lists each input file with its SHA-256.
+    let mut file_sha256 = HashMap::new();
+    for input in header["inputs"].as_array().into_iter().flatten() {
+        if let (Some(file), Some(sha)) = (input["file"].as_str(), input["sha256"].as_str()) {
+            file_sha256.insert(file.to_string(), sha.to_string());
+        }
+    }
     let mut out = HashMap::new();
+    let mut input_sha256 = HashMap::new();
     for s in &samples {
         let file = s["file"]
             .as_str()
             .ok_or_else(|| fail("a sample without `file`".into()))?;
         let index = sample_key(source, dir, file)
             .ok_or_else(|| fail(format!("{file}: not a dataset sample name (NNNNN.npz)")))?;
+        if let Some(sha) = s["sha256"]
+            .as_str()
+            .or(file_sha256.get(file).map(String::as_str))
+        {
+            input_sha256.insert(index.clone(), sha.to_string());
+        }
         if let Some(error) = s.get("error") {
             let error: SampleError = serde_json::from_value(error.clone())
                 .map_err(|e| fail(format!("{file}: a malformed `error`: {e}")))?;
@@ -292,12 +394,45 @@ fn read_predictions(path: &Path, source: &Source, dir: &Path) -> Result<SavedPre
     Ok(SavedPredictions {
         config,
         by_key: out,
+        input_sha256,
+        dataset,
     })
 }
 
 /// `eval`: batched inference (or saved predictions) over a dataset shard, then the metrics.
 pub fn eval(args: EvalArgs) -> Result<(), Failure> {
     let batch_size = args.batch.batch_size()?;
+    let inputs = [&args.predictions, &args.split];
+    for (flag, output) in [
+        ("-o", &args.output),
+        ("--save-predictions", &args.save_predictions),
+    ] {
+        let Some(output) = output else { continue };
+        refuse_input_as_output(
+            flag,
+            output,
+            inputs
+                .into_iter()
+                .flatten()
+                .map(PathBuf::as_path)
+                .chain(args.model.files()),
+        )?;
+        // The dataset's files are inputs too: its maps and labels (.npz, .npy), dataset.json.
+        let real = |p: &Path| p.canonicalize().ok();
+        if let (Some(out), Some(dataset)) = (real(output), real(&args.dataset)) {
+            let read = out.file_name().is_some_and(|n| n == "dataset.json")
+                || out.extension().is_some_and(|e| {
+                    e.eq_ignore_ascii_case("npz") || e.eq_ignore_ascii_case("npy")
+                });
+            if read && out.starts_with(&dataset) {
+                return Err(usage(format!(
+                    "{flag} {} is a file of the dataset {}: writing it would destroy it",
+                    output.display(),
+                    args.dataset.display()
+                )));
+            }
+        }
+    }
     let source = Source::open(&args.dataset, args.split.as_deref())?;
     let (shard, shards) = args
         .shard
@@ -380,21 +515,55 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
             (None, None) => unreachable!("a config for MMVR and HIBER predictions"),
         },
     };
+    if let Some(named) = predictions.as_ref().and_then(|p| p.dataset.as_ref()) {
+        if *named != identity {
+            return Err(usage(format!(
+                "--predictions {}: its header names another dataset ({} samples of {} layout, \
+                 names digest {}, content digest {}; this one has {} of {}, {}, {})",
+                args.predictions
+                    .as_deref()
+                    .unwrap_or(Path::new(""))
+                    .display(),
+                named.samples,
+                named.layout,
+                &named.sha256[..12],
+                named.content_sha256.as_deref().unwrap_or("none"),
+                identity.samples,
+                identity.layout,
+                &identity.sha256[..12],
+                identity.content_sha256.as_deref().unwrap_or("none"),
+            )));
+        }
+    }
+    // Frames a sample stacks, which sets the files it reads.
+    let frames = match (&weights, &saved_config, &source) {
+        (Some((estimator, _, _)), _, _) => estimator.model().config().num_frames,
+        (None, Some(cfg), _) => cfg.num_frames,
+        (None, None, Source::Raptr(d)) => d.info.num_frames,
+        (None, None, _) => unreachable!("a config for MMVR and HIBER predictions"),
+    };
+    // The digest of what this shard read: each sample's key and SHA-256, one a line.
+    let mut content = Sha256::new();
     let mut report = EvalReport::new(joint_names);
     let progress = progress_bar(samples.len(), args.model.quiet, "samples");
-    // With --save-predictions, each sample's entry: its key, and its poses or error.
+    // With --save-predictions, each sample's entry: its key, the SHA-256 of its input (when it
+    // could be read), and its poses or error.
     let save = |sink: &mut Option<&mut dyn Write>,
                 name: &str,
+                sha256: Option<&str>,
                 outcome: std::result::Result<&[raptr::Pose], &SampleError>|
      -> Result<(), Failure> {
         let Some(out) = sink.as_mut() else {
             return Ok(());
         };
         let file = sample_key(&source, &args.dataset, name).unwrap_or_else(|| name.into());
-        let entry = match outcome {
+        let mut entry = match outcome {
             Ok(poses) => serde_json::json!({"file": file, "index": 0, "poses": poses}),
             Err(e) => serde_json::json!({"file": file, "index": 0, "error": e}),
         };
+        if let Some(sha256) = sha256 {
+            entry["sha256"] = sha256.into();
+        }
         writeln!(out, "{entry}").map_err(|e| {
             let shown = match args.save_predictions.as_deref() {
                 Some(p) if p != Path::new("-") => p.display().to_string(),
@@ -409,6 +578,7 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                 (_, Some(saved)) => {
                     for s in chunk {
                         let key = sample_key(&source, &args.dataset, &s.name).unwrap_or_default();
+                        let predicted_from = saved.input_sha256.get(&key);
                         let saved = saved.by_key.get(&key).ok_or_else(|| {
                             usage(format!("--predictions has no entry for {} ({key})", s.name))
                         })?;
@@ -417,26 +587,52 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                             (_, Some(cfg)) => source.load(s, cfg, &calib).map(|(_, labels)| labels),
                             (_, None) => unreachable!("a config for MMVR and HIBER predictions"),
                         };
-                        match (labels, saved) {
-                            (Ok(labels), Ok(preds)) => {
+                        // Its files' digest once they are known to be there.
+                        let read = labels.and_then(|l| Ok((l, source.sample_sha256(s, frames)?)));
+                        let (labels, sha256) = match read {
+                            Ok(read) => read,
+                            Err(e) => {
+                                skip_or_fail(&s.name, unreadable(e))?;
+                                continue;
+                            }
+                        };
+                        if predicted_from.is_some_and(|p| *p != sha256) {
+                            return Err(usage(format!(
+                                "--predictions: {} was predicted from an input of SHA-256 {}, \
+                                 the dataset's sample has {sha256}: predictions of another \
+                                 dataset",
+                                s.name,
+                                predicted_from.expect("some")
+                            )));
+                        }
+                        content.update(format!("{key}\t{sha256}\n"));
+                        match saved {
+                            Ok(preds) => {
                                 report.add_frame(preds, &labels);
                                 report.add_calibration_check(&labels, &calib);
                             }
-                            (Err(e), _) => skip_or_fail(&s.name, unreadable(e))?,
-                            (_, Err(e)) => skip_or_fail(&s.name, e.clone())?,
+                            Err(e) => skip_or_fail(&s.name, e.clone())?,
                         }
                     }
                 }
                 (Some((estimator, options, _)), None) => {
                     let cfg = estimator.model().config();
                     // Samples of one recording day share a forward pass (they share the preprocessing).
-                    let mut loaded: Vec<(Option<u32>, Heatmaps, Labels, &str)> = Vec::new();
+                    let mut loaded: Vec<(Option<u32>, Heatmaps, Labels, &str, String)> = Vec::new();
                     for s in chunk {
-                        match source.load(s, cfg, &calib) {
-                            Ok((maps, labels)) => loaded.push((s.day, maps, labels, &s.name)),
+                        // Its files' digest once they are known to be there.
+                        let read = source.load(s, cfg, &calib).and_then(|(maps, labels)| {
+                            Ok((maps, labels, source.sample_sha256(s, frames)?))
+                        });
+                        match read {
+                            Ok((maps, labels, sha256)) => {
+                                let key = sample_key(&source, &args.dataset, &s.name);
+                                content.update(format!("{}\t{sha256}\n", key.unwrap_or_default()));
+                                loaded.push((s.day, maps, labels, &s.name, sha256))
+                            }
                             Err(e) => {
                                 let error = unreadable(e);
-                                save(&mut sink, &s.name, Err(&error))?;
+                                save(&mut sink, &s.name, None, Err(&error))?;
                                 skip_or_fail(&s.name, error)?
                             }
                         }
@@ -462,16 +658,16 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                             None => cfg.preprocess_for_day(day)?,
                         };
                         let outcomes = estimator.infer_with(&hor, &ver, preprocess, options)?;
-                        for ((_, _, labels, name), outcome) in group.iter().zip(outcomes) {
+                        for ((_, _, labels, name, sha256), outcome) in group.iter().zip(outcomes) {
                             let poses = match outcome {
                                 Ok(poses) => poses,
                                 Err(e) => {
-                                    save(&mut sink, name, Err(&e))?;
+                                    save(&mut sink, name, Some(sha256), Err(&e))?;
                                     skip_or_fail(name, e)?;
                                     continue;
                                 }
                             };
-                            save(&mut sink, name, Ok(&poses))?;
+                            save(&mut sink, name, Some(sha256), Ok(&poses))?;
                             let preds: Vec<Prediction> = poses
                                 .into_iter()
                                 .map(|p| Prediction {
@@ -515,17 +711,33 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
         _ => run(None)?,
     }
     progress.finish_and_clear();
+    let model_options = weights.as_ref().map(|w| w.1.clone());
+    let model_options = model_options.as_ref();
+    let preprocess_override = match (&weights, &args.model.preprocess) {
+        (Some((estimator, _, _)), Some(_)) => Some(estimator.preprocess().clone()),
+        _ => None,
+    };
     let out = EvalOutput {
         dataset: args.dataset.display().to_string(),
         identity,
         weights: weights.map(|w| w.2),
         predictions: args.predictions.map(|p| p.display().to_string()),
+        settings: EvalSettings {
+            threshold: model_options.map(|o| o.threshold),
+            max_people: model_options.and_then(|o| o.max_people),
+            max_non_finite: model_options.map(|o| o.max_non_finite),
+            calibration: calib,
+            preprocess: preprocess_override,
+            split_sha256: args.split.as_deref().map(file_sha256).transpose()?,
+        },
         shards: vec![format!("{shard}/{shards}")],
+        content_sha256: vec![hex(&content.finalize())],
         failed,
         report,
     };
     // The table and the report first: plots that cannot be drawn never lose them.
-    finish(&out, args.output.as_deref())?;
+    let predictions_to_stdout = args.save_predictions.as_deref() == Some(Path::new("-"));
+    finish(&out, args.output.as_deref(), predictions_to_stdout)?;
     #[cfg(feature = "render")]
     if let Some(dir) = &args.plots {
         write_plots(&out.report, dir)?;
@@ -550,14 +762,18 @@ fn write_plots(report: &EvalReport, dir: &Path) -> Result<(), Failure> {
     Ok(())
 }
 
-/// Prints the table and writes the JSON report when asked.
-fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
+/// Prints the table and writes the JSON report when asked. The table goes to standard output,
+/// or to standard error when `stdout_taken` (a machine-readable output is there: `-o -`,
+/// `--save-predictions -`), so that what a program reads stays one document.
+fn finish(out: &EvalOutput, path: Option<&Path>, stdout_taken: bool) -> Result<(), Failure> {
     if let Some(path) = path {
         write_atomic(path, |w| Ok(serde_json::to_writer_pretty(w, out)?))
             .map_err(Failure::bad_input)?;
     }
     let (covered, of) = shard_coverage(&out.shards).map_err(usage)?;
-    write_atomic(Path::new("-"), |w| {
+    let stdout = Path::new("-");
+    let to_stderr = stdout_taken || path == Some(stdout);
+    let print = |w: &mut dyn Write| -> anyhow::Result<()> {
         if covered < of {
             writeln!(w, "**partial: {covered} of {of} shards**\n")?;
         }
@@ -570,8 +786,12 @@ fn finish(out: &EvalOutput, path: Option<&Path>) -> Result<(), Failure> {
             )?;
         }
         Ok(())
-    })
-    .map_err(Failure::bad_input)
+    };
+    if to_stderr {
+        print(&mut std::io::stderr().lock()).map_err(Failure::bad_input)
+    } else {
+        write_atomic(stdout, print).map_err(Failure::bad_input)
+    }
 }
 
 /// How many shards the list covers, and of how many; an error for mixed shard counts.
@@ -593,6 +813,9 @@ fn shard_coverage(shards: &[String]) -> Result<(usize, usize), String> {
 
 /// `eval-merge`: sums the shard reports.
 pub fn merge(args: MergeArgs) -> Result<(), Failure> {
+    if let Some(output) = &args.output {
+        refuse_input_as_output("-o", output, args.reports.iter().map(PathBuf::as_path))?;
+    }
     let mut merged: Option<EvalOutput> = None;
     for path in &args.reports {
         let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
@@ -623,6 +846,12 @@ pub fn merge(args: MergeArgs) -> Result<(), Failure> {
                         path.display()
                     )));
                 }
+                if let Some(difference) = m.settings.difference(&part.settings) {
+                    return Err(usage(format!(
+                        "{}: run with other settings: {difference}",
+                        path.display()
+                    )));
+                }
                 if let Some(dup) = part.shards.iter().find(|s| m.shards.contains(s)) {
                     return Err(usage(format!(
                         "{}: shard {dup} is already merged",
@@ -633,6 +862,7 @@ pub fn merge(args: MergeArgs) -> Result<(), Failure> {
                     .merge(&part.report)
                     .map_err(|e| usage(format!("{}: {e}", path.display())))?;
                 m.shards.extend(part.shards);
+                m.content_sha256.extend(part.content_sha256);
                 m.failed.extend(part.failed);
                 shard_coverage(&m.shards).map_err(|e| usage(format!("{}: {e}", path.display())))?;
             }
@@ -646,5 +876,5 @@ pub fn merge(args: MergeArgs) -> Result<(), Failure> {
             merged.shards.join(", ")
         )));
     }
-    finish(&merged, args.output.as_deref())
+    finish(&merged, args.output.as_deref(), false)
 }

@@ -19,6 +19,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use args::{Cli, Command, Settings};
 use output::ReportWriter;
 use raptr::input::HeatmapReader;
+use raptr::{SampleError, SampleErrorKind};
 
 /// Exit code for bad usage or bad input (clap uses it for usage errors too).
 const EXIT_BAD_INPUT: u8 = 2;
@@ -56,7 +57,10 @@ impl From<raptr::Error> for Failure {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli) {
+    let outcome = output::remove_temporary_files_on_signals()
+        .map_err(Failure::bad_input)
+        .and_then(|()| run(cli));
+    match outcome {
         Ok(()) => ExitCode::SUCCESS,
         // The reader of standard output went away (`| head`): a quiet end, whichever
         // subcommand wrote.
@@ -140,16 +144,30 @@ fn infer(settings: Settings) -> Result<(), Failure> {
 }
 
 /// Runs every input file batch by batch (memory follows the batch, not the file) and writes
-/// each sample's poses as they come. A failed sample stops the run, or with --skip-bad is
-/// written with its error.
+/// each sample's poses as they come. A failed sample, or a file that cannot be read (from the
+/// sample where reading stopped), stops the run, or with --skip-bad is written with its error.
 fn infer_into(settings: &Settings, report: &mut ReportWriter) -> anyhow::Result<()> {
     let estimator = &settings.estimator;
     let progress = progress_bar(settings.inputs.len(), settings.quiet, "files");
     for path in &settings.inputs {
-        let mut reader = HeatmapReader::open(path, estimator.model().config())?;
+        let file = path.display().to_string();
         let mut index = 0;
-        while let Some(batch) = reader.next_batch(settings.batch_size)? {
-            let file = path.display().to_string();
+        let mut reader = match HeatmapReader::open(path, estimator.model().config()) {
+            Ok(reader) => Some(reader),
+            Err(e) => {
+                unreadable(settings, report, &file, index, e)?;
+                None
+            }
+        };
+        while let Some(r) = reader.as_mut() {
+            let batch = match r.next_batch(settings.batch_size) {
+                Ok(Some(batch)) => batch,
+                Ok(None) => break,
+                Err(e) => {
+                    unreadable(settings, report, &file, index, e)?;
+                    break;
+                }
+            };
             for outcome in estimator.infer(&batch.hor, &batch.ver, &settings.options)? {
                 if let Err(e) = &outcome {
                     anyhow::ensure!(settings.skip_bad, "{file} sample {index}: {e}");
@@ -162,4 +180,20 @@ fn infer_into(settings: &Settings, report: &mut ReportWriter) -> anyhow::Result<
     }
     progress.finish_and_clear();
     Ok(())
+}
+
+/// A file that cannot be read from sample `index` on: the run's error, or with --skip-bad an
+/// entry with an `unreadable` error (the rule `eval --skip-bad` follows for a dataset sample).
+fn unreadable(
+    settings: &Settings,
+    report: &mut ReportWriter,
+    file: &str,
+    index: usize,
+    error: raptr::Error,
+) -> anyhow::Result<()> {
+    if !settings.skip_bad {
+        return Err(error.into());
+    }
+    let error = SampleError::new(SampleErrorKind::Unreadable, error.to_string());
+    report.sample(file, index, &Err(error))
 }

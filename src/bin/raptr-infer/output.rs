@@ -155,7 +155,8 @@ impl<'a> ReportWriter<'a> {
 }
 
 /// A sample's CSV rows: one a joint of every pose (its refined joints, then its initial ones
-/// when asked for), or one row with the error.
+/// when asked for), one row with the error, or one row with empty pose columns for a sample
+/// without poses.
 fn write_csv_rows(out: &mut dyn Write, entry: &SampleEntry) -> std::io::Result<()> {
     let sample = format!("{},{}", csv_field(entry.file), entry.index);
     if let Some(e) = entry.error {
@@ -163,6 +164,10 @@ fn write_csv_rows(out: &mut dyn Write, entry: &SampleEntry) -> std::io::Result<(
         let kind = kind.as_str().unwrap_or_default();
         let empty = ",".repeat(16);
         return writeln!(out, "{sample}{empty},{kind},{}", csv_field(&e.message));
+    }
+    if entry.poses.is_none_or(<[Pose]>::is_empty) {
+        // Processed, nobody found: one row, so that it does not read as not processed.
+        return writeln!(out, "{sample}{},,", ",".repeat(16));
     }
     for (p, pose) in entry.poses.unwrap_or_default().iter().enumerate() {
         let stages = [
@@ -246,6 +251,45 @@ pub fn write_atomic(
     })
 }
 
+/// Refuses an output that is one of the run's inputs (the same file, through links too), which
+/// writing would destroy: `raptr-infer same.npz -o same.npz` left JSON where the heatmaps were.
+/// `flag` names the output in the message; `-` (standard output) and new files pass.
+pub fn refuse_input_as_output<'a>(
+    flag: &str,
+    output: &Path,
+    inputs: impl IntoIterator<Item = &'a Path>,
+) -> Result<(), crate::Failure> {
+    if output == Path::new("-") {
+        return Ok(());
+    }
+    let Ok(out) = std::fs::metadata(output) else {
+        return Ok(());
+    };
+    for input in inputs {
+        if std::fs::metadata(input).is_ok_and(|i| same_file(&i, &out)) {
+            return Err(crate::args::usage(format!(
+                "{flag} {} is the input {}: writing it would destroy it",
+                output.display(),
+                input.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Whether two files' metadata are of one file.
+#[cfg(unix)]
+fn same_file(a: &std::fs::Metadata, b: &std::fs::Metadata) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    a.dev() == b.dev() && a.ino() == b.ino()
+}
+
+/// Whether two files' metadata are of one file (without inode numbers: same size and time).
+#[cfg(not(unix))]
+fn same_file(a: &std::fs::Metadata, b: &std::fs::Metadata) -> bool {
+    a.len() == b.len() && a.modified().ok() == b.modified().ok()
+}
+
 /// Writes a file that must be a regular one (a seekable format such as `.npz`): through a
 /// temporary file beside `path`'s final target, renamed into place only when complete.
 #[cfg(feature = "radar")]
@@ -274,6 +318,7 @@ fn replace_file(
     };
     let mut tmp = tempfile::NamedTempFile::new_in(dir)
         .with_context(|| format!("cannot write into {}", dir.display()))?;
+    let _pending = Pending::register(tmp.path());
     render(tmp.as_file_mut()).map_err(|e| name_output(e, path.display().to_string()))?;
     #[cfg(unix)]
     {
@@ -285,6 +330,48 @@ fn replace_file(
     tmp.persist(target)
         .with_context(|| format!("cannot create {}", path.display()))?;
     Ok(())
+}
+
+/// The temporary files being written, which a signal that ends the run removes.
+static PENDING: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// A temporary file in [`PENDING`] while it lives.
+struct Pending(PathBuf);
+
+impl Pending {
+    fn register(path: &Path) -> Self {
+        if let Ok(mut pending) = PENDING.lock() {
+            pending.push(path.to_path_buf());
+        }
+        Pending(path.to_path_buf())
+    }
+}
+
+impl Drop for Pending {
+    fn drop(&mut self) {
+        if let Ok(mut pending) = PENDING.lock() {
+            pending.retain(|p| p != &self.0);
+        }
+    }
+}
+
+/// On SIGINT, SIGTERM or SIGHUP: removes every temporary output file, then exits with 130, so
+/// that an interrupted run leaves nothing behind (a SIGKILL, which no process can catch, leaves
+/// the hidden `.tmpXXXXXX` file beside the output).
+pub fn remove_temporary_files_on_signals() -> anyhow::Result<()> {
+    ctrlc::set_handler(|| {
+        if let Ok(pending) = PENDING.lock() {
+            for path in pending.iter() {
+                let _ = std::fs::remove_file(path);
+            }
+        }
+        let _ = writeln!(
+            std::io::stderr(),
+            "raptr-infer: interrupted; its unfinished output files are removed"
+        );
+        std::process::exit(130);
+    })
+    .context("installing the signal handler")
 }
 
 /// Where an output path's bytes go.

@@ -15,7 +15,7 @@ use raptr::radar::{
 use raptr::synth::{bone_middles, Rng, SceneSpec};
 
 use crate::args::{load_calibration, load_weights, usage};
-use crate::output::{write_atomic, write_regular};
+use crate::output::{refuse_input_as_output, write_atomic, write_regular};
 use crate::Failure;
 
 /// How a capture file stores its frames.
@@ -170,6 +170,22 @@ fn capture_heatmaps(
 /// `heatmaps`: both captures through the chain, stacked T frames a sample by the readers'
 /// rule (the first frames padded with the current one).
 pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
+    let inputs = [
+        Some(&args.hor),
+        Some(&args.ver),
+        Some(&args.radar),
+        args.ver_radar.as_ref(),
+    ];
+    let named = [args.weights.as_ref(), args.calib.as_ref()];
+    refuse_input_as_output(
+        "-o",
+        &args.output,
+        inputs
+            .into_iter()
+            .chain(named)
+            .flatten()
+            .map(PathBuf::as_path),
+    )?;
     let [hor_radar, ver_radar] = descriptions(&args.radar, args.ver_radar.as_deref())?;
     let (weights, _) = load_weights(args.weights.as_deref(), None)?;
     let cfg = weights.config;
@@ -263,6 +279,18 @@ fn person(seed: u64) -> Result<Vec<Reflector>, Failure> {
 
 /// `simulate-raw`: writes both radars' captures frame by frame.
 pub fn simulate_raw(args: SimulateRawArgs) -> Result<(), Failure> {
+    let inputs = [
+        Some(&args.radar),
+        args.ver_radar.as_ref(),
+        args.targets.as_ref(),
+    ];
+    for (flag, output) in [("--hor", &args.hor), ("--ver", &args.ver)] {
+        refuse_input_as_output(
+            flag,
+            output,
+            inputs.into_iter().flatten().map(PathBuf::as_path),
+        )?;
+    }
     let radars = descriptions(&args.radar, args.ver_radar.as_deref())?;
     let reflectors = match (&args.targets, args.person) {
         (Some(path), _) => {

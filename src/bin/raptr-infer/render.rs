@@ -12,7 +12,7 @@ use raptr::{Config, SampleError};
 use serde::Deserialize;
 
 use crate::args::{file_sha256, load_calibration, load_weights, usage, InputInfo};
-use crate::output::{report_samples, write_atomic};
+use crate::output::{refuse_input_as_output, report_samples, write_atomic};
 use crate::Failure;
 
 /// `render`: the figure of one sample.
@@ -106,6 +106,17 @@ fn read_report(path: &Path) -> Result<(Head, Vec<Entry>), Failure> {
 }
 
 pub fn render(args: RenderArgs) -> Result<(), Failure> {
+    let inputs = [Some(&args.input), args.poses.as_ref(), args.labels.as_ref()];
+    let named = [args.weights.as_ref(), args.calib.as_ref()];
+    refuse_input_as_output(
+        "-o",
+        &args.output,
+        inputs
+            .into_iter()
+            .chain(named)
+            .flatten()
+            .map(PathBuf::as_path),
+    )?;
     let ext = args
         .output
         .extension()
