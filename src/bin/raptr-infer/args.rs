@@ -398,16 +398,14 @@ pub fn bundled_calibration(layout: &str) -> Result<Calibration, Failure> {
 
 impl ModelArgs {
     /// The files these flags name: weights, their ONNX config, calibration, preprocessing.
-    pub fn files(&self) -> impl Iterator<Item = &Path> {
+    pub fn files(&self) -> [Option<&Path>; 4] {
         [
             &self.weights,
             &self.onnx_config,
             &self.calib,
             &self.preprocess,
         ]
-        .into_iter()
-        .flatten()
-        .map(PathBuf::as_path)
+        .map(|p| p.as_deref())
     }
 
     /// Checks the flags, loads the model (on its own pool of `--threads` workers), calibration
@@ -475,14 +473,9 @@ impl Settings {
         let output = args
             .output
             .expect("clap requires --output without a subcommand");
-        crate::output::refuse_input_as_output(
-            "-o",
-            &output,
-            args.inputs
-                .iter()
-                .map(PathBuf::as_path)
-                .chain(args.model.files()),
-        )?;
+        let inputs: Vec<Option<&Path>> = args.inputs.iter().map(|p| Some(p.as_path())).collect();
+        let named = args.model.files();
+        crate::output::refuse_input_as_output("-o", &output, &[&inputs[..], &named[..]].concat())?;
         let (estimator, mut options, weights) = args.model.load()?;
         options.initial_poses = args.initial_poses;
         let cfg = estimator.model().config();

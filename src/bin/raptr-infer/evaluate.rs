@@ -2,7 +2,7 @@
 
 use std::collections::HashMap;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use ndarray::{concatenate, Axis};
 use raptr::config::ViewPreprocess;
@@ -402,21 +402,14 @@ fn read_predictions(path: &Path, source: &Source, dir: &Path) -> Result<SavedPre
 /// `eval`: batched inference (or saved predictions) over a dataset shard, then the metrics.
 pub fn eval(args: EvalArgs) -> Result<(), Failure> {
     let batch_size = args.batch.batch_size()?;
-    let inputs = [&args.predictions, &args.split];
+    let inputs = [args.predictions.as_deref(), args.split.as_deref()];
+    let inputs = [&inputs[..], &args.model.files()[..]].concat();
     for (flag, output) in [
         ("-o", &args.output),
         ("--save-predictions", &args.save_predictions),
     ] {
         let Some(output) = output else { continue };
-        refuse_input_as_output(
-            flag,
-            output,
-            inputs
-                .into_iter()
-                .flatten()
-                .map(PathBuf::as_path)
-                .chain(args.model.files()),
-        )?;
+        refuse_input_as_output(flag, output, &inputs)?;
         // The dataset's files are inputs too: its maps and labels (.npz, .npy), dataset.json.
         let real = |p: &Path| p.canonicalize().ok();
         if let (Some(out), Some(dataset)) = (real(output), real(&args.dataset)) {
@@ -814,7 +807,8 @@ fn shard_coverage(shards: &[String]) -> Result<(usize, usize), String> {
 /// `eval-merge`: sums the shard reports.
 pub fn merge(args: MergeArgs) -> Result<(), Failure> {
     if let Some(output) = &args.output {
-        refuse_input_as_output("-o", output, args.reports.iter().map(PathBuf::as_path))?;
+        let reports: Vec<Option<&Path>> = args.reports.iter().map(|p| Some(p.as_path())).collect();
+        refuse_input_as_output("-o", output, &reports)?;
     }
     let mut merged: Option<EvalOutput> = None;
     for path in &args.reports {

@@ -254,10 +254,11 @@ pub fn write_atomic(
 /// Refuses an output that is one of the run's inputs (the same file, through links too), which
 /// writing would destroy: `raptr-infer same.npz -o same.npz` left JSON where the heatmaps were.
 /// `flag` names the output in the message; `-` (standard output) and new files pass.
-pub fn refuse_input_as_output<'a>(
+/// The inputs that are `None` (an optional flag left out) are skipped.
+pub fn refuse_input_as_output(
     flag: &str,
     output: &Path,
-    inputs: impl IntoIterator<Item = &'a Path>,
+    inputs: &[Option<&Path>],
 ) -> Result<(), crate::Failure> {
     if output == Path::new("-") {
         return Ok(());
@@ -265,7 +266,7 @@ pub fn refuse_input_as_output<'a>(
     let Ok(out) = std::fs::metadata(output) else {
         return Ok(());
     };
-    for input in inputs {
+    for input in inputs.iter().flatten() {
         if std::fs::metadata(input).is_ok_and(|i| same_file(&i, &out)) {
             return Err(crate::args::usage(format!(
                 "{flag} {} is the input {}: writing it would destroy it",

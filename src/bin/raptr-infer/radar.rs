@@ -170,22 +170,9 @@ fn capture_heatmaps(
 /// `heatmaps`: both captures through the chain, stacked T frames a sample by the readers'
 /// rule (the first frames padded with the current one).
 pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
-    let inputs = [
-        Some(&args.hor),
-        Some(&args.ver),
-        Some(&args.radar),
-        args.ver_radar.as_ref(),
-    ];
-    let named = [args.weights.as_ref(), args.calib.as_ref()];
-    refuse_input_as_output(
-        "-o",
-        &args.output,
-        inputs
-            .into_iter()
-            .chain(named)
-            .flatten()
-            .map(PathBuf::as_path),
-    )?;
+    let inputs = [&args.hor, &args.ver, &args.radar].map(|p| Some(p.as_path()));
+    let optional = [&args.ver_radar, &args.weights, &args.calib].map(|p| p.as_deref());
+    refuse_input_as_output("-o", &args.output, &[&inputs[..], &optional[..]].concat())?;
     let [hor_radar, ver_radar] = descriptions(&args.radar, args.ver_radar.as_deref())?;
     let (weights, _) = load_weights(args.weights.as_deref(), None)?;
     let cfg = weights.config;
@@ -280,16 +267,12 @@ fn person(seed: u64) -> Result<Vec<Reflector>, Failure> {
 /// `simulate-raw`: writes both radars' captures frame by frame.
 pub fn simulate_raw(args: SimulateRawArgs) -> Result<(), Failure> {
     let inputs = [
-        Some(&args.radar),
-        args.ver_radar.as_ref(),
-        args.targets.as_ref(),
+        Some(args.radar.as_path()),
+        args.ver_radar.as_deref(),
+        args.targets.as_deref(),
     ];
     for (flag, output) in [("--hor", &args.hor), ("--ver", &args.ver)] {
-        refuse_input_as_output(
-            flag,
-            output,
-            inputs.into_iter().flatten().map(PathBuf::as_path),
-        )?;
+        refuse_input_as_output(flag, output, &inputs)?;
     }
     let radars = descriptions(&args.radar, args.ver_radar.as_deref())?;
     let reflectors = match (&args.targets, args.person) {

@@ -106,17 +106,13 @@ fn read_report(path: &Path) -> Result<(Head, Vec<Entry>), Failure> {
 }
 
 pub fn render(args: RenderArgs) -> Result<(), Failure> {
-    let inputs = [Some(&args.input), args.poses.as_ref(), args.labels.as_ref()];
-    let named = [args.weights.as_ref(), args.calib.as_ref()];
-    refuse_input_as_output(
-        "-o",
-        &args.output,
-        inputs
-            .into_iter()
-            .chain(named)
-            .flatten()
-            .map(PathBuf::as_path),
-    )?;
+    let inputs = [
+        Some(args.input.as_path()),
+        args.poses.as_deref(),
+        args.labels.as_deref(),
+    ];
+    let optional = [args.weights.as_deref(), args.calib.as_deref()];
+    refuse_input_as_output("-o", &args.output, &[&inputs[..], &optional[..]].concat())?;
     let ext = args
         .output
         .extension()

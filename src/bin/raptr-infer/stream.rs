@@ -344,7 +344,7 @@ fn write_batch(
 /// `stream`: every frame into the window, the newest window inferred, a JSON line per frame.
 pub fn stream(args: StreamArgs) -> Result<(), Failure> {
     if let Some(output) = &args.output {
-        crate::output::refuse_input_as_output("--output", output, args.model.files())?;
+        crate::output::refuse_input_as_output("--output", output, &args.model.files())?;
     }
     let (estimator, options, _) = args.model.load()?;
     let cfg = estimator.model().config().clone();
