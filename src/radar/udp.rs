@@ -229,7 +229,8 @@ impl Reassembler {
                 if !all && waiting <= REORDER_WINDOW {
                     return Ok(());
                 }
-                // `push` checked that the missing bytes fit the missing sequence numbers.
+                // `push` checked the byte count against the sequence numbers on arrival; the
+                // ordering checks keep this packet's sequence above every placed one.
                 let missing_bytes = first.count - self.placed;
                 let missing_packets = first.sequence - self.last_sequence - 1;
                 self.gaps.push(PacketGap {

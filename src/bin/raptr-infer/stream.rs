@@ -85,8 +85,8 @@ struct Input {
 }
 
 impl Input {
-    /// Reads `buf` whole, or says what ended it: `None` when the input ends cleanly before its
-    /// first byte and `at_start` allows that.
+    /// Reads `buf` whole (`Ok(true)`), or says what ended it; `Ok(false)` when the input ends
+    /// cleanly before `buf`'s first byte and `at_start` allows that.
     fn fill(&mut self, buf: &mut [u8], at_start: bool, what: &str) -> Result<bool, String> {
         let mut filled = 0;
         while filled < buf.len() {
