@@ -310,6 +310,9 @@ impl EvalReport {
         }
     }
 
+    /// Adds one frame: its predictions are matched to its labelled people (Hungarian on the
+    /// mean joint distance, or the box-centre distance without joints) and every sum and count
+    /// grows by what the frame shows.
     pub fn add_frame(&mut self, preds: &[Prediction], labels: &Labels) {
         self.frames += 1;
         self.labelled += labels.people() as u64;

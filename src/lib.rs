@@ -9,6 +9,9 @@
 //! ([`input`]), NumPy arrays ([`npy`]), datasets ([`data`], [`dataset`], [`synth`]), metrics ([`eval`]), the radar front
 //! end ([`radar`]) and figures ([`render`]).
 
+#![warn(missing_docs)]
+#![deny(unsafe_op_in_unsafe_fn)]
+
 pub mod bundled;
 pub mod config;
 pub mod coords;

@@ -11,6 +11,9 @@
 //! their own threads); a stream by one thread at a time; a result is immutable and may be read
 //! from any thread. Freeing a model while streams on it live is allowed: they keep it alive.
 
+#![warn(missing_docs)]
+#![deny(unsafe_op_in_unsafe_fn)]
+
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
