@@ -56,3 +56,29 @@ fn figures_are_dated_by_date_and_commit_not_by_rounds_of_work() {
         }
     }
 }
+
+/// The front page's C example compiles against the committed header (`.ci/run` also links it
+/// against the library and runs it): `cc` checks it here, the compiler every build of raptr
+/// needs for its C dependencies.
+#[test]
+fn the_readme_c_example_compiles_against_the_header() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new("cc")
+        .args([
+            "-std=c11",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-fsyntax-only",
+            "-Iinclude",
+        ])
+        .arg("examples/c/readme.c")
+        .current_dir(root)
+        .output()
+        .expect("cc runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
