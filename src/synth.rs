@@ -96,7 +96,8 @@ pub struct Scene {
     pub postures: Vec<Posture>,
 }
 
-/// A small seeded generator (xorshift64*), uniform and Gaussian draws.
+/// The library's one seeded generator (xorshift64*), uniform and Gaussian draws: synth's scenes,
+/// the radar simulator's noise and random weights ([`crate::Model::random`]) all draw from it.
 pub struct Rng(u64);
 
 impl Rng {

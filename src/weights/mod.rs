@@ -17,6 +17,7 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::config::Config;
 use crate::error::{config_of, require_file, Error, Result};
+use crate::synth::Rng;
 
 pub use stored::StoredTensor;
 
@@ -180,8 +181,8 @@ pub(crate) struct Store {
     tensors: HashMap<String, StoredTensor>,
     /// The kernel path the weights are packed for.
     kernels: KernelPath,
-    /// When set, every tensor asked for is drawn at random from this generator state instead.
-    random: Option<Mutex<u64>>,
+    /// When set, every tensor asked for is drawn at random from this generator instead.
+    random: Option<Mutex<Rng>>,
     used: Mutex<BTreeSet<String>>,
     problems: Mutex<Vec<String>>,
     /// Every tensor asked for, with its shape: in the model's order for random weights (built
@@ -206,7 +207,7 @@ impl Store {
     /// A store that makes up seeded random weights of whatever shape is asked for.
     pub(crate) fn random(seed: u64, kernels: KernelPath) -> Self {
         Self {
-            random: Some(Mutex::new(seed | 1)),
+            random: Some(Mutex::new(Rng::new(seed))),
             ..Self::new(HashMap::new(), kernels)
         }
     }
@@ -368,13 +369,8 @@ enum Lookup<'a> {
 
 /// Plausible random values for the tensor `name`: norm scales and variances in [0.5, 1.5),
 /// biases and means small, embeddings ~N(0, 1), weights ~N(0, 1/fan_in).
-fn random_tensor(name: &str, shape: &[usize], state: &mut u64) -> Tensor {
-    let mut uniform = || {
-        *state ^= *state << 13;
-        *state ^= *state >> 7;
-        *state ^= *state << 17;
-        (*state >> 40) as f32 / (1u64 << 24) as f32
-    };
+fn random_tensor(name: &str, shape: &[usize], rng: &mut Rng) -> Tensor {
+    let mut uniform = || rng.uniform() as f32;
     let n: usize = shape.iter().product();
     let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
     let positive = name.ends_with("running_var") || (shape.len() == 1 && name.ends_with("weight"));
