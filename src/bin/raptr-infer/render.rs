@@ -130,7 +130,10 @@ pub fn render(args: RenderArgs) -> Result<(), Failure> {
     };
     let file = args.input.display().to_string();
     let (config, calibration, outcome) = match &args.poses {
-        Some(poses) => poses_of(&args, poses)?,
+        Some(poses) => {
+            let (config, calibration, outcome) = poses_of(&args, poses)?;
+            (config, calibration, Some(outcome))
+        }
         None => {
             let (weights, _) = load_weights(args.weights.as_deref(), None)?;
             (
@@ -205,8 +208,8 @@ fn check_sample(sample: usize, file: &str, samples: usize) -> Result<(), Failure
     )))
 }
 
-/// A sample's poses or error, when a report was given.
-type Outcome = Option<Result<Vec<PoseEntry>, SampleError>>;
+/// A sample's poses, or the error the report gives it.
+type Outcome = Result<Vec<PoseEntry>, SampleError>;
 
 /// What a poses report says of INPUT's sample: the config and calibration of its header, and
 /// the sample's poses or error. Refused when the report holds the poses of other inputs.
@@ -247,7 +250,7 @@ fn poses_of(args: &RenderArgs, poses: &Path) -> Result<(Config, Calibration, Out
         Some(e) => Err(e),
         None => Ok(entry.poses.unwrap_or_default()),
     };
-    Ok((config, calibration, Some(outcome)))
+    Ok((config, calibration, outcome))
 }
 
 /// The labels of `--labels`, or INPUT's own when it holds raptr's label arrays.
