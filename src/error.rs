@@ -35,6 +35,21 @@ pub enum Error {
         /// What the operating system said.
         source: std::io::Error,
     },
+    /// An evaluation's parts do not belong together: predictions of another dataset, shard
+    /// reports of other runs, a model whose joints are not the dataset's.
+    #[error("evaluation: {0}")]
+    Evaluation(String),
+    /// One sample failed and stopped the run (an evaluation without `skip_bad`).
+    #[error("{sample}: {error}")]
+    Sample {
+        /// The sample's name.
+        sample: String,
+        /// Why it failed.
+        error: SampleError,
+    },
+    /// The caller's progress callback stopped the run.
+    #[error("cancelled")]
+    Cancelled,
     /// A figure could not be drawn.
     #[error("render: {0}")]
     Render(String),
@@ -91,6 +106,12 @@ impl SampleError {
             message: message.into(),
         }
     }
+}
+
+/// A kernel's shape error in a forward pass: the input does not fit the model (the check
+/// before the kernel missed it), named with the block that ran it.
+pub(crate) fn at_run(block: &str) -> impl Fn(raptr_kernels::ShapeError) -> Error + '_ {
+    move |e| Error::Input(format!("{block}: {e}"))
 }
 
 /// A config error that names the file the config came from (other errors unchanged).

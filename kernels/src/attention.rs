@@ -8,6 +8,7 @@
 
 use rayon::prelude::*;
 
+use crate::error::ShapeError;
 use crate::isa::{mul_add, KernelPath, Vectorized};
 use crate::math;
 
@@ -28,14 +29,14 @@ pub struct AttentionShape {
 /// `softmax(q k^T / sqrt(Dh)) v` of every sample and head, as PyTorch's
 /// `nn.MultiheadAttention` computes it without masks: `qk` `[B, L, 2 d]` holds each token's
 /// query then key (`d = M * Dh`, head-major), `v` `[B, L, d]` its value; the result is
-/// `[B, L, d]`. The query is scaled before its products, as PyTorch does. `None` when a length
-/// does not fit `shape`.
+/// `[B, L, d]`. The query is scaled before its products, as PyTorch does. An error when a
+/// length does not fit `shape`.
 pub fn attention(
     qk: &[f32],
     v: &[f32],
     shape: AttentionShape,
     path: KernelPath,
-) -> Option<Vec<f32>> {
+) -> Result<Vec<f32>, ShapeError> {
     let AttentionShape {
         batch,
         len,
@@ -44,16 +45,24 @@ pub fn attention(
     } = shape;
     let d = heads * head_dim;
     if qk.len() != batch * len * 2 * d || v.len() != batch * len * d {
-        return None;
+        return Err(ShapeError::new(
+            "attention",
+            format!(
+                "{} query-key and {} value values for {shape:?}",
+                batch * len * 2 * d,
+                batch * len * d
+            ),
+            format!("{} and {}", qk.len(), v.len()),
+        ));
     }
     let mut out = vec![0f32; batch * len * d];
     if out.is_empty() {
-        return Some(out);
+        return Ok(out);
     }
     out.par_chunks_mut(len * d)
         .zip(qk.par_chunks(len * 2 * d).zip(v.par_chunks(len * d)))
         .for_each(|(out, (qk, v))| path.vectorize(Sample { qk, v, out, shape }));
-    Some(out)
+    Ok(out)
 }
 
 /// One sample's attention, as work for [`KernelPath::vectorize`].

@@ -21,6 +21,7 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 use std::sync::Mutex;
 
+use crate::error::ShapeError;
 use crate::isa::{KernelPath, Vectorized};
 use crate::microkernel::{ConvKernel, Line, TileInput, TileOutput, LINE};
 use winograd::Winograd;
@@ -48,15 +49,25 @@ pub struct ConvGeometry {
 }
 
 impl ConvGeometry {
-    /// Output `(rows, cols)` for an input of `(rows, cols)`; `None` when the kernel does not fit
+    /// Output `(rows, cols)` for an input of `(rows, cols)`; an error when the kernel does not
     /// the padded input.
-    pub fn output(&self, rows: usize, cols: usize) -> Option<(usize, usize)> {
+    pub fn output(&self, rows: usize, cols: usize) -> Result<(usize, usize), ShapeError> {
         let out = |n: usize| {
             (n + 2 * self.padding)
                 .checked_sub(self.kernel)
                 .map(|d| d / self.stride + 1)
         };
-        Some((out(rows)?, out(cols)?))
+        match (out(rows), out(cols)) {
+            (Some(r), Some(c)) => Ok((r, c)),
+            _ => Err(ShapeError::new(
+                "conv",
+                format!(
+                    "an input that a {0}x{0} kernel with padding {1} fits",
+                    self.kernel, self.padding
+                ),
+                format!("{rows}x{cols}"),
+            )),
+        }
     }
 }
 
@@ -86,8 +97,8 @@ impl FeatureMap {
     }
 
     /// Copies `data` `[batch, channels, rows, cols]` (NCHW, row-major) into a map with a border
-    /// of `pad`; `None` when the length does not match.
-    pub fn from_nchw(data: &[f32], dims: [usize; 4], pad: usize) -> Option<Self> {
+    /// of `pad`; an error when the length does not match.
+    pub fn from_nchw(data: &[f32], dims: [usize; 4], pad: usize) -> Result<Self, ShapeError> {
         Self::from_nchw_with(data, dims, pad, &mut MapBuffers::default())
     }
 
@@ -97,15 +108,22 @@ impl FeatureMap {
         [batch, channels, rows, cols]: [usize; 4],
         pad: usize,
         buffers: &mut MapBuffers,
-    ) -> Option<Self> {
+    ) -> Result<Self, ShapeError> {
         if data.len() != batch * channels * rows * cols {
-            return None;
+            return Err(ShapeError::new(
+                "feature map",
+                format!(
+                    "{} values for [{batch}, {channels}, {rows}, {cols}]",
+                    batch * channels * rows * cols
+                ),
+                data.len(),
+            ));
         }
         // Every interior value is written below.
         let mut map = Self::reusing(buffers, [batch, rows, cols, channels], pad);
         let row_stride = map.row_stride();
         if map.data.is_empty() {
-            return Some(map);
+            return Ok(map);
         }
         map.data
             .par_chunks_mut(row_stride)
@@ -122,7 +140,7 @@ impl FeatureMap {
                     }
                 }
             });
-        Some(map)
+        Ok(map)
     }
 
     /// A map in memory from `buffers` whose border is zero and whose interior holds whatever
@@ -180,9 +198,20 @@ impl FeatureMap {
 
 impl<D: AsRef<[f32]>> FeatureMap<D> {
     /// Wraps `data` `[batch, rows, cols, channels]` (NHWC, row-major; owned or borrowed) as a
-    /// map without a border; `None` when the length does not match.
-    pub fn from_nhwc(data: D, [batch, rows, cols, channels]: [usize; 4]) -> Option<Self> {
-        (data.as_ref().len() == batch * rows * cols * channels).then_some(Self {
+    /// map without a border; an error when the length does not match.
+    pub fn from_nhwc(
+        data: D,
+        [batch, rows, cols, channels]: [usize; 4],
+    ) -> Result<Self, ShapeError> {
+        let want = batch * rows * cols * channels;
+        if data.as_ref().len() != want {
+            return Err(ShapeError::new(
+                "feature map",
+                format!("{want} values for [{batch}, {rows}, {cols}, {channels}]"),
+                data.as_ref().len(),
+            ));
+        }
+        Ok(Self {
             data,
             batch,
             rows,
@@ -405,14 +434,14 @@ impl SharedOutput {
 
 impl PackedConv {
     /// Packs `weight` `[cout, cin, k, k]` (row-major) and `bias` `[cout]` for the kernels of
-    /// `path`, computed by [`ConvMethod::fastest`]; `None` when the lengths do not fit the
+    /// `path`, computed by [`ConvMethod::fastest`]; an error when the lengths do not fit the
     /// geometry.
     pub fn new(
         geometry: ConvGeometry,
         weight: &[f32],
         bias: &[f32],
         path: KernelPath,
-    ) -> Option<Self> {
+    ) -> Result<Self, ShapeError> {
         Self::new_scaled(geometry, weight, None, bias, path)
     }
 
@@ -424,7 +453,7 @@ impl PackedConv {
         scale: Option<&[f32]>,
         bias: &[f32],
         path: KernelPath,
-    ) -> Option<Self> {
+    ) -> Result<Self, ShapeError> {
         Self::with_method(
             geometry,
             weight,
@@ -435,7 +464,7 @@ impl PackedConv {
         )
     }
 
-    /// [`PackedConv::new_scaled`] computed by `method`; `None` also when the method does not
+    /// [`PackedConv::new_scaled`] computed by `method`; an error also when the method does
     /// fit the geometry.
     pub fn with_method(
         geometry: ConvGeometry,
@@ -444,7 +473,7 @@ impl PackedConv {
         bias: &[f32],
         path: KernelPath,
         method: ConvMethod,
-    ) -> Option<Self> {
+    ) -> Result<Self, ShapeError> {
         let g = geometry;
         let taps = g.kernel * g.kernel;
         let ok = weight.len() == g.cout * g.cin * taps
@@ -456,7 +485,21 @@ impl PackedConv {
             && g.cout > 0
             && (method == ConvMethod::Direct || ConvMethod::winograd_fits(g));
         if !ok {
-            return None;
+            return Err(ShapeError::new(
+                "conv weights",
+                format!(
+                    "{} weights, {} biases{} for {g:?} ({method:?})",
+                    g.cout * g.cin * taps,
+                    g.cout,
+                    if scale.is_some() { " and scales" } else { "" }
+                ),
+                format!(
+                    "{} weights, {} biases{}",
+                    weight.len(),
+                    bias.len(),
+                    scale.map_or(String::new(), |s| format!(", {} scales", s.len()))
+                ),
+            ));
         }
         let kernel = ConvKernel::of(path);
         let block = kernel.block;
@@ -464,7 +507,7 @@ impl PackedConv {
         let mut padded_bias = bias.to_vec();
         padded_bias.resize(blocks * block, 0.0);
         if method == ConvMethod::Winograd {
-            return Some(Self {
+            return Ok(Self {
                 geometry,
                 kernel,
                 weight: Vec::new(),
@@ -515,7 +558,7 @@ impl PackedConv {
         // SAFETY: the chunks above cover the `lines * LINE` floats of the capacity, and each
         // of their rows was written whole (used lanes and padding).
         unsafe { packed.set_len(lines) };
-        Some(Self {
+        Ok(Self {
             geometry,
             kernel,
             weight: packed,
@@ -574,7 +617,7 @@ impl PackedConv {
 
     /// `relu?(conv(x) + bias + residual?)` as a map with a zero border of `out_pad`.
     /// `residual`, when given, has the output's shape (any border), or a batch of 1 that every
-    /// sample adds. Returns `None` when `x` (channels, or a border narrower than the padding)
+    /// sample adds. Returns an error when `x` (channels, or a border narrower than the padding)
     /// or `residual` do not fit.
     pub fn forward<X: AsRef<[f32]> + Sync>(
         &self,
@@ -582,7 +625,7 @@ impl PackedConv {
         residual: Option<FeatureMap<&[f32]>>,
         relu: bool,
         out_pad: usize,
-    ) -> Option<FeatureMap> {
+    ) -> Result<FeatureMap, ShapeError> {
         self.forward_with(x, residual, relu, out_pad, &mut MapBuffers::default())
     }
 
@@ -594,27 +637,35 @@ impl PackedConv {
         relu: bool,
         out_pad: usize,
         buffers: &mut MapBuffers,
-    ) -> Option<FeatureMap> {
+    ) -> Result<FeatureMap, ShapeError> {
         let g = self.geometry;
         if x.channels != g.cin || x.pad < g.padding {
-            return None;
+            return Err(ShapeError::new(
+                "conv",
+                format!("{} channels with a border of at least {}", g.cin, g.padding),
+                format!("{} channels with a border of {}", x.channels, x.pad),
+            ));
         }
         let (rows, cols) = g.output(x.rows, x.cols)?;
         if let Some(r) = &residual {
             let batch_fits = r.batch == x.batch || r.batch == 1;
             if !batch_fits || (r.rows, r.cols, r.channels) != (rows, cols, g.cout) {
-                return None;
+                return Err(ShapeError::new(
+                    "conv residual",
+                    format!("[{} or 1, {rows}, {cols}, {}]", x.batch, g.cout),
+                    format!("[{}, {}, {}, {}]", r.batch, r.rows, r.cols, r.channels),
+                ));
             }
         }
         // The first panel of weights writes every interior value (TileOutput::accumulate off),
         // as does Winograd's method.
         let mut out = FeatureMap::reusing(buffers, [x.batch, rows, cols, g.cout], out_pad);
         if out.data.is_empty() {
-            return Some(out);
+            return Ok(out);
         }
         if let Some(winograd) = &self.winograd {
             winograd.forward(x, residual.as_ref(), &self.bias[..g.cout], relu, &mut out);
-            return Some(out);
+            return Ok(out);
         }
         // One tap per kernel row: its `k` taps' channels lie side by side in the input row.
         let taps: Vec<usize> = (0..g.kernel).map(|ky| ky * x.row_stride()).collect();
@@ -661,7 +712,7 @@ impl PackedConv {
             // other task touches; `block_tiles` checks that they lie inside the output.
             unsafe { self.block_tiles(&products, blk, count, tile_at, &shared, out_len) };
         });
-        Some(out)
+        Ok(out)
     }
 
     /// Computes `count` tiles of output block `blk` (tile `i` as `tile_at(i)` places it) panel
@@ -730,7 +781,7 @@ impl PackedConv {
 
     /// `relu?(x W^T + bias + residual?)` of a 1x1 convolution (a linear layer) on the rows of
     /// `x` `[rows, cin]`, written to `out` `[rows, cout]`, on this thread; `residual` has
-    /// `out`'s shape. Returns `None` when the convolution is not 1x1 with stride 1 and no
+    /// `out`'s shape. Returns an error when the convolution is not 1x1 with stride 1 and no
     /// padding, or a length does not fit.
     pub(crate) fn dense_rows(
         &self,
@@ -738,7 +789,7 @@ impl PackedConv {
         out: &mut [f32],
         residual: Option<&[f32]>,
         relu: bool,
-    ) -> Option<()> {
+    ) -> Result<(), ShapeError> {
         let g = self.geometry;
         let rows = x.len() / g.cin;
         let fits = g.kernel == 1
@@ -748,7 +799,16 @@ impl PackedConv {
             && out.len() == rows * g.cout
             && residual.is_none_or(|r| r.len() == out.len());
         if !fits {
-            return None;
+            return Err(ShapeError::new(
+                "linear rows",
+                format!("1x1 rows of {} in, {} out", g.cin, g.cout),
+                format!(
+                    "{g:?}, {} in, {} out, residual {:?}",
+                    x.len(),
+                    out.len(),
+                    residual.map(<[f32]>::len)
+                ),
+            ));
         }
         let tiles = row_tiles(rows, self.kernel.max_pixels);
         let products = Products {
@@ -775,7 +835,7 @@ impl PackedConv {
             // the tiles lie inside it.
             unsafe { self.block_tiles(&products, blk, tiles.len(), tile_at, &shared, out_len) };
         }
-        Some(())
+        Ok(())
     }
 }
 

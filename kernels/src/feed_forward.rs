@@ -11,6 +11,7 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use crate::conv::PackedConv;
+use crate::error::ShapeError;
 use crate::norm::LayerNorm;
 
 /// Tiles of the kernel's widest tile in a chunk of tokens: 60 tokens on AVX-512 (12-pixel
@@ -34,19 +35,30 @@ pub struct FeedForward {
 
 impl FeedForward {
     /// The block of `norm_in`, `up` (`d -> hidden`, 1x1), `down` (`hidden -> d`, 1x1) and
-    /// `norm_out`; `None` when their widths do not chain or a product is not 1x1.
+    /// `norm_out`; an error when their widths do not chain or a product is not 1x1.
     pub fn new(
         norm_in: LayerNorm,
         up: PackedConv,
         down: PackedConv,
         norm_out: LayerNorm,
-    ) -> Option<Self> {
+    ) -> Result<Self, ShapeError> {
         let d = norm_in.dim();
         let (u, w) = (up.geometry(), down.geometry());
         let linear =
             |g: crate::conv::ConvGeometry| g.kernel == 1 && g.stride == 1 && g.padding == 0;
         let chains = u.cin == d && w.cin == u.cout && w.cout == d && norm_out.dim() == d;
-        (chains && linear(u) && linear(w)).then_some(Self {
+        if !(chains && linear(u) && linear(w)) {
+            return Err(ShapeError::new(
+                "feed-forward",
+                format!("1x1 products chaining {d} -> hidden -> {d} between norms of {d}"),
+                format!(
+                    "norms of {} and {}, products {u:?} and {w:?}",
+                    norm_in.dim(),
+                    norm_out.dim()
+                ),
+            ));
+        }
+        Ok(Self {
             norm_in,
             up,
             down,
@@ -59,19 +71,23 @@ impl FeedForward {
         self.norm_in.dim()
     }
 
-    /// The block on every token of `input` `[tokens, d]` (row-major); `None` when the length
-    /// is not a multiple of `d`.
-    pub fn forward(&self, input: &[f32]) -> Option<Vec<f32>> {
+    /// The block on every token of `input` `[tokens, d]` (row-major); an error when the
+    /// length is not a multiple of `d`.
+    pub fn forward(&self, input: &[f32]) -> Result<Vec<f32>, ShapeError> {
         let mut out = input.to_vec();
         self.apply(&mut out)?;
-        Some(out)
+        Ok(out)
     }
 
     /// [`FeedForward::forward`] in place on `tokens` `[tokens, d]`.
-    pub fn apply(&self, tokens: &mut [f32]) -> Option<()> {
+    pub fn apply(&self, tokens: &mut [f32]) -> Result<(), ShapeError> {
         let d = self.dim();
         if !tokens.len().is_multiple_of(d) {
-            return None;
+            return Err(ShapeError::new(
+                "feed-forward",
+                format!("tokens of {d} values"),
+                format!("{} values", tokens.len()),
+            ));
         }
         // Whole tiles, at most TILES_PER_CHUNK of them, in a number of chunks that the threads
         // share evenly when the tokens are few (a decoder's 140 queries: four chunks of 36 on
@@ -94,7 +110,7 @@ impl FeedForward {
     }
 
     /// The block on `tokens` in place, with `scratch` for the hidden activations.
-    fn chunk(&self, tokens: &mut [f32], scratch: &mut Vec<f32>) -> Option<()> {
+    fn chunk(&self, tokens: &mut [f32], scratch: &mut Vec<f32>) -> Result<(), ShapeError> {
         let n = tokens.len() / self.dim();
         let hidden_len = n * self.up.geometry().cout;
         scratch.resize(hidden_len + tokens.len(), 0.0);
@@ -104,6 +120,6 @@ impl FeedForward {
         self.down.dense_rows(hidden, sum, Some(tokens), false)?;
         self.norm_out.apply(sum)?;
         tokens.copy_from_slice(sum);
-        Some(())
+        Ok(())
     }
 }

@@ -29,6 +29,7 @@
 
 mod attention;
 pub mod conv;
+mod error;
 mod feed_forward;
 mod isa;
 mod mask;
@@ -39,6 +40,7 @@ mod norm;
 mod sampling;
 
 pub use attention::{attention, AttentionShape};
+pub use error::ShapeError;
 pub use feed_forward::FeedForward;
 pub use isa::{mul_add, Isa, KernelPath, PathError, Vectorized, BASELINE_FMA, KERNELS_VAR};
 pub use mask::apply_view_mask;

@@ -3,6 +3,7 @@
 
 use rayon::prelude::*;
 
+use crate::error::ShapeError;
 use crate::isa::{mul_add, KernelPath, Vectorized};
 
 /// Rows that one parallel task normalises.
@@ -23,10 +24,22 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
-    /// A norm of `weight.len()` values; `None` when `bias` has another length or there are
-    /// none.
-    pub fn new(weight: Vec<f32>, bias: Vec<f32>, eps: f32, path: KernelPath) -> Option<Self> {
-        (!weight.is_empty() && weight.len() == bias.len()).then_some(Self {
+    /// A norm of `weight.len()` values; an error when `bias` has another length or there
+    /// are none.
+    pub fn new(
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+        eps: f32,
+        path: KernelPath,
+    ) -> Result<Self, ShapeError> {
+        if weight.is_empty() || weight.len() != bias.len() {
+            return Err(ShapeError::new(
+                "layer norm",
+                "as many biases as weights, at least one",
+                format!("{} weights and {} biases", weight.len(), bias.len()),
+            ));
+        }
+        Ok(Self {
             weight,
             bias,
             eps,
@@ -39,23 +52,33 @@ impl LayerNorm {
         self.weight.len()
     }
 
-    /// Normalises each row of `rows` in place, on this thread; `None` when the length is not
-    /// a multiple of [`LayerNorm::dim`].
-    pub fn apply(&self, rows: &mut [f32]) -> Option<()> {
-        rows.len()
-            .is_multiple_of(self.dim())
-            .then(|| self.path.vectorize(NormRows { norm: self, rows }))
+    /// Normalises each row of `rows` in place, on this thread; an error when the length is
+    /// not a multiple of [`LayerNorm::dim`].
+    pub fn apply(&self, rows: &mut [f32]) -> Result<(), ShapeError> {
+        self.check(rows.len())?;
+        self.path.vectorize(NormRows { norm: self, rows });
+        Ok(())
     }
 
-    /// The normalised rows of `x`, in parallel; `None` as [`LayerNorm::apply`].
-    pub fn forward(&self, x: &[f32]) -> Option<Vec<f32>> {
-        if !x.len().is_multiple_of(self.dim()) {
-            return None;
-        }
+    /// The normalised rows of `x`, in parallel; an error as [`LayerNorm::apply`].
+    pub fn forward(&self, x: &[f32]) -> Result<Vec<f32>, ShapeError> {
+        self.check(x.len())?;
         let mut out = x.to_vec();
         out.par_chunks_mut(ROWS_PER_TASK * self.dim())
             .for_each(|rows| self.path.vectorize(NormRows { norm: self, rows }));
-        Some(out)
+        Ok(out)
+    }
+
+    /// `Ok` when `len` values are whole rows.
+    fn check(&self, len: usize) -> Result<(), ShapeError> {
+        if len.is_multiple_of(self.dim()) {
+            return Ok(());
+        }
+        Err(ShapeError::new(
+            "layer norm",
+            format!("rows of {} values", self.dim()),
+            format!("{len} values"),
+        ))
     }
 }
 

@@ -505,7 +505,7 @@ fn attention_matches_naive() {
             let got = attention(&qk, &v, shape, path).unwrap();
             assert!(max_diff(&got, &want) < 1e-5, "{shape:?} {path:?}");
         }
-        assert!(attention(&qk[1..], &v, shape, paths()[0]).is_none());
+        assert!(attention(&qk[1..], &v, shape, paths()[0]).is_err());
     }
 }
 
@@ -576,7 +576,7 @@ fn feed_forward_matches_naive_norms_and_products() {
                     }
                 }
             }
-            assert!(block.forward(&input[1..]).is_none(), "a partial token");
+            assert!(block.forward(&input[1..]).is_err(), "a partial token");
         }
     }
 }
@@ -689,7 +689,7 @@ mod conv {
                     let got = nchw(&plain.to_nhwc(), out_shape);
                     assert!(max_diff(&got, &want) < 1e-5, "{g:?} {kernel:?} {method:?}");
                     let fused = conv
-                        .forward(&x, res.as_ref().map(FeatureMap::view), true, 1)
+                        .forward(&x, res.as_ref().ok().map(FeatureMap::view), true, 1)
                         .unwrap();
                     let got = nchw(&fused.to_nhwc(), out_shape);
                     let diff = max_diff(&got, &expect);
@@ -698,7 +698,7 @@ mod conv {
                         PackedConv::with_method(g, &weight, Some(&scale), &bias, kernel, method)
                             .unwrap();
                     let fused = conv
-                        .forward(&x, res1.as_ref().map(FeatureMap::view), true, 0)
+                        .forward(&x, res1.as_ref().ok().map(FeatureMap::view), true, 0)
                         .unwrap();
                     let got = nchw(&fused.to_nhwc(), out_shape);
                     let diff = max_diff(&got, &expect_scaled);
@@ -803,7 +803,7 @@ mod conv {
                 let copied = FeatureMap::from_nchw_with(&input, [2, 40, 6, 7], 1, &mut buffers);
                 assert_eq!(
                     copied.as_ref(),
-                    Some(&x),
+                    Ok(&x),
                     "{path:?}, {floats} recycled floats"
                 );
                 let pooled = max_pool_3x3_s2(&x, 1, path, &mut MapBuffers::default());
@@ -905,7 +905,7 @@ mod conv {
         let y = conv.forward(&x, Some(one.view()), false, 0).unwrap();
         assert_eq!(y.to_nhwc(), vec![12.0, 24.0, 16.0, 28.0]);
         let three = FeatureMap::from_nhwc(vec![0.0; 6], [3, 1, 2, 1]).unwrap();
-        assert!(conv.forward(&x, Some(three.view()), false, 0).is_none());
+        assert!(conv.forward(&x, Some(three.view()), false, 0).is_err());
     }
 
     /// A NaN input must reach the output as NaN (as in PyTorch), with or without ReLU: the
@@ -930,18 +930,18 @@ mod conv {
             stride: 1,
             padding: 1,
         };
-        assert!(PackedConv::new(g, &[0.0; 5], &[0.0; 3], KernelPath::best()).is_none());
+        assert!(PackedConv::new(g, &[0.0; 5], &[0.0; 3], KernelPath::best()).is_err());
         let conv = PackedConv::new(g, &[0.0; 54], &[0.0; 3], KernelPath::best()).unwrap();
         let three_channels = FeatureMap::zeros(1, 4, 4, 3, 1);
-        assert!(conv.forward(&three_channels, None, false, 0).is_none());
+        assert!(conv.forward(&three_channels, None, false, 0).is_err());
         let no_border = FeatureMap::zeros(1, 4, 4, 2, 0);
-        assert!(conv.forward(&no_border, None, false, 0).is_none());
+        assert!(conv.forward(&no_border, None, false, 0).is_err());
         let bad_residual = FeatureMap::zeros(1, 4, 3, 3, 0);
         let x = FeatureMap::zeros(1, 4, 4, 2, 1);
         assert!(conv
             .forward(&x, Some(bad_residual.view()), false, 0)
-            .is_none());
-        assert!(FeatureMap::from_nchw(&[0.0; 7], [1, 2, 2, 2], 0).is_none());
+            .is_err());
+        assert!(FeatureMap::from_nchw(&[0.0; 7], [1, 2, 2, 2], 0).is_err());
     }
 
     #[test]
@@ -1012,7 +1012,7 @@ fn degenerate_shapes_are_results_or_errors_never_panics() {
             stride: 1,
             padding: 0,
         };
-        assert!(PackedConv::new(g(0, 4), &[], &[0.0; 4], path).is_none());
-        assert!(PackedConv::new(g(4, 0), &[], &[], path).is_none());
+        assert!(PackedConv::new(g(0, 4), &[], &[0.0; 4], path).is_err());
+        assert!(PackedConv::new(g(4, 0), &[], &[], path).is_err());
     }
 }

@@ -1,4 +1,10 @@
-//! ResNet-18 backbone (contract section 3) with BatchNorm folded into the convolutions.
+//! The shared ResNet-18 backbone: heatmaps `[B, T, D, L]` -> the `layer2`, `layer3`, `layer4`
+//! levels channels last, `[B, D_s, L_s, C_s]` with C_s = 2w, 4w, 8w at strides 8, 16, 32; both
+//! views go through the one set of weights, BatchNorm (eval) folded into each convolution.
+//! Implements weights/CONTRACT.md, section 3 ("Backbone and input projection"): the backbone.
+//! Kernels: `raptr_kernels::conv::PackedConv` (direct or Winograd convolution, bias, residual
+//! and ReLU fused; folded by `nn::load_conv_bn`), `raptr_kernels::conv::max_pool_3x3_s2`, and
+//! the NHWC maps and buffers `raptr_kernels::conv::{FeatureMap, MapBuffers, SparedBuffers}`.
 
 use candle_core::{Device, Tensor};
 use raptr_kernels::conv::{
@@ -8,7 +14,7 @@ use raptr_kernels::KernelPath;
 
 use super::nn::load_conv_bn;
 use crate::config::Config;
-use crate::error::{Error, Result};
+use crate::error::{at_run, Result};
 use crate::weights::with_host_f32;
 use crate::weights::Scope;
 
@@ -35,15 +41,7 @@ fn run(
     buffers: &mut MapBuffers,
 ) -> Result<FeatureMap> {
     conv.forward_with(x, residual.map(FeatureMap::view), relu, out_pad, buffers)
-        .ok_or_else(|| {
-            Error::Input(format!(
-                "backbone: a {}x{} map of {} channels does not fit {:?}",
-                x.rows(),
-                x.cols(),
-                x.channels(),
-                conv.geometry()
-            ))
-        })
+        .map_err(at_run("backbone"))
 }
 
 impl BasicBlock {

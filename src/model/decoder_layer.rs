@@ -1,5 +1,11 @@
-//! The decoder layer both decoders stack (contract section 7): self-attention, pseudo-3D
-//! cross-attention and FFN; and the iterative refinement of references.
+//! The decoder layer both decoders stack: queries `[Bq, n, d]` through self-attention, pseudo-3D
+//! cross-attention and FFN, each with a residual and LayerNorm; the iterative refinement
+//! `R = σ(σ⁻¹(R) + Δ)`; and `DecoderStack`, the layers with the first self-attention (which
+//! depends on the weights alone) computed once at load.
+//! Implements weights/CONTRACT.md, section 7 ("Decoders"): the decoder layer.
+//! Kernels: `raptr_kernels::attention` (through `nn::MultiheadAttention`),
+//! `raptr_kernels::LayerNorm` (`norm1`), `raptr_kernels::FeedForward` (`norm2` to `norm3`), and
+//! `raptr_kernels::DeformSampling` through `pseudo3d::Pseudo3dAttn`.
 
 use candle_core::Tensor;
 use candle_nn::ops::sigmoid;

@@ -1,4 +1,11 @@
-//! Cross-view deformable encoder (contract section 4).
+//! The cross-view deformable encoder: every layer updates both views' tokens `[B, n_v, d]`, each
+//! attending to the other's (one shared MSDeformAttn), then LN, FFN, LN; returns the memory
+//! `[B, n_hor + n_ver, d]`. When both views have one shape the two directions run stacked.
+//! Implements weights/CONTRACT.md, section 4 ("Cross-view encoder (enc_layers layers)").
+//! Kernels: `raptr_kernels::DeformSampling` (one view, 2D locations: `forward_projected`,
+//! `projected_into`) over a `raptr_kernels::ViewLayout`; `raptr_kernels::FeedForward` (through
+//! `nn::FeedForward`); `raptr_kernels::conv::PackedConv` (through `nn::Linear`) for the
+//! projections; `raptr_kernels::conv::{MapBuffers, SparedBuffers}` for the reused buffers.
 
 use candle_core::Tensor;
 use raptr_kernels::conv::{MapBuffers, SparedBuffers};

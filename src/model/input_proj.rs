@@ -1,5 +1,9 @@
-//! The input projection (contract section 3): a 1x1 convolution and GroupNorm(32) per
-//! backbone level, to d channels.
+//! The input projection: a 1x1 convolution and GroupNorm(32) per backbone level, to d
+//! channels: a level `[B, D_s, L_s, C_s]` (channels last) -> its tokens `[B, D_s * L_s, d]`.
+//! Implements weights/CONTRACT.md, section 3 ("Backbone and input projection"): the input
+//! projection, `input_proj.{s}` = `Conv2d(C_s, d, 1)` then `GroupNorm(32, d)`, eps 1e-5.
+//! Kernels: the 1x1 convolution is an `nn::Linear`, i.e. `raptr_kernels::conv::PackedConv`; the
+//! GroupNorm is plain Rust here (`group_norm`, statistics in f64), no kernel.
 
 use candle_core::Tensor;
 
@@ -23,9 +27,9 @@ impl InputProj {
         let (conv, norm) = (vb.pp(0), vb.pp(1));
         Ok(Self {
             conv: Linear::from_parts(
+                &conv,
                 &conv.get(&[d, cin, 1, 1], "weight").reshape((d, cin))?,
                 &conv.get(&[d], "bias"),
-                conv.kernels(),
             )?,
             gamma: norm.get(&[d], "weight").to_vec1()?,
             beta: norm.get(&[d], "bias").to_vec1()?,

@@ -1,4 +1,10 @@
-//! The joint decoder (contract section 7): K joint queries per pose refining each joint.
+//! The joint decoder: each of the B·N poses refined by K joint queries, each with its pose's own
+//! joint as reference (J = 1, P = `joint_points`), self-attention mixing only one pose's joints;
+//! poses `[B, N, K, 3]` and memory `[B, n_hor + n_ver, d]` -> refined joints `[B, N, K, 3]`.
+//! Implements weights/CONTRACT.md, section 7 ("Decoders"): the joint decoder.
+//! Kernels: those of `decoder_layer` (`raptr_kernels::DeformSampling`, which reads a sample's
+//! memory for each of its N poses, `raptr_kernels::attention`, `raptr_kernels::LayerNorm` and
+//! `raptr_kernels::FeedForward`); `joint_head`: an `nn::Mlp` on `raptr_kernels::conv::PackedConv`.
 
 use candle_core::Tensor;
 

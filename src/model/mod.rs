@@ -1,4 +1,11 @@
-//! The whole RAPTR forward pass: heatmaps in, normalised joints and scores out.
+//! The whole RAPTR forward pass: preprocessed heatmaps `hor` `[B, T, D, W]` and `ver`
+//! `[B, T, D, H]` in; joints `[B, N, K, 3]` in normalised radar coordinates, the pose
+//! decoder's initial joints and the scores `σ(score)` `[B, N]` out. Four stages (backbone;
+//! input projection and encoder; pose decoder; joint decoder), each callable alone and recorded
+//! by name. Implements weights/CONTRACT.md, sections 3 to 7 through its submodules; inputs as
+//! section 2 ("Input layout and coordinates"), section 8 ("Output") left to `crate::estimator`
+//! and `crate::coords`. Kernels: one `raptr_kernels::KernelPath` (`LoadOptions::kernels`),
+//! chosen at load, that every layer packs its weights for and runs.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -89,7 +96,8 @@ pub struct Model {
     kernels: KernelPath,
     /// The model's own worker pool (`LoadOptions::threads`), shared by its clones.
     pool: Option<Arc<rayon::ThreadPool>>,
-    layers: Layers,
+    /// Shared by the model's clones (a clone with another calibration costs no weights).
+    layers: Arc<Layers>,
 }
 
 /// The config and how the model runs, never the weights.
@@ -233,15 +241,32 @@ impl Model {
     /// ([`read_onnx`], config from its metadata or a sidecar `.json`; needs the `onnx` feature),
     /// anything else as safetensors.
     pub fn read_weights(path: impl AsRef<std::path::Path>) -> Result<WeightFile> {
-        let path = path.as_ref();
-        if !path
+        Self::read_weights_with(path.as_ref(), None)
+    }
+
+    /// [`Model::read_weights`], an ONNX file's config read from `onnx_config` when given (the
+    /// one place that tells weight formats apart: the CLI, the C ABI and `inspect` come here).
+    /// A config for a safetensors file is refused: its config is in its own header.
+    pub fn read_weights_with(
+        path: &std::path::Path,
+        onnx_config: Option<&std::path::Path>,
+    ) -> Result<WeightFile> {
+        let onnx = path
             .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
-        {
+            .is_some_and(|e| e.eq_ignore_ascii_case("onnx"));
+        if !onnx {
+            if let Some(config) = onnx_config {
+                return Err(Error::Options(format!(
+                    "onnx-config {} is for .onnx weights; {} is read as safetensors, whose \
+                     config is in its own header",
+                    config.display(),
+                    path.display()
+                )));
+            }
             return WeightFile::read_safetensors(path);
         }
         #[cfg(feature = "onnx")]
-        return read_onnx(path, None);
+        return read_onnx(path, onnx_config);
         #[cfg(not(feature = "onnx"))]
         crate::error::require_file(path)?;
         #[cfg(not(feature = "onnx"))]
@@ -272,7 +297,8 @@ impl Model {
             None => None,
         };
         let kernels = store.kernels();
-        let layers = on_pool(pool.as_deref(), || Layers::load(&cfg, &store))?;
+        let layers = on_pool(pool.as_deref(), || Layers::load(&cfg, &store))
+            .map_err(crate::weights::in_weight_file(path))?;
         store.finish(path).map_err(|e| match e {
             Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
                 problems.push(format!(
@@ -287,7 +313,7 @@ impl Model {
             config: cfg,
             kernels,
             pool,
-            layers,
+            layers: Arc::new(layers),
         })
     }
 

@@ -1,11 +1,18 @@
-//! The small layers the blocks are built from, each loaded from its weight scope.
+//! The small layers the blocks are built from, each loaded from its weight scope: `Linear` (alone
+//! or several stacked into one product), `Mlp`, `LayerNorm`, the fused `FeedForward`,
+//! `MultiheadAttention`, and `load_conv_bn` (a convolution with its eval BatchNorm folded in).
+//! No section of weights/CONTRACT.md of its own: the PyTorch modules that section 3 ("Backbone
+//! and input projection"), section 4 ("Cross-view encoder (enc_layers layers)") and section 7
+//! ("Decoders") name, with PyTorch's eps 1e-5. Kernels: `raptr_kernels::conv::PackedConv` (a
+//! linear as a 1x1 convolution, bias, residual and ReLU fused), `raptr_kernels::LayerNorm`,
+//! `raptr_kernels::FeedForward`, `raptr_kernels::attention` with `raptr_kernels::AttentionShape`.
 
 use candle_core::Tensor;
 
 use raptr_kernels::conv::{ConvGeometry, FeatureMap, MapBuffers, PackedConv};
-use raptr_kernels::{attention, AttentionShape, KernelPath};
+use raptr_kernels::{attention, AttentionShape, KernelPath, ShapeError};
 
-use crate::error::{Error, Result};
+use crate::error::{at_run, Result};
 use crate::weights::{with_host_f32, Scope};
 
 /// PyTorch's LayerNorm, GroupNorm and BatchNorm default epsilon.
@@ -22,26 +29,17 @@ impl Linear {
         let packed = vb.with_f32(&[d_out, d_in], "weight", |w| {
             PackedConv::new(linear(d_in, d_out), w, &bias, vb.kernels())
         })?;
-        Self::packed(packed, d_out, &bias)
+        Ok(Self(packed.map_err(|e| vb.defect(e))?))
     }
 
-    /// From `weight` `[d_out, d_in]` and `bias` `[d_out]`, packed for `kernels`.
-    pub(crate) fn from_parts(weight: &Tensor, bias: &Tensor, kernels: KernelPath) -> Result<Self> {
+    /// From `weight` `[d_out, d_in]` and `bias` `[d_out]` of `vb`, packed for its kernels.
+    pub(crate) fn from_parts(vb: &Scope, weight: &Tensor, bias: &Tensor) -> Result<Self> {
         let (d_out, d_in) = weight.dims2()?;
         let bias = bias.to_vec1::<f32>()?;
         let packed = with_host_f32(weight, |w| {
-            PackedConv::new(linear(d_in, d_out), w, &bias, kernels)
+            PackedConv::new(linear(d_in, d_out), w, &bias, vb.kernels())
         })?;
-        Self::packed(packed, d_out, &bias)
-    }
-
-    fn packed(packed: Option<PackedConv>, d_out: usize, bias: &[f32]) -> Result<Self> {
-        Ok(Self(packed.ok_or_else(|| {
-            Error::Input(format!(
-                "a linear bias of {} for {d_out} outputs",
-                bias.len()
-            ))
-        })?))
+        Ok(Self(packed.map_err(|e| vb.defect(e))?))
     }
 
     /// The linears `vb.{name}` of `parts` (name, outputs), all reading one input, as one product
@@ -55,11 +53,7 @@ impl Linear {
             .iter()
             .map(|(name, d_out)| vb.pp(name).get(&[*d_out], "bias"))
             .collect();
-        Self::from_parts(
-            &Tensor::cat(&weights, 0)?,
-            &Tensor::cat(&biases, 0)?,
-            vb.kernels(),
-        )
+        Self::from_parts(vb, &Tensor::cat(&weights, 0)?, &Tensor::cat(&biases, 0)?)
     }
 
     /// `x W^T + b` over the last dimension.
@@ -120,34 +114,25 @@ impl Linear {
         buffers: &mut MapBuffers,
     ) -> Result<Vec<f32>> {
         let g = self.0.geometry();
-        let misfit = |what: &str, len: usize, batch: usize| {
-            Error::Input(format!(
-                "a linear of {} inputs to {} outputs: {what} of {len} values in a batch of \
-                 {batch} does not fit",
-                g.cin, g.cout
-            ))
-        };
+        let misfit = at_run("a linear layer");
         // [B, 1, rows per B, channels]: a map whose batch the residual may broadcast over.
-        fn map(data: &[f32], batch: usize, channels: usize) -> Option<FeatureMap<&[f32]>> {
+        fn map(
+            data: &[f32],
+            batch: usize,
+            channels: usize,
+        ) -> std::result::Result<FeatureMap<&[f32]>, ShapeError> {
             let rows = data.len() / (batch * channels).max(1);
             FeatureMap::from_nhwc(data, [batch, 1, rows, channels])
         }
-        let x_map = map(x, batch, g.cin).ok_or_else(|| misfit("input", x.len(), batch))?;
+        let x_map = map(x, batch, g.cin).map_err(&misfit)?;
         let r_map = match residual {
-            Some((r, r_batch)) => {
-                Some(map(r, r_batch, g.cout).ok_or_else(|| misfit("residual", r.len(), r_batch))?)
-            }
+            Some((r, r_batch)) => Some(map(r, r_batch, g.cout).map_err(&misfit)?),
             None => None,
-        };
-        let what = if residual.is_some() {
-            "residual"
-        } else {
-            "input"
         };
         let y = self
             .0
             .forward_with(&x_map, r_map, relu, 0, buffers)
-            .ok_or_else(|| misfit(what, x.len(), batch))?;
+            .map_err(&misfit)?;
         Ok(y.into_nhwc())
     }
 }
@@ -172,12 +157,12 @@ impl LayerNorm {
         let weight = vb.get(&[d], "weight").to_vec1::<f32>()?;
         let bias = vb.get(&[d], "bias").to_vec1::<f32>()?;
         let norm = raptr_kernels::LayerNorm::new(weight, bias, NORM_EPS as f32, vb.kernels())
-            .ok_or_else(|| Error::Input(format!("a LayerNorm of {d} values")))?;
+            .map_err(|e| vb.defect(e))?;
         Ok(Self(norm))
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        map_tokens(x, "a LayerNorm", self.0.dim(), |xd| self.0.forward(xd))
+        map_tokens(x, "a LayerNorm", |xd| self.0.forward(xd))
     }
 }
 
@@ -204,39 +189,29 @@ impl FeedForward {
             Linear::load(&vb.pp("linear2"), ffn_dim, d)?.0,
             LayerNorm::load(&vb.pp(norm_out), d)?.0,
         )
-        .ok_or_else(|| Error::Input(format!("a feed-forward block {d} -> {ffn_dim} -> {d}")))?;
+        .map_err(|e| vb.defect(e))?;
         Ok(Self(block))
     }
 
     /// The block in place on `tokens` `[.., d]` (row-major).
     pub(crate) fn apply(&self, tokens: &mut [f32]) -> Result<()> {
-        self.0.apply(tokens).ok_or_else(|| {
-            Error::Input(format!(
-                "a feed-forward block: {} values are not whole tokens of {}",
-                tokens.len(),
-                self.0.dim()
-            ))
-        })
+        self.0.apply(tokens).map_err(at_run("a feed-forward block"))
     }
 
     /// The block on the tokens of `x` `[.., d]`.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        map_tokens(x, "a feed-forward block", self.0.dim(), |xd| {
-            self.0.forward(xd)
-        })
+        map_tokens(x, "a feed-forward block", |xd| self.0.forward(xd))
     }
 }
 
-/// `f` on the tokens of `x` `[.., width]` (its f32 data), as a tensor of `x`'s shape; `None`
-/// from `f` (a length that is not whole tokens) is an error naming `what`.
+/// `f` on the tokens of `x` (its f32 data), as a tensor of `x`'s shape; a shape error from `f`
+/// (a length that is not whole tokens) is an input error naming `what`.
 fn map_tokens(
     x: &Tensor,
     what: &str,
-    width: usize,
-    f: impl FnOnce(&[f32]) -> Option<Vec<f32>>,
+    f: impl FnOnce(&[f32]) -> std::result::Result<Vec<f32>, ShapeError>,
 ) -> Result<Tensor> {
-    let y = with_host_f32(x, f)?
-        .ok_or_else(|| Error::Input(format!("{what} of {width} values on {:?}", x.dims())))?;
+    let y = with_host_f32(x, f)?.map_err(at_run(what))?;
     Ok(Tensor::from_vec(y, x.dims(), x.device())?)
 }
 
@@ -270,11 +245,11 @@ impl Mlp {
 /// convolution. A weight file whose convolution already has BatchNorm folded in (an ONNX export
 /// with constant folding) holds the conv's folded `bias` and no BatchNorm: that is used as it is.
 pub(crate) fn load_conv_bn(conv: &Scope, bn: &Scope, g: ConvGeometry) -> Result<PackedConv> {
-    let pack = |scale: Option<&[f32]>, bias: &[f32]| {
+    let pack = |scale: Option<&[f32]>, bias: &[f32]| -> Result<PackedConv> {
         conv.with_f32(&[g.cout, g.cin, g.kernel, g.kernel], "weight", |w| {
             PackedConv::new_scaled(g, w, scale, bias, conv.kernels())
-                .expect("shapes checked by the store")
-        })
+        })?
+        .map_err(|e| conv.defect(e))
     };
     if conv.has("bias") && !bn.has("weight") {
         let bias: Vec<f32> = conv.get(&[g.cout], "bias").to_vec1()?;
@@ -309,9 +284,9 @@ impl MultiheadAttention {
         let b = vb.get(&[3 * d], "in_proj_bias");
         let rows = |first: usize, count: usize| -> Result<Linear> {
             Linear::from_parts(
+                vb,
                 &w.narrow(0, first * d, count * d)?,
                 &b.narrow(0, first * d, count * d)?,
-                vb.kernels(),
             )
         };
         Ok(Self {
@@ -337,14 +312,7 @@ impl MultiheadAttention {
         let y = with_host_f32(&qk, |qk| {
             with_host_f32(&v, |v| attention(qk, v, shape, self.kernels))
         })??
-        .ok_or_else(|| {
-            Error::Input(format!(
-                "self-attention of {:?} and {:?} with {} heads",
-                query_key.dims(),
-                value.dims(),
-                self.heads
-            ))
-        })?;
+        .map_err(at_run("self-attention"))?;
         self.out
             .forward(&Tensor::from_vec(y, (batch, len, d), query_key.device())?)
     }

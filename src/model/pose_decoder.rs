@@ -1,5 +1,10 @@
-//! The pose decoder (contract section 7): N pose queries refining an initial pose each, with
-//! their scores.
+//! The pose decoder: N pose queries, one sampling point per joint (J = P = K), each refining an
+//! initial pose `σ(ref_pose_head(pos))`; memory `[B, n_hor + n_ver, d]` -> initial and final
+//! joints `[B, N, K, 3]` (normalised) and their score logits `[B, N]`.
+//! Implements weights/CONTRACT.md, section 7 ("Decoders"): the pose decoder.
+//! Kernels: those of `decoder_layer` (`raptr_kernels::DeformSampling`, `raptr_kernels::attention`,
+//! `raptr_kernels::LayerNorm`, `raptr_kernels::FeedForward`); the heads are `nn::Linear` and
+//! `nn::Mlp`, on `raptr_kernels::conv::PackedConv`.
 
 use candle_core::{Device, Tensor};
 use candle_nn::ops::sigmoid;

@@ -1,5 +1,9 @@
-//! Token geometry of each view (contract sections 3 and 4): sine positions with level
-//! embeddings, reference points, and the level shapes the samplers need.
+//! Token geometry of each view: sine positions plus `level_embed[s]` (`pos` `[n, d]`), each
+//! token's normalised pixel centre (`reference` `[n, 2]`, x = col, y = row), and the
+//! `(rows, cols)` of each level, from which the samplers build their `raptr_kernels::ViewLayout`.
+//! Implements weights/CONTRACT.md, section 3 ("Backbone and input projection"): the positional
+//! encoding; and section 4 ("Cross-view encoder (enc_layers layers)"): token order, references.
+//! Kernels: none; computed once at load, in plain Rust.
 
 use candle_core::{Device, Tensor};
 

@@ -1,5 +1,11 @@
-//! The pseudo-3D deformable attention (contract sections 5 and 6): 3D reference points and
-//! offsets projected onto both views and sampled there, with the optional view-selection mask.
+//! The pseudo-3D deformable attention of both decoders: queries `[Bq, Q, d]` and 3D references
+//! `[Bq, Q, J, 3]` sample both views' memory, horizontal at (u_x, u_z), vertical at (u_y, u_z);
+//! out `[Bq, Q, d]` and, with `view_selection`, the view-mask logits `[Bq, Q, P, 2]`.
+//! Implements weights/CONTRACT.md, section 5 ("Pseudo-3D deformable attention (the custom op)")
+//! and section 6 ("View selection mask (when `view_selection`)"). Here: the linears, the view
+//! mask's MLP and the two views' `raptr_kernels::ViewLayout` (`Pseudo3dSampler`). Offsets,
+//! softmax, mask and bilinear sampling run in `raptr_kernels::DeformSampling::forward_projected`
+//! and `forward_projected_masked` (kernels/src/sampling.rs; the mask rule: kernels/src/mask.rs).
 
 use candle_core::Tensor;
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};

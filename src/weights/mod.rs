@@ -269,6 +269,15 @@ impl<'a> Scope<'a> {
         self.store.kernels
     }
 
+    /// A kernel's refusal to pack this scope's weights: a defect of the weight file, named
+    /// with the scope (the model fills in the file, [`in_weight_file`]).
+    pub(crate) fn defect(&self, e: raptr_kernels::ShapeError) -> Error {
+        Error::Weights {
+            path: PathBuf::new(),
+            problems: vec![format!("{}: {e}", self.prefix)],
+        }
+    }
+
     /// The child scope `prefix.name`.
     pub(crate) fn pp(&self, name: impl Display) -> Scope<'a> {
         let prefix = if self.prefix.is_empty() {
@@ -456,4 +465,16 @@ fn not_safetensors(bytes: &[u8], e: safetensors::SafeTensorError) -> String {
         ""
     };
     format!("not a safetensors file ({e}){looks_like}")
+}
+
+/// A weight-file error found while the layers were built ([`Scope::defect`]), named with the
+/// file `path`; other errors unchanged.
+pub(crate) fn in_weight_file(path: &Path) -> impl Fn(Error) -> Error + '_ {
+    move |e| match e {
+        Error::Weights { path: p, problems } if p.as_os_str().is_empty() => Error::Weights {
+            path: path.to_path_buf(),
+            problems,
+        },
+        other => other,
+    }
 }
