@@ -218,7 +218,8 @@ impl Config {
         Ok(cfg)
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Checks the config's values and their consistency.
+    pub(crate) fn validate(&self) -> Result<()> {
         let bad = |msg: String| Err(Error::Config(msg));
         // Each size key's range, checked before anything is allocated from the config: a
         // hostile or mistyped config is refused here rather than allocating what it describes.

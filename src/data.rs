@@ -28,15 +28,6 @@ use crate::coords::Calibration;
 use crate::error::{Error, Result};
 use crate::npy::{read_npy, NpzFile};
 
-/// The positions stacked into the sample of position `index`: the `t` positions ending at it,
-/// each one before the start of the recording replaced by `index` itself (RETR's rule: with
-/// `t = 4`, position 1 stacks `[1, 1, 0, 1]`).
-pub fn stacked_positions(index: usize, t: usize) -> Vec<usize> {
-    (0..t)
-        .map(|k| index.checked_sub(t - 1 - k).unwrap_or(index))
-        .collect()
-}
-
 /// The labels and heatmaps of one MMVR frame.
 #[derive(Clone, Debug)]
 pub struct MmvrFrame {
@@ -110,7 +101,7 @@ impl MmvrSegment {
                 self.frames.len()
             )));
         }
-        Ok(stacked_positions(index, t)
+        Ok(crate::window::stacked_positions(index, t)
             .into_iter()
             .map(|i| self.frames[i])
             .collect())

@@ -3,8 +3,8 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use ndarray::Array4;
-use serde::Serialize;
+use ndarray::{Array4, ArrayView2};
+use serde::{Deserialize, Serialize};
 
 use crate::config::{FrameStats, Preprocess, ViewPreprocess};
 use crate::coords::Calibration;
@@ -102,7 +102,7 @@ impl InferOptionsBuilder {
 pub type SampleOutcome = std::result::Result<Vec<Pose>, SampleError>;
 
 /// One joint in every coordinate system.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Joint {
     /// The config's joint name.
     pub name: String,
@@ -117,8 +117,18 @@ pub struct Joint {
     pub pixel: Option<[f64; 2]>,
 }
 
+/// One frame pair after the preprocessing ([`Estimator::prepare_frame`]): each view's values
+/// and what the preprocessing saw of them.
+#[derive(Clone, Debug)]
+pub struct PreparedFrame {
+    /// The horizontal and the vertical view, preprocessed, row-major.
+    views: [Vec<f32>; 2],
+    /// Per view, what preprocessing saw of it.
+    stats: [FrameStats; 2],
+}
+
 /// One detected person.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
     /// Index of the pose query that found the person.
     pub query: usize,
@@ -236,10 +246,75 @@ impl Estimator {
         )
     }
 
+    /// Checks a frame pair's shapes against the model (`hor` `[D, W]`, `ver` `[D, H]`; the one
+    /// check a streamed frame gets) and preprocesses it, once, for every window that will hold
+    /// it ([`Estimator::infer_frames`]).
+    pub fn prepare_frame(
+        &self,
+        hor: ArrayView2<f32>,
+        ver: ArrayView2<f32>,
+    ) -> Result<PreparedFrame> {
+        let cfg = self.model.config();
+        for (view, got, want) in [
+            ("horizontal", hor.dim(), cfg.hor_shape),
+            ("vertical", ver.dim(), cfg.ver_shape),
+        ] {
+            if [got.0, got.1] != want {
+                return Err(Error::Input(format!(
+                    "the {view} view is {got:?}, the model expects {want:?}"
+                )));
+            }
+        }
+        let prepare = |view: ArrayView2<f32>, p: &Preprocess| {
+            let mut data: Vec<f32> = view.iter().copied().collect();
+            let stats = p.apply(&mut data);
+            (data, stats)
+        };
+        let (hor, hor_stats) = prepare(hor, &self.preprocess.hor);
+        let (ver, ver_stats) = prepare(ver, &self.preprocess.ver);
+        Ok(PreparedFrame {
+            views: [hor, ver],
+            stats: [hor_stats, ver_stats],
+        })
+    }
+
+    /// The outcome of one window: its T prepared frames, oldest first (stacked by
+    /// [`crate::window`]'s rule); `frame_name(k)` names frame `k` in a [`SampleErrorKind::BadFrame`]
+    /// error.
+    pub fn infer_frames(
+        &self,
+        frames: &[&PreparedFrame],
+        frame_name: &dyn Fn(usize) -> String,
+        opts: &InferOptions,
+    ) -> Result<SampleOutcome> {
+        opts.validate()?;
+        let cfg = self.model.config();
+        let t = cfg.num_frames;
+        if frames.len() != t {
+            return Err(Error::Input(format!(
+                "a window of {} frames; the model stacks {t}",
+                frames.len()
+            )));
+        }
+        let stack = |view: usize, [d, l]: [usize; 2]| -> Result<Tensor> {
+            let mut data = Vec::with_capacity(t * d * l);
+            for f in frames {
+                data.extend_from_slice(&f.views[view]);
+            }
+            Ok(Tensor::from_vec(data, (1, t, d, l), &Device::Cpu)?)
+        };
+        let stats =
+            |view: usize| -> Vec<FrameStats> { frames.iter().map(|f| f.stats[view]).collect() };
+        let (hor, ver) = (stack(0, cfg.hor_shape)?, stack(1, cfg.ver_shape)?);
+        let mut outcomes =
+            self.infer_prepared(&hor, &ver, [&stats(0), &stats(1)], frame_name, opts)?;
+        Ok(outcomes.remove(0))
+    }
+
     /// Preprocessed inputs `[B, T, D, L]` -> per sample its outcome; `frames` holds, per view,
     /// what preprocessing saw of each of the `B * T` frames, `frame_name(k)` names frame `k` of
     /// a sample in errors.
-    pub(crate) fn infer_prepared(
+    fn infer_prepared(
         &self,
         hor: &Tensor,
         ver: &Tensor,

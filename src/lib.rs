@@ -3,15 +3,18 @@
 //! [`config`] is the model's contract in types; [`model`] the forward pass, with one module per
 //! block of the paper (backbone, input projection, positions, encoder, pseudo-3D attention, the
 //! decoder layer, pose and joint decoders); [`weights`] the weight sources (safetensors, ONNX,
-//! the store that checks them); [`estimator`] and [`stream`] the embedding API, [`bundled`] the
+//! the store that checks them); [`estimator`] and [`stream`] the embedding API (the stream built of
+//! [`window`], [`track`] and the estimator's frame operations), [`bundled`] the
 //! demo model and calibrations compiled in; [`coords`]
 //! normalised, metric, world, camera and image coordinates. Apart from the model: input files
-//! ([`input`]), NumPy arrays ([`npy`]), datasets ([`data`], [`dataset`], [`synth`]), metrics ([`eval`]), the radar front
+//! ([`input`]), NumPy arrays ([`npy`]), datasets ([`data`], [`dataset`], [`synth`]), evaluation and its metrics ([`eval`], with
+//! [`assignment`]), the reports' types ([`report`]), the radar front
 //! end ([`radar`]) and figures ([`render`]).
 
 #![warn(missing_docs)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
+pub mod assignment;
 pub mod bundled;
 pub mod config;
 pub mod coords;
@@ -28,9 +31,12 @@ pub mod npy;
 pub mod radar;
 #[cfg(feature = "render")]
 pub mod render;
+pub mod report;
 pub mod stream;
 pub mod synth;
+pub mod track;
 pub mod weights;
+pub mod window;
 
 pub use model::position;
 /// ONNX weight import (feature `onnx`).
@@ -42,7 +48,9 @@ pub mod onnx {
 pub use config::{Config, Preprocess};
 pub use coords::Calibration;
 pub use error::{Error, Result, SampleError, SampleErrorKind};
-pub use estimator::{Estimator, InferOptions, InferOptionsBuilder, Joint, Pose, SampleOutcome};
+pub use estimator::{
+    Estimator, InferOptions, InferOptionsBuilder, Joint, Pose, PreparedFrame, SampleOutcome,
+};
 pub use model::{LoadOptions, Model, ModelOutput, Stages, MAX_THREADS};
 pub use raptr_kernels::{Isa, KernelPath, PathError, KERNELS_VAR};
 pub use stream::{PoseStream, WindowPoses};

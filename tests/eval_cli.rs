@@ -4,22 +4,12 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::run;
+use common::{run, run_ok as ok};
 
 const SAMPLES: usize = 5;
 
 fn scratch(test: &str) -> PathBuf {
     common::scratch("eval", test)
-}
-
-fn ok(args: &[&str]) -> String {
-    let o = run(args);
-    assert!(
-        o.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8(o.stdout).unwrap()
 }
 
 fn synth(dir: &Path, seed: &str) -> PathBuf {

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use ndarray::{s, Array2, Array4};
-use raptr::data::stacked_positions;
+use raptr::window::stacked_positions;
 use raptr::{Estimator, InferOptions, PoseStream, SampleErrorKind};
 
 fn estimator() -> Arc<Estimator> {
@@ -194,6 +194,12 @@ fn many_streams_share_one_estimator_across_threads() {
     });
 }
 
+/// `v` as a line of JSON reads back: through its text, where an f32 prints shortest (a
+/// `serde_json::Value` built directly would widen it to f64).
+fn as_written(v: &impl serde::Serialize) -> serde_json::Value {
+    serde_json::from_str(&serde_json::to_string(v).unwrap()).unwrap()
+}
+
 /// Frames `ids` in `raptr-infer stream`'s framing.
 fn framed(ids: &[usize], hor_shape: [u32; 2]) -> Vec<u8> {
     let mut bytes = Vec::new();
@@ -296,10 +302,7 @@ fn the_stream_command_prints_a_line_per_frame_and_skips_stale_windows() {
         }
         v
     };
-    assert_eq!(
-        strip(&last["poses"]),
-        strip(&serde_json::to_value(want).unwrap())
-    );
+    assert_eq!(strip(&last["poses"]), strip(&as_written(&want)));
 
     // A frame of another shape ends the stream with an error naming it.
     let mut child = stream_command(&[]).spawn().unwrap();
@@ -417,10 +420,7 @@ fn every_frame_infers_every_window_of_a_replay() {
         let (h, v) = frame(i);
         let want = stream.push(i as u64, h.view(), v.view()).unwrap();
         assert_eq!(line["frame_id"], i as u64);
-        assert_eq!(
-            line["poses"],
-            serde_json::to_value(want.outcome.unwrap()).unwrap()
-        );
+        assert_eq!(line["poses"], as_written(&want.outcome.unwrap()));
     }
     assert_eq!(lines.len(), 10);
     // Options of batch runs are not offered.

@@ -378,6 +378,8 @@ pub unsafe extern "C" fn raptr_stream_push(
         // SAFETY: as above.
         let ver = unsafe { view_arg(ver, ver_len, ver_shape, "ver") }?;
         let window = stream.stream.push(frame_id, hor, ver)?;
+        // The stream's own line type: f32 values print as they read back.
+        let json = raptr::report::StreamLine::window(&window).to_json();
         let poses = window.outcome.map_err(|e| {
             let status = match e.kind {
                 SampleErrorKind::NonFiniteInput => RaptrStatus::RaptrNonFiniteInput,
@@ -387,7 +389,6 @@ pub unsafe extern "C" fn raptr_stream_push(
             };
             Failure(status, format!("frame {frame_id}: {e}"))
         })?;
-        let json = serde_json::json!({"frame_id": frame_id, "poses": poses}).to_string();
         let result = RaptrResult {
             frame_id,
             poses,

@@ -7,7 +7,7 @@ use plotters::prelude::*;
 use super::glyphs::Glyphs;
 use super::{draw_error, draw_on, encode_png, register_font, FAMILY};
 use crate::error::Result;
-use crate::eval::{EvalReport, MatchedPerson};
+use crate::eval::{MatchedPerson, Metrics};
 
 /// Size of every plot, pixels.
 const SIZE: (u32, u32) = (800, 480);
@@ -45,7 +45,7 @@ pub struct EvalPlots {
 /// and `.svg`. A plot without data is left out and named in [`EvalPlots::left_out`]: all of
 /// them when no labelled person was matched, the per-joint plot without joint labels (MMVR,
 /// whose error is the box-centre distance).
-pub fn eval_plots(report: &EvalReport) -> Result<EvalPlots> {
+pub fn eval_plots(report: &Metrics) -> Result<EvalPlots> {
     let mut plots = EvalPlots::default();
     for plot in Plot::ALL {
         let why = if report.matches.is_empty() {
@@ -78,7 +78,7 @@ pub fn eval_plots(report: &EvalReport) -> Result<EvalPlots> {
 }
 
 /// What the error of a matched person is: MPJPE, or the box-centre distance without joints.
-fn error_name(report: &EvalReport) -> &'static str {
+fn error_name(report: &Metrics) -> &'static str {
     if report.mpjpe.count > 0 {
         "MPJPE (cm)"
     } else {
@@ -89,7 +89,7 @@ fn error_name(report: &EvalReport) -> &'static str {
 fn draw<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     plot: Plot,
-    report: &EvalReport,
+    report: &Metrics,
 ) -> Result<()> {
     root.fill(&WHITE).map_err(draw_error)?;
     let cm = |m: &MatchedPerson| 100.0 * m.error;

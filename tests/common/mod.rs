@@ -219,3 +219,15 @@ pub fn run(args: &[&str]) -> std::process::Output {
         .output()
         .expect("the binary runs")
 }
+
+/// Runs the `raptr-infer` binary, which must succeed; its standard output.
+#[allow(dead_code)] // not every test file that shares this module runs the binary
+pub fn run_ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8(o.stdout).unwrap()
+}

@@ -1,14 +1,11 @@
-//! Command-line flags, and the steps that turn them into settings.
+//! The command-line flags: clap's tree of every subcommand, and nothing else (what the flags
+//! become is `load.rs`'s and each subcommand's).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use raptr::config::ViewPreprocess;
-use raptr::coords::Calibration;
-use raptr::weights::WeightFile;
-use raptr::{bundled, Estimator, InferOptions, KernelPath, LoadOptions, Model, KERNELS_VAR};
-
-use crate::Failure;
+#[cfg(feature = "radar")]
+use raptr::radar::udp::UDP_PACKET_BYTES;
 
 /// Output formats.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -65,20 +62,20 @@ pub enum Command {
     EvalMerge(MergeArgs),
     /// Estimate poses of live frame pairs from standard input or a TCP connection, a JSON line
     /// per frame.
-    Stream(crate::stream::StreamArgs),
+    Stream(StreamArgs),
     /// Show a weight file (safetensors or ONNX): its config, its tensors and, for ONNX, which
     /// initializer and transform gave each; exits 2 with every problem if it does not load.
-    Inspect(crate::inspect::InspectArgs),
+    Inspect(InspectArgs),
     /// Turn raw radar captures (TI DCA1000) into the model's input heatmaps (.npz).
     #[cfg(feature = "radar")]
-    Heatmaps(crate::radar::HeatmapsArgs),
+    Heatmaps(HeatmapsArgs),
     /// Write simulated raw captures (DCA1000 .bin) of moving point reflectors.
     #[cfg(feature = "radar")]
-    SimulateRaw(crate::radar::SimulateRawArgs),
+    SimulateRaw(SimulateRawArgs),
     /// Draw one sample: its heatmaps with the predicted (and labelled) skeletons, a 3D view and
     /// the camera's image plane, as PNG or SVG.
     #[cfg(feature = "render")]
-    Render(crate::render::RenderArgs),
+    Render(RenderArgs),
 }
 
 /// Inference on heatmap files.
@@ -167,16 +164,6 @@ pub struct BatchArgs {
     pub batch_size: usize,
 }
 
-impl BatchArgs {
-    /// The batch size, checked.
-    pub fn batch_size(&self) -> Result<usize, Failure> {
-        match self.batch_size {
-            0 => Err(usage("--batch-size must be at least 1".into())),
-            n => Ok(n),
-        }
-    }
-}
-
 /// `synth`: a labelled synthetic dataset.
 #[derive(Debug, Args)]
 pub struct SynthArgs {
@@ -252,262 +239,161 @@ pub struct MergeArgs {
     pub partial: bool,
 }
 
-/// Where the weights came from, for report headers.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
-pub struct WeightsInfo {
-    /// The file, or `<bundled demo model>`.
-    pub path: String,
-    /// SHA-256 of the file's bytes.
-    pub sha256: String,
-    /// Every storage dtype of its tensors (f32, f16, bf16).
-    pub dtypes: Vec<String>,
+/// `stream`: live frames in, poses out.
+#[derive(Debug, Args)]
+pub struct StreamArgs {
+    /// Read frames from one TCP connection on this address, e.g. `127.0.0.1:7000` or
+    /// `localhost:7000` (default: standard input); the lines go back on the connection.
+    #[arg(long, value_name = "HOST:PORT")]
+    pub listen: Option<String>,
+    /// Allow a --listen address that is not loopback.
+    #[arg(long, requires = "listen")]
+    pub listen_any: bool,
+    /// Give up when no byte arrives for this many seconds (TCP).
+    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+    pub read_timeout: f64,
+    /// Infer the window of every frame, however far behind (for replaying a recording
+    /// offline); without it, frames that queued up while the model ran are added to the window
+    /// and only the newest is inferred.
+    #[arg(long)]
+    pub every_frame: bool,
+    /// Where the lines go; `-` for standard output (default: standard output, or with --listen
+    /// the connection).
+    #[arg(short, long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// The model and how to run it.
+    #[command(flatten)]
+    pub model: ModelArgs,
 }
 
-/// One input file, for report headers: a figure of it is checked against these.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct InputInfo {
-    /// The path as given (the samples' `file`).
-    pub file: String,
-    /// SHA-256 of the file's bytes.
-    pub sha256: String,
-    /// Samples in the file.
-    pub samples: usize,
-    /// `[T, D, W]` of one sample.
-    pub hor_shape: [usize; 3],
-    /// `[T, D, H]` of one sample.
-    pub ver_shape: [usize; 3],
-    /// The archive keys read: `[horizontal, vertical]` (`hor`, `ver` or `hm_hori`,
-    /// `hm_vert`); empty in reports written before they were recorded.
-    #[serde(default)]
-    pub keys: Vec<String>,
+#[cfg(feature = "radar")]
+/// How a capture file stores its frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CaptureFormat {
+    /// The DCA1000's `.bin` file: frames of int16 I/Q back to back.
+    Bin,
+    /// Raw UDP packets as the DCA1000 sends them (sequence number, byte count, data), back to back.
+    Udp,
 }
 
-impl InputInfo {
-    /// Checks `path` against `cfg` and hashes it (read once more, streaming).
-    pub fn of(path: &Path, cfg: &raptr::Config) -> Result<Self, Failure> {
-        let reader = raptr::input::HeatmapReader::open(path, cfg)?;
-        Ok(Self {
-            file: path.display().to_string(),
-            sha256: file_sha256(path)?,
-            samples: reader.len(),
-            hor_shape: [cfg.num_frames, cfg.hor_shape[0], cfg.hor_shape[1]],
-            ver_shape: [cfg.num_frames, cfg.ver_shape[0], cfg.ver_shape[1]],
-            keys: reader.keys().map(str::to_string).to_vec(),
-        })
-    }
-}
-
-/// SHA-256 of a file's bytes.
-pub fn file_sha256(path: &Path) -> Result<String, Failure> {
-    Ok(raptr::digest::file_sha256(path)?)
-}
-
-/// Validated settings of one inference run.
-pub struct Settings {
-    pub inputs: Vec<PathBuf>,
-    /// What the header says of each input.
-    pub input_infos: Vec<InputInfo>,
+#[cfg(feature = "radar")]
+/// `heatmaps`: raw captures of both radars to an `.npz` the main command reads.
+#[derive(Debug, Args)]
+pub struct HeatmapsArgs {
+    /// The horizontal radar's capture (depth x lateral-x).
+    #[arg(long, value_name = "FILE")]
+    pub hor: PathBuf,
+    /// The vertical radar's capture (depth x lateral-y).
+    #[arg(long, value_name = "FILE")]
+    pub ver: PathBuf,
+    /// Radar description JSON (both radars, unless --ver-radar).
+    #[arg(long, value_name = "FILE")]
+    pub radar: PathBuf,
+    /// The vertical radar's description, when it differs.
+    #[arg(long, value_name = "FILE")]
+    pub ver_radar: Option<PathBuf>,
+    /// How the captures store their frames.
+    #[arg(long, value_enum, default_value_t = CaptureFormat::Bin)]
+    pub capture: CaptureFormat,
+    /// Bytes of one UDP packet, header included (with --capture udp).
+    #[arg(long, default_value_t = UDP_PACKET_BYTES, value_name = "N")]
+    pub packet_bytes: usize,
+    /// The grid: `mmvr` or `hiber` (default: the calibration's axes at the model's map shapes).
+    #[arg(long, value_name = "NAME")]
+    pub grid: Option<String>,
+    /// Weight file whose map shapes and frame count the output takes (default: the bundled model).
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Calibration whose axes give the grid (default: the bundled one).
+    #[arg(long, value_name = "FILE")]
+    pub calib: Option<PathBuf>,
+    /// Frames stacked into each sample (default: the model's T).
+    #[arg(long, value_name = "T")]
+    pub frames: Option<usize>,
+    /// Output `.npz` (`hor` [B, T, D, W] and `ver` [B, T, D, H], raw power, one sample a frame).
+    #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
-    pub format: Format,
-    pub batch_size: usize,
-    pub options: InferOptions,
-    pub skip_bad: bool,
-    pub quiet: bool,
-    pub estimator: Estimator,
-    pub weights: WeightsInfo,
 }
 
-/// A bad-usage failure (exit 2) with this message.
-pub fn usage(msg: String) -> Failure {
-    Failure::bad_input(anyhow::anyhow!(msg))
+#[cfg(feature = "radar")]
+/// `simulate-raw`: DCA1000 captures of moving point reflectors.
+#[derive(Debug, Args)]
+pub struct SimulateRawArgs {
+    /// Radar description JSON (both radars, unless --ver-radar).
+    #[arg(long, value_name = "FILE")]
+    pub radar: PathBuf,
+    /// The vertical radar's description, when it differs.
+    #[arg(long, value_name = "FILE")]
+    pub ver_radar: Option<PathBuf>,
+    /// Reflectors JSON: `[{"position": [x, y, z], "velocity": [vx, vy, vz], "amplitude": A}]`
+    /// in metric radar coordinates (m, m/s, ADC counts).
+    #[arg(
+        long,
+        value_name = "FILE",
+        conflicts_with = "person",
+        required_unless_present = "person"
+    )]
+    pub targets: Option<PathBuf>,
+    /// Instead of --targets: one synthetic person of `raptr-infer synth` (scene SEED), its
+    /// joints and bone middles walking towards the radar at 0.5 m/s.
+    #[arg(long, value_name = "SEED")]
+    pub person: Option<u64>,
+    /// Frames to write.
+    #[arg(long, default_value_t = 8)]
+    pub frames: usize,
+    /// Frames per second.
+    #[arg(long, default_value_t = 15.0)]
+    pub fps: f64,
+    /// Standard deviation of the complex Gaussian noise per I and Q value, ADC counts.
+    #[arg(long, default_value_t = 2.0, value_name = "COUNTS")]
+    pub noise: f64,
+    /// Seed of the noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output capture of the horizontal radar.
+    #[arg(long, value_name = "FILE")]
+    pub hor: PathBuf,
+    /// Output capture of the vertical radar.
+    #[arg(long, value_name = "FILE")]
+    pub ver: PathBuf,
 }
 
-#[cfg(feature = "onnx")]
-fn read_onnx_weights(path: &Path, config: Option<&Path>) -> Result<WeightFile, Failure> {
-    Ok(raptr::onnx::read_onnx(path, config)?)
+#[cfg(feature = "render")]
+/// `render`: the figure of one sample.
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    /// The input .npz the poses were estimated from.
+    #[arg(value_name = "INPUT")]
+    pub input: PathBuf,
+    /// The poses: a raptr-infer report (--format json or jsonl) of INPUT, whose header gives
+    /// the config and calibration. Without it, INPUT and its labels are drawn alone.
+    #[arg(long, value_name = "FILE")]
+    pub poses: Option<PathBuf>,
+    /// Without --poses: the weight file whose config reads INPUT (default: the bundled model).
+    #[arg(long, value_name = "FILE", conflicts_with = "poses")]
+    pub weights: Option<PathBuf>,
+    /// Without --poses: the calibration to draw with (default: the bundled one).
+    #[arg(long, value_name = "FILE", conflicts_with = "poses")]
+    pub calib: Option<PathBuf>,
+    /// The figure: .png or .svg.
+    #[arg(short, long, value_name = "FILE")]
+    pub output: PathBuf,
+    /// Which sample of INPUT to draw.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub sample: usize,
+    /// Labels to draw: a sample of raptr's layout, or an MMVR frame (`FFFFF_radar.npz`, with
+    /// its `_pose.npz` and `_bbox.npz` beside it). Default: INPUT's own labels, if it has any.
+    #[arg(long, value_name = "FILE")]
+    pub labels: Option<PathBuf>,
 }
 
-#[cfg(not(feature = "onnx"))]
-fn read_onnx_weights(path: &Path, _: Option<&Path>) -> Result<WeightFile, Failure> {
-    Err(usage(format!(
-        "{}: this build has no ONNX support (feature `onnx`)",
-        path.display()
-    )))
-}
-
-/// Reads a weight file (or the bundled model) with what the report header says of it.
-pub fn load_weights(
-    path: Option<&Path>,
-    onnx_config: Option<&Path>,
-) -> Result<(WeightFile, WeightsInfo), Failure> {
-    match path {
-        Some(path) => {
-            let onnx = path
-                .extension()
-                .is_some_and(|e| e.eq_ignore_ascii_case("onnx"));
-            if let (false, Some(config)) = (onnx, onnx_config) {
-                return Err(usage(format!(
-                    "--onnx-config {} is for .onnx weights; {} is read as safetensors, whose \
-                     config is in its own header",
-                    config.display(),
-                    path.display()
-                )));
-            }
-            let wf = if onnx {
-                read_onnx_weights(path, onnx_config)?
-            } else {
-                WeightFile::read_safetensors(path)?
-            };
-            let dtypes = wf.dtypes.iter().map(|d| d.as_str().to_string()).collect();
-            Ok((
-                wf,
-                WeightsInfo {
-                    path: path.display().to_string(),
-                    sha256: file_sha256(path)?,
-                    dtypes,
-                },
-            ))
-        }
-        None => {
-            let info = WeightsInfo {
-                path: bundled::MODEL_NAME.into(),
-                sha256: raptr::digest::sha256(bundled::MODEL),
-                dtypes: vec!["f32".into()],
-            };
-            Ok((bundled::weights()?, info))
-        }
-    }
-}
-
-/// Reads a calibration file, or the bundled one.
-pub fn load_calibration(path: Option<&Path>) -> Result<Calibration, Failure> {
-    Ok(match path {
-        Some(path) => Calibration::load(path)?,
-        None => bundled::calibration()?,
-    })
-}
-
-/// The bundled calibration of a dataset layout: HIBER's for `hiber`, MMVR's otherwise.
-pub fn bundled_calibration(layout: &str) -> Result<Calibration, Failure> {
-    Ok(match layout {
-        "hiber" => bundled::hiber_calibration()?,
-        _ => bundled::calibration()?,
-    })
-}
-
-impl ModelArgs {
-    /// The files these flags name: weights, their ONNX config, calibration, preprocessing.
-    pub fn files(&self) -> [Option<&Path>; 4] {
-        [
-            &self.weights,
-            &self.onnx_config,
-            &self.calib,
-            &self.preprocess,
-        ]
-        .map(|p| p.as_deref())
-    }
-
-    /// Checks the flags, loads the model (on its own pool of `--threads` workers), calibration
-    /// and preprocessing.
-    pub fn load(&self) -> Result<(Estimator, InferOptions, WeightsInfo), Failure> {
-        let in_unit_range = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
-        for (flag, shown, ok) in [
-            (
-                "--threshold",
-                self.threshold.to_string(),
-                in_unit_range(self.threshold.into()),
-            ),
-            (
-                "--max-non-finite",
-                self.max_non_finite.to_string(),
-                in_unit_range(self.max_non_finite),
-            ),
-        ] {
-            if !ok {
-                return Err(usage(format!("{flag} {shown} must be within [0, 1]")));
-            }
-        }
-        let kernels = match &self.kernels {
-            Some(name) => KernelPath::from_name(name).map_err(|e| usage(format!("--kernels: {e}"))),
-            None => KernelPath::from_env().map_err(|e| usage(format!("{KERNELS_VAR}: {e}"))),
-        }?;
-        let load_options = LoadOptions {
-            kernels,
-            threads: self.threads,
-        };
-        // Before any file is read: `--threads 100000` is refused at once.
-        // The library's messages name the option (`threads ...`): here it is a flag.
-        load_options.validate().map_err(|e| match e {
-            raptr::Error::Options(m) => usage(format!("--{m}")),
-            other => other.into(),
-        })?;
-        let (weight_file, weights) =
-            load_weights(self.weights.as_deref(), self.onnx_config.as_deref())?;
-        let model = Model::from_weights_with(weight_file, &load_options)?;
-        let mut estimator = Estimator::new(model, load_calibration(self.calib.as_deref())?);
-        if let Some(path) = &self.preprocess {
-            let text = std::fs::read_to_string(path).map_err(|source| raptr::Error::Io {
-                path: path.clone(),
-                source,
-            })?;
-            let pre: ViewPreprocess = serde_json::from_str(&text)
-                .map_err(|e| usage(format!("--preprocess {}: {e}", path.display())))?;
-            pre.check()
-                .map_err(|e| usage(format!("--preprocess {}: {e}", path.display())))?;
-            estimator = estimator.with_preprocess(pre);
-        }
-        let options = InferOptions {
-            threshold: self.threshold,
-            max_people: self.max_people,
-            initial_poses: false,
-            max_non_finite: self.max_non_finite,
-        };
-        Ok((estimator, options, weights))
-    }
-}
-
-impl Settings {
-    /// Resolves the inference flags.
-    pub fn resolve(args: InferArgs) -> Result<Self, Failure> {
-        let output = args
-            .output
-            .expect("clap requires --output without a subcommand");
-        let inputs: Vec<Option<&Path>> = args.inputs.iter().map(|p| Some(p.as_path())).collect();
-        let named = args.model.files();
-        crate::output::refuse_input_as_output("-o", &output, &[&inputs[..], &named[..]].concat())?;
-        let (estimator, mut options, weights) = args.model.load()?;
-        options.initial_poses = args.initial_poses;
-        let cfg = estimator.model().config();
-        // With --skip-bad an unreadable input is left out of the header; its entry in the
-        // report says why (as `eval --skip-bad` lists an unreadable sample).
-        let mut input_infos = Vec::new();
-        for path in &args.inputs {
-            match InputInfo::of(path, cfg) {
-                Ok(info) => input_infos.push(info),
-                Err(_) if args.batch.skip_bad => {}
-                Err(e) => return Err(e),
-            }
-        }
-        Ok(Self {
-            inputs: args.inputs,
-            input_infos,
-            output,
-            format: args.format,
-            batch_size: args.batch.batch_size()?,
-            options,
-            skip_bad: args.batch.skip_bad,
-            quiet: args.model.quiet,
-            estimator,
-            weights,
-        })
-    }
-}
-
-/// `n` with its noun, singular or plural: `1 sample`, `2 samples`.
-pub fn count(n: usize, noun: &str) -> String {
-    match n {
-        1 => format!("1 {noun}"),
-        _ => format!("{n} {noun}s"),
-    }
+/// `inspect` options.
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// A safetensors or ONNX weight file.
+    #[arg(value_name = "WEIGHTS")]
+    pub weights: PathBuf,
+    /// The config JSON of an ONNX file without one in its metadata.
+    #[arg(long, value_name = "FILE")]
+    pub onnx_config: Option<PathBuf>,
 }

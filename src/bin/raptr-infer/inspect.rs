@@ -1,25 +1,14 @@
 //! `raptr-infer inspect WEIGHTS`: what a weight file holds and how raptr reads it.
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use clap::Args;
 use raptr::Model;
 
-use crate::args::load_weights;
+use crate::args::InspectArgs;
+use crate::failure::Failure;
+use crate::load::load_weights;
 use crate::output::write_atomic;
-use crate::Failure;
-
-/// `inspect` options.
-#[derive(Debug, Args)]
-pub struct InspectArgs {
-    /// A safetensors or ONNX weight file.
-    #[arg(value_name = "WEIGHTS")]
-    pub weights: PathBuf,
-    /// The config JSON of an ONNX file without one in its metadata.
-    #[arg(long, value_name = "FILE")]
-    pub onnx_config: Option<PathBuf>,
-}
 
 /// Prints the config, every tensor (shape; for ONNX, the initializer and transform it came
 /// from), the initializers that map to nothing, and whether the model loads (exit 2 if not,

@@ -1,209 +1,10 @@
-//! The report (`poses.json` and its JSON-lines and CSV forms), written as samples come, and
-//! atomic writing.
-//!
-//! The JSON schema of the report is `schema/poses.schema.json` in the repository.
+//! Writing outputs safely: atomically (a failed or interrupted run leaves nothing), never over
+//! an input, and quietly when the reader of standard output went away.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use raptr::config::{Config, ViewPreprocess};
-use raptr::coords::Calibration;
-use raptr::{Joint, Pose, SampleError, SampleOutcome};
-use serde::Serialize;
-
-use crate::args::{Format, InputInfo, Settings, WeightsInfo};
-
-/// One input sample's entry: its poses, or its error (never both).
-#[derive(Debug, Serialize)]
-struct SampleEntry<'a> {
-    /// The input file.
-    file: &'a str,
-    /// Index of the sample inside the file.
-    index: usize,
-    /// Poses above the threshold, highest score first.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    poses: Option<&'a [Pose]>,
-    /// Why the sample has no poses (with --skip-bad).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    error: Option<&'a SampleError>,
-}
-
-/// How many samples a report holds, and how many of them failed.
-#[derive(Debug, Default, Serialize)]
-struct Summary {
-    samples: usize,
-    failed: usize,
-}
-
-/// What a run used: enough to reproduce it.
-#[derive(Debug, Serialize)]
-pub struct Header {
-    pub raptr_version: &'static str,
-    /// The kernel path that ran the model (`avx512`, `avx2`, `neon`, `portable`).
-    pub kernels: String,
-    pub weights: WeightsInfo,
-    pub inputs: Vec<InputInfo>,
-    pub config: Config,
-    pub preprocess: ViewPreprocess,
-    pub calibration: Calibration,
-    pub threshold: f32,
-    pub max_people: Option<usize>,
-}
-
-impl Header {
-    /// What `s` runs with.
-    pub fn new(s: &Settings) -> Self {
-        Self {
-            raptr_version: env!("CARGO_PKG_VERSION"),
-            kernels: s.estimator.model().kernels().to_string(),
-            weights: s.weights.clone(),
-            inputs: s.input_infos.clone(),
-            config: s.estimator.model().config().clone(),
-            preprocess: s.estimator.preprocess().clone(),
-            calibration: s.estimator.calibration().clone(),
-            threshold: s.options.threshold,
-            max_people: s.options.max_people,
-        }
-    }
-}
-
-/// Writes a report as its samples come: the header first, then each sample, so that memory
-/// does not grow with the number of samples. JSON is `{header fields, "samples": [...],
-/// "summary": {...}}` (the schema's document), JSON lines `{"header": ...}`, one sample a line,
-/// then `{"summary": ...}`; CSV one row a joint, and one row for a failed sample.
-pub struct ReportWriter<'a> {
-    out: &'a mut dyn Write,
-    format: Format,
-    summary: Summary,
-}
-
-/// The CSV columns, in order.
-const CSV_COLUMNS: &str = "file,index,pose,query,score,stage,joint,world_x,world_y,world_z,\
-radar_x,radar_y,radar_z,normalized_x,normalized_y,normalized_z,pixel_u,pixel_v,error_kind,error";
-
-impl<'a> ReportWriter<'a> {
-    /// Writes the header (or the CSV column names).
-    pub fn start(out: &'a mut dyn Write, format: Format, header: &Header) -> anyhow::Result<Self> {
-        match format {
-            Format::Json => {
-                let head = serde_json::to_string_pretty(header)?;
-                let open = head.strip_suffix("\n}").expect("a JSON object");
-                write!(out, "{open},\n  \"samples\": [")?;
-            }
-            Format::Jsonl => {
-                // Written directly, not through a JSON value (which would widen f32 to f64).
-                writeln!(out, "{{\"header\":{}}}", serde_json::to_string(header)?)?;
-            }
-            Format::Csv => writeln!(out, "{CSV_COLUMNS}")?,
-        }
-        Ok(Self {
-            out,
-            format,
-            summary: Summary::default(),
-        })
-    }
-
-    /// Writes sample `index` of `file`: its poses or its error.
-    pub fn sample(
-        &mut self,
-        file: &str,
-        index: usize,
-        outcome: &SampleOutcome,
-    ) -> anyhow::Result<()> {
-        let entry = SampleEntry {
-            file,
-            index,
-            poses: outcome.as_deref().ok(),
-            error: outcome.as_ref().err(),
-        };
-        let out = &mut *self.out;
-        match self.format {
-            Format::Json => {
-                let separator = if self.summary.samples == 0 { "" } else { "," };
-                let text = serde_json::to_string_pretty(&entry)?.replace('\n', "\n    ");
-                write!(out, "{separator}\n    {text}")?;
-            }
-            Format::Jsonl => {
-                serde_json::to_writer(&mut *out, &entry)?;
-                writeln!(out)?;
-            }
-            Format::Csv => write_csv_rows(out, &entry)?,
-        }
-        self.summary.samples += 1;
-        self.summary.failed += usize::from(outcome.is_err());
-        Ok(())
-    }
-
-    /// Closes the document with its summary; returns how many samples failed.
-    pub fn finish(self) -> anyhow::Result<usize> {
-        let summary = serde_json::to_string(&self.summary)?;
-        match self.format {
-            Format::Json => {
-                let close = if self.summary.samples == 0 {
-                    "]"
-                } else {
-                    "\n  ]"
-                };
-                writeln!(self.out, "{close},\n  \"summary\": {summary}\n}}")?;
-            }
-            Format::Jsonl => writeln!(self.out, "{{\"summary\":{summary}}}")?,
-            Format::Csv => {}
-        }
-        Ok(self.summary.failed)
-    }
-}
-
-/// A sample's CSV rows: one a joint of every pose (its refined joints, then its initial ones
-/// when asked for), one row with the error, or one row with empty pose columns for a sample
-/// without poses.
-fn write_csv_rows(out: &mut dyn Write, entry: &SampleEntry) -> std::io::Result<()> {
-    let sample = format!("{},{}", csv_field(entry.file), entry.index);
-    if let Some(e) = entry.error {
-        let kind = serde_json::to_value(e.kind).expect("a kind serialises");
-        let kind = kind.as_str().unwrap_or_default();
-        let empty = ",".repeat(16);
-        return writeln!(out, "{sample}{empty},{kind},{}", csv_field(&e.message));
-    }
-    if entry.poses.is_none_or(<[Pose]>::is_empty) {
-        // Processed, nobody found: one row, so that it does not read as not processed.
-        return writeln!(out, "{sample}{},,", ",".repeat(16));
-    }
-    for (p, pose) in entry.poses.unwrap_or_default().iter().enumerate() {
-        let stages = [
-            ("refined", Some(&pose.joints)),
-            ("initial", pose.initial_joints.as_ref()),
-        ];
-        for (stage, joints) in stages {
-            for j in joints.into_iter().flatten() {
-                let pose_columns = format!("{p},{},{},{stage}", pose.query, pose.score);
-                writeln!(out, "{sample},{pose_columns},{},,", joint_columns(j))?;
-            }
-        }
-    }
-    Ok(())
-}
-
-/// A joint's CSV columns from `joint` to `pixel_v`.
-fn joint_columns(j: &Joint) -> String {
-    let [wx, wy, wz] = j.world;
-    let [rx, ry, rz] = j.radar;
-    let [nx, ny, nz] = j.normalized;
-    let (u, v) = j.pixel.map_or((String::new(), String::new()), |[u, v]| {
-        (u.to_string(), v.to_string())
-    });
-    let name = csv_field(&j.name);
-    format!("{name},{wx},{wy},{wz},{rx},{ry},{rz},{nx},{ny},{nz},{u},{v}")
-}
-
-/// Quotes a CSV field when it holds a comma, quote or newline.
-fn csv_field(s: &str) -> String {
-    if s.contains([',', '"', '\n']) {
-        format!("\"{}\"", s.replace('"', "\"\""))
-    } else {
-        s.to_string()
-    }
-}
 
 /// Writes what `render` produces to `path`:
 /// - `-`: standard output (a closed pipe ends the output quietly);
@@ -259,7 +60,7 @@ pub fn refuse_input_as_output(
     flag: &str,
     output: &Path,
     inputs: &[Option<&Path>],
-) -> Result<(), crate::Failure> {
+) -> Result<(), crate::failure::Failure> {
     if output == Path::new("-") {
         return Ok(());
     }
@@ -268,7 +69,7 @@ pub fn refuse_input_as_output(
     };
     for input in inputs.iter().flatten() {
         if std::fs::metadata(input).is_ok_and(|i| same_file(&i, &out)) {
-            return Err(crate::args::usage(format!(
+            return Err(crate::failure::usage(format!(
                 "{flag} {} is the input {}: writing it would destroy it",
                 output.display(),
                 input.display()
@@ -433,31 +234,4 @@ pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
                 .and_then(|j| j.io_error_kind())
                 == Some(std::io::ErrorKind::BrokenPipe)
     })
-}
-
-/// The header and sample entries of a raptr-infer report, JSON (`{header fields...,
-/// "samples": [...]}`) or JSON lines (a `{"header": ...}` line, then one sample a line).
-pub fn report_samples(text: &str) -> Result<(serde_json::Value, Vec<serde_json::Value>), String> {
-    if let Ok(json) = serde_json::from_str::<serde_json::Value>(text) {
-        let samples = json["samples"]
-            .as_array()
-            .cloned()
-            .ok_or("no `samples` array")?;
-        return Ok((json, samples));
-    }
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let first: serde_json::Value = serde_json::from_str(lines.next().unwrap_or(""))
-        .map_err(|e| format!("neither a JSON report nor JSON lines: {e}"))?;
-    let Some(header) = first.get("header").cloned() else {
-        return Err("a JSON-lines report starts with its `header` line".into());
-    };
-    let mut samples = Vec::new();
-    for (n, line) in lines.enumerate() {
-        let value: serde_json::Value =
-            serde_json::from_str(line).map_err(|e| format!("line {}: {e}", n + 2))?;
-        if value.get("summary").is_none() {
-            samples.push(value);
-        }
-    }
-    Ok((header, samples))
 }

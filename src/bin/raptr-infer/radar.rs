@@ -1,111 +1,22 @@
 //! The radar commands: `heatmaps` (raw DCA1000 captures to the model's input) and
 //! `simulate-raw` (simulated captures of moving point reflectors).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
-use raptr::data::stacked_positions;
 use raptr::radar::capture::encode_frame;
-use raptr::radar::udp::UDP_PACKET_BYTES;
 use raptr::radar::{
     simulate_frame, Dca1000Reader, Grid, HeatmapChain, RadarDescription, RawFrame, Reflector,
     UdpFrame, UdpReader, View,
 };
 use raptr::synth::{bone_middles, Rng, SceneSpec};
+use raptr::window::stacked_positions;
 
-use crate::args::{load_calibration, load_weights, usage};
+use crate::args::{CaptureFormat, HeatmapsArgs, SimulateRawArgs};
+use crate::failure::usage;
+use crate::failure::Failure;
+use crate::load::{load_calibration, load_weights};
 use crate::output::{refuse_input_as_output, write_atomic, write_regular};
-use crate::Failure;
-
-/// How a capture file stores its frames.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum CaptureFormat {
-    /// The DCA1000's `.bin` file: frames of int16 I/Q back to back.
-    Bin,
-    /// Raw UDP packets as the DCA1000 sends them (sequence number, byte count, data), back to back.
-    Udp,
-}
-
-/// `heatmaps`: raw captures of both radars to an `.npz` the main command reads.
-#[derive(Debug, Args)]
-pub struct HeatmapsArgs {
-    /// The horizontal radar's capture (depth x lateral-x).
-    #[arg(long, value_name = "FILE")]
-    pub hor: PathBuf,
-    /// The vertical radar's capture (depth x lateral-y).
-    #[arg(long, value_name = "FILE")]
-    pub ver: PathBuf,
-    /// Radar description JSON (both radars, unless --ver-radar).
-    #[arg(long, value_name = "FILE")]
-    pub radar: PathBuf,
-    /// The vertical radar's description, when it differs.
-    #[arg(long, value_name = "FILE")]
-    pub ver_radar: Option<PathBuf>,
-    /// How the captures store their frames.
-    #[arg(long, value_enum, default_value_t = CaptureFormat::Bin)]
-    pub capture: CaptureFormat,
-    /// Bytes of one UDP packet, header included (with --capture udp).
-    #[arg(long, default_value_t = UDP_PACKET_BYTES, value_name = "N")]
-    pub packet_bytes: usize,
-    /// The grid: `mmvr` or `hiber` (default: the calibration's axes at the model's map shapes).
-    #[arg(long, value_name = "NAME")]
-    pub grid: Option<String>,
-    /// Weight file whose map shapes and frame count the output takes (default: the bundled model).
-    #[arg(long, value_name = "FILE")]
-    pub weights: Option<PathBuf>,
-    /// Calibration whose axes give the grid (default: the bundled one).
-    #[arg(long, value_name = "FILE")]
-    pub calib: Option<PathBuf>,
-    /// Frames stacked into each sample (default: the model's T).
-    #[arg(long, value_name = "T")]
-    pub frames: Option<usize>,
-    /// Output `.npz` (`hor` [B, T, D, W] and `ver` [B, T, D, H], raw power, one sample a frame).
-    #[arg(short, long, value_name = "FILE")]
-    pub output: PathBuf,
-}
-
-/// `simulate-raw`: DCA1000 captures of moving point reflectors.
-#[derive(Debug, Args)]
-pub struct SimulateRawArgs {
-    /// Radar description JSON (both radars, unless --ver-radar).
-    #[arg(long, value_name = "FILE")]
-    pub radar: PathBuf,
-    /// The vertical radar's description, when it differs.
-    #[arg(long, value_name = "FILE")]
-    pub ver_radar: Option<PathBuf>,
-    /// Reflectors JSON: `[{"position": [x, y, z], "velocity": [vx, vy, vz], "amplitude": A}]`
-    /// in metric radar coordinates (m, m/s, ADC counts).
-    #[arg(
-        long,
-        value_name = "FILE",
-        conflicts_with = "person",
-        required_unless_present = "person"
-    )]
-    pub targets: Option<PathBuf>,
-    /// Instead of --targets: one synthetic person of `raptr-infer synth` (scene SEED), its
-    /// joints and bone middles walking towards the radar at 0.5 m/s.
-    #[arg(long, value_name = "SEED")]
-    pub person: Option<u64>,
-    /// Frames to write.
-    #[arg(long, default_value_t = 8)]
-    pub frames: usize,
-    /// Frames per second.
-    #[arg(long, default_value_t = 15.0)]
-    pub fps: f64,
-    /// Standard deviation of the complex Gaussian noise per I and Q value, ADC counts.
-    #[arg(long, default_value_t = 2.0, value_name = "COUNTS")]
-    pub noise: f64,
-    /// Seed of the noise.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Output capture of the horizontal radar.
-    #[arg(long, value_name = "FILE")]
-    pub hor: PathBuf,
-    /// Output capture of the vertical radar.
-    #[arg(long, value_name = "FILE")]
-    pub ver: PathBuf,
-}
 
 /// The two radars' descriptions.
 fn descriptions(radar: &Path, ver: Option<&Path>) -> Result<[RadarDescription; 2], Failure> {

@@ -1,8 +1,7 @@
 //! `render`: a picture of one input sample with its poses (and labels).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use clap::Args;
 use ndarray::s;
 use raptr::coords::Calibration;
 use raptr::eval::Labels;
@@ -11,37 +10,13 @@ use raptr::render::{render_png, render_svg, Person, Scene};
 use raptr::{Config, SampleError};
 use serde::Deserialize;
 
-use crate::args::{file_sha256, load_calibration, load_weights, usage, InputInfo};
-use crate::output::{refuse_input_as_output, report_samples, write_atomic};
-use crate::Failure;
+use raptr::report::{InputInfo, SampleEntry};
 
-/// `render`: the figure of one sample.
-#[derive(Debug, Args)]
-pub struct RenderArgs {
-    /// The input .npz the poses were estimated from.
-    #[arg(value_name = "INPUT")]
-    pub input: PathBuf,
-    /// The poses: a raptr-infer report (--format json or jsonl) of INPUT, whose header gives
-    /// the config and calibration. Without it, INPUT and its labels are drawn alone.
-    #[arg(long, value_name = "FILE")]
-    pub poses: Option<PathBuf>,
-    /// Without --poses: the weight file whose config reads INPUT (default: the bundled model).
-    #[arg(long, value_name = "FILE", conflicts_with = "poses")]
-    pub weights: Option<PathBuf>,
-    /// Without --poses: the calibration to draw with (default: the bundled one).
-    #[arg(long, value_name = "FILE", conflicts_with = "poses")]
-    pub calib: Option<PathBuf>,
-    /// The figure: .png or .svg.
-    #[arg(short, long, value_name = "FILE")]
-    pub output: PathBuf,
-    /// Which sample of INPUT to draw.
-    #[arg(long, default_value_t = 0, value_name = "N")]
-    pub sample: usize,
-    /// Labels to draw: a sample of raptr's layout, or an MMVR frame (`FFFFF_radar.npz`, with
-    /// its `_pose.npz` and `_bbox.npz` beside it). Default: INPUT's own labels, if it has any.
-    #[arg(long, value_name = "FILE")]
-    pub labels: Option<PathBuf>,
-}
+use crate::args::RenderArgs;
+use crate::failure::usage;
+use crate::failure::Failure;
+use crate::load::{load_calibration, load_weights};
+use crate::output::{refuse_input_as_output, write_atomic};
 
 /// Refuse poses files larger than this (they are read whole).
 const MAX_REPORT_BYTES: u64 = 1 << 30;
@@ -54,17 +29,7 @@ struct Head {
     calibration: serde_json::Value,
 }
 
-/// One sample entry of a report.
-#[derive(Debug, Deserialize)]
-struct Entry {
-    file: String,
-    index: usize,
-    #[serde(default)]
-    poses: Option<Vec<PoseEntry>>,
-    #[serde(default)]
-    error: Option<SampleError>,
-}
-
+/// A pose as a figure draws it.
 #[derive(Debug, Deserialize)]
 struct PoseEntry {
     score: f32,
@@ -77,7 +42,7 @@ struct JointEntry {
 }
 
 /// Reads a JSON or JSON-lines report: its header and sample entries.
-fn read_report(path: &Path) -> Result<(Head, Vec<Entry>), Failure> {
+fn read_report(path: &Path) -> Result<(Head, Vec<SampleEntry<PoseEntry>>), Failure> {
     let io = |source| raptr::Error::Io {
         path: path.to_path_buf(),
         source,
@@ -90,19 +55,13 @@ fn read_report(path: &Path) -> Result<(Head, Vec<Entry>), Failure> {
         )));
     }
     let text = std::fs::read_to_string(path).map_err(io)?;
-    let bad = |e: String| {
+    let read = raptr::report::read_report(&text).map_err(|e| {
         usage(format!(
             "--poses {}: not a raptr-infer report (--format json or jsonl): {e}",
             path.display()
         ))
-    };
-    let (header, samples) = report_samples(&text).map_err(bad)?;
-    let head = serde_json::from_value(header).map_err(|e| bad(e.to_string()))?;
-    let entries = samples
-        .into_iter()
-        .map(|s| serde_json::from_value(s).map_err(|e| bad(e.to_string())))
-        .collect::<Result<_, _>>()?;
-    Ok((head, entries))
+    })?;
+    Ok((read.header, read.samples))
 }
 
 pub fn render(args: RenderArgs) -> Result<(), Failure> {
@@ -227,7 +186,7 @@ fn poses_of(args: &RenderArgs, poses: &Path) -> Result<(Config, Calibration, Out
             args.input.display()
         ))
     })?;
-    let sha = file_sha256(&args.input)?;
+    let sha = raptr::digest::file_sha256(&args.input)?;
     let info = inputs.iter().find(|i| i.sha256 == sha).ok_or_else(|| {
         let listed: Vec<String> = inputs.iter().map(|i| i.file.clone()).collect();
         usage(format!(

@@ -9,49 +9,23 @@
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use clap::Args;
 use ndarray::Array2;
+use raptr::report::StreamLine;
 use raptr::PoseStream;
 
-use crate::args::{usage, ModelArgs};
+use crate::args::StreamArgs;
+use crate::failure::usage;
+use crate::failure::Failure;
 use crate::output::write_atomic;
-use crate::Failure;
 
 /// The first four bytes of every frame.
 const MAGIC: &[u8; 4] = b"RPF1";
 /// Frames read ahead of the inference at most (the reader waits beyond).
 const QUEUE: usize = 16;
-
-/// `stream`: live frames in, poses out.
-#[derive(Debug, Args)]
-pub struct StreamArgs {
-    /// Read frames from one TCP connection on this address, e.g. `127.0.0.1:7000` or
-    /// `localhost:7000` (default: standard input); the lines go back on the connection.
-    #[arg(long, value_name = "HOST:PORT")]
-    pub listen: Option<String>,
-    /// Allow a --listen address that is not loopback.
-    #[arg(long, requires = "listen")]
-    pub listen_any: bool,
-    /// Give up when no byte arrives for this many seconds (TCP).
-    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
-    pub read_timeout: f64,
-    /// Infer the window of every frame, however far behind (for replaying a recording
-    /// offline); without it, frames that queued up while the model ran are added to the window
-    /// and only the newest is inferred.
-    #[arg(long)]
-    pub every_frame: bool,
-    /// Where the lines go; `-` for standard output (default: standard output, or with --listen
-    /// the connection).
-    #[arg(short, long, value_name = "FILE")]
-    pub output: Option<PathBuf>,
-    /// The model and how to run it.
-    #[command(flatten)]
-    pub model: ModelArgs,
-}
 
 /// One frame as read.
 struct Frame {
@@ -322,21 +296,26 @@ fn write_batch(
         if k < newest {
             stream.add(frame.id, frame.hor.view(), frame.ver.view())?;
             counts.skipped += 1;
-            let line = serde_json::json!({"frame_id": frame.id,
-                    "timestamp_ns": frame.timestamp_ns, "skipped": true});
-            writeln!(out, "{line}")?;
+            let line = StreamLine {
+                frame_id: frame.id,
+                timestamp_ns: Some(frame.timestamp_ns),
+                latency_ms: None,
+                skipped: true,
+                poses: None,
+                error: None,
+            };
+            writeln!(out, "{}", line.to_json())?;
             continue;
         }
         let window = stream.push(frame.id, frame.hor.view(), frame.ver.view())?;
         let latency_ms = frame.received.elapsed().as_secs_f64() * 1e3;
         counts.latencies.push(latency_ms);
-        let mut line = serde_json::json!({"frame_id": window.frame_id,
-                "timestamp_ns": frame.timestamp_ns, "latency_ms": latency_ms});
-        match &window.outcome {
-            Ok(poses) => line["poses"] = serde_json::to_value(poses)?,
-            Err(e) => line["error"] = serde_json::to_value(e)?,
-        }
-        writeln!(out, "{line}")?;
+        let line = StreamLine {
+            timestamp_ns: Some(frame.timestamp_ns),
+            latency_ms: Some(latency_ms),
+            ..StreamLine::window(&window)
+        };
+        writeln!(out, "{}", line.to_json())?;
     }
     Ok(())
 }
