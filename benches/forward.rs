@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion};
-use raptr::{Config, KernelPath, LoadOptions, Model};
+use raptr::{Config, KernelPath, LoadOptions, Model, Workspace};
 
 fn preset(name: &str) -> Config {
     let path = format!("{}/weights/presets/{name}.json", env!("CARGO_MANIFEST_DIR"));
@@ -75,10 +75,12 @@ fn bench_preset(c: &mut Criterion, name: &str) {
     group
         .sample_size(10)
         .measurement_time(Duration::from_secs(5));
+    // One workspace for every pass, as a worker or a stream keeps one.
+    let mut ws = Workspace::default();
     for batch in [1, 8] {
         let (hor, ver) = inputs(&cfg, batch);
         group.bench_function(format!("forward b{batch}"), |b| {
-            b.iter(|| model.forward(&hor, &ver).unwrap())
+            b.iter(|| model.forward_in(&hor, &ver, &mut ws).unwrap())
         });
     }
     let (hor, ver) = inputs(&cfg, 1);
@@ -86,7 +88,7 @@ fn bench_preset(c: &mut Criterion, name: &str) {
     let t = Instant::now();
     let runs = 5;
     for _ in 0..runs {
-        model.backbone_levels(&hor, &ver).unwrap();
+        model.backbone_levels_in(&hor, &ver, &mut ws).unwrap();
     }
     let secs = t.elapsed().as_secs_f64() / runs as f64;
     println!(
@@ -95,13 +97,13 @@ fn bench_preset(c: &mut Criterion, name: &str) {
         flops / secs / 1e9
     );
     group.bench_function("stage backbone", |b| {
-        b.iter(|| model.backbone_levels(&hor, &ver).unwrap())
+        b.iter(|| model.backbone_levels_in(&hor, &ver, &mut ws).unwrap())
     });
-    let levels = model.backbone_levels(&hor, &ver).unwrap();
+    let levels = model.backbone_levels_in(&hor, &ver, &mut ws).unwrap();
     group.bench_function("stage encoder", |b| {
-        b.iter(|| model.encode(&levels).unwrap())
+        b.iter(|| model.encode_in(&levels, &mut ws).unwrap())
     });
-    let memory = model.encode(&levels).unwrap();
+    let memory = model.encode_in(&levels, &mut ws).unwrap();
     group.bench_function("stage pose decoder", |b| {
         b.iter(|| model.decode_poses(&memory).unwrap())
     });

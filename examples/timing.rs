@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use raptr::{KernelPath, LoadOptions, Model};
+use raptr::{KernelPath, LoadOptions, Model, Workspace};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -24,7 +24,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// The median time of `iterations` calls of `f`, in ms.
-fn median_ms<T>(iterations: usize, f: impl Fn() -> raptr::Result<T>) -> anyhow::Result<f64> {
+fn median_ms<T>(iterations: usize, mut f: impl FnMut() -> raptr::Result<T>) -> anyhow::Result<f64> {
     let times = (0..iterations)
         .map(|_| {
             let t = Instant::now();
@@ -70,23 +70,28 @@ fn main() -> anyhow::Result<()> {
     let (hor, ver) = (to_tensor(&maps.hor)?, to_tensor(&maps.ver)?);
     let batch = hor.dim(0)?;
     let (hor1, ver1) = (hor.narrow(0, 0, 1)?, ver.narrow(0, 0, 1)?);
-    let time = |h: &Tensor, v: &Tensor, n: usize| -> anyhow::Result<Vec<f64>> {
-        model.forward(h, v)?; // warm-up
+    // One workspace for every pass, as a worker or a stream keeps one.
+    let mut workspace = Workspace::default();
+    let mut time = |h: &Tensor, v: &Tensor, n: usize| -> anyhow::Result<Vec<f64>> {
+        model.forward_in(h, v, &mut workspace)?; // warm-up
         (0..n)
             .map(|_| {
                 let t = Instant::now();
-                model.forward(h, v)?;
+                model.forward_in(h, v, &mut workspace)?;
                 Ok(t.elapsed().as_secs_f64() * 1e3)
             })
             .collect()
     };
     let b1 = median(time(&hor1, &ver1, iterations)?);
     // Each stage at batch 1, on the previous stage's output.
-    let levels = model.backbone_levels(&hor1, &ver1)?;
-    let memory = model.encode(&levels)?;
+    let mut workspace = Workspace::default();
+    let levels = model.backbone_levels_in(&hor1, &ver1, &mut workspace)?;
+    let memory = model.encode_in(&levels, &mut workspace)?;
     let (poses, _) = model.decode_poses(&memory)?;
-    let backbone_ms = median_ms(iterations, || model.backbone_levels(&hor1, &ver1))?;
-    let encoder_ms = median_ms(iterations, || model.encode(&levels))?;
+    let backbone_ms = median_ms(iterations, || {
+        model.backbone_levels_in(&hor1, &ver1, &mut workspace)
+    })?;
+    let encoder_ms = median_ms(iterations, || model.encode_in(&levels, &mut workspace))?;
     let pose_ms = median_ms(iterations, || model.decode_poses(&memory))?;
     let joint_ms = median_ms(iterations, || model.refine_joints(&poses, &memory))?;
     let bn = median(time(&hor, &ver, (iterations / 4).max(3))?);
@@ -98,7 +103,7 @@ fn main() -> anyhow::Result<()> {
         .map(|i| {
             let (h, v) = (hor.narrow(0, i % batch, 1)?, ver.narrow(0, i % batch, 1)?);
             let t = Instant::now();
-            model.forward(&h, &v)?;
+            model.forward_in(&h, &v, &mut workspace)?;
             Ok(t.elapsed().as_secs_f64() * 1e3)
         })
         .collect::<anyhow::Result<_>>()?;

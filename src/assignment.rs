@@ -1,5 +1,6 @@
-//! Optimal assignment (the Hungarian algorithm): the one home of matching, used by the metrics
-//! (predictions to labelled people) and by the stream's tracking (poses to earlier poses).
+//! Optimal assignment (the Hungarian algorithm) and its usual cost, the mean joint distance:
+//! the one home of matching, used by the metrics (predictions to labelled people) and by the
+//! stream's tracking (poses to earlier poses).
 
 /// Optimal assignment of rows to columns minimising the total cost (Hungarian algorithm,
 /// O(n²m)). `cost` is `rows x cols`, any shape; every row gets a column when `rows <= cols`,
@@ -95,4 +96,15 @@ pub fn assign(cost: &[Vec<f64>]) -> Vec<Option<usize>> {
         }
     }
     result
+}
+
+/// Mean of the joint-wise Euclidean distances between two poses of the same joints.
+pub fn mean_joint_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    let d: f64 = a.iter().zip(b).map(|(p, q)| distance(p, q)).sum();
+    d / a.len().max(1) as f64
+}
+
+/// The Euclidean distance between two points.
+pub fn distance(p: &[f64; 3], q: &[f64; 3]) -> f64 {
+    ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
 }

@@ -20,7 +20,6 @@ use crate::config::Config;
 use crate::coords::Calibration;
 use crate::data::{box_3d, recording_day, Annotation, Box3, HiberSequence, MmvrFrame, MmvrSegment};
 use crate::error::{require_file, Error, Result};
-use crate::eval::Labels;
 use crate::input::Heatmaps;
 use crate::npy::{NpzFile, NpzWriter};
 
@@ -209,6 +208,26 @@ pub fn write_sample(
     }
     npz.finish().map_err(io)?;
     Ok(())
+}
+
+/// The labels of one frame; a dataset has joints, boxes, or both.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Labels {
+    /// Per person, K joints in metric radar coordinates (empty where the dataset has none).
+    pub joints: Vec<Vec<[f64; 3]>>,
+    /// Per person, K image keypoints `(u, v, visible)`; empty without them.
+    pub keypoints: Vec<Vec<[f64; 3]>>,
+    /// Per person, a 3D box in metric radar coordinates (MMVR); empty without them.
+    pub boxes: Vec<Box3>,
+    /// Per person, the image box `[u0, v0, u1, v1]` in pixels (MMVR's `bbox_i`); empty without.
+    pub image_boxes: Vec<[f64; 4]>,
+}
+
+impl Labels {
+    /// Number of labelled people.
+    pub fn people(&self) -> usize {
+        self.joints.len().max(self.boxes.len())
+    }
 }
 
 /// A dataset to evaluate, in any of the layouts raptr reads: its own, MMVR's or HIBER's.

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{FrameStats, Preprocess, ViewPreprocess};
 use crate::coords::Calibration;
 use crate::error::{Error, Result, SampleError, SampleErrorKind};
-use crate::model::{LoadOptions, Model, ModelOutput};
+use crate::model::{LoadOptions, Model, ModelOutput, Workspace};
 
 /// Per-call choices of [`Estimator::infer`].
 #[derive(Clone, Debug)]
@@ -234,6 +234,19 @@ impl Estimator {
         preprocess: &ViewPreprocess,
         opts: &InferOptions,
     ) -> Result<Vec<SampleOutcome>> {
+        self.infer_in(hor, ver, preprocess, opts, &mut Workspace::default())
+    }
+
+    /// [`Estimator::infer_with`] with the scratch memory of `workspace`, which keeps it for the
+    /// caller's next call (a loop over batches, one per worker).
+    pub fn infer_in(
+        &self,
+        hor: &Array4<f32>,
+        ver: &Array4<f32>,
+        preprocess: &ViewPreprocess,
+        opts: &InferOptions,
+        workspace: &mut Workspace,
+    ) -> Result<Vec<SampleOutcome>> {
         opts.validate()?;
         let (hor_tensor, hor_frames) = prepare(hor, &preprocess.hor)?;
         let (ver_tensor, ver_frames) = prepare(ver, &preprocess.ver)?;
@@ -243,6 +256,7 @@ impl Estimator {
             [&hor_frames, &ver_frames],
             &|k| format!("frame {k}"),
             opts,
+            workspace,
         )
     }
 
@@ -280,12 +294,13 @@ impl Estimator {
 
     /// The outcome of one window: its T prepared frames, oldest first (stacked by
     /// [`crate::window`]'s rule); `frame_name(k)` names frame `k` in a [`SampleErrorKind::BadFrame`]
-    /// error.
+    /// error; `workspace` lends the pass its scratch memory (a stream keeps one).
     pub fn infer_frames(
         &self,
         frames: &[&PreparedFrame],
         frame_name: &dyn Fn(usize) -> String,
         opts: &InferOptions,
+        workspace: &mut Workspace,
     ) -> Result<SampleOutcome> {
         opts.validate()?;
         let cfg = self.model.config();
@@ -306,8 +321,9 @@ impl Estimator {
         let stats =
             |view: usize| -> Vec<FrameStats> { frames.iter().map(|f| f.stats[view]).collect() };
         let (hor, ver) = (stack(0, cfg.hor_shape)?, stack(1, cfg.ver_shape)?);
+        let frame_stats = [&stats(0)[..], &stats(1)[..]];
         let mut outcomes =
-            self.infer_prepared(&hor, &ver, [&stats(0), &stats(1)], frame_name, opts)?;
+            self.infer_prepared(&hor, &ver, frame_stats, frame_name, opts, workspace)?;
         Ok(outcomes.remove(0))
     }
 
@@ -321,8 +337,9 @@ impl Estimator {
         frames: [&[FrameStats]; 2],
         frame_name: &dyn Fn(usize) -> String,
         opts: &InferOptions,
+        workspace: &mut Workspace,
     ) -> Result<Vec<SampleOutcome>> {
-        let out = self.model.forward(hor, ver)?;
+        let out = self.model.forward_in(hor, ver, workspace)?;
         let mut outcomes = self.poses(&out, opts)?;
         let t = self.model.config().num_frames;
         for (b, outcome) in outcomes.iter_mut().enumerate() {

@@ -38,6 +38,13 @@ pub mod track;
 pub mod weights;
 pub mod window;
 
+/// The tensor crate of [`Model::forward`]'s tensors, re-exported so that callers use the version
+/// raptr was built with.
+pub use candle_core;
+/// The array crate of [`Estimator::infer`]'s and [`PoseStream::push`]'s arrays, re-exported so
+/// that callers use the version raptr was built with.
+pub use ndarray;
+
 pub use model::position;
 /// ONNX weight import (feature `onnx`).
 #[cfg(feature = "onnx")]
@@ -51,7 +58,7 @@ pub use error::{Error, Result, SampleError, SampleErrorKind};
 pub use estimator::{
     Estimator, InferOptions, InferOptionsBuilder, Joint, Pose, PreparedFrame, SampleOutcome,
 };
-pub use model::{LoadOptions, Model, ModelOutput, Stages, MAX_THREADS};
+pub use model::{LoadOptions, Model, ModelOutput, Stages, Workspace, MAX_THREADS};
 pub use raptr_kernels::{Isa, KernelPath, PathError, KERNELS_VAR};
 pub use stream::{PoseStream, WindowPoses};
 

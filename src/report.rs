@@ -291,18 +291,6 @@ pub struct StreamLine {
 }
 
 impl StreamLine {
-    /// The line of a window's outcome.
-    pub fn window(window: &crate::stream::WindowPoses) -> Self {
-        Self {
-            frame_id: window.frame_id,
-            timestamp_ns: None,
-            latency_ms: None,
-            skipped: false,
-            poses: window.outcome.as_ref().ok().cloned(),
-            error: window.outcome.as_ref().err().cloned(),
-        }
-    }
-
     /// This line as one line of JSON (no newline).
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("a stream line serialises")

@@ -10,6 +10,8 @@ use ndarray::ArrayView2;
 
 use crate::error::{Error, Result};
 use crate::estimator::{Estimator, InferOptions, PreparedFrame, SampleOutcome};
+use crate::model::Workspace;
+use crate::report::StreamLine;
 use crate::track::Tracker;
 use crate::window::Window;
 
@@ -22,6 +24,20 @@ pub struct WindowPoses {
     pub outcome: SampleOutcome,
 }
 
+impl WindowPoses {
+    /// The window's line, as `raptr-infer stream` and the C ABI write it.
+    pub fn line(&self) -> StreamLine {
+        StreamLine {
+            frame_id: self.frame_id,
+            timestamp_ns: None,
+            latency_ms: None,
+            skipped: false,
+            poses: self.outcome.as_ref().ok().cloned(),
+            error: self.outcome.as_ref().err().cloned(),
+        }
+    }
+}
+
 /// A stream of frame pairs from one pair of radars, bound to a shared estimator. Streams are
 /// independent: many may share one estimator from many threads.
 pub struct PoseStream {
@@ -29,6 +45,8 @@ pub struct PoseStream {
     options: InferOptions,
     window: Window<PreparedFrame>,
     tracks: Tracker,
+    /// The stream's own scratch memory, kept from one window to the next.
+    workspace: Workspace,
 }
 
 impl PoseStream {
@@ -41,6 +59,7 @@ impl PoseStream {
             options,
             window: Window::new(t),
             tracks: Tracker::default(),
+            workspace: Workspace::default(),
         })
     }
 
@@ -66,7 +85,12 @@ impl PoseStream {
     ) -> Result<WindowPoses> {
         let (frame, new_recording) = self.prepare(frame_id, hor, ver)?;
         let stacked = self.window.stack_with((frame_id, &frame), new_recording);
-        let mut outcome = self.infer(&stacked)?;
+        let mut outcome = infer(
+            &self.estimator,
+            &self.options,
+            &stacked,
+            &mut self.workspace,
+        )?;
         self.add_prepared(frame_id, frame, new_recording);
         if let Ok(poses) = &mut outcome {
             self.tracks.label(poses);
@@ -88,7 +112,13 @@ impl PoseStream {
         let Some(frame_id) = self.window.last_id() else {
             return Ok(None);
         };
-        let mut outcome = self.infer(&self.window.stack())?;
+        let stacked = self.window.stack();
+        let mut outcome = infer(
+            &self.estimator,
+            &self.options,
+            &stacked,
+            &mut self.workspace,
+        )?;
         if let Ok(poses) = &mut outcome {
             self.tracks.label(poses);
         }
@@ -120,12 +150,17 @@ impl PoseStream {
         }
         self.window.push(frame_id, frame, new_recording);
     }
+}
 
-    /// Runs the model on a stacked window; a bad frame is named by its id, so every window
-    /// that holds it fails alike.
-    fn infer(&self, stacked: &[(u64, &PreparedFrame)]) -> Result<SampleOutcome> {
-        let frames: Vec<&PreparedFrame> = stacked.iter().map(|(_, f)| *f).collect();
-        let name = |k: usize| format!("frame id {}", stacked[k].0);
-        self.estimator.infer_frames(&frames, &name, &self.options)
-    }
+/// Runs the model on a stacked window; a bad frame is named by its id, so every window that
+/// holds it fails alike.
+fn infer(
+    estimator: &Estimator,
+    options: &InferOptions,
+    stacked: &[(u64, &PreparedFrame)],
+    workspace: &mut Workspace,
+) -> Result<SampleOutcome> {
+    let frames: Vec<&PreparedFrame> = stacked.iter().map(|(_, f)| *f).collect();
+    let name = |k: usize| format!("frame id {}", stacked[k].0);
+    estimator.infer_frames(&frames, &name, options, workspace)
 }

@@ -1,9 +1,8 @@
 //! Tracking: each pose of a window takes the id of the previous window's pose it matches
 //! (the optimal assignment on the mean joint distance, within [`TRACK_GATE_M`]), or a new one.
 
-use crate::assignment::assign;
+use crate::assignment::{assign, mean_joint_distance};
 use crate::estimator::Pose;
-use crate::eval::mean_joint_distance;
 
 /// A pose further than this (mean joint distance, metres) from every pose of the previous
 /// window starts a new track.

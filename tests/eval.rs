@@ -1,7 +1,7 @@
 //! Metrics on hand-computed cases, and the assignment against brute force.
 
-use raptr::assignment::assign;
-use raptr::eval::{enclosing_box, mean_joint_distance, oks, Mean, COCO17_SIGMAS};
+use raptr::assignment::{assign, mean_joint_distance};
+use raptr::eval::{enclosing_box, oks, Mean, COCO17_SIGMAS};
 
 fn total(cost: &[Vec<f64>], a: &[Option<usize>]) -> f64 {
     a.iter()

@@ -105,9 +105,9 @@ fn every_stage_matches_reference() {
     }
 }
 
-/// Levels of the two views from batches of different sizes are an error, not a panic (the
-/// stacked encoder copies both views into buffers of the horizontal one's size), and a pass
-/// after it still matches the reference.
+/// Levels of the two views from batches of different sizes are an error naming the views, not
+/// a panic (the encoder copies both views into one buffer), and a pass after it still matches
+/// the reference.
 #[test]
 fn levels_of_different_batches_are_an_error() {
     for (name, kernels) in fixtures_on_every_path() {
@@ -121,15 +121,8 @@ fn levels_of_different_batches_are_an_error() {
             .encode(&[hor_levels, ver_levels])
             .unwrap_err()
             .to_string();
-        // Views of one geometry go through the stacked encoder, which names the views; the
-        // others fail on the sampler's shapes.
-        let stacked = model.config().hor_shape == model.config().ver_shape;
-        let named = if stacked {
-            "vertical view"
-        } else {
-            "Shape mismatch"
-        };
-        assert!(err.contains(named), "{name}: {err}");
+        // One encoder path for views of one geometry (stacked) and of two: it names the views.
+        assert!(err.contains("vertical view"), "{name}: {err}");
         assert_stages_match(name, &model);
     }
 }

@@ -146,7 +146,7 @@ fn every_writer_validates_against_its_schema_and_reads_back_equal() {
             maps.ver.slice(ndarray::s![0, k, .., ..]),
         );
         let window = stream.push(k as u64, h, v).unwrap();
-        let line = StreamLine::window(&window);
+        let line = window.line();
         let text = line.to_json();
         assert_valid(
             &stream_line,

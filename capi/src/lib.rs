@@ -379,7 +379,7 @@ pub unsafe extern "C" fn raptr_stream_push(
         let ver = unsafe { view_arg(ver, ver_len, ver_shape, "ver") }?;
         let window = stream.stream.push(frame_id, hor, ver)?;
         // The stream's own line type: f32 values print as they read back.
-        let json = raptr::report::StreamLine::window(&window).to_json();
+        let json = window.line().to_json();
         let poses = window.outcome.map_err(|e| {
             let status = match e.kind {
                 SampleErrorKind::NonFiniteInput => RaptrStatus::RaptrNonFiniteInput,

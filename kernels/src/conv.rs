@@ -19,7 +19,6 @@ mod winograd;
 
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
-use std::sync::Mutex;
 
 use crate::error::ShapeError;
 use crate::isa::{KernelPath, Vectorized};
@@ -279,8 +278,9 @@ fn padded_len([batch, rows, cols, channels]: [usize; 4], pad: usize) -> usize {
     batch * (rows + 2 * pad) * (cols + 2 * pad) * channels
 }
 
-/// The memory of maps a forward pass no longer needs, for its next maps (and, through
-/// [`SparedBuffers`], the next pass's): reused, a map needs no fresh pages faulted in and no
+/// The memory of maps a forward pass no longer needs, for its next maps (and, kept by the
+/// caller, the next pass's): reused, a map needs no fresh pages faulted in (a 4 KiB page fault
+/// costs microseconds, and the first touch of a fresh map doubled the stem's time) and no
 /// zeroing of the interior that its convolution overwrites.
 #[derive(Debug, Default)]
 pub struct MapBuffers(Vec<Vec<f32>>);
@@ -305,62 +305,6 @@ impl MapBuffers {
         let mut buffer = fitting.map_or_else(|| vec![0.0; len], |i| self.0.swap_remove(i));
         buffer.resize(len, 0.0);
         buffer
-    }
-}
-
-/// [`MapBuffers`] kept from one forward pass to the next (a model's), up to a budget, so
-/// that a stream of passes faults no fresh pages in (a 4 KiB page fault costs microseconds,
-/// and the first touch of a fresh map doubled the stem's time): a pass takes them and gives
-/// them back at its end. Passes at the same time each take what is there (the first all of
-/// it, the others nothing), and what comes back is kept only where nothing is, so the store
-/// holds at most `budget` bytes, the smallest buffers first. A clone starts empty.
-#[derive(Debug)]
-pub struct SparedBuffers {
-    kept: Mutex<MapBuffers>,
-    budget: usize,
-}
-
-impl Clone for SparedBuffers {
-    fn clone(&self) -> Self {
-        Self::new(self.budget)
-    }
-}
-
-impl SparedBuffers {
-    /// A store of at most `budget` bytes.
-    pub fn new(budget: usize) -> Self {
-        Self {
-            kept: Mutex::default(),
-            budget,
-        }
-    }
-
-    /// The kept buffers (none if another pass holds them).
-    pub fn take(&self) -> MapBuffers {
-        std::mem::take(&mut *self.lock())
-    }
-
-    /// Keeps the smallest of `buffers` within the budget for the next pass, unless another
-    /// pass gave its own back first.
-    pub fn give_back(&self, mut buffers: MapBuffers) {
-        let mut kept = self.lock();
-        if kept.0.is_empty() {
-            buffers.0.sort_by_key(Vec::capacity);
-            let mut bytes = 0;
-            buffers.0.retain(|b| {
-                bytes += b.capacity() * size_of::<f32>();
-                bytes <= self.budget
-            });
-            *kept = buffers;
-        }
-    }
-
-    fn lock(&self) -> std::sync::MutexGuard<'_, MapBuffers> {
-        // Nothing runs under the lock that could panic, but a poisoned store would still
-        // hold whole buffers.
-        self.kept
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 }
 

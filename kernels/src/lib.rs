@@ -19,9 +19,10 @@
 //! state; a path the CPU cannot run cannot be made. The convolution's tile shape and weight
 //! packing belong to each path ([`ConvKernel`]).
 //!
-//! Each op has a naive scalar twin ([`naive`]) written straight from the contract's formulas; the
-//! tests hold one against the other. CPU kernels run in parallel over batch, queries and heads
-//! (rayon) with f32 accumulation; f16 and bf16 inputs are accepted and converted at the boundary.
+//! Each op has a naive scalar twin (`naive`, behind the `testing` feature) written straight from
+//! the contract's formulas; the tests hold one against the other. CPU kernels run in parallel
+//! over batch, queries and heads (rayon) with f32 accumulation; f16 and bf16 inputs are accepted
+//! and converted at the boundary.
 //! GPU kernels belong behind the `cuda` feature (none is written yet: on a CUDA tensor the ops
 //! return candle's "no cuda implementation" error).
 
@@ -35,6 +36,7 @@ mod isa;
 mod mask;
 mod math;
 mod microkernel;
+#[cfg(feature = "testing")]
 pub mod naive;
 mod norm;
 mod sampling;

@@ -585,7 +585,6 @@ mod conv {
     use super::{max_diff, paths, Rng};
     use raptr_kernels::conv::{
         max_pool_3x3_s2, ConvGeometry, ConvMethod, FeatureMap, MapBuffers, PackedConv,
-        SparedBuffers,
     };
     use raptr_kernels::{naive, KernelPath};
 
@@ -828,18 +827,15 @@ mod conv {
         }
     }
 
-    /// A store of spare buffers gives back what it kept, keeps the smallest within its
-    /// budget, and keeps nothing over what another pass gave back first.
+    /// Kept buffers serve later maps, the smallest that holds a map first; once used, a
+    /// buffer is gone until it is kept again.
     #[test]
-    fn spared_buffers_keep_one_pass_within_the_budget() {
+    fn kept_buffers_serve_the_smallest_fit_first() {
         let map = |floats: usize| FeatureMap::from_nhwc(vec![1.0; floats], [1, 1, 1, floats]);
-        let pass = |sizes: &[usize]| {
-            let mut buffers = MapBuffers::default();
-            for &n in sizes {
-                buffers.recycle(map(n).unwrap());
-            }
-            buffers
-        };
+        let mut buffers = MapBuffers::default();
+        for n in [900, 100, 5000] {
+            buffers.recycle(map(n).unwrap());
+        }
         // What a map of `floats` finds in `buffers`: the length of the memory it reuses, or
         // none when it would allocate.
         let reused = |buffers: &mut MapBuffers, floats: usize| {
@@ -848,20 +844,10 @@ mod conv {
             let y = data.unwrap().into_nhwc();
             (y.capacity() != floats).then_some(y.capacity())
         };
-        let spare = SparedBuffers::new(4 * 1000);
-        spare.give_back(pass(&[900, 100, 5000]));
-        // 100 + 900 floats fit 4000 bytes; 5000 floats do not.
-        let mut kept = spare.take();
-        assert_eq!(reused(&mut kept, 50), Some(100));
-        assert_eq!(reused(&mut kept, 50), Some(900));
-        assert_eq!(reused(&mut kept, 50), None);
-        // Taken, the store is empty; a second pass giving back after the first keeps nothing.
-        assert_eq!(reused(&mut spare.take(), 50), None);
-        spare.give_back(pass(&[100]));
-        spare.give_back(pass(&[200]));
-        let mut kept = spare.take();
-        assert_eq!(reused(&mut kept, 50), Some(100));
-        assert_eq!(reused(&mut kept, 50), None);
+        assert_eq!(reused(&mut buffers, 50), Some(100));
+        assert_eq!(reused(&mut buffers, 50), Some(900));
+        assert_eq!(reused(&mut buffers, 1000), Some(5000));
+        assert_eq!(reused(&mut buffers, 50), None);
     }
 
     fn affine(weight: f32, bias: f32) -> (ConvGeometry, PackedConv) {

@@ -4,19 +4,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::assignment::assign;
+use crate::assignment::{assign, distance, mean_joint_distance};
 use crate::coords::Calibration;
-use crate::data::Box3;
-
-/// Mean of the joint-wise Euclidean distances between two poses of the same joints.
-pub fn mean_joint_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
-    let d: f64 = a.iter().zip(b).map(|(p, q)| distance(p, q)).sum();
-    d / a.len().max(1) as f64
-}
-
-fn distance(p: &[f64; 3], q: &[f64; 3]) -> f64 {
-    ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
-}
+use crate::dataset::Labels;
 
 /// COCO's per-keypoint OKS constants (sigmas) for COCO-17.
 pub const COCO17_SIGMAS: [f64; 17] = [
@@ -92,32 +82,12 @@ impl Mean {
     }
 }
 
-/// The labels of one frame; a dataset has joints, boxes, or both.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Labels {
-    /// Per person, K joints in metric radar coordinates (empty where the dataset has none).
-    pub joints: Vec<Vec<[f64; 3]>>,
-    /// Per person, K image keypoints `(u, v, visible)`; empty without them.
-    pub keypoints: Vec<Vec<[f64; 3]>>,
-    /// Per person, a 3D box in metric radar coordinates (MMVR); empty without them.
-    pub boxes: Vec<Box3>,
-    /// Per person, the image box `[u0, v0, u1, v1]` in pixels (MMVR's `bbox_i`); empty without.
-    pub image_boxes: Vec<[f64; 4]>,
-}
-
-impl Labels {
-    /// Number of labelled people.
-    pub fn people(&self) -> usize {
-        self.joints.len().max(self.boxes.len())
-    }
-
-    /// The 3D box of person `i`: the box enclosing its labelled joints, else its box label
-    /// (MMVR has boxes but no 3D joints).
-    fn person_box(&self, i: usize) -> ([f64; 3], [f64; 3]) {
-        match self.joints.get(i) {
-            Some(joints) => enclosing_box(joints),
-            None => (self.boxes[i].centre, self.boxes[i].size),
-        }
+/// The 3D box of labelled person `i`: the box enclosing its labelled joints, else its box
+/// label (MMVR has boxes but no 3D joints).
+fn person_box(labels: &Labels, i: usize) -> ([f64; 3], [f64; 3]) {
+    match labels.joints.get(i) {
+        Some(joints) => enclosing_box(joints),
+        None => (labels.boxes[i].centre, labels.boxes[i].size),
     }
 }
 
@@ -229,7 +199,7 @@ impl Metrics {
                     .iter()
                     .map(|p| match labels.joints.get(l) {
                         Some(joints) => mean_joint_distance(&p.joints, joints),
-                        None => distance(&enclosing_box(&p.joints).0, &labels.person_box(l).0),
+                        None => distance(&enclosing_box(&p.joints).0, &person_box(labels, l).0),
                     })
                     .collect()
             })
@@ -239,7 +209,7 @@ impl Metrics {
             let pred = &preds[pi];
             self.matched += 1;
             let (pc, pe) = enclosing_box(&pred.joints);
-            let (lc, le) = labels.person_box(li);
+            let (lc, le) = person_box(labels, li);
             let error = match labels.joints.get(li) {
                 Some(label) => mean_joint_distance(&pred.joints, label),
                 None => distance(&pc, &lc),

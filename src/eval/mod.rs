@@ -17,19 +17,17 @@ use ndarray::{concatenate, Axis};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-pub use metrics::{
-    enclosing_box, mean_joint_distance, oks, Labels, MatchedPerson, Mean, Metrics, Prediction,
-    COCO17_SIGMAS,
-};
+pub use metrics::{enclosing_box, oks, MatchedPerson, Mean, Metrics, Prediction, COCO17_SIGMAS};
 pub use saved::{PredictionsHeader, SavedJoint, SavedOutcome, SavedPose, SavedPredictions};
 
 use crate::config::ViewPreprocess;
 use crate::coords::Calibration;
-use crate::dataset::{SampleRef, Source};
+use crate::dataset::{Labels, SampleRef, Source};
 use crate::digest::hex;
 use crate::error::{Error, Result, SampleError, SampleErrorKind};
 use crate::estimator::{Estimator, InferOptions, Pose};
 use crate::input::Heatmaps;
+use crate::model::Workspace;
 use crate::report::{SampleEntry, WeightsInfo, SCHEMA_VERSION};
 
 /// Shard `index` of `count`: the samples whose position in the dataset's sample list is
@@ -467,6 +465,8 @@ struct Run<'a, 's> {
     /// The digest of what this shard read: each sample's key and SHA-256, one a line.
     content: Sha256,
     sink: Option<PredictionSink<'s>>,
+    /// The model's scratch memory, kept from one batch to the next.
+    workspace: Workspace,
 }
 
 impl Run<'_, '_> {
@@ -644,6 +644,7 @@ pub fn evaluate(
         failed: Vec::new(),
         content: Sha256::new(),
         sink,
+        workspace: Workspace::default(),
     };
     let mut done = 0;
     for chunk in samples.chunks(options.batch_size) {
@@ -805,7 +806,7 @@ fn infer_batch(
             Some(p) => p,
             None => cfg.preprocess_for_day(group[0].day)?,
         };
-        let outcomes = estimator.infer_with(&hor, &ver, preprocess, options)?;
+        let outcomes = estimator.infer_in(&hor, &ver, preprocess, options, &mut run.workspace)?;
         for (sample, outcome) in group.iter().zip(outcomes) {
             let poses = match outcome {
                 Ok(poses) => poses,

@@ -4,12 +4,11 @@
 //! Implements weights/CONTRACT.md, section 3 ("Backbone and input projection"): the backbone.
 //! Kernels: `raptr_kernels::conv::PackedConv` (direct or Winograd convolution, bias, residual
 //! and ReLU fused; folded by `nn::load_conv_bn`), `raptr_kernels::conv::max_pool_3x3_s2`, and
-//! the NHWC maps and buffers `raptr_kernels::conv::{FeatureMap, MapBuffers, SparedBuffers}`.
+//! the NHWC maps and buffers `raptr_kernels::conv::{FeatureMap, MapBuffers}` (the buffers are
+//! the caller's `Workspace`).
 
 use candle_core::{Device, Tensor};
-use raptr_kernels::conv::{
-    max_pool_3x3_s2, ConvGeometry, FeatureMap, MapBuffers, PackedConv, SparedBuffers,
-};
+use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, MapBuffers, PackedConv};
 use raptr_kernels::KernelPath;
 
 use super::nn::load_conv_bn;
@@ -94,13 +93,7 @@ pub(crate) struct Backbone {
     layers: Vec<Vec<BasicBlock>>,
     /// The kernel path of the max-pool (the convolutions carry their own).
     kernels: KernelPath,
-    /// The maps' memory between passes.
-    spare: SparedBuffers,
 }
-
-/// Bytes of map memory the backbone keeps between passes: all of a batch-1 pass at hiber's
-/// size (both views' maps, about 12 MiB), the smaller maps of a larger batch.
-const SPARE_BYTES: usize = 16 << 20;
 
 impl Backbone {
     pub(crate) fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
@@ -127,29 +120,28 @@ impl Backbone {
             stem,
             layers,
             kernels: vb.kernels(),
-            spare: SparedBuffers::new(SPARE_BYTES),
         })
     }
 
-    /// `x` `[B, T, D, L]` -> the three levels, channels last: `[B, D_s, L_s, C_s]`.
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+    /// `x` `[B, T, D, L]` -> the three levels, channels last: `[B, D_s, L_s, C_s]`. Each map's
+    /// memory comes from `buffers` and goes back to it, for a later map of this pass and the
+    /// caller's next pass.
+    pub(crate) fn forward(&self, x: &Tensor, buffers: &mut MapBuffers) -> Result<Vec<Tensor>> {
         let (b, t, rows, cols) = x.dims4()?;
         let stem_pad = self.stem.geometry().padding;
-        // Each map's memory serves a later one of this pass, and the next pass's.
-        let mut buffers = self.spare.take();
         let input = with_host_f32(x, |data| {
-            FeatureMap::from_nchw_with(data, [b, t, rows, cols], stem_pad, &mut buffers)
-                .expect("the length of a [B, T, D, L] tensor")
-        })?;
+            FeatureMap::from_nchw_with(data, [b, t, rows, cols], stem_pad, buffers)
+                .map_err(at_run("backbone"))
+        })??;
         // The max-pool clips its windows itself, so the stem's output needs no border.
-        let stem = run(&self.stem, &input, None, true, 0, &mut buffers)?;
-        let mut x = max_pool_3x3_s2(&stem, BORDER, self.kernels, &mut buffers);
+        let stem = run(&self.stem, &input, None, true, 0, buffers)?;
+        let mut x = max_pool_3x3_s2(&stem, BORDER, self.kernels, buffers);
         buffers.recycle(stem);
         buffers.recycle(input);
         let mut levels = Vec::with_capacity(3);
         for (i, layer) in self.layers.iter().enumerate() {
             for block in layer {
-                x = block.forward(x, &mut buffers)?;
+                x = block.forward(x, buffers)?;
             }
             if i >= 1 {
                 let shape = (x.batch(), x.rows(), x.cols(), x.channels());
@@ -157,7 +149,6 @@ impl Backbone {
             }
         }
         buffers.recycle(x);
-        self.spare.give_back(buffers);
         Ok(levels)
     }
 }

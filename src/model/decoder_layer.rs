@@ -11,7 +11,7 @@ use candle_core::Tensor;
 use candle_nn::ops::sigmoid;
 
 use super::nn::{FeedForward, LayerNorm, MultiheadAttention};
-use super::pseudo3d::{DecoderGeometry, Pseudo3dAttn};
+use super::pseudo3d::{Pseudo3dAttn, Pseudo3dSampler};
 use crate::config::Config;
 use crate::error::Result;
 use crate::weights::{Scope, FIRST_RESIDUAL, QUERY_POS};
@@ -65,10 +65,11 @@ impl DecoderLayer {
         pos: &Tensor,
         reference: &Tensor,
         memory: &Tensor,
-        geom: &DecoderGeometry,
+        sampler: &Pseudo3dSampler,
     ) -> Result<(Tensor, Option<Tensor>)> {
         let residual = self.self_attn_residual(tgt, pos)?;
-        self.body.forward(&residual, pos, reference, memory, geom)
+        self.body
+            .forward(&residual, pos, reference, memory, sampler)
     }
 }
 
@@ -89,13 +90,13 @@ impl LayerBody {
         pos: &Tensor,
         reference: &Tensor,
         memory: &Tensor,
-        geom: &DecoderGeometry,
+        sampler: &Pseudo3dSampler,
     ) -> Result<(Tensor, Option<Tensor>)> {
         let tgt = self.norm1.forward(residual)?;
         let values = self.cross_attn.project_values(memory)?;
         let (attended, mask_logits) =
             self.cross_attn
-                .forward(&(&tgt + pos)?, reference, &values, geom)?;
+                .forward(&(&tgt + pos)?, reference, &values, sampler)?;
         Ok((self.ffn.forward(&(tgt + attended)?)?, mask_logits))
     }
 }
@@ -165,7 +166,7 @@ impl DecoderStack {
         copies: usize,
         reference: Tensor,
         memory: &Tensor,
-        geom: &DecoderGeometry,
+        sampler: &Pseudo3dSampler,
         mut step: impl FnMut(usize, &Tensor, &Tensor, Option<Tensor>) -> Result<Tensor>,
     ) -> Result<Tensor> {
         let Some((first, residual)) = &self.first else {
@@ -177,10 +178,10 @@ impl DecoderStack {
         };
         let pos = batch(&self.pos)?;
         let (mut tgt, mask_logits) =
-            first.forward(&batch(residual)?, &pos, &reference, memory, geom)?;
+            first.forward(&batch(residual)?, &pos, &reference, memory, sampler)?;
         let mut reference = step(0, &tgt, &reference, mask_logits)?;
         for (i, layer) in self.rest.iter().enumerate() {
-            let (t, mask_logits) = layer.forward(&tgt, &pos, &reference, memory, geom)?;
+            let (t, mask_logits) = layer.forward(&tgt, &pos, &reference, memory, sampler)?;
             reference = step(i + 1, &t, &reference, mask_logits)?;
             tgt = t;
         }

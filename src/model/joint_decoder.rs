@@ -10,7 +10,7 @@ use candle_core::Tensor;
 
 use super::decoder_layer::{refine, DecoderStack, LayerOutput};
 use super::nn::Mlp;
-use super::pseudo3d::DecoderGeometry;
+use super::pseudo3d::Pseudo3dSampler;
 use crate::config::Config;
 use crate::error::Result;
 use crate::weights::Scope;
@@ -36,7 +36,7 @@ impl JointDecoder {
         &self,
         poses: &Tensor,
         memory: &Tensor,
-        geom: &DecoderGeometry,
+        sampler: &Pseudo3dSampler,
         mut record: impl FnMut(LayerOutput),
     ) -> Result<Tensor> {
         let (b, n, k, _) = poses.dims4()?;
@@ -44,7 +44,7 @@ impl JointDecoder {
             b * n,
             poses.reshape((b * n, k, 1, 3))?,
             memory,
-            geom,
+            sampler,
             |layer, tgt, reference, mask_logits| {
                 let reference = refine(reference, &self.joint_head.forward(tgt)?.unsqueeze(2)?)?;
                 let joints = reference.reshape((b, n, k, 3))?;

@@ -12,6 +12,7 @@ use std::sync::Arc;
 
 use candle_core::{DType, Tensor};
 use candle_nn::ops::sigmoid;
+use raptr_kernels::conv::MapBuffers;
 use raptr_kernels::KernelPath;
 
 mod backbone;
@@ -31,7 +32,7 @@ use input_proj::InputProj;
 use joint_decoder::JointDecoder;
 use pose_decoder::PoseDecoder;
 use position::ViewGeometry;
-use pseudo3d::DecoderGeometry;
+use pseudo3d::Pseudo3dSampler;
 
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -46,6 +47,25 @@ pub struct ModelOutput {
     pub initial_joints: Tensor,
     /// Pose confidence `σ(score)`, `[B, N]`.
     pub scores: Tensor,
+}
+
+/// The scratch memory of forward passes, owned by whoever runs them: the model itself holds
+/// none (it is immutable and shared), so each stream or worker that keeps a workspace keeps its
+/// buffers from one pass to the next, whatever other passes run at the same time. A fresh
+/// workspace allocates, and faults in, what a pass needs; after a pass it holds that pass's
+/// buffers (for hiber at batch 1 about 17 MiB) until it is dropped.
+#[derive(Default)]
+pub struct Workspace {
+    /// The backbone's maps.
+    backbone: MapBuffers,
+    /// The encoder's token buffers.
+    encoder: MapBuffers,
+}
+
+impl std::fmt::Debug for Workspace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Workspace").finish_non_exhaustive()
+    }
 }
 
 /// Every intermediate result by the names of the golden fixtures (`backbone.hor.0`, `enc.1.ver`,
@@ -150,7 +170,7 @@ struct Layers {
     hor: ViewGeometry,
     ver: ViewGeometry,
     encoder: Encoder,
-    decoder_geometry: DecoderGeometry,
+    pseudo3d_sampler: Pseudo3dSampler,
     pose_decoder: PoseDecoder,
     joint_decoder: JointDecoder,
 }
@@ -174,7 +194,7 @@ impl Layers {
                 let hor = ViewGeometry::new(Config::level_shapes(cfg.hor_shape), &level_embed, d)?;
                 let ver = ViewGeometry::new(Config::level_shapes(cfg.ver_shape), &level_embed, d)?;
                 let encoder = Encoder::load(&root.pp("encoder"), cfg, &hor, &ver)?;
-                let decoder_geometry = DecoderGeometry::new(&hor, &ver, root.kernels())?;
+                let pseudo3d_sampler = Pseudo3dSampler::new(&hor, &ver, root.kernels())?;
                 let pose_decoder = PoseDecoder::load(&root.pp("pose_decoder"), cfg)?;
                 let joint_decoder = JointDecoder::load(&root.pp("joint_decoder"), cfg)?;
                 Ok(move |backbone| Self {
@@ -183,7 +203,7 @@ impl Layers {
                     hor,
                     ver,
                     encoder,
-                    decoder_geometry,
+                    pseudo3d_sampler,
                     pose_decoder,
                     joint_decoder,
                 })
@@ -356,15 +376,28 @@ impl Model {
         }
     }
 
-    /// Runs the model on preprocessed heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]`.
+    /// Runs the model on preprocessed heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]`,
+    /// with a fresh [`Workspace`]; [`Model::forward_in`] keeps one across passes.
     pub fn forward(&self, hor: &Tensor, ver: &Tensor) -> Result<ModelOutput> {
-        self.in_pool(|| self.run(hor, ver, &mut None))
+        self.forward_in(hor, ver, &mut Workspace::default())
+    }
+
+    /// [`Model::forward`] with the scratch memory of `workspace`, which keeps it for the next
+    /// pass.
+    pub fn forward_in(
+        &self,
+        hor: &Tensor,
+        ver: &Tensor,
+        workspace: &mut Workspace,
+    ) -> Result<ModelOutput> {
+        self.in_pool(|| self.run(hor, ver, &mut None, workspace))
     }
 
     /// Like [`Model::forward`], also returning every intermediate result.
     pub fn forward_with_stages(&self, hor: &Tensor, ver: &Tensor) -> Result<(ModelOutput, Stages)> {
         let mut stages = Some(Stages::new());
-        let out = self.in_pool(|| self.run(hor, ver, &mut stages))?;
+        let workspace = &mut Workspace::default();
+        let out = self.in_pool(|| self.run(hor, ver, &mut stages, workspace))?;
         Ok((out, stages.unwrap_or_default()))
     }
 
@@ -385,21 +418,35 @@ impl Model {
     /// (preprocessed, shape-checked inputs; one pass over both views when their maps have one
     /// shape).
     pub fn backbone_levels(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
-        self.in_pool(|| self.backbone_both(hor, ver))
+        self.backbone_levels_in(hor, ver, &mut Workspace::default())
     }
 
-    fn backbone_both(&self, hor: &Tensor, ver: &Tensor) -> Result<[Vec<Tensor>; 2]> {
+    /// [`Model::backbone_levels`] with the scratch memory of `workspace`.
+    pub fn backbone_levels_in(
+        &self,
+        hor: &Tensor,
+        ver: &Tensor,
+        workspace: &mut Workspace,
+    ) -> Result<[Vec<Tensor>; 2]> {
+        let buffers = &mut workspace.backbone;
+        self.in_pool(|| self.backbone_both(hor, ver, buffers))
+    }
+
+    fn backbone_both(
+        &self,
+        hor: &Tensor,
+        ver: &Tensor,
+        buffers: &mut MapBuffers,
+    ) -> Result<[Vec<Tensor>; 2]> {
+        let backbone = &self.layers.backbone;
         if hor.dims() != ver.dims() {
             return Ok([
-                self.layers.backbone.forward(hor)?,
-                self.layers.backbone.forward(ver)?,
+                backbone.forward(hor, buffers)?,
+                backbone.forward(ver, buffers)?,
             ]);
         }
         let b = hor.dim(0)?;
-        let both = self
-            .layers
-            .backbone
-            .forward(&Tensor::cat(&[hor, ver], 0)?)?;
+        let both = backbone.forward(&Tensor::cat(&[hor, ver], 0)?, buffers)?;
         let split = |start| {
             both.iter()
                 .map(|l| Ok(l.narrow(0, start, b)?.contiguous()?))
@@ -411,7 +458,17 @@ impl Model {
     /// Stage 2: input projection and the cross-view encoder; returns the memory
     /// `[B, n_hor + n_ver, d]` of both views.
     pub fn encode(&self, levels: &[Vec<Tensor>; 2]) -> Result<Tensor> {
-        self.in_pool(|| self.encode_recorded(levels, None))
+        self.encode_in(levels, &mut Workspace::default())
+    }
+
+    /// [`Model::encode`] with the scratch memory of `workspace`.
+    pub fn encode_in(
+        &self,
+        levels: &[Vec<Tensor>; 2],
+        workspace: &mut Workspace,
+    ) -> Result<Tensor> {
+        let buffers = &mut workspace.encoder;
+        self.in_pool(|| self.encode_recorded(levels, None, buffers))
     }
 
     /// Stage 3: the pose decoder on the memory; returns `(joints [B, N, K, 3], score logits [B, N])`.
@@ -419,7 +476,7 @@ impl Model {
         let poses = self.in_pool(|| {
             self.layers
                 .pose_decoder
-                .forward(memory, &self.layers.decoder_geometry, |_| {})
+                .forward(memory, &self.layers.pseudo3d_sampler, |_| {})
         })?;
         Ok((poses.joints, poses.score_logits))
     }
@@ -429,7 +486,7 @@ impl Model {
         self.in_pool(|| {
             self.layers
                 .joint_decoder
-                .forward(poses, memory, &self.layers.decoder_geometry, |_| {})
+                .forward(poses, memory, &self.layers.pseudo3d_sampler, |_| {})
         })
     }
 
@@ -438,6 +495,7 @@ impl Model {
         &self,
         levels: &[Vec<Tensor>; 2],
         mut put: Option<StageRecorder>,
+        buffers: &mut MapBuffers,
     ) -> Result<Tensor> {
         let recording = put.is_some();
         let mut put = |name: String, t: &Tensor| {
@@ -466,18 +524,25 @@ impl Model {
             tokens.push(Tensor::cat(&flat, 1)?);
         }
         self.layers.encoder.forward(
-            tokens[0].clone(),
-            tokens[1].clone(),
+            &tokens[0],
+            &tokens[1],
             &self.layers.hor,
             &self.layers.ver,
             recording.then_some(&mut |i, h: &Tensor, v: &Tensor| {
                 put(format!("enc.{i}.hor"), h);
                 put(format!("enc.{i}.ver"), v);
             }),
+            buffers,
         )
     }
 
-    fn run(&self, hor: &Tensor, ver: &Tensor, stages: &mut Option<Stages>) -> Result<ModelOutput> {
+    fn run(
+        &self,
+        hor: &Tensor,
+        ver: &Tensor,
+        stages: &mut Option<Stages>,
+        workspace: &mut Workspace,
+    ) -> Result<ModelOutput> {
         let hor = self.check_input("hor", hor, self.config.hor_shape)?;
         let ver = self.check_input("ver", ver, self.config.ver_shape)?;
         if hor.dim(0)? != ver.dim(0)? {
@@ -494,12 +559,13 @@ impl Model {
             }
         };
         let memory = self.encode_recorded(
-            &self.backbone_levels(&hor, &ver)?,
+            &self.backbone_both(&hor, &ver, &mut workspace.backbone)?,
             recording.then_some(&mut put),
+            &mut workspace.encoder,
         )?;
         let poses = self.layers.pose_decoder.forward(
             &memory,
-            &self.layers.decoder_geometry,
+            &self.layers.pseudo3d_sampler,
             |o: LayerOutput| {
                 put(format!("pose.{}.ref", o.layer), o.reference);
                 if let Some(s) = o.score {
@@ -514,7 +580,7 @@ impl Model {
         let joints = self.layers.joint_decoder.forward(
             &poses.joints,
             &memory,
-            &self.layers.decoder_geometry,
+            &self.layers.pseudo3d_sampler,
             |o: LayerOutput| {
                 put(format!("joint.{}.joints", o.layer), o.reference);
                 if let Some(m) = o.mask_logits {

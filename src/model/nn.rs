@@ -56,9 +56,9 @@ impl Linear {
         Self::from_parts(vb, &Tensor::cat(&weights, 0)?, &Tensor::cat(&biases, 0)?)
     }
 
-    /// `x W^T + b` over the last dimension.
+    /// `x W^T + b` over the last dimension of a tensor: [`Linear::forward_rows`] on its data.
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_fused(x, None, false)
+        self.forward_relu(x, false)
     }
 
     /// `(d_in, d_out)`.
@@ -72,35 +72,16 @@ impl Linear {
         Self(self.0.without_bias())
     }
 
-    /// `relu?(x W^T + b + residual?)` over the last dimension of `x` `[B, .., d_in]`;
-    /// `residual` has the output's shape, or a first dimension of 1 that every `B` adds.
-    pub(crate) fn forward_fused(
-        &self,
-        x: &Tensor,
-        residual: Option<&Tensor>,
-        relu: bool,
-    ) -> Result<Tensor> {
-        let g = self.0.geometry();
-        let dims = x.dims();
-        let mut out_dims = dims.to_vec();
-        if let Some(last) = out_dims.last_mut() {
-            *last = g.cout;
+    /// `relu?(x W^T + b)` of a tensor `[.., d_in]`, through the one computation on rows.
+    fn forward_relu(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let mut dims = x.dims().to_vec();
+        if let Some(last) = dims.last_mut() {
+            *last = self.0.geometry().cout;
         }
-        let batch = |t: &Tensor| -> Result<usize> { Ok(if t.rank() >= 3 { t.dim(0)? } else { 1 }) };
-        let x_batch = batch(x)?;
-        let y = with_host_f32(x, |xd| -> Result<Vec<f32>> {
-            let mut buffers = MapBuffers::default();
-            match residual {
-                None => self.forward_rows((xd, x_batch), None, relu, &mut buffers),
-                Some(r) => {
-                    let r_batch = batch(r)?;
-                    with_host_f32(r, |rd| {
-                        self.forward_rows((xd, x_batch), Some((rd, r_batch)), relu, &mut buffers)
-                    })?
-                }
-            }
+        let y = with_host_f32(x, |xd| {
+            self.forward_rows((xd, 1), None, relu, &mut MapBuffers::default())
         })??;
-        Ok(Tensor::from_vec(y, out_dims, x.device())?)
+        Ok(Tensor::from_vec(y, dims, x.device())?)
     }
 
     /// `relu?(x W^T + b + residual?)` on the rows of `x` `[batch, rows, d_in]` (row-major,
@@ -235,7 +216,7 @@ impl Mlp {
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward_fused(&x, None, i + 1 < self.layers.len())?;
+            x = layer.forward_relu(&x, i + 1 < self.layers.len())?;
         }
         Ok(x)
     }

@@ -11,7 +11,7 @@ use candle_nn::ops::sigmoid;
 
 use super::decoder_layer::{refine, DecoderStack, LayerOutput};
 use super::nn::{Linear, Mlp};
-use super::pseudo3d::DecoderGeometry;
+use super::pseudo3d::Pseudo3dSampler;
 use crate::config::Config;
 use crate::error::Result;
 use crate::weights::{Scope, INITIAL_LOGITS};
@@ -63,7 +63,7 @@ impl PoseDecoder {
     pub(crate) fn forward(
         &self,
         memory: &Tensor,
-        geom: &DecoderGeometry,
+        sampler: &Pseudo3dSampler,
         mut record: impl FnMut(LayerOutput),
     ) -> Result<Poses> {
         let b = memory.dim(0)?;
@@ -77,7 +77,7 @@ impl PoseDecoder {
             b,
             reference0.clone(),
             memory,
-            geom,
+            sampler,
             |layer, tgt, reference, mask_logits| {
                 let delta = self.pose_head.forward(tgt)?.reshape((b, n, k, 3))?;
                 let reference = refine(reference, &delta)?;

@@ -16,15 +16,16 @@ use crate::config::Config;
 use crate::error::Result;
 use crate::weights::Scope;
 
-/// The two views as the pseudo-3D attention sees them: horizontal maps span (u_x, u_z), vertical
-/// maps (u_y, u_z); the sampler divides offsets per level by `(W_s, H_s, D_s)` (the horizontal
-/// map's columns and rows, the vertical map's columns).
+/// The sampler of the pseudo-3D attention, one for both decoders: a `DeformSampling` over both
+/// views' levels with 3D locations, the horizontal view read at (u_x, u_z), the vertical at
+/// (u_y, u_z); offsets at level s are divided by `(W_s, H_s, D_s)` (the horizontal map's
+/// columns, the vertical map's columns, the rows both share).
 #[derive(Clone, Debug)]
-pub(crate) struct DecoderGeometry {
-    sampler: DeformSampling,
+pub(crate) struct Pseudo3dSampler {
+    core: DeformSampling,
 }
 
-impl DecoderGeometry {
+impl Pseudo3dSampler {
     pub(crate) fn new(hor: &ViewGeometry, ver: &ViewGeometry, kernels: KernelPath) -> Result<Self> {
         let views = vec![
             ViewLayout {
@@ -39,7 +40,7 @@ impl DecoderGeometry {
             },
         ];
         Ok(Self {
-            sampler: DeformSampling::new(views, 3, kernels)?,
+            core: DeformSampling::new(views, 3, kernels)?,
         })
     }
 }
@@ -99,7 +100,7 @@ impl Pseudo3dAttn {
         query: &Tensor,
         reference: &Tensor,
         values: &Tensor,
-        geom: &DecoderGeometry,
+        sampler: &Pseudo3dSampler,
     ) -> Result<(Tensor, Option<Tensor>)> {
         let (bq, q, _) = query.dims3()?;
         let projected = self.query_proj.forward(query)?;
@@ -108,13 +109,14 @@ impl Pseudo3dAttn {
             Some(mlp) => {
                 let logits = mlp.forward(query)?;
                 let projected = Tensor::cat(&[&projected, &logits], 2)?;
-                let out = geom
-                    .sampler
+                let out = sampler
+                    .core
                     .forward_projected_masked(values, &projected, &reference)?;
                 (out, Some(logits.reshape((bq, q, self.points, VIEWS))?))
             }
             None => (
-                geom.sampler
+                sampler
+                    .core
                     .forward_projected(values, &projected, &reference)?,
                 None,
             ),

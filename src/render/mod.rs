@@ -16,8 +16,8 @@ use plotters::prelude::*;
 
 use self::glyphs::Glyphs;
 use crate::coords::Calibration;
+use crate::dataset::Labels;
 use crate::error::{Error, Result};
-use crate::eval::Labels;
 
 /// The font every figure is written in (DejaVu Sans, `src/render/font/LICENSE`).
 const FONT: &[u8] = include_bytes!("font/DejaVuSans.ttf");

@@ -3,9 +3,9 @@
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
-use raptr::dataset::{write_sample, DatasetInfo, FORMAT};
+use raptr::dataset::{write_sample, DatasetInfo, Labels, FORMAT};
 use raptr::eval::{
-    evaluate, EvalDataset, EvalOptions, EvalReport, Labels, PredictionSink, Predictor, Progress,
+    evaluate, EvalDataset, EvalOptions, EvalReport, PredictionSink, Predictor, Progress,
     SavedPredictions, Shard,
 };
 use raptr::synth::SceneSpec;

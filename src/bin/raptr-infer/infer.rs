@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use raptr::input::HeatmapReader;
 use raptr::report::{InputInfo, ReportHeader, WeightsInfo};
-use raptr::{Estimator, InferOptions, SampleError, SampleErrorKind};
+use raptr::{Estimator, InferOptions, SampleError, SampleErrorKind, Workspace};
 
 use crate::args::{Format, InferArgs};
 use crate::failure::{Failure, EXIT_BAD_INPUT, EXIT_INTERNAL};
@@ -102,6 +102,8 @@ pub fn infer(settings: Settings) -> Result<(), Failure> {
 /// sample where reading stopped), stops the run, or with --skip-bad is written with its error.
 fn infer_into(settings: &Settings, report: &mut ReportWriter) -> anyhow::Result<()> {
     let estimator = &settings.estimator;
+    // The model's scratch memory, kept from one batch to the next.
+    let mut workspace = Workspace::default();
     let progress = progress_bar(settings.inputs.len(), settings.quiet, "files");
     for path in &settings.inputs {
         let file = path.display().to_string();
@@ -122,7 +124,15 @@ fn infer_into(settings: &Settings, report: &mut ReportWriter) -> anyhow::Result<
                     break;
                 }
             };
-            for outcome in estimator.infer(&batch.hor, &batch.ver, &settings.options)? {
+            let preprocess = estimator.preprocess();
+            let outcomes = estimator.infer_in(
+                &batch.hor,
+                &batch.ver,
+                preprocess,
+                &settings.options,
+                &mut workspace,
+            )?;
+            for outcome in outcomes {
                 if let Err(e) = &outcome {
                     anyhow::ensure!(settings.skip_bad, "{file} sample {index}: {e}");
                 }

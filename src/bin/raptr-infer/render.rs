@@ -4,7 +4,7 @@ use std::path::Path;
 
 use ndarray::s;
 use raptr::coords::Calibration;
-use raptr::eval::Labels;
+use raptr::dataset::Labels;
 use raptr::input::HeatmapReader;
 use raptr::render::{render_png, render_svg, Person, Scene};
 use raptr::{Config, SampleError};

@@ -313,7 +313,7 @@ fn write_batch(
         let line = StreamLine {
             timestamp_ns: Some(frame.timestamp_ns),
             latency_ms: Some(latency_ms),
-            ..StreamLine::window(&window)
+            ..window.line()
         };
         writeln!(out, "{}", line.to_json())?;
     }
