@@ -125,8 +125,9 @@ impl HeatmapReader {
         self.samples == 0
     }
 
-    /// The next (at most) `max` samples, or `None` after the last.
+    /// The next (at most) `max` samples ([`check_batch_size`]), or `None` after the last.
     pub fn next_batch(&mut self, max: usize) -> Result<Option<Heatmaps>> {
+        check_batch_size(max)?;
         let count = max.min(self.samples - self.next);
         if count == 0 {
             return Ok(None);
@@ -191,4 +192,13 @@ impl ViewStream {
         let data = self.values.read(count * t * d * l).map_err(in_key)?;
         Array4::from_shape_vec((count, t, d, l), data).map_err(|e| in_key(e.to_string()))
     }
+}
+
+/// `Ok` for a batch size of at least 1 (samples per forward pass, of a file or a dataset);
+/// else [`Error::Options`] naming `batch_size`.
+pub fn check_batch_size(n: usize) -> Result<()> {
+    if n == 0 {
+        return Err(Error::Options(format!("batch_size {n} must be at least 1")));
+    }
+    Ok(())
 }

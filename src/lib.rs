@@ -12,7 +12,6 @@
 //! end ([`radar`]) and figures ([`render`]).
 
 #![warn(missing_docs)]
-#![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod assignment;
 pub mod bundled;

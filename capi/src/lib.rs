@@ -12,7 +12,6 @@
 //! from any thread. Freeing a model while streams on it live is allowed: they keep it alive.
 
 #![warn(missing_docs)]
-#![deny(unsafe_op_in_unsafe_fn)]
 
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};

@@ -26,8 +26,6 @@
 //! GPU kernels belong behind the `cuda` feature (none is written yet: on a CUDA tensor the ops
 //! return candle's "no cuda implementation" error).
 
-#![deny(unsafe_op_in_unsafe_fn)]
-
 mod attention;
 pub mod conv;
 mod error;

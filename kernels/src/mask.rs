@@ -1,6 +1,6 @@
 //! The hard view-selection mask (contract section 6) as a custom op.
 //!
-//! The model runs the same rule (`KeptViews`) inside `DeformSampling::forward_projected_masked`,
+//! The model runs the same rule (`KeptViews`) inside `DeformSampling::projected_into` (masked),
 //! wired in by `src/model/pseudo3d.rs` (weights/CONTRACT.md, section 6, "View selection mask
 //! (when `view_selection`)"); `apply_view_mask` is the standalone op the tests hold it against.
 

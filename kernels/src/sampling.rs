@@ -2,7 +2,7 @@
 //!
 //! Wired into the model by `src/model/pseudo3d.rs` (weights/CONTRACT.md, section 5, "Pseudo-3D
 //! deformable attention (the custom op)"): two views, 3D locations projected onto each view's
-//! (col, row), offsets, softmax and the view mask in `DeformSampling::forward_projected_masked`;
+//! (col, row), offsets, softmax and the view mask in `DeformSampling::projected_into` (masked);
 //! and by `src/model/encoder.rs` (section 4): one view, 2D locations.
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};

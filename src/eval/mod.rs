@@ -434,6 +434,14 @@ pub struct EvalOptions {
     pub preprocess: Option<ViewPreprocess>,
 }
 
+impl EvalOptions {
+    /// Checks the options' ranges (the batch size, [`crate::input::check_batch_size`]); a
+    /// driver may call it before reading anything, [`evaluate`] does.
+    pub fn validate(&self) -> Result<()> {
+        crate::input::check_batch_size(self.batch_size)
+    }
+}
+
 impl Default for EvalOptions {
     fn default() -> Self {
         Self {
@@ -536,9 +544,7 @@ pub fn evaluate(
     save_predictions: Option<PredictionSink>,
     mut progress: Option<ProgressCallback>,
 ) -> Result<EvalReport> {
-    if options.batch_size == 0 {
-        return Err(Error::Options("batch size must be at least 1".into()));
-    }
+    options.validate()?;
     let source = &dataset.source;
     let identity = dataset.identity();
     let calibration = match &options.calibration {

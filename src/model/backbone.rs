@@ -7,7 +7,7 @@
 //! the NHWC maps and buffers `raptr_kernels::conv::{FeatureMap, MapBuffers}` (the buffers are
 //! the caller's `Workspace`).
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use raptr_kernels::conv::{max_pool_3x3_s2, ConvGeometry, FeatureMap, MapBuffers, PackedConv};
 use raptr_kernels::KernelPath;
 
@@ -86,6 +86,28 @@ impl BasicBlock {
     }
 }
 
+/// One level of the backbone's output, channels last: `[B, D_s, L_s, C_s]` row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Level {
+    /// The values.
+    pub data: Vec<f32>,
+    /// `[B, D_s, L_s, C_s]`.
+    pub dims: [usize; 4],
+}
+
+impl Level {
+    /// Samples `start..start + count` of the level.
+    pub(crate) fn samples(&self, start: usize, count: usize) -> Self {
+        let [b, rows, cols, c] = self.dims;
+        let per = rows * cols * c;
+        debug_assert!(start + count <= b);
+        Self {
+            data: self.data[start * per..(start + count) * per].to_vec(),
+            dims: [count, rows, cols, c],
+        }
+    }
+}
+
 /// ResNet-18 with a T-channel stem; returns the `layer2`, `layer3`, `layer4` features.
 #[derive(Clone, Debug)]
 pub(crate) struct Backbone {
@@ -126,7 +148,7 @@ impl Backbone {
     /// `x` `[B, T, D, L]` -> the three levels, channels last: `[B, D_s, L_s, C_s]`. Each map's
     /// memory comes from `buffers` and goes back to it, for a later map of this pass and the
     /// caller's next pass.
-    pub(crate) fn forward(&self, x: &Tensor, buffers: &mut MapBuffers) -> Result<Vec<Tensor>> {
+    pub(crate) fn forward(&self, x: &Tensor, buffers: &mut MapBuffers) -> Result<Vec<Level>> {
         let (b, t, rows, cols) = x.dims4()?;
         let stem_pad = self.stem.geometry().padding;
         let input = with_host_f32(x, |data| {
@@ -144,8 +166,10 @@ impl Backbone {
                 x = block.forward(x, buffers)?;
             }
             if i >= 1 {
-                let shape = (x.batch(), x.rows(), x.cols(), x.channels());
-                levels.push(Tensor::from_vec(x.to_nhwc(), shape, &Device::Cpu)?);
+                levels.push(Level {
+                    data: x.to_nhwc(),
+                    dims: [x.batch(), x.rows(), x.cols(), x.channels()],
+                });
             }
         }
         buffers.recycle(x);

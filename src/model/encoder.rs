@@ -8,7 +8,6 @@
 //! `nn::FeedForward`); `raptr_kernels::conv::PackedConv` (through `nn::Linear`) for the
 //! projections; `raptr_kernels::conv::MapBuffers` for the caller's buffers (`Workspace`).
 
-use candle_core::Tensor;
 use raptr_kernels::conv::MapBuffers;
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
@@ -16,7 +15,7 @@ use super::nn::{FeedForward, Linear};
 use super::position::ViewGeometry;
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::weights::{with_host_f32, Scope};
+use crate::weights::Scope;
 
 /// Deformable DETR's multi-scale deformable attention.
 #[derive(Clone, Debug)]
@@ -67,11 +66,13 @@ impl MsDeformAttn {
         })
     }
 
-    /// The query projection's share of the positions `pos` `[n, d]`, `[1, n, F]`: the query
-    /// is `x + pos`, so its projection is `x W^T + b` plus this constant.
-    fn project_positions(&self, pos: &Tensor) -> Result<Tensor> {
-        let projected = self.query_proj.without_bias().forward(pos)?;
-        Ok(projected.unsqueeze(0)?)
+    /// The query projection's share of the positions `pos` `[n, d]`, `[n, F]`: the query is
+    /// `x + pos`, so its projection is `x W^T + b` plus this constant.
+    fn project_positions(&self, pos: &[f32]) -> Result<Vec<f32>> {
+        let buffers = &mut MapBuffers::default();
+        self.query_proj
+            .without_bias()
+            .forward((pos, 1), None, false, buffers)
     }
 
     /// `x + attn(x + pos)` of one direction: the queries `x` `[batch, n, d]` (row-major), with
@@ -82,8 +83,8 @@ impl MsDeformAttn {
         &self,
         (x, batch): (&[f32], usize),
         value: &[f32],
-        pos_projected: &Tensor,
-        reference: &Tensor,
+        pos_projected: &[f32],
+        reference: &[f32],
         view: &ValueView,
         buffers: &mut MapBuffers,
     ) -> Result<Vec<f32>> {
@@ -92,28 +93,25 @@ impl MsDeformAttn {
         let value_tokens = value.len() / (batch * d).max(1);
         let value = self
             .value_proj
-            .forward_rows((value, batch), None, false, buffers)?;
+            .forward((value, batch), None, false, buffers)?;
         // Offsets and logits in one product; softmax and locations happen in the kernel.
-        let projected = with_host_f32(pos_projected, |pos| {
+        let projected =
             self.query_proj
-                .forward_rows((x, batch), Some((pos, 1)), false, buffers)
-        })??;
+                .forward((x, batch), Some((pos_projected, 1)), false, buffers)?;
         let mut sampled = buffers.take_floats(x.len());
         let features = projected.len() / (batch * tokens).max(1);
-        with_host_f32(reference, |r| {
-            view.sampler.projected_into(
-                (&value, &[batch, value_tokens, m, d / m]),
-                (&projected, &[batch, tokens, features]),
-                (r, &[1, tokens, 1, 2]),
-                false,
-                &mut sampled,
-            )
-        })??;
+        view.sampler.projected_into(
+            (&value, &[batch, value_tokens, m, d / m]),
+            (&projected, &[batch, tokens, features]),
+            (reference, &[1, tokens, 1, 2]),
+            false,
+            &mut sampled,
+        )?;
         buffers.keep(value);
         buffers.keep(projected);
-        let out =
-            self.output_proj
-                .forward_rows((&sampled, batch), Some((x, batch)), false, buffers)?;
+        let out = self
+            .output_proj
+            .forward((&sampled, batch), Some((x, batch)), false, buffers)?;
         buffers.keep(sampled);
         Ok(out)
     }
@@ -124,8 +122,8 @@ impl MsDeformAttn {
 struct EncoderLayer {
     cross_attn: MsDeformAttn,
     /// [`MsDeformAttn::project_positions`] of each view.
-    hor_pos: Tensor,
-    ver_pos: Tensor,
+    hor_pos: Vec<f32>,
+    ver_pos: Vec<f32>,
     /// `norm1`, `linear1`, `linear2`, `norm2`.
     ffn: FeedForward,
 }
@@ -148,10 +146,13 @@ pub(crate) struct Encoder {
     layers: Vec<EncoderLayer>,
     hor_values: ValueView,
     ver_values: ValueView,
+    /// Token width.
+    d: usize,
 }
 
-/// What sees each encoder layer's output: the layer's index and both views' tokens.
-pub(crate) type LayerRecorder<'a> = &'a mut dyn FnMut(usize, &Tensor, &Tensor);
+/// What sees each encoder layer's output: the layer's index and both views' tokens (row-major
+/// `[B, n_v, d]`).
+pub(crate) type LayerRecorder<'a> = &'a mut dyn FnMut(usize, &[f32], &[f32]);
 
 impl Encoder {
     pub(crate) fn load(
@@ -167,41 +168,43 @@ impl Encoder {
             layers,
             hor_values: ValueView::new(&hor.levels, vb.kernels())?,
             ver_values: ValueView::new(&ver.levels, vb.kernels())?,
+            d: cfg.d_model,
         })
     }
 
-    /// Runs every layer on the tokens `[B, n_v, d]` of both views; returns the memory
-    /// `[B, n_hor + n_ver, d]` (each sample's horizontal tokens, then its vertical ones).
-    /// `record`, when given, sees each layer's output. The layers run on host buffers from
+    /// Runs every layer on the tokens `[b, n_v, d]` (row-major) of both views; returns the
+    /// memory `[b, n_hor + n_ver, d]` (each sample's horizontal tokens, then its vertical
+    /// ones). `record`, when given, sees each layer's output. The layers run on buffers from
     /// `buffers` (the caller's, kept from one pass to the next: fresh memory each pass faulted
-    /// about 2000 pages in); only the result, and each layer's output when recorded, become
-    /// tensors. When both views have one geometry they run stacked along the batch (`[hor;
-    /// ver]` attending to `[ver; hor]`), halving the number of operations; otherwise each
-    /// direction runs alone, through the same attention.
+    /// about 2000 pages in). When both views have one geometry they run stacked along the
+    /// batch (`[hor; ver]` attending to `[ver; hor]`), halving the number of operations;
+    /// otherwise each direction runs alone, through the same attention.
     pub(crate) fn forward(
         &self,
-        x_hor: &Tensor,
-        x_ver: &Tensor,
+        (x_hor, x_ver): (&[f32], &[f32]),
+        b: usize,
         hor: &ViewGeometry,
         ver: &ViewGeometry,
         mut record: Option<LayerRecorder>,
         buffers: &mut MapBuffers,
-    ) -> Result<Tensor> {
-        let (b, n_hor, d) = x_hor.dims3()?;
-        let (b_ver, n_ver, d_ver) = x_ver.dims3()?;
-        if (b_ver, d_ver) != (b, d) {
-            return Err(Error::Input(format!(
-                "encoder: the vertical view's tokens {:?} do not match the horizontal's {:?}",
-                x_ver.dims(),
-                x_hor.dims()
-            )));
+    ) -> Result<Vec<f32>> {
+        let d = self.d;
+        let (n_hor, n_ver) = (hor.pos.len() / d, ver.pos.len() / d);
+        for (view, x, n) in [("horizontal", x_hor, n_hor), ("vertical", x_ver, n_ver)] {
+            if x.len() != b * n * d {
+                return Err(Error::Input(format!(
+                    "encoder: the {view} view's tokens ({} values) are not {b} samples of {n} \
+                     tokens of {d}",
+                    x.len()
+                )));
+            }
         }
         let stacked = hor.levels == ver.levels;
-        let (hor_len, ver_len) = (x_hor.elem_count(), x_ver.elem_count());
+        let (hor_len, ver_len) = (x_hor.len(), x_ver.len());
         // Both views' tokens, one after the other: `[hor; ver]`.
         let mut x = buffers.take_floats(hor_len + ver_len);
-        with_host_f32(x_hor, |h| x[..hor_len].copy_from_slice(h))?;
-        with_host_f32(x_ver, |v| x[hor_len..].copy_from_slice(v))?;
+        x[..hor_len].copy_from_slice(x_hor);
+        x[hor_len..].copy_from_slice(x_ver);
         for (i, layer) in self.layers.iter().enumerate() {
             let attn = &layer.cross_attn;
             let (h, v) = x.split_at(hor_len);
@@ -246,10 +249,7 @@ impl Encoder {
             layer.ffn.apply(&mut y)?;
             buffers.keep(std::mem::replace(&mut x, y));
             if let Some(record) = record.as_mut() {
-                let device = x_hor.device();
-                let h = Tensor::from_slice(&x[..hor_len], (b, n_hor, d), device)?;
-                let v = Tensor::from_slice(&x[hor_len..], (b, n_ver, d), device)?;
-                record(i, &h, &v);
+                record(i, &x[..hor_len], &x[hor_len..]);
             }
         }
         // The memory: each sample's horizontal tokens, then its vertical ones.
@@ -263,10 +263,6 @@ impl Encoder {
             memory.extend_from_slice(v);
         }
         buffers.keep(x);
-        Ok(Tensor::from_vec(
-            memory,
-            (b, n_hor + n_ver, d),
-            x_hor.device(),
-        )?)
+        Ok(memory)
     }
 }

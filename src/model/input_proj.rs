@@ -5,8 +5,9 @@
 //! Kernels: the 1x1 convolution is an `nn::Linear`, i.e. `raptr_kernels::conv::PackedConv`; the
 //! GroupNorm is plain Rust here (`group_norm`, statistics in f64), no kernel.
 
-use candle_core::Tensor;
+use raptr_kernels::conv::MapBuffers;
 
+use super::backbone::Level;
 use super::nn::{Linear, NORM_EPS};
 use crate::error::Result;
 use crate::weights::Scope;
@@ -36,15 +37,16 @@ impl InputProj {
         })
     }
 
-    /// A level `[B, D_s, L_s, C_s]` (channels last) -> its tokens `[B, D_s * L_s, d]`.
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, rows, cols, c) = x.dims4()?;
-        let y = self.conv.forward(&x.reshape((b, rows * cols, c))?)?;
-        let d = y.dim(2)?;
-        let mut data = y.flatten_all()?.to_vec1::<f32>()?;
-        data.chunks_mut(rows * cols * d)
+    /// A level `[B, D_s, L_s, C_s]` (channels last) -> its tokens `[B, D_s * L_s, d]`
+    /// (row-major).
+    pub(crate) fn forward(&self, level: &Level) -> Result<Vec<f32>> {
+        let [b, rows, cols, _] = level.dims;
+        let buffers = &mut MapBuffers::default();
+        let mut data = self.conv.forward((&level.data, b), None, false, buffers)?;
+        let d = self.conv.dims().1;
+        data.chunks_mut((rows * cols * d).max(1))
             .for_each(|sample| group_norm(sample, d, &self.gamma, &self.beta));
-        Ok(Tensor::from_vec(data, (b, rows * cols, d), x.device())?)
+        Ok(data)
     }
 }
 

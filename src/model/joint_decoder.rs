@@ -6,8 +6,6 @@
 //! memory for each of its N poses, `raptr_kernels::attention`, `raptr_kernels::LayerNorm` and
 //! `raptr_kernels::FeedForward`); `joint_head`: an `nn::Mlp` on `raptr_kernels::conv::PackedConv`.
 
-use candle_core::Tensor;
-
 use super::decoder_layer::{refine, DecoderStack, LayerOutput};
 use super::nn::Mlp;
 use super::pseudo3d::Pseudo3dSampler;
@@ -20,6 +18,7 @@ use crate::weights::Scope;
 pub(crate) struct JointDecoder {
     stack: DecoderStack,
     joint_head: Mlp,
+    points: usize,
 }
 
 impl JointDecoder {
@@ -28,35 +27,38 @@ impl JointDecoder {
         Ok(Self {
             stack: DecoderStack::load(vb, cfg, cfg.num_joints, cfg.joint_layers, cfg.joint_points)?,
             joint_head: Mlp::load(&vb.pp("joint_head"), &[d, d, d, 3])?,
+            points: cfg.joint_points,
         })
     }
 
-    /// `poses` `[B, N, K, 3]` -> refined joints `[B, N, K, 3]`.
+    /// `poses` `[b, n, K, 3]` (row-major, with b and n) against memory `[b, n_mem, d]` ->
+    /// refined joints `[b, n, K, 3]`; `record` sees each layer.
     pub(crate) fn forward(
         &self,
-        poses: &Tensor,
-        memory: &Tensor,
+        (poses, b, n): (&[f32], usize, usize),
+        memory: &[f32],
         sampler: &Pseudo3dSampler,
         mut record: impl FnMut(LayerOutput),
-    ) -> Result<Tensor> {
-        let (b, n, k, _) = poses.dims4()?;
-        let reference = self.stack.forward(
+    ) -> Result<Vec<f32>> {
+        let k = self.stack.n;
+        // Each pose's K joints are the queries of one set, each with its joint as reference.
+        self.stack.forward(
             b * n,
-            poses.reshape((b * n, k, 1, 3))?,
-            memory,
+            (poses.to_vec(), 1),
+            (memory, b),
             sampler,
-            |layer, tgt, reference, mask_logits| {
-                let reference = refine(reference, &self.joint_head.forward(tgt)?.unsqueeze(2)?)?;
-                let joints = reference.reshape((b, n, k, 3))?;
+            |layer, tgt, mut reference, mask_logits| {
+                refine(&mut reference, &self.joint_head.forward(tgt)?)?;
                 record(LayerOutput {
                     layer,
-                    reference: &joints,
+                    reference: (&reference, [b, n, k, 3]),
                     score: None,
-                    mask_logits: mask_logits.as_ref(),
+                    mask_logits: mask_logits
+                        .as_deref()
+                        .map(|m| (m, [b * n, k, self.points, 2])),
                 });
                 Ok(reference)
             },
-        )?;
-        Ok(reference.reshape((b, n, k, 3))?)
+        )
     }
 }

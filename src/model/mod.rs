@@ -5,13 +5,14 @@
 //! by name. Implements weights/CONTRACT.md, sections 3 to 7 through its submodules; inputs as
 //! section 2 ("Input layout and coordinates"), section 8 ("Output") left to `crate::estimator`
 //! and `crate::coords`. Kernels: one `raptr_kernels::KernelPath` (`LoadOptions::kernels`),
-//! chosen at load, that every layer packs its weights for and runs.
+//! chosen at load, that every layer packs its weights for and runs. One form of activations
+//! inside: row-major f32 buffers (the backbone's NHWC maps, its `Level`s, then tokens), with
+//! candle tensors only at this module's public functions (inputs, outputs, stages).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use candle_core::{DType, Tensor};
-use candle_nn::ops::sigmoid;
+use candle_core::{DType, Device, Tensor};
 use raptr_kernels::conv::MapBuffers;
 use raptr_kernels::KernelPath;
 
@@ -25,8 +26,8 @@ mod pose_decoder;
 pub mod position;
 mod pseudo3d;
 
-use backbone::Backbone;
-use decoder_layer::LayerOutput;
+use backbone::{Backbone, Level};
+use decoder_layer::{sigmoid, LayerOutput};
 use encoder::Encoder;
 use input_proj::InputProj;
 use joint_decoder::JointDecoder;
@@ -429,7 +430,14 @@ impl Model {
         workspace: &mut Workspace,
     ) -> Result<[Vec<Tensor>; 2]> {
         let buffers = &mut workspace.backbone;
-        self.in_pool(|| self.backbone_both(hor, ver, buffers))
+        let [h, v] = self.in_pool(|| self.backbone_both(hor, ver, buffers))?;
+        let tensors = |levels: Vec<Level>| -> Result<Vec<Tensor>> {
+            levels
+                .into_iter()
+                .map(|l| Ok(Tensor::from_vec(l.data, &l.dims, &Device::Cpu)?))
+                .collect()
+        };
+        Ok([tensors(h)?, tensors(v)?])
     }
 
     fn backbone_both(
@@ -437,7 +445,7 @@ impl Model {
         hor: &Tensor,
         ver: &Tensor,
         buffers: &mut MapBuffers,
-    ) -> Result<[Vec<Tensor>; 2]> {
+    ) -> Result<[Vec<Level>; 2]> {
         let backbone = &self.layers.backbone;
         if hor.dims() != ver.dims() {
             return Ok([
@@ -447,12 +455,8 @@ impl Model {
         }
         let b = hor.dim(0)?;
         let both = backbone.forward(&Tensor::cat(&[hor, ver], 0)?, buffers)?;
-        let split = |start| {
-            both.iter()
-                .map(|l| Ok(l.narrow(0, start, b)?.contiguous()?))
-                .collect::<Result<Vec<_>>>()
-        };
-        Ok([split(0)?, split(b)?])
+        let split = |start| both.iter().map(|l| l.samples(start, b)).collect();
+        Ok([split(0), split(b)])
     }
 
     /// Stage 2: input projection and the cross-view encoder; returns the memory
@@ -467,73 +471,139 @@ impl Model {
         levels: &[Vec<Tensor>; 2],
         workspace: &mut Workspace,
     ) -> Result<Tensor> {
+        let host = |levels: &[Tensor]| -> Result<Vec<Level>> {
+            levels
+                .iter()
+                .map(|t| {
+                    let (b, rows, cols, c) = t.dims4()?;
+                    Ok(Level {
+                        data: values(t)?,
+                        dims: [b, rows, cols, c],
+                    })
+                })
+                .collect()
+        };
+        let levels = [host(&levels[0])?, host(&levels[1])?];
         let buffers = &mut workspace.encoder;
-        self.in_pool(|| self.encode_recorded(levels, None, buffers))
+        let (memory, b) = self.in_pool(|| self.encode_recorded(&levels, None, buffers))?;
+        let d = self.config.d_model;
+        let n = memory.len() / (b * d).max(1);
+        Ok(Tensor::from_vec(memory, (b, n, d), &Device::Cpu)?)
     }
 
     /// Stage 3: the pose decoder on the memory; returns `(joints [B, N, K, 3], score logits [B, N])`.
     pub fn decode_poses(&self, memory: &Tensor) -> Result<(Tensor, Tensor)> {
+        let b = memory.dim(0)?;
+        let memory = values(memory)?;
         let poses = self.in_pool(|| {
             self.layers
                 .pose_decoder
-                .forward(memory, &self.layers.pseudo3d_sampler, |_| {})
+                .forward((&memory, b), &self.layers.pseudo3d_sampler, |_| {})
         })?;
-        Ok((poses.joints, poses.score_logits))
+        let (n, k) = (self.config.num_queries, self.config.num_joints);
+        Ok((
+            Tensor::from_vec(poses.joints, (b, n, k, 3), &Device::Cpu)?,
+            Tensor::from_vec(poses.score_logits, (b, n), &Device::Cpu)?,
+        ))
     }
 
     /// Stage 4: the joint decoder refines `poses` `[B, N, K, 3]` against the memory.
     pub fn refine_joints(&self, poses: &Tensor, memory: &Tensor) -> Result<Tensor> {
-        self.in_pool(|| {
-            self.layers
-                .joint_decoder
-                .forward(poses, memory, &self.layers.pseudo3d_sampler, |_| {})
-        })
+        let (b, n, k, _) = poses.dims4()?;
+        let (poses, memory) = (values(poses)?, values(memory)?);
+        let joints = self.in_pool(|| {
+            self.layers.joint_decoder.forward(
+                (&poses, b, n),
+                &memory,
+                &self.layers.pseudo3d_sampler,
+                |_| {},
+            )
+        })?;
+        Ok(Tensor::from_vec(joints, (b, n, k, 3), &Device::Cpu)?)
     }
 
-    /// Stage 2, each step's output given to `put` when there is one.
+    /// Stage 2, each step's output given to `put` when there is one; the memory `[b,
+    /// n_hor + n_ver, d]` and b.
     fn encode_recorded(
         &self,
-        levels: &[Vec<Tensor>; 2],
+        levels: &[Vec<Level>; 2],
         mut put: Option<StageRecorder>,
         buffers: &mut MapBuffers,
-    ) -> Result<Tensor> {
+    ) -> Result<(Vec<f32>, usize)> {
         let recording = put.is_some();
-        let mut put = |name: String, t: &Tensor| {
+        let mut put = |name: String, data: &[f32], dims: &[usize]| -> Result<()> {
             if let Some(put) = put.as_mut() {
-                put(name, t);
+                put(name, &Tensor::from_slice(data, dims, &Device::Cpu)?);
             }
+            Ok(())
         };
-        let mut tokens = Vec::with_capacity(2);
+        let d = self.config.d_model;
+        let b = levels[0].first().map_or(0, |l| l.dims[0]);
+        for (view, levels) in [("horizontal", &levels[0]), ("vertical", &levels[1])] {
+            if let Some(l) = levels.iter().find(|l| l.dims[0] != b) {
+                return Err(Error::Input(format!(
+                    "encoder: a level of the {view} view holds {} samples, the horizontal \
+                     view's first {b}",
+                    l.dims[0]
+                )));
+            }
+        }
+        let mut tokens: Vec<Vec<f32>> = Vec::with_capacity(2);
         for ((view, geom), levels) in [("hor", &self.layers.hor), ("ver", &self.layers.ver)]
             .into_iter()
             .zip(levels)
         {
-            let mut flat = Vec::with_capacity(levels.len());
-            for (s, (c, proj)) in levels.iter().zip(&self.layers.input_proj).enumerate() {
-                // Recorded channels first, as the reference's NCHW tensors.
-                put(format!("backbone.{view}.{s}"), &c.permute((0, 3, 1, 2))?);
-                let p = proj.forward(c)?;
-                let (b, rows, cols, _) = c.dims4()?;
-                let nchw = p
-                    .reshape((b, rows, cols, p.dim(2)?))?
-                    .permute((0, 3, 1, 2))?;
-                put(format!("proj.{view}.{s}"), &nchw);
-                flat.push(p);
+            let mut projected = Vec::with_capacity(levels.len());
+            for (s, (level, proj)) in levels.iter().zip(&self.layers.input_proj).enumerate() {
+                let p = proj.forward(level)?;
+                if recording {
+                    // Recorded channels first, as the reference's NCHW tensors.
+                    let [lb, rows, cols, c] = level.dims;
+                    put(
+                        format!("backbone.{view}.{s}"),
+                        &nchw(&level.data, level.dims),
+                        &[lb, c, rows, cols],
+                    )?;
+                    put(
+                        format!("proj.{view}.{s}"),
+                        &nchw(&p, [lb, rows, cols, d]),
+                        &[lb, d, rows, cols],
+                    )?;
+                }
+                projected.push(p);
             }
-            put(format!("pos.{view}"), &geom.pos);
-            tokens.push(Tensor::cat(&flat, 1)?);
+            put(format!("pos.{view}"), &geom.pos, &[geom.pos.len() / d, d])?;
+            // Each sample's tokens: its levels' one after the other.
+            let mut x = Vec::with_capacity(projected.iter().map(Vec::len).sum());
+            for i in 0..b {
+                for p in &projected {
+                    let per = p.len() / b.max(1);
+                    x.extend_from_slice(&p[i * per..(i + 1) * per]);
+                }
+            }
+            tokens.push(x);
         }
-        self.layers.encoder.forward(
-            &tokens[0],
-            &tokens[1],
+        let (n_hor, n_ver) = (
+            tokens[0].len() / (b * d).max(1),
+            tokens[1].len() / (b * d).max(1),
+        );
+        let mut record_error = Ok(());
+        let memory = self.layers.encoder.forward(
+            (&tokens[0], &tokens[1]),
+            b,
             &self.layers.hor,
             &self.layers.ver,
-            recording.then_some(&mut |i, h: &Tensor, v: &Tensor| {
-                put(format!("enc.{i}.hor"), h);
-                put(format!("enc.{i}.ver"), v);
+            recording.then_some(&mut |i, h: &[f32], v: &[f32]| {
+                let done = put(format!("enc.{i}.hor"), h, &[b, n_hor, d])
+                    .and_then(|()| put(format!("enc.{i}.ver"), v, &[b, n_ver, d]));
+                if record_error.is_ok() {
+                    record_error = done;
+                }
             }),
             buffers,
-        )
+        )?;
+        record_error?;
+        Ok((memory, b))
     }
 
     fn run(
@@ -558,44 +628,90 @@ impl Model {
                 st.insert(name, t.clone());
             }
         };
-        let memory = self.encode_recorded(
-            &self.backbone_both(&hor, &ver, &mut workspace.backbone)?,
+        let levels = self.backbone_both(&hor, &ver, &mut workspace.backbone)?;
+        let (memory, b) = self.encode_recorded(
+            &levels,
             recording.then_some(&mut put),
             &mut workspace.encoder,
         )?;
-        let poses = self.layers.pose_decoder.forward(
-            &memory,
-            &self.layers.pseudo3d_sampler,
-            |o: LayerOutput| {
-                put(format!("pose.{}.ref", o.layer), o.reference);
-                if let Some(s) = o.score {
-                    put(format!("pose.{}.score", o.layer), s);
+        // The decoders' outputs, recorded as tensors when asked for.
+        let mut recorded: Vec<(String, Vec<f32>, Vec<usize>)> = Vec::new();
+        let mut keep = |name: String, (data, dims): (&[f32], &[usize])| {
+            if recording {
+                recorded.push((name, data.to_vec(), dims.to_vec()));
+            }
+        };
+        let sampler = &self.layers.pseudo3d_sampler;
+        let poses = self
+            .layers
+            .pose_decoder
+            .forward((&memory, b), sampler, |o: LayerOutput| {
+                keep(
+                    format!("pose.{}.ref", o.layer),
+                    (o.reference.0, &o.reference.1),
+                );
+                if let Some((s, dims)) = o.score {
+                    keep(format!("pose.{}.score", o.layer), (s, &dims));
                 }
-                if let Some(m) = o.mask_logits {
-                    put(format!("pose.{}.mask_logits", o.layer), m);
+                if let Some((m, dims)) = o.mask_logits {
+                    keep(format!("pose.{}.mask_logits", o.layer), (m, &dims));
                 }
-            },
-        )?;
-        put("pose.ref0".into(), &poses.reference0);
+            })?;
+        let (n, k) = (self.config.num_queries, self.config.num_joints);
         let joints = self.layers.joint_decoder.forward(
-            &poses.joints,
+            (&poses.joints, b, n),
             &memory,
-            &self.layers.pseudo3d_sampler,
+            sampler,
             |o: LayerOutput| {
-                put(format!("joint.{}.joints", o.layer), o.reference);
-                if let Some(m) = o.mask_logits {
-                    put(format!("joint.{}.mask_logits", o.layer), m);
+                keep(
+                    format!("joint.{}.joints", o.layer),
+                    (o.reference.0, &o.reference.1),
+                );
+                if let Some((m, dims)) = o.mask_logits {
+                    keep(format!("joint.{}.mask_logits", o.layer), (m, &dims));
                 }
             },
         )?;
-        let scores = sigmoid(&poses.score_logits)?;
-        put("scores".into(), &scores);
-        put("joints".into(), &joints);
-        put("initial_joints".into(), &poses.joints);
-        Ok(ModelOutput {
-            joints,
-            initial_joints: poses.joints,
-            scores,
-        })
+        let tensor = |data: Vec<f32>, dims: &[usize]| -> Result<Tensor> {
+            Ok(Tensor::from_vec(data, dims, &Device::Cpu)?)
+        };
+        let scores: Vec<f32> = poses.score_logits.iter().map(|&x| sigmoid(x)).collect();
+        let out = ModelOutput {
+            joints: tensor(joints, &[b, n, k, 3])?,
+            initial_joints: tensor(poses.joints, &[b, n, k, 3])?,
+            scores: tensor(scores, &[b, n])?,
+        };
+        if let Some(st) = stages.as_mut() {
+            for (name, data, dims) in recorded {
+                st.insert(name, tensor(data, &dims)?);
+            }
+            st.insert("pose.ref0".into(), tensor(poses.reference0, &[b, n, k, 3])?);
+            st.insert("scores".into(), out.scores.clone());
+            st.insert("joints".into(), out.joints.clone());
+            st.insert("initial_joints".into(), out.initial_joints.clone());
+        }
+        Ok(out)
     }
+}
+
+/// A `[b, rows, cols, c]` map's values in NCHW order.
+fn nchw(data: &[f32], [b, rows, cols, c]: [usize; 4]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(data.len());
+    for i in 0..b {
+        for ch in 0..c {
+            for r in 0..rows {
+                for col in 0..cols {
+                    out.push(data[((i * rows + r) * cols + col) * c + ch]);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// A tensor's row-major f32 values.
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1()?)
 }

@@ -56,11 +56,6 @@ impl Linear {
         Self::from_parts(vb, &Tensor::cat(&weights, 0)?, &Tensor::cat(&biases, 0)?)
     }
 
-    /// `x W^T + b` over the last dimension of a tensor: [`Linear::forward_rows`] on its data.
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_relu(x, false)
-    }
-
     /// `(d_in, d_out)`.
     pub(crate) fn dims(&self) -> (usize, usize) {
         let g = self.0.geometry();
@@ -72,22 +67,10 @@ impl Linear {
         Self(self.0.without_bias())
     }
 
-    /// `relu?(x W^T + b)` of a tensor `[.., d_in]`, through the one computation on rows.
-    fn forward_relu(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        let mut dims = x.dims().to_vec();
-        if let Some(last) = dims.last_mut() {
-            *last = self.0.geometry().cout;
-        }
-        let y = with_host_f32(x, |xd| {
-            self.forward_rows((xd, 1), None, relu, &mut MapBuffers::default())
-        })??;
-        Ok(Tensor::from_vec(y, dims, x.device())?)
-    }
-
     /// `relu?(x W^T + b + residual?)` on the rows of `x` `[batch, rows, d_in]` (row-major,
     /// with its batch), in memory from `buffers`; `residual` `[batch or 1, rows, d_out]`,
-    /// with its batch (1: every sample adds it).
-    pub(crate) fn forward_rows(
+    /// with its batch (1: every sample adds it). The one computation of a linear layer.
+    pub(crate) fn forward(
         &self,
         (x, batch): (&[f32], usize),
         residual: Option<(&[f32], usize)>,
@@ -142,8 +125,9 @@ impl LayerNorm {
         Ok(Self(norm))
     }
 
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        map_tokens(x, "a LayerNorm", |xd| self.0.forward(xd))
+    /// The normalised rows of `x` `[.., d]`.
+    pub(crate) fn forward(&self, x: &[f32]) -> Result<Vec<f32>> {
+        self.0.forward(x).map_err(at_run("a LayerNorm"))
     }
 }
 
@@ -179,21 +163,10 @@ impl FeedForward {
         self.0.apply(tokens).map_err(at_run("a feed-forward block"))
     }
 
-    /// The block on the tokens of `x` `[.., d]`.
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        map_tokens(x, "a feed-forward block", |xd| self.0.forward(xd))
+    /// The block on the tokens of `x` `[.., d]`, as new tokens.
+    pub(crate) fn forward(&self, x: &[f32]) -> Result<Vec<f32>> {
+        self.0.forward(x).map_err(at_run("a feed-forward block"))
     }
-}
-
-/// `f` on the tokens of `x` (its f32 data), as a tensor of `x`'s shape; a shape error from `f`
-/// (a length that is not whole tokens) is an input error naming `what`.
-fn map_tokens(
-    x: &Tensor,
-    what: &str,
-    f: impl FnOnce(&[f32]) -> std::result::Result<Vec<f32>, ShapeError>,
-) -> Result<Tensor> {
-    let y = with_host_f32(x, f)?.map_err(at_run(what))?;
-    Ok(Tensor::from_vec(y, x.dims(), x.device())?)
 }
 
 /// Linear layers with ReLU between them (`layers.{i}`).
@@ -213,12 +186,15 @@ impl Mlp {
         Ok(Self { layers })
     }
 
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut x = x.clone();
+    /// The layers on the rows of `x` `[.., d_in]`, ReLU after all but the last.
+    pub(crate) fn forward(&self, x: &[f32]) -> Result<Vec<f32>> {
+        let buffers = &mut MapBuffers::default();
+        let mut y = x.to_vec();
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward_relu(&x, i + 1 < self.layers.len())?;
+            let relu = i + 1 < self.layers.len();
+            y = layer.forward((&y, 1), None, relu, buffers)?;
         }
-        Ok(x)
+        Ok(y)
     }
 }
 
@@ -279,22 +255,25 @@ impl MultiheadAttention {
         })
     }
 
-    /// `query_key` `[B, L, d]` (queries and keys), `value` `[B, L, d]`.
-    pub(crate) fn forward(&self, query_key: &Tensor, value: &Tensor) -> Result<Tensor> {
-        let (batch, len, d) = query_key.dims3()?;
+    /// `query_key` `[batch, len, d]` (queries and keys), `value` `[batch, len, d]`.
+    pub(crate) fn forward(
+        &self,
+        query_key: &[f32],
+        value: &[f32],
+        batch: usize,
+    ) -> Result<Vec<f32>> {
+        let d = self.v.dims().0;
+        let len = value.len() / (batch * d).max(1);
         let shape = AttentionShape {
             batch,
             len,
             heads: self.heads,
             head_dim: d / self.heads,
         };
-        let qk = self.qk.forward(query_key)?;
-        let v = self.v.forward(value)?;
-        let y = with_host_f32(&qk, |qk| {
-            with_host_f32(&v, |v| attention(qk, v, shape, self.kernels))
-        })??
-        .map_err(at_run("self-attention"))?;
-        self.out
-            .forward(&Tensor::from_vec(y, (batch, len, d), query_key.device())?)
+        let buffers = &mut MapBuffers::default();
+        let qk = self.qk.forward((query_key, batch), None, false, buffers)?;
+        let v = self.v.forward((value, batch), None, false, buffers)?;
+        let y = attention(&qk, &v, shape, self.kernels).map_err(at_run("self-attention"))?;
+        self.out.forward((&y, batch), None, false, buffers)
     }
 }

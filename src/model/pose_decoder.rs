@@ -6,10 +6,9 @@
 //! `raptr_kernels::LayerNorm`, `raptr_kernels::FeedForward`); the heads are `nn::Linear` and
 //! `nn::Mlp`, on `raptr_kernels::conv::PackedConv`.
 
-use candle_core::{Device, Tensor};
-use candle_nn::ops::sigmoid;
+use raptr_kernels::conv::MapBuffers;
 
-use super::decoder_layer::{refine, DecoderStack, LayerOutput};
+use super::decoder_layer::{refine, sigmoid, DecoderStack, LayerOutput};
 use super::nn::{Linear, Mlp};
 use super::pseudo3d::Pseudo3dSampler;
 use crate::config::Config;
@@ -22,34 +21,39 @@ pub(crate) struct PoseDecoder {
     stack: DecoderStack,
     /// `ref_pose_head(query_pos)`, `[N, 3K]`: the initial references' logits, which depend on
     /// the weights alone.
-    initial_logits: Tensor,
+    initial_logits: Vec<f32>,
     pose_head: Mlp,
     class_head: Linear,
     joints: usize,
 }
 
-/// Result of the pose decoder.
+/// Result of the pose decoder, row-major.
 pub(crate) struct Poses {
     /// Initial references `σ(ref_pose_head(pos))`, `[B, N, K, 3]`.
-    pub reference0: Tensor,
+    pub reference0: Vec<f32>,
     /// Final joints, `[B, N, K, 3]` normalised.
-    pub joints: Tensor,
+    pub joints: Vec<f32>,
     /// Final classification logits, `[B, N]`.
-    pub score_logits: Tensor,
+    pub score_logits: Vec<f32>,
 }
 
 impl PoseDecoder {
     pub(crate) fn load(vb: &Scope, cfg: &Config) -> Result<Self> {
-        let (d, k) = (cfg.d_model, cfg.num_joints);
-        let stack = DecoderStack::load(vb, cfg, cfg.num_queries, cfg.pose_layers, k)?;
+        let (d, k, n) = (cfg.d_model, cfg.num_joints, cfg.num_queries);
+        let stack = DecoderStack::load(vb, cfg, n, cfg.pose_layers, k)?;
         // An ONNX export that folded `ref_pose_head(query_pos)` into a constant holds only the
         // product (weights/README.md, "Folded forms"); it is used as it is.
         let initial_logits = if vb.has(INITIAL_LOGITS) && !vb.pp("ref_pose_head").has("weight") {
-            vb.get(&[cfg.num_queries, 3 * k], INITIAL_LOGITS)
+            vb.get(&[n, 3 * k], INITIAL_LOGITS)
+                .flatten_all()?
+                .to_vec1()?
         } else {
-            Linear::load(&vb.pp("ref_pose_head"), d, 3 * k)?
-                .forward(&stack.pos.unsqueeze(0)?)?
-                .squeeze(0)?
+            Linear::load(&vb.pp("ref_pose_head"), d, 3 * k)?.forward(
+                (&stack.pos, 1),
+                None,
+                false,
+                &mut MapBuffers::default(),
+            )?
         };
         Ok(Self {
             stack,
@@ -60,33 +64,32 @@ impl PoseDecoder {
         })
     }
 
+    /// The poses of memory `[b, n_hor + n_ver, d]` (row-major); `record` sees each layer.
     pub(crate) fn forward(
         &self,
-        memory: &Tensor,
+        (memory, b): (&[f32], usize),
         sampler: &Pseudo3dSampler,
         mut record: impl FnMut(LayerOutput),
     ) -> Result<Poses> {
-        let b = memory.dim(0)?;
-        let (n, k) = (self.stack.pos.dim(0)?, self.joints);
-        let reference0 = sigmoid(&self.initial_logits)?
-            .reshape((1, n, k, 3))?
-            .broadcast_as((b, n, k, 3))?
-            .contiguous()?;
-        let mut score_logits = Tensor::zeros((b, n), candle_core::DType::F32, &Device::Cpu)?;
+        let (n, k) = (self.stack.n, self.joints);
+        let initial: Vec<f32> = self.initial_logits.iter().map(|&x| sigmoid(x)).collect();
+        let reference0 = initial.repeat(b);
+        let mut score_logits = vec![0f32; b * n];
         let joints = self.stack.forward(
             b,
-            reference0.clone(),
-            memory,
+            (reference0.clone(), k),
+            (memory, b),
             sampler,
-            |layer, tgt, reference, mask_logits| {
-                let delta = self.pose_head.forward(tgt)?.reshape((b, n, k, 3))?;
-                let reference = refine(reference, &delta)?;
-                score_logits = self.class_head.forward(tgt)?.squeeze(2)?;
+            |layer, tgt, mut reference, mask_logits| {
+                let delta = self.pose_head.forward(tgt)?;
+                refine(&mut reference, &delta)?;
+                let buffers = &mut MapBuffers::default();
+                score_logits = self.class_head.forward((tgt, b), None, false, buffers)?;
                 record(LayerOutput {
                     layer,
-                    reference: &reference,
-                    score: Some(&score_logits),
-                    mask_logits: mask_logits.as_ref(),
+                    reference: (&reference, [b, n, k, 3]),
+                    score: Some((&score_logits, [b, n])),
+                    mask_logits: mask_logits.as_deref().map(|m| (m, [b, n, k, 2])),
                 });
                 Ok(reference)
             },

@@ -5,8 +5,6 @@
 //! encoding; and section 4 ("Cross-view encoder (enc_layers layers)"): token order, references.
 //! Kernels: none; computed once at load, in plain Rust.
 
-use candle_core::{Device, Tensor};
-
 use crate::error::Result;
 
 /// DETR's `PositionEmbeddingSine(d/2, 10000, normalize=True, scale=2π)` with Deformable DETR's
@@ -42,10 +40,10 @@ pub fn sine_position(rows: usize, cols: usize, d: usize) -> Vec<f32> {
 pub(crate) struct ViewGeometry {
     /// `(rows, cols)` per level.
     pub levels: Vec<(usize, usize)>,
-    /// Position of each token, level embedding included: `[n, d]`.
-    pub pos: Tensor,
-    /// Each token's own normalised pixel centre (x=col, y=row): `[n, 2]`.
-    pub reference: Tensor,
+    /// Position of each token, level embedding included: `[n, d]` row-major.
+    pub pos: Vec<f32>,
+    /// Each token's own normalised pixel centre (x=col, y=row): `[n, 2]` row-major.
+    pub reference: Vec<f32>,
 }
 
 impl ViewGeometry {
@@ -69,11 +67,10 @@ impl ViewGeometry {
                 }
             }
         }
-        let n = pos.len() / d;
         Ok(Self {
             levels,
-            pos: Tensor::from_vec(pos, (n, d), &Device::Cpu)?,
-            reference: Tensor::from_vec(reference, (n, 2), &Device::Cpu)?,
+            pos,
+            reference,
         })
     }
 }

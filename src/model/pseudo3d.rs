@@ -4,10 +4,10 @@
 //! Implements weights/CONTRACT.md, section 5 ("Pseudo-3D deformable attention (the custom op)")
 //! and section 6 ("View selection mask (when `view_selection`)"). Here: the linears, the view
 //! mask's MLP and the two views' `raptr_kernels::ViewLayout` (`Pseudo3dSampler`). Offsets,
-//! softmax, mask and bilinear sampling run in `raptr_kernels::DeformSampling::forward_projected`
-//! and `forward_projected_masked` (kernels/src/sampling.rs; the mask rule: kernels/src/mask.rs).
+//! softmax, mask and bilinear sampling run in `raptr_kernels::DeformSampling::projected_into`
+//! (kernels/src/sampling.rs; the mask rule: kernels/src/mask.rs).
 
-use candle_core::Tensor;
+use raptr_kernels::conv::MapBuffers;
 use raptr_kernels::{DeformSampling, KernelPath, ViewLayout};
 
 use super::nn::{Linear, Mlp};
@@ -83,44 +83,57 @@ impl Pseudo3dAttn {
         })
     }
 
-    /// `memory` `[B, n_hor + n_ver, d]` -> values `[B, n, M, Dh]`.
-    pub(super) fn project_values(&self, memory: &Tensor) -> Result<Tensor> {
-        let (b, n, d) = memory.dims3()?;
-        Ok(self
-            .value_proj
-            .forward(memory)?
-            .reshape((b, n, self.heads, d / self.heads))?)
+    /// `memory` `[batch, n_hor + n_ver, d]` -> values `[batch, n, M, Dh]` (row-major).
+    pub(super) fn project_values(&self, memory: &[f32], batch: usize) -> Result<Vec<f32>> {
+        let buffers = &mut MapBuffers::default();
+        self.value_proj
+            .forward((memory, batch), None, false, buffers)
     }
 
     /// `query` `[Bq, Q, d]`, `reference` `[Bq, Q, J, 3]` (point p uses reference `p / (P/J)`),
-    /// `values` from [`Self::project_values`]. Returns the output and the view-mask logits
-    /// `[Bq, Q, P, 2]`. Offsets, softmax and the view mask happen in the sampling kernel.
+    /// `values` `[B, n, M, Dh]` from [`Self::project_values`] (`Bq` a multiple of `B`: each
+    /// sample's values serve its `Bq / B` query sets). Returns the output `[Bq, Q, d]` and the
+    /// view-mask logits `[Bq, Q, P, 2]`. Offsets, softmax and the view mask happen in the
+    /// sampling kernel.
     pub(super) fn forward(
         &self,
-        query: &Tensor,
-        reference: &Tensor,
-        values: &Tensor,
+        (query, bq): (&[f32], usize),
+        (reference, refs): (&[f32], usize),
+        (values, batch): (&[f32], usize),
         sampler: &Pseudo3dSampler,
-    ) -> Result<(Tensor, Option<Tensor>)> {
-        let (bq, q, _) = query.dims3()?;
-        let projected = self.query_proj.forward(query)?;
-        let reference = reference.contiguous()?;
-        let (out, mask_logits) = match &self.view_mask {
-            Some(mlp) => {
-                let logits = mlp.forward(query)?;
-                let projected = Tensor::cat(&[&projected, &logits], 2)?;
-                let out = sampler
-                    .core
-                    .forward_projected_masked(values, &projected, &reference)?;
-                (out, Some(logits.reshape((bq, q, self.points, VIEWS))?))
-            }
-            None => (
-                sampler
-                    .core
-                    .forward_projected(values, &projected, &reference)?,
-                None,
-            ),
+    ) -> Result<(Vec<f32>, Option<Vec<f32>>)> {
+        let d = self.value_proj.dims().0;
+        let q = query.len() / (bq * d).max(1);
+        let buffers = &mut MapBuffers::default();
+        let projected = self.query_proj.forward((query, bq), None, false, buffers)?;
+        let features = self.query_proj.dims().1;
+        // With the view mask, each query's features end with its mask logits `[P, 2]`.
+        let mask_logits = match &self.view_mask {
+            Some(mlp) => Some(mlp.forward(query)?),
+            None => None,
         };
-        Ok((self.output_proj.forward(&out)?, mask_logits))
+        let (projected, width) = match &mask_logits {
+            Some(logits) => {
+                let extra = self.points * VIEWS;
+                let mut both = Vec::with_capacity(projected.len() + logits.len());
+                for (p, l) in projected.chunks(features).zip(logits.chunks(extra)) {
+                    both.extend_from_slice(p);
+                    both.extend_from_slice(l);
+                }
+                (both, features + extra)
+            }
+            None => (projected, features),
+        };
+        let n = values.len() / (batch * d).max(1);
+        let mut out = vec![0f32; bq * q * d];
+        sampler.core.projected_into(
+            (values, &[batch, n, self.heads, d / self.heads]),
+            (&projected, &[bq, q, width]),
+            (reference, &[bq, q, refs, 3]),
+            mask_logits.is_some(),
+            &mut out,
+        )?;
+        let out = self.output_proj.forward((&out, bq), None, false, buffers)?;
+        Ok((out, mask_logits))
     }
 }

@@ -89,11 +89,9 @@ impl ModelArgs {
 }
 
 impl BatchArgs {
-    /// The batch size, checked.
+    /// The batch size, checked by the library before anything is read.
     pub fn batch_size(&self) -> Result<usize, Failure> {
-        match self.batch_size {
-            0 => Err(usage("--batch-size must be at least 1".into())),
-            n => Ok(n),
-        }
+        raptr::input::check_batch_size(self.batch_size).map_err(option_flag)?;
+        Ok(self.batch_size)
     }
 }
