@@ -197,6 +197,26 @@ fn broken_onnx_files_are_errors() {
         e.contains("missing tensor encoder.layers.0.norm1.weight"),
         "{e}"
     );
+    // A file that does not map names the exporter that wrote it.
+    let named = edited("named.onnx", |m| {
+        m.producer_name = "pytorch".into();
+        m.producer_version = "2.16.0".into();
+        m.graph
+            .as_mut()
+            .unwrap()
+            .initializer
+            .retain(|t| t.name != "encoder.layers.0.norm1.weight");
+        m.metadata_props
+            .push(candle_onnx::onnx::StringStringEntryProto {
+                key: "torch_version".into(),
+                value: "2.16.0+cpu".into(),
+            });
+    });
+    let e = err(&named);
+    assert!(
+        e.contains("exported by pytorch 2.16.0, torch 2.16.0+cpu (opset"),
+        "{e}"
+    );
 
     let reshaped = edited("reshaped.onnx", |m| {
         initializer(m, |t| t.name == "pose_decoder.class_head.bias").dims = vec![1, 1];

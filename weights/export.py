@@ -140,7 +140,8 @@ ONNX_STYLES = {
 
 def save_onnx(model: Raptr, path: Path, batch: int = 1, style: str = "dynamo",
               external_data: bool | None = None, half: bool = False) -> None:
-    """The whole forward pass as ONNX in one of `ONNX_STYLES`, the config in `metadata_props`.
+    """The whole forward pass as ONNX in one of `ONNX_STYLES`, the config (`raptr_config`) and the
+    torch version (`torch_version`) in `metadata_props`.
 
     `external_data=True` writes the weights to `<path>.data` beside the model, `False` inside it;
     `None` does what torch does by default (the dynamo exporter: external, TorchScript: inside).
@@ -173,6 +174,9 @@ def save_onnx(model: Raptr, path: Path, batch: int = 1, style: str = "dynamo",
     proto = onnx.load(str(path))
     entry = proto.metadata_props.add()
     entry.key, entry.value = "raptr_config", json.dumps(cfg.to_json_dict())
+    # The torch that exported it: raptr names it when a file does not map.
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = "torch_version", torch.__version__
     data = Path(str(path) + ".data")
     if data.exists():
         data.unlink()

@@ -37,7 +37,7 @@ use pseudo3d::Pseudo3dSampler;
 
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::weights::{Store, WeightFile};
+use crate::weights::{exported_by, Store, WeightFile};
 
 /// What the model computes for a batch, in normalised radar coordinates.
 #[derive(Clone, Debug)]
@@ -240,10 +240,12 @@ impl Model {
             config: cfg,
             tensors,
             unmapped_initializers,
+            exporter,
             ..
         } = weights;
         let store = Store::new(tensors, opts.kernels);
-        Self::build(cfg, store, &path, &unmapped_initializers, opts)
+        let onnx = (&unmapped_initializers[..], exporter.as_deref());
+        Self::build(cfg, store, &path, onnx, opts)
     }
 
     /// A model of `config` with seeded random weights, for benchmarks and demos: its poses are
@@ -253,7 +255,7 @@ impl Model {
             config,
             Store::random(seed, opts.kernels),
             std::path::Path::new("<random weights>"),
-            &[],
+            (&[], None),
             opts,
         )
     }
@@ -304,7 +306,7 @@ impl Model {
         cfg: Config,
         store: Store,
         path: &std::path::Path,
-        unmapped_initializers: &[String],
+        (unmapped_initializers, exporter): (&[String], Option<&str>),
         opts: &LoadOptions,
     ) -> Result<Self> {
         opts.validate()?;
@@ -321,11 +323,16 @@ impl Model {
         let layers = on_pool(pool.as_deref(), || Layers::load(&cfg, &store))
             .map_err(crate::weights::in_weight_file(path))?;
         store.finish(path).map_err(|e| match e {
-            Error::Weights { path, mut problems } if !unmapped_initializers.is_empty() => {
-                problems.push(format!(
-                    "initializers that map to no tensor: {}",
-                    unmapped_initializers.join(", ")
-                ));
+            Error::Weights { path, mut problems } => {
+                if !unmapped_initializers.is_empty() {
+                    problems.push(format!(
+                        "initializers that map to no tensor: {}",
+                        unmapped_initializers.join(", ")
+                    ));
+                }
+                if let Some(exporter) = exporter {
+                    problems.push(exported_by(exporter));
+                }
                 Error::Weights { path, problems }
             }
             other => other,

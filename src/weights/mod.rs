@@ -67,6 +67,10 @@ pub struct WeightFile {
     /// Where each tensor of an ONNX file came from (initializer and transform, for `raptr-infer
     /// inspect`); empty for safetensors, whose tensors carry their names.
     pub sources: BTreeMap<String, String>,
+    /// What wrote an ONNX file: its producer and version, the torch version raptr's exporter
+    /// records and its opsets (`pytorch 2.16.0, torch 2.16.0 (opset 18)`), which a file that
+    /// does not map names; `None` for safetensors.
+    pub exporter: Option<String>,
 }
 
 impl WeightFile {
@@ -167,6 +171,7 @@ impl WeightFile {
             tensors,
             dtypes,
             unmapped_initializers: Vec::new(),
+            exporter: None,
             sources: BTreeMap::new(),
         })
     }
@@ -477,4 +482,10 @@ pub(crate) fn in_weight_file(path: &Path) -> impl Fn(Error) -> Error + '_ {
         },
         other => other,
     }
+}
+
+/// The problem line that names what wrote an ONNX file that does not map
+/// ([`WeightFile::exporter`]).
+pub(crate) fn exported_by(exporter: &str) -> String {
+    format!("exported by {exporter}; weights/README.md lists the exporters and styles raptr reads")
 }

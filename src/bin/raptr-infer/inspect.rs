@@ -19,6 +19,9 @@ pub fn inspect(args: InspectArgs) -> Result<(), Failure> {
     let w = &mut out;
     let _ = writeln!(w, "file: {}\nsha256: {}", info.path, info.sha256);
     let _ = writeln!(w, "stored dtypes: {}", info.dtypes.join(", "));
+    if let Some(exporter) = &weights.exporter {
+        let _ = writeln!(w, "exported by: {exporter}");
+    }
     let config = serde_json::to_string_pretty(&weights.config).expect("a config serialises");
     let _ = writeln!(w, "config: {config}");
     let mut names: Vec<&String> = weights.tensors.keys().collect();

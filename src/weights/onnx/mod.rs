@@ -23,7 +23,7 @@ use candle_onnx::onnx::TensorProto;
 
 use crate::config::Config;
 use crate::error::{config_of, require_file, Error, Result};
-use crate::weights::{Contract, WeightFile, CONFIG_KEY};
+use crate::weights::{exported_by, Contract, WeightFile, CONFIG_KEY};
 
 /// Reads the weights and config of an ONNX model, resolving the tensors `contract` lists. The
 /// config comes from `config` when given, else from the model's `metadata_props`
@@ -95,9 +95,13 @@ pub(crate) fn read_onnx(
         &sixteen_bit,
         contract,
     )
-    .map_err(|problems| Error::Weights {
-        path: path.to_path_buf(),
-        problems,
+    .map_err(|mut problems| {
+        // Which exporter wrote it: the first thing to know about an export that does not map.
+        problems.push(exported_by(&exporter(&model)));
+        Error::Weights {
+            path: path.to_path_buf(),
+            problems,
+        }
     })?;
     let mut used_dtypes: Vec<DType> = Vec::new();
     for d in resolved.used.iter().filter_map(|name| dtypes.get(name)) {
@@ -121,8 +125,41 @@ pub(crate) fn read_onnx(
             .collect(),
         dtypes: used_dtypes,
         unmapped_initializers: unmapped,
+        exporter: Some(exporter(&model)),
         sources: resolved.sources,
     })
+}
+
+/// What wrote `model`: the producer and its version, the torch version raptr's exporter
+/// records (`torch_version`), and the opsets.
+fn exporter(model: &candle_onnx::onnx::ModelProto) -> String {
+    let producer = match (
+        model.producer_name.as_str(),
+        model.producer_version.as_str(),
+    ) {
+        ("", "") => "an unnamed producer".to_string(),
+        (name, "") => name.to_string(),
+        (name, version) => format!("{name} {version}"),
+    };
+    let torch = model
+        .metadata_props
+        .iter()
+        .find(|p| p.key == "torch_version")
+        .map_or(String::new(), |p| format!(", torch {}", p.value));
+    let opsets: Vec<String> = model
+        .opset_import
+        .iter()
+        .map(|o| match o.domain.as_str() {
+            "" | "ai.onnx" => format!("opset {}", o.version),
+            domain => format!("{domain} {}", o.version),
+        })
+        .collect();
+    let opsets = if opsets.is_empty() {
+        "no opset".to_string()
+    } else {
+        opsets.join(", ")
+    };
+    format!("{producer}{torch} ({opsets})")
 }
 
 fn read_config(
