@@ -5,7 +5,7 @@
 /// Optimal assignment of rows to columns minimising the total cost (Hungarian algorithm,
 /// O(n²m)). `cost` is `rows x cols`, any shape; every row gets a column when `rows <= cols`,
 /// otherwise every column gets a row. Returns, per row, its column (or `None`). Non-finite costs
-/// are treated as prohibitively large.
+/// (and the entries a row shorter than the first lacks) are treated as prohibitively large.
 pub fn assign(cost: &[Vec<f64>]) -> Vec<Option<usize>> {
     let rows = cost.len();
     let cols = cost.first().map_or(0, Vec::len);
@@ -20,13 +20,10 @@ pub fn assign(cost: &[Vec<f64>]) -> Vec<Option<usize>> {
         * 4.0
         * (rows + cols) as f64
         + 1.0;
-    let at = |r: usize, c: usize| {
-        let v = cost[r][c];
-        if v.is_finite() {
-            v
-        } else {
-            big
-        }
+    // A row shorter than the first (a ragged matrix) has no cost for the columns it lacks.
+    let at = |r: usize, c: usize| match cost[r].get(c) {
+        Some(&v) if v.is_finite() => v,
+        _ => big,
     };
     // Work on n <= m (rows <= cols); transpose otherwise.
     let transposed = rows > cols;

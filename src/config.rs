@@ -218,8 +218,9 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Checks the config's values and their consistency.
-    pub(crate) fn validate(&self) -> Result<()> {
+    /// Checks the config's values and their consistency, as [`Config::from_json`] does: for
+    /// a config deserialised some other way (inside a report's header).
+    pub fn validate(&self) -> Result<()> {
         let bad = |msg: String| Err(Error::Config(msg));
         // Each size key's range, checked before anything is allocated from the config: a
         // hostile or mistyped config is refused here rather than allocating what it describes.

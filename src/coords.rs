@@ -192,7 +192,9 @@ impl Calibration {
         })
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Checks the values (axis ranges, an orthonormal rotation, a usable camera), as
+    /// [`Calibration::from_json`] does: for a calibration deserialised some other way.
+    pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Calibration(m));
         for (name, AxisRange(a, b)) in [("x", self.axes.x), ("y", self.axes.y), ("z", self.axes.z)]
         {

@@ -314,6 +314,13 @@ impl Estimator {
         let stack = |view: usize, [d, l]: [usize; 2]| -> Result<Tensor> {
             let mut data = Vec::with_capacity(t * d * l);
             for f in frames {
+                if f.views[view].len() != d * l {
+                    return Err(Error::Input(format!(
+                        "a prepared frame of {} values where the model's view has {d} x {l}: \
+                         prepared by another model",
+                        f.views[view].len()
+                    )));
+                }
                 data.extend_from_slice(&f.views[view]);
             }
             Ok(Tensor::from_vec(data, (1, t, d, l), &Device::Cpu)?)

@@ -11,7 +11,7 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use crate::config::{Config, ViewPreprocess};
 use crate::coords::Calibration;
 use crate::error::{Error, Result, SampleError};
-use crate::estimator::{Estimator, InferOptions, Pose, SampleOutcome};
+use crate::estimator::{Estimator, InferOptions, Pose};
 use crate::weights::WeightFile;
 
 /// The version of the report formats (the inference report, the evaluation report, the
@@ -148,7 +148,7 @@ pub struct SampleEntry<P = Pose> {
     /// Poses above the threshold, highest score first.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub poses: Option<Vec<P>>,
-    /// Why the sample has no poses (with --skip-bad).
+    /// Why the sample has no poses (a failed sample a run went on without).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<SampleError>,
     /// SHA-256 of the input the sample was read from, where the writer knows it (saved
@@ -158,13 +158,17 @@ pub struct SampleEntry<P = Pose> {
 }
 
 impl SampleEntry {
-    /// The entry of sample `index` of `file` with its outcome.
-    pub fn new(file: &str, index: usize, outcome: &SampleOutcome) -> Self {
+    /// The entry of sample `index` of `file` with its outcome (`SampleOutcome::as_deref`).
+    pub fn new(
+        file: &str,
+        index: usize,
+        outcome: std::result::Result<&[Pose], &SampleError>,
+    ) -> Self {
         Self {
             file: file.into(),
             index,
-            poses: outcome.as_ref().ok().cloned(),
-            error: outcome.as_ref().err().cloned(),
+            poses: outcome.ok().map(<[Pose]>::to_vec),
+            error: outcome.err().cloned(),
             sha256: None,
         }
     }
@@ -201,20 +205,23 @@ struct JsonReport<H, P> {
     summary: Option<Summary>,
 }
 
-/// What tells a JSON-lines report from a JSON document: its first line is `{"header": ...}`.
+/// The first line of a JSON-lines report.
 #[derive(Deserialize)]
-struct HeaderLine {
-    #[serde(rename = "header")]
-    _header: serde::de::IgnoredAny,
+struct HeaderLine<H> {
+    header: H,
 }
 
-/// One line of a JSON-lines report: the header, a sample or the summary.
+/// The last line of a JSON-lines report.
 #[derive(Deserialize)]
-#[serde(untagged)]
-enum JsonLine<H, P> {
-    Header { header: H },
-    Summary { summary: Summary },
-    Sample(SampleEntry<P>),
+struct SummaryLine {
+    summary: Summary,
+}
+
+/// Whether `line` is a JSON object with the key `key` (a probe that reads nothing else).
+fn has_key(line: &str, key: &str) -> bool {
+    #[derive(Deserialize)]
+    struct Keys(std::collections::BTreeMap<String, serde::de::IgnoredAny>);
+    serde_json::from_str::<Keys>(line).is_ok_and(|k| k.0.contains_key(key))
 }
 
 /// Reads a report, a JSON document (`{header fields..., "samples": [...], "summary": ...}`) or
@@ -225,8 +232,7 @@ pub fn read_report<H: DeserializeOwned, P: DeserializeOwned>(
 ) -> Result<ReadReport<H, P>> {
     let bad = |m: String| Error::Input(m);
     let first = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
-    let is_lines = serde_json::from_str::<HeaderLine>(first).is_ok();
-    if !is_lines {
+    if !has_key(first, "header") {
         let doc: JsonReport<H, P> = serde_json::from_str(text)
             .map_err(|e| bad(format!("neither a JSON report nor JSON lines: {e}")))?;
         return Ok(ReadReport {
@@ -235,27 +241,27 @@ pub fn read_report<H: DeserializeOwned, P: DeserializeOwned>(
             summary: doc.summary,
         });
     }
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
     let mut header = None;
     let mut samples = Vec::new();
     let mut summary = None;
-    for (n, line) in lines.by_ref() {
-        let parsed: JsonLine<H, P> = serde_json::from_str(line).map_err(|e| {
-            bad(format!(
-                "line {}: not a header, sample or summary: {e}",
-                n + 1
-            ))
-        })?;
-        match parsed {
-            JsonLine::Header { header: h } if header.is_none() && samples.is_empty() => {
-                header = Some(h)
+    let lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    for (n, line) in lines {
+        let at = |what: &str, e: serde_json::Error| bad(format!("line {}: {what}: {e}", n + 1));
+        if has_key(line, "header") {
+            if header.is_some() || !samples.is_empty() {
+                return Err(bad(format!("line {}: a second header", n + 1)));
             }
-            JsonLine::Header { .. } => return Err(bad(format!("line {}: a second header", n + 1))),
-            JsonLine::Sample(s) => samples.push(s),
-            JsonLine::Summary { summary: s } => summary = Some(s),
+            let line: HeaderLine<H> =
+                serde_json::from_str(line).map_err(|e| at("the header", e))?;
+            header = Some(line.header);
+        } else if has_key(line, "summary") {
+            let line: SummaryLine = serde_json::from_str(line).map_err(|e| at("the summary", e))?;
+            summary = Some(line.summary);
+        } else {
+            samples.push(serde_json::from_str(line).map_err(|e| at("a sample", e))?);
         }
     }
     let header =

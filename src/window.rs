@@ -25,8 +25,9 @@ pub struct Window<F> {
 }
 
 impl<F> Window<F> {
-    /// An empty window of `t` frames.
+    /// An empty window of `t` frames (at least 1: a model stacks one frame or more).
     pub fn new(t: usize) -> Self {
+        let t = t.max(1);
         Self {
             t,
             frames: VecDeque::with_capacity(t),

@@ -19,21 +19,51 @@ fn rust_files(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// The names that follow `prefix` in `text` (comments left out).
+/// The names that follow `prefix` in `text` (comments left out), also inside a group:
+/// `crate::{a, b::c}` names `a` and `b`.
 fn named_after(text: &str, prefix: &str) -> BTreeSet<String> {
     let code: String = text
         .lines()
         .map(|l| l.split("//").next().unwrap_or(""))
         .collect::<Vec<_>>()
         .join("\n");
-    code.match_indices(prefix)
-        .map(|(i, _)| {
-            code[i + prefix.len()..]
-                .chars()
-                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
-                .collect()
-        })
-        .collect()
+    let ident = |s: &str| -> String {
+        s.trim_start()
+            .chars()
+            .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+            .collect()
+    };
+    let mut names = BTreeSet::new();
+    for (i, _) in code.match_indices(prefix) {
+        let rest = &code[i + prefix.len()..];
+        match rest.strip_prefix('{') {
+            // A group's top-level items (nested groups stay with their item).
+            Some(group) => {
+                let mut depth = 0;
+                let mut item = String::new();
+                for c in group.chars() {
+                    match c {
+                        '{' => depth += 1,
+                        '}' if depth == 0 => break,
+                        '}' => depth -= 1,
+                        ',' if depth == 0 => {
+                            names.insert(ident(&item));
+                            item.clear();
+                            continue;
+                        }
+                        _ => {}
+                    }
+                    item.push(c);
+                }
+                names.insert(ident(&item));
+            }
+            None => {
+                names.insert(ident(rest));
+            }
+        }
+    }
+    names.remove("");
+    names
 }
 
 /// The module graph of the folder `dir` (whose modules are named `path_prefix` + name from
@@ -148,10 +178,11 @@ fn a_circle_is_found() {
     .map(|(k, v)| (k.into(), v.into_iter().map(String::from).collect()))
     .collect();
     assert_eq!(cycle(&g), Some(vec!["a".into(), "b".into(), "c".into()]));
-    let text = "use crate::eval::metrics; // crate::ignored\nlet x = super::nn::Linear;";
+    let text = "use crate::eval::metrics; // crate::ignored\nlet x = super::nn::Linear;\n\
+                use crate::{dataset::Labels, report::{SampleEntry, Summary}};";
     assert_eq!(
         named_after(text, "crate::"),
-        BTreeSet::from(["eval".to_string()])
+        BTreeSet::from(["dataset".to_string(), "eval".into(), "report".into()])
     );
     assert_eq!(
         named_after(text, "super::"),

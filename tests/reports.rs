@@ -102,6 +102,17 @@ fn every_writer_validates_against_its_schema_and_reads_back_equal() {
     assert_valid(&validator("eval-report.schema.json"), &value, "eval -o");
     let typed: EvalReport = serde_json::from_value(value.clone()).unwrap();
     assert_eq!(json(&typed), value, "the eval report reads back equal");
+    // eval-merge -o writes the same format.
+    let merged = path("merged.json");
+    ok(&["eval-merge", &report, "-o", &merged]);
+    let value: Value = serde_json::from_str(&std::fs::read_to_string(&merged).unwrap()).unwrap();
+    assert_valid(
+        &validator("eval-report.schema.json"),
+        &value,
+        "eval-merge -o",
+    );
+    let typed: EvalReport = serde_json::from_value(value.clone()).unwrap();
+    assert_eq!(json(&typed), value, "the merged report reads back equal");
     let text = std::fs::read_to_string(&saved).unwrap();
     let lines = validator("predictions.schema.json");
     for (n, line) in text.lines().enumerate() {

@@ -49,7 +49,7 @@ pub struct ConvGeometry {
 
 impl ConvGeometry {
     /// Output `(rows, cols)` for an input of `(rows, cols)`; an error when the kernel does not
-    /// the padded input.
+    /// fit the padded input.
     pub fn output(&self, rows: usize, cols: usize) -> Result<(usize, usize), ShapeError> {
         let out = |n: usize| {
             (n + 2 * self.padding)
@@ -409,7 +409,7 @@ impl PackedConv {
     }
 
     /// [`PackedConv::new_scaled`] computed by `method`; an error also when the method does
-    /// fit the geometry.
+    /// not fit the geometry.
     pub fn with_method(
         geometry: ConvGeometry,
         weight: &[f32],

@@ -158,8 +158,6 @@ impl Metrics {
         }
     }
 
-    /// Adds one frame. Predictions are matched to labelled people by the mean joint distance
-    /// (or, for labels without joints, the distance between box centres).
     /// Adds a frame's calibration check: each labelled person with both a 3D box and an image
     /// box, the pixel distance between the image box's centre and that of the 3D box projected.
     pub fn add_calibration_check(&mut self, labels: &Labels, calib: &Calibration) {

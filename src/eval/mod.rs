@@ -35,10 +35,8 @@ use crate::report::{SampleEntry, WeightsInfo, SCHEMA_VERSION};
 /// anywhere merge into the report of the whole.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct Shard {
-    /// Which shard, `0 <= index < count`.
-    pub index: usize,
-    /// How many shards the dataset is cut into.
-    pub count: usize,
+    index: usize,
+    count: usize,
 }
 
 impl Shard {
@@ -53,6 +51,16 @@ impl Shard {
             )));
         }
         Ok(Self { index, count })
+    }
+
+    /// Which shard, `0 <= index < count`.
+    pub fn index(&self) -> usize {
+        self.index
+    }
+
+    /// How many shards the dataset is cut into.
+    pub fn count(&self) -> usize {
+        self.count
     }
 
     /// Whether the sample at `position` of the dataset's list belongs to this shard.
@@ -192,7 +200,7 @@ impl fmt::Display for DatasetIdentity {
             "{} samples of {} layout, names digest {}, content digest {}",
             self.samples,
             self.layout,
-            &self.sha256[..self.sha256.len().min(12)],
+            self.sha256.chars().take(12).collect::<String>(),
             self.content_sha256.as_deref().unwrap_or("none")
         )
     }
@@ -300,7 +308,7 @@ impl EvalReport {
     pub fn coverage(&self) -> Result<(usize, usize)> {
         let mut of = None;
         for shard in &self.shards {
-            let n = shard.parse::<Shard>()?.count;
+            let n = shard.parse::<Shard>()?.count();
             match of {
                 Some(m) if m != n => {
                     return Err(Error::Evaluation(format!(
@@ -324,6 +332,13 @@ impl EvalReport {
         let mut merged: Option<EvalReport> = None;
         for (name, part) in parts {
             let fail = |m: String| Error::Evaluation(format!("{name}: {m}"));
+            if part.schema_version > SCHEMA_VERSION {
+                return Err(fail(format!(
+                    "written by a newer raptr (report schema version {}; this one reads up to \
+                     {SCHEMA_VERSION})",
+                    part.schema_version
+                )));
+            }
             let Some(m) = &mut merged else {
                 part.coverage().map_err(|e| fail(e.to_string()))?;
                 merged = Some(part);
@@ -350,7 +365,8 @@ impl EvalReport {
             m.failed.extend(part.failed);
             m.coverage().map_err(|e| fail(e.to_string()))?;
         }
-        let merged = merged.ok_or_else(|| Error::Evaluation("no reports to merge".into()))?;
+        let mut merged = merged.ok_or_else(|| Error::Evaluation("no reports to merge".into()))?;
+        merged.schema_version = SCHEMA_VERSION;
         let (covered, of) = merged.coverage()?;
         if covered < of && !partial {
             return Err(Error::Evaluation(format!(
@@ -397,7 +413,7 @@ pub enum Predictor<'a> {
     Saved(Box<SavedPredictions>),
 }
 
-/// Where saved predictions go ([`EvalOptions::save_predictions`]): a writer and the name
+/// Where saved predictions go ([`evaluate`]'s `save_predictions`): a writer and the name
 /// errors give it.
 pub struct PredictionSink<'a> {
     /// The writer: the header line, then one line a sample.
@@ -438,6 +454,7 @@ impl EvalOptions {
     /// Checks the options' ranges (the batch size, [`crate::input::check_batch_size`]); a
     /// driver may call it before reading anything, [`evaluate`] does.
     pub fn validate(&self) -> Result<()> {
+        Shard::new(self.shard.index, self.shard.count)?;
         crate::input::check_batch_size(self.batch_size)
     }
 }
@@ -509,12 +526,10 @@ impl Run<'_, '_> {
         let Some(sink) = self.sink.as_mut() else {
             return Ok(());
         };
+        let key = self.dataset.sample_key(name);
         let entry = SampleEntry {
-            file: self.dataset.sample_key(name).unwrap_or_else(|| name.into()),
-            index: 0,
-            poses: outcome.ok().map(<[Pose]>::to_vec),
-            error: outcome.err().cloned(),
             sha256: sha256.map(str::to_string),
+            ..SampleEntry::new(key.as_deref().unwrap_or(name), 0, outcome)
         };
         let io = |source| Error::Io {
             path: sink.name.clone(),

@@ -58,6 +58,9 @@ pub struct SavedJoint {
 /// config, an inference report lists its inputs with their digests.
 #[derive(Debug, Default, Deserialize)]
 struct AnyHeader {
+    /// The writer's format version (absent before versions were recorded).
+    #[serde(default)]
+    schema_version: u32,
     #[serde(default)]
     config: Option<Config>,
     #[serde(default)]
@@ -95,6 +98,13 @@ impl SavedPredictions {
         let read = crate::report::read_report::<AnyHeader, SavedPose>(&text)
             .map_err(|e| fail(e.to_string()))?;
         let header = read.header;
+        if header.schema_version > crate::report::SCHEMA_VERSION {
+            return Err(fail(format!(
+                "written by a newer raptr (schema version {}; this one reads up to {})",
+                header.schema_version,
+                crate::report::SCHEMA_VERSION
+            )));
+        }
         if let Some(cfg) = &header.config {
             cfg.validate()
                 .map_err(|e| fail(format!("its header's {e}")))?;

@@ -7,7 +7,7 @@
 //! `raptr_kernels::LayerNorm` (`norm1`), `raptr_kernels::FeedForward` (`norm2` to `norm3`), and
 //! `raptr_kernels::DeformSampling` through `pseudo3d::Pseudo3dAttn`.
 
-use super::nn::{FeedForward, LayerNorm, MultiheadAttention};
+use super::nn::{values, FeedForward, LayerNorm, MultiheadAttention};
 use super::pseudo3d::{Pseudo3dAttn, Pseudo3dSampler};
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -140,11 +140,6 @@ pub(super) struct DecoderStack {
     first: Option<(LayerBody, Vec<f32>)>,
     /// The other layers.
     rest: Vec<DecoderLayer>,
-}
-
-/// A tensor of the weights as its row-major values.
-fn values(t: &candle_core::Tensor) -> Result<Vec<f32>> {
-    Ok(t.flatten_all()?.to_vec1()?)
 }
 
 impl DecoderStack {

@@ -3,8 +3,8 @@
 //! `[B, n_hor + n_ver, d]`. When both views have one shape the two directions run stacked; one
 //! attention serves both cases.
 //! Implements weights/CONTRACT.md, section 4 ("Cross-view encoder (enc_layers layers)").
-//! Kernels: `raptr_kernels::DeformSampling` (one view, 2D locations: `forward_projected`,
-//! `projected_into`) over a `raptr_kernels::ViewLayout`; `raptr_kernels::FeedForward` (through
+//! Kernels: `raptr_kernels::DeformSampling` (one view, 2D locations: `projected_into`) over a
+//! `raptr_kernels::ViewLayout`; `raptr_kernels::FeedForward` (through
 //! `nn::FeedForward`); `raptr_kernels::conv::PackedConv` (through `nn::Linear`) for the
 //! projections; `raptr_kernels::conv::MapBuffers` for the caller's buffers (`Workspace`).
 
@@ -100,13 +100,15 @@ impl MsDeformAttn {
                 .forward((x, batch), Some((pos_projected, 1)), false, buffers)?;
         let mut sampled = buffers.take_floats(x.len());
         let features = projected.len() / (batch * tokens).max(1);
-        view.sampler.projected_into(
-            (&value, &[batch, value_tokens, m, d / m]),
-            (&projected, &[batch, tokens, features]),
-            (reference, &[1, tokens, 1, 2]),
-            false,
-            &mut sampled,
-        )?;
+        view.sampler
+            .projected_into(
+                (&value, &[batch, value_tokens, m, d / m]),
+                (&projected, &[batch, tokens, features]),
+                (reference, &[1, tokens, 1, 2]),
+                false,
+                &mut sampled,
+            )
+            .map_err(|e| Error::Input(format!("encoder attention: {e}")))?;
         buffers.keep(value);
         buffers.keep(projected);
         let out = self

@@ -31,6 +31,7 @@ use decoder_layer::{sigmoid, LayerOutput};
 use encoder::Encoder;
 use input_proj::InputProj;
 use joint_decoder::JointDecoder;
+use nn::values;
 use pose_decoder::PoseDecoder;
 use position::ViewGeometry;
 use pseudo3d::Pseudo3dSampler;
@@ -714,11 +715,4 @@ fn nchw(data: &[f32], [b, rows, cols, c]: [usize; 4]) -> Vec<f32> {
         }
     }
     out
-}
-
-/// A tensor's row-major f32 values.
-fn values(t: &Tensor) -> Result<Vec<f32>> {
-    Ok(t.to_dtype(candle_core::DType::F32)?
-        .flatten_all()?
-        .to_vec1()?)
 }

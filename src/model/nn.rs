@@ -15,6 +15,13 @@ use raptr_kernels::{attention, AttentionShape, KernelPath, ShapeError};
 use crate::error::{at_run, Result};
 use crate::weights::{with_host_f32, Scope};
 
+/// A tensor's row-major f32 values (a weight, or an input at the model's edge).
+pub(super) fn values(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1()?)
+}
+
 /// PyTorch's LayerNorm, GroupNorm and BatchNorm default epsilon.
 pub(super) const NORM_EPS: f64 = 1e-5;
 

@@ -126,13 +126,16 @@ impl Pseudo3dAttn {
         };
         let n = values.len() / (batch * d).max(1);
         let mut out = vec![0f32; bq * q * d];
-        sampler.core.projected_into(
-            (values, &[batch, n, self.heads, d / self.heads]),
-            (&projected, &[bq, q, width]),
-            (reference, &[bq, q, refs, 3]),
-            mask_logits.is_some(),
-            &mut out,
-        )?;
+        sampler
+            .core
+            .projected_into(
+                (values, &[batch, n, self.heads, d / self.heads]),
+                (&projected, &[bq, q, width]),
+                (reference, &[bq, q, refs, 3]),
+                mask_logits.is_some(),
+                &mut out,
+            )
+            .map_err(|e| crate::error::Error::Input(format!("pseudo-3D attention: {e}")))?;
         let out = self.output_proj.forward((&out, bq), None, false, buffers)?;
         Ok((out, mask_logits))
     }

@@ -215,7 +215,13 @@ pub fn eval(args: EvalArgs) -> Result<(), Failure> {
                 outcome = Some(run);
                 stopped.map_or(Ok(()), Err)
             });
-            let report = outcome.expect("the render ran").map_err(|e| match e {
+            // The output could not even be opened: the evaluation never ran.
+            let Some(outcome) = outcome else {
+                return Err(Failure::bad_input(
+                    written.expect_err("the evaluation ran unless the output failed"),
+                ));
+            };
+            let report = outcome.map_err(|e| match e {
                 // Saving failed: the run's error is the output's.
                 raptr::Error::Io { ref path, .. } if *path == name => Failure::bad_input(
                     anyhow::Error::new(e).context(format!("writing {}", name.display())),

@@ -1,5 +1,4 @@
 //! `raptr-infer`: radar heatmaps in, 3D poses out. A thin shell over the raptr library.
-
 //!
 //! Imports go one way: `main` wires the subcommands; each subcommand uses `args` (the flags),
 //! `load` (flags to library objects), `output`, `report_writer`, `failure` and `terminal`,

@@ -25,8 +25,8 @@ const MAX_REPORT_BYTES: u64 = 1 << 30;
 #[derive(Debug, Deserialize)]
 struct Head {
     inputs: Option<Vec<InputInfo>>,
-    config: serde_json::Value,
-    calibration: serde_json::Value,
+    config: Config,
+    calibration: Calibration,
 }
 
 /// A pose as a figure draws it.
@@ -175,10 +175,10 @@ type Outcome = Result<Vec<PoseEntry>, SampleError>;
 fn poses_of(args: &RenderArgs, poses: &Path) -> Result<(Config, Calibration, Outcome), Failure> {
     let (head, entries) = read_report(poses)?;
     let poses_name = poses.display();
-    let config = Config::from_json(&head.config.to_string())
-        .map_err(|e| usage(format!("--poses {poses_name}: its header's {e}")))?;
-    let calibration = Calibration::from_json(&head.calibration.to_string())
-        .map_err(|e| usage(format!("--poses {poses_name}: its header's {e}")))?;
+    let header_fault = |e: raptr::Error| usage(format!("--poses {poses_name}: its header's {e}"));
+    let (config, calibration) = (head.config, head.calibration);
+    config.validate().map_err(header_fault)?;
+    calibration.validate().map_err(header_fault)?;
     let inputs = head.inputs.ok_or_else(|| {
         usage(format!(
             "--poses {poses_name}: its header lists no inputs (written by an older raptr-infer?): \

@@ -55,7 +55,7 @@ impl<'a> ReportWriter<'a> {
         index: usize,
         outcome: &SampleOutcome,
     ) -> anyhow::Result<()> {
-        let entry = SampleEntry::new(file, index, outcome);
+        let entry = SampleEntry::new(file, index, outcome.as_deref());
         let out = &mut *self.out;
         match self.format {
             Format::Json => {
