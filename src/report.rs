@@ -217,11 +217,23 @@ struct SummaryLine {
     summary: Summary,
 }
 
-/// Whether `line` is a JSON object with the key `key` (a probe that reads nothing else).
-fn has_key(line: &str, key: &str) -> bool {
+/// What a line of a JSON-lines report is, told by its keys.
+#[derive(PartialEq)]
+enum LineKind {
+    Header,
+    Summary,
+    Sample,
+}
+
+/// The kind of `line`, from a probe that reads its keys and skips their values.
+fn line_kind(line: &str) -> LineKind {
     #[derive(Deserialize)]
     struct Keys(std::collections::BTreeMap<String, serde::de::IgnoredAny>);
-    serde_json::from_str::<Keys>(line).is_ok_and(|k| k.0.contains_key(key))
+    match serde_json::from_str::<Keys>(line) {
+        Ok(k) if k.0.contains_key("header") => LineKind::Header,
+        Ok(k) if k.0.contains_key("summary") => LineKind::Summary,
+        _ => LineKind::Sample,
+    }
 }
 
 /// Reads a report, a JSON document (`{header fields..., "samples": [...], "summary": ...}`) or
@@ -232,7 +244,7 @@ pub fn read_report<H: DeserializeOwned, P: DeserializeOwned>(
 ) -> Result<ReadReport<H, P>> {
     let bad = |m: String| Error::Input(m);
     let first = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
-    if !has_key(first, "header") {
+    if line_kind(first) != LineKind::Header {
         let doc: JsonReport<H, P> = serde_json::from_str(text)
             .map_err(|e| bad(format!("neither a JSON report nor JSON lines: {e}")))?;
         return Ok(ReadReport {
@@ -250,14 +262,15 @@ pub fn read_report<H: DeserializeOwned, P: DeserializeOwned>(
         .filter(|(_, l)| !l.trim().is_empty());
     for (n, line) in lines {
         let at = |what: &str, e: serde_json::Error| bad(format!("line {}: {what}: {e}", n + 1));
-        if has_key(line, "header") {
+        let kind = line_kind(line);
+        if kind == LineKind::Header {
             if header.is_some() || !samples.is_empty() {
                 return Err(bad(format!("line {}: a second header", n + 1)));
             }
             let line: HeaderLine<H> =
                 serde_json::from_str(line).map_err(|e| at("the header", e))?;
             header = Some(line.header);
-        } else if has_key(line, "summary") {
+        } else if kind == LineKind::Summary {
             let line: SummaryLine = serde_json::from_str(line).map_err(|e| at("the summary", e))?;
             summary = Some(line.summary);
         } else {

@@ -91,15 +91,14 @@ impl std::str::FromStr for Shard {
 }
 
 /// A dataset opened for evaluation: its folder, its [`Source`] (raptr's layout, MMVR's or
-/// HIBER's) and the digest of the split file that selected part of it.
+/// HIBER's), the digest of the split file that selected part of it, and its sample list,
+/// listed once when opened (MMVR has about 345,000 samples).
 #[derive(Clone, Debug)]
 pub struct EvalDataset {
-    /// The dataset folder.
-    pub dir: PathBuf,
-    /// The samples and how to read them.
-    pub source: Source,
-    /// SHA-256 of the split file, when one kept part of the dataset.
-    pub split_sha256: Option<String>,
+    dir: PathBuf,
+    source: Source,
+    split_sha256: Option<String>,
+    samples: Vec<SampleRef>,
 }
 
 impl EvalDataset {
@@ -108,31 +107,47 @@ impl EvalDataset {
         let source = Source::open(dir, split)?;
         Ok(Self {
             dir: dir.to_path_buf(),
+            samples: source.samples(),
             source,
             split_sha256: split.map(crate::digest::file_sha256).transpose()?,
         })
     }
 
+    /// The dataset folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The samples and how to read them.
+    pub fn source(&self) -> &Source {
+        &self.source
+    }
+
+    /// SHA-256 of the split file, when one kept part of the dataset.
+    pub fn split_sha256(&self) -> Option<&str> {
+        self.split_sha256.as_deref()
+    }
+
     /// Every sample, in the fixed order shards slice.
-    pub fn samples(&self) -> Vec<SampleRef> {
-        self.source.samples()
+    pub fn samples(&self) -> &[SampleRef] {
+        &self.samples
     }
 
     /// The samples of `shard`, in order.
     pub fn shard(&self, shard: Shard) -> Vec<SampleRef> {
-        self.samples()
-            .into_iter()
+        self.samples
+            .iter()
             .enumerate()
             .filter(|(i, _)| shard.contains(*i))
-            .map(|(_, s)| s)
+            .map(|(_, s)| s.clone())
             .collect()
     }
 
     /// What identifies the dataset wherever it lies.
     pub fn identity(&self) -> DatasetIdentity {
         let mut digest = Sha256::new();
-        let samples = self.samples();
-        for s in &samples {
+        let samples = &self.samples;
+        for s in samples {
             let name = Path::new(&s.name);
             let relative = name.strip_prefix(&self.dir).unwrap_or(name);
             digest.update(relative.to_string_lossy().as_bytes());
@@ -560,7 +575,7 @@ pub fn evaluate(
     mut progress: Option<ProgressCallback>,
 ) -> Result<EvalReport> {
     options.validate()?;
-    let source = &dataset.source;
+    let source = dataset.source();
     let identity = dataset.identity();
     let calibration = match &options.calibration {
         Some(c) => c.clone(),
@@ -700,7 +715,7 @@ pub fn evaluate(
     };
     Ok(EvalReport {
         schema_version: SCHEMA_VERSION,
-        dataset: dataset.dir.display().to_string(),
+        dataset: dataset.dir().display().to_string(),
         identity,
         weights: match predictor {
             Predictor::Model { weights, .. } => Some(weights.clone()),
@@ -716,7 +731,7 @@ pub fn evaluate(
             max_non_finite: model_options.map(|o| o.max_non_finite),
             calibration: calibration.clone(),
             preprocess: options.preprocess.clone(),
-            split_sha256: dataset.split_sha256.clone(),
+            split_sha256: dataset.split_sha256().map(str::to_string),
         },
         shards: vec![options.shard.to_string()],
         content_sha256: vec![hex(&run.content.finalize())],
@@ -733,7 +748,7 @@ fn score_saved(
     config: Option<&crate::Config>,
     frames: usize,
 ) -> Result<()> {
-    let source = &run.dataset.source;
+    let source = run.dataset.source();
     let key = run.dataset.sample_key(&s.name).unwrap_or_default();
     let outcome = saved.outcome(&key).ok_or_else(|| {
         Error::Evaluation(format!("--predictions has no entry for {} ({key})", s.name))
@@ -787,7 +802,7 @@ fn infer_batch(
     chunk: &[SampleRef],
     frames: usize,
 ) -> Result<()> {
-    let source = &run.dataset.source;
+    let source = run.dataset.source();
     let cfg = estimator.model().config();
     let mut loaded: Vec<Loaded> = Vec::new();
     for s in chunk {
