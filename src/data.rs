@@ -246,6 +246,22 @@ pub fn read_frame(dir: &Path, frame: u32) -> Result<MmvrFrame> {
     })
 }
 
+/// The axis-aligned box enclosing some 3D points: `(centre, edge lengths)`.
+pub fn enclosing_box(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (
+        std::array::from_fn(|a| (lo[a] + hi[a]) / 2.0),
+        std::array::from_fn(|a| hi[a] - lo[a]),
+    )
+}
+
 /// The 3D box of one person from its two heatmap boxes: x from the horizontal box's columns,
 /// y from the vertical box's columns, z from the rows of both (their union).
 pub fn box_3d(

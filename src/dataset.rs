@@ -18,7 +18,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::coords::Calibration;
-use crate::data::{box_3d, recording_day, Annotation, Box3, HiberSequence, MmvrFrame, MmvrSegment};
+use crate::data::{
+    box_3d, enclosing_box, recording_day, Annotation, Box3, HiberSequence, MmvrFrame, MmvrSegment,
+};
 use crate::error::{require_file, Error, Result};
 use crate::input::Heatmaps;
 use crate::npy::{NpzFile, NpzWriter};
@@ -49,6 +51,126 @@ pub struct DatasetInfo {
     /// they were recorded).
     #[serde(default)]
     pub sample_sha256: Vec<String>,
+}
+
+/// What [`write_synthetic`] renders.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SynthOptions {
+    /// Number of samples (at least 1).
+    pub count: usize,
+    /// The seed: the same seed gives the same dataset.
+    pub seed: u64,
+    /// Most people per sample (at least 1).
+    pub max_people: usize,
+}
+
+/// Renders `options.count` labelled synthetic scenes ([`crate::synth`]) for a model of `cfg`
+/// into `dir` (created; it must not hold a dataset already) in raptr's layout. `dataset.json`
+/// comes last, written whole under a temporary name and renamed, so an interrupted run leaves
+/// no dataset that looks complete.
+pub fn write_synthetic(
+    dir: &Path,
+    options: &SynthOptions,
+    cfg: &Config,
+    calib: &Calibration,
+) -> Result<()> {
+    if cfg.num_joints != 17 {
+        return Err(Error::Config(format!(
+            "synthetic scenes have COCO-17 skeletons; the model has {} joints",
+            cfg.num_joints
+        )));
+    }
+    for (name, value) in [("count", options.count), ("max_people", options.max_people)] {
+        if value == 0 {
+            return Err(Error::Options(format!("{name} must be at least 1")));
+        }
+    }
+    let index = dir.join("dataset.json");
+    if index.exists() {
+        return Err(Error::Io {
+            path: index,
+            source: std::io::Error::new(
+                std::io::ErrorKind::AlreadyExists,
+                "the folder already holds a dataset",
+            ),
+        });
+    }
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Io { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let spec = crate::synth::SceneSpec {
+        frames: cfg.num_frames,
+        hor_shape: cfg.hor_shape,
+        ver_shape: cfg.ver_shape,
+        max_people: options.max_people,
+        fps: 15.0,
+    };
+    let [d, w] = cfg.hor_shape;
+    let h = cfg.ver_shape[1];
+    let (t, k) = (cfg.num_frames, cfg.num_joints);
+    let mut sample_sha256 = Vec::with_capacity(options.count);
+    for i in 0..options.count {
+        let scene = spec.render(options.seed, i as u64, calib);
+        let joints: Vec<Vec<[f64; 3]>> = scene.joints.iter().map(|p| p.to_vec()).collect();
+        let path = dir.join(format!("{i:05}.npz"));
+        let labels = Labels {
+            boxes: joints.iter().map(|p| enclosing_box3(p)).collect(),
+            keypoints: image_keypoints(&joints, calib),
+            joints,
+            image_boxes: Vec::new(),
+        };
+        write_sample(
+            &path,
+            (&scene.hor, [t, d, w]),
+            (&scene.ver, [t, d, h]),
+            &labels,
+            k,
+        )?;
+        sample_sha256.push(crate::digest::file_sha256(&path)?);
+    }
+    let info = DatasetInfo {
+        format: FORMAT.into(),
+        samples: options.count,
+        num_frames: t,
+        hor_shape: cfg.hor_shape,
+        ver_shape: cfg.ver_shape,
+        joint_names: cfg.joint_names.clone(),
+        calibration: calib.clone(),
+        sample_sha256,
+    };
+    let partial = dir.join("dataset.json.partial");
+    let text = serde_json::to_string_pretty(&info).expect("a dataset index serialises");
+    std::fs::write(&partial, text).map_err(io(&partial))?;
+    std::fs::rename(&partial, &index).map_err(io(&index))
+}
+
+/// The box label of a synthetic person: the box enclosing its joints.
+fn enclosing_box3(joints: &[[f64; 3]]) -> Box3 {
+    let (centre, size) = enclosing_box(joints);
+    Box3 { centre, size }
+}
+
+/// Each person's joints in the camera image, `[u, v, 1]`, or `[0, 0, 0]` outside it; none
+/// without a camera.
+fn image_keypoints(joints: &[Vec<[f64; 3]>], calib: &Calibration) -> Vec<Vec<[f64; 3]>> {
+    let Some(cam) = &calib.camera else {
+        return Vec::new();
+    };
+    let inside =
+        |[u, v]: [f64; 2]| u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64;
+    joints
+        .iter()
+        .map(|p| {
+            p.iter()
+                .map(|&j| match calib.to_image(j) {
+                    Some(uv) if inside(uv) => [uv[0], uv[1], 1.0],
+                    _ => [0.0, 0.0, 0.0],
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// A dataset folder in raptr's layout.

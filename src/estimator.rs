@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use ndarray::{Array4, ArrayView2};
+use ndarray::{ArrayView2, ArrayView4};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{FrameStats, Preprocess, ViewPreprocess};
@@ -211,15 +211,16 @@ impl Estimator {
         &self.preprocess
     }
 
-    /// Raw heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]` -> per sample, the poses above
+    /// Raw heatmaps `hor` `[B, T, D, W]` and `ver` `[B, T, D, H]` (arrays or views, read where
+    /// they lie: the first copy is the preprocessed model input) -> per sample, the poses above
     /// the threshold, highest score first, or the sample's [`SampleError`]. NaN and infinities
     /// are replaced as the preprocessing says before the model sees them; a view with more of
     /// them than [`InferOptions::max_non_finite`] fails its sample. The outer error is for the
     /// whole call (shapes, options, a tensor failure).
-    pub fn infer(
+    pub fn infer<'a>(
         &self,
-        hor: &Array4<f32>,
-        ver: &Array4<f32>,
+        hor: impl Into<ArrayView4<'a, f32>>,
+        ver: impl Into<ArrayView4<'a, f32>>,
         opts: &InferOptions,
     ) -> Result<Vec<SampleOutcome>> {
         self.infer_with(hor, ver, &self.preprocess, opts)
@@ -227,10 +228,10 @@ impl Estimator {
 
     /// Like [`Estimator::infer`] with another preprocessing for this call (e.g. the recording
     /// day's statistics, [`crate::Config::preprocess_for_day`]).
-    pub fn infer_with(
+    pub fn infer_with<'a>(
         &self,
-        hor: &Array4<f32>,
-        ver: &Array4<f32>,
+        hor: impl Into<ArrayView4<'a, f32>>,
+        ver: impl Into<ArrayView4<'a, f32>>,
         preprocess: &ViewPreprocess,
         opts: &InferOptions,
     ) -> Result<Vec<SampleOutcome>> {
@@ -239,17 +240,17 @@ impl Estimator {
 
     /// [`Estimator::infer_with`] with the scratch memory of `workspace`, which keeps it for the
     /// caller's next call (a loop over batches, one per worker).
-    pub fn infer_in(
+    pub fn infer_in<'a>(
         &self,
-        hor: &Array4<f32>,
-        ver: &Array4<f32>,
+        hor: impl Into<ArrayView4<'a, f32>>,
+        ver: impl Into<ArrayView4<'a, f32>>,
         preprocess: &ViewPreprocess,
         opts: &InferOptions,
         workspace: &mut Workspace,
     ) -> Result<Vec<SampleOutcome>> {
         opts.validate()?;
-        let (hor_tensor, hor_frames) = prepare(hor, &preprocess.hor)?;
-        let (ver_tensor, ver_frames) = prepare(ver, &preprocess.ver)?;
+        let (hor_tensor, hor_frames) = prepare(hor.into(), &preprocess.hor)?;
+        let (ver_tensor, ver_frames) = prepare(ver.into(), &preprocess.ver)?;
         self.infer_prepared(
             &hor_tensor,
             &ver_tensor,
@@ -465,9 +466,9 @@ fn input_error(
     ))
 }
 
-/// Preprocesses raw maps `[B, T, D, L]` into the model's input; also returns what it saw of
-/// each of the `B * T` frames.
-fn prepare(x: &Array4<f32>, pre: &Preprocess) -> Result<(Tensor, Vec<FrameStats>)> {
+/// Preprocesses raw maps `[B, T, D, L]` (read where they lie, in any layout) into the model's
+/// input; also returns what it saw of each of the `B * T` frames.
+fn prepare(x: ArrayView4<f32>, pre: &Preprocess) -> Result<(Tensor, Vec<FrameStats>)> {
     let mut data: Vec<f32> = x.iter().copied().collect();
     let per_frame = (x.shape()[2] * x.shape()[3]).max(1);
     let frames = data.chunks_mut(per_frame).map(|f| pre.apply(f)).collect();

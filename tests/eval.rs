@@ -1,7 +1,8 @@
 //! Metrics on hand-computed cases, and the assignment against brute force.
 
 use raptr::assignment::{assign, mean_joint_distance};
-use raptr::eval::{enclosing_box, oks, Mean, COCO17_SIGMAS};
+use raptr::data::enclosing_box;
+use raptr::eval::{oks, Mean, COCO17_SIGMAS};
 
 fn total(cost: &[Vec<f64>], a: &[Option<usize>]) -> f64 {
     a.iter()

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::assignment::{assign, distance, mean_joint_distance};
 use crate::coords::Calibration;
+use crate::data::enclosing_box;
 use crate::dataset::Labels;
 
 /// COCO's per-keypoint OKS constants (sigmas) for COCO-17.
@@ -36,22 +37,6 @@ pub fn oks(
         count += 1;
     }
     (count > 0).then(|| total / count as f64)
-}
-
-/// The axis-aligned box enclosing some 3D points: `(centre, edge lengths)`.
-pub fn enclosing_box(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    (
-        std::array::from_fn(|a| (lo[a] + hi[a]) / 2.0),
-        std::array::from_fn(|a| hi[a] - lo[a]),
-    )
 }
 
 /// A sum and a count: merged by adding both, read as their ratio.

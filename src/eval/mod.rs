@@ -17,7 +17,7 @@ use ndarray::{concatenate, Axis};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-pub use metrics::{enclosing_box, oks, MatchedPerson, Mean, Metrics, Prediction, COCO17_SIGMAS};
+pub use metrics::{oks, MatchedPerson, Mean, Metrics, Prediction, COCO17_SIGMAS};
 pub use saved::{PredictionsHeader, SavedJoint, SavedOutcome, SavedPose, SavedPredictions};
 
 use crate::config::ViewPreprocess;

@@ -7,11 +7,13 @@
 //! - [`udp`]: the DCA1000's UDP packets reassembled by their byte counts (reordering within a
 //!   window, duplicates dropped, loss reported), and dumps of them read frame by frame;
 //! - [`chain`]: clutter removal, range, Doppler and angle FFTs, resampling onto the grid;
+//! - [`file`]: a whole capture file (either format) through the chain;
 //! - [`simulate`]: the beat signal of moving point reflectors, for tests and demos.
 
 pub mod capture;
 pub mod chain;
 pub mod description;
+pub mod file;
 pub mod grid;
 pub mod simulate;
 pub mod udp;
@@ -19,6 +21,7 @@ pub mod udp;
 pub use capture::{Dca1000Reader, RawFrame};
 pub use chain::{HeatmapChain, PolarMap};
 pub use description::{LaneLayout, Processing, RadarDescription, Window};
+pub use file::{capture_heatmaps, CaptureFormat};
 pub use grid::{Grid, View};
 /// A complex sample (rustfft's `Complex<f32>`).
 pub use rustfft::num_complex::Complex32;

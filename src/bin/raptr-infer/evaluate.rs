@@ -3,12 +3,11 @@
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
-use raptr::dataset::{write_sample, DatasetInfo, Labels, FORMAT};
+use raptr::dataset::{write_synthetic, SynthOptions};
 use raptr::eval::{
     evaluate, EvalDataset, EvalOptions, EvalReport, PredictionSink, Predictor, Progress,
     SavedPredictions, Shard,
 };
-use raptr::synth::SceneSpec;
 use raptr::Calibration;
 
 use crate::args::{EvalArgs, MergeArgs, SynthArgs};
@@ -18,107 +17,23 @@ use crate::load::{load_calibration, load_weights};
 use crate::output::{refuse_input_as_output, write_atomic};
 use crate::terminal::progress_bar;
 
-/// `synth`: renders `count` labelled scenes into raptr's dataset layout. `dataset.json` is
-/// written last, so an interrupted run leaves no dataset that looks complete.
+/// `synth`: renders labelled scenes into raptr's dataset layout (the library's
+/// [`write_synthetic`]).
 pub fn synth(args: SynthArgs) -> Result<(), Failure> {
     let (weights, _) = load_weights(args.weights.as_deref(), None)?;
-    let cfg = weights.config;
     let calib = load_calibration(args.calib.as_deref())?;
-    if cfg.num_joints != 17 {
-        return Err(usage(format!(
-            "synth draws COCO-17 skeletons; the model has {} joints",
-            cfg.num_joints
-        )));
-    }
-    if args.count == 0 || args.max_people == 0 {
-        return Err(usage("-n and --max-people must be at least 1".into()));
-    }
-    if args.output.join("dataset.json").exists() {
-        return Err(usage(format!(
-            "{} already holds a dataset",
-            args.output.display()
-        )));
-    }
-    std::fs::create_dir_all(&args.output).map_err(|source| raptr::Error::Io {
-        path: args.output.clone(),
-        source,
-    })?;
-    let spec = SceneSpec {
-        frames: cfg.num_frames,
-        hor_shape: cfg.hor_shape,
-        ver_shape: cfg.ver_shape,
+    let options = SynthOptions {
+        count: args.count,
+        seed: args.seed,
         max_people: args.max_people,
-        fps: 15.0,
     };
-    let [d, w] = cfg.hor_shape;
-    let h = cfg.ver_shape[1];
-    let (t, k) = (cfg.num_frames, cfg.num_joints);
-    let mut sample_sha256 = Vec::with_capacity(args.count);
-    for i in 0..args.count {
-        let scene = spec.render(args.seed, i as u64, &calib);
-        let joints: Vec<Vec<[f64; 3]>> = scene.joints.iter().map(|p| p.to_vec()).collect();
-        let keypoints = match &calib.camera {
-            Some(cam) => joints
-                .iter()
-                .map(|p| {
-                    p.iter()
-                        .map(|&j| match calib.to_image(j) {
-                            Some([u, v])
-                                if u >= 0.0
-                                    && v >= 0.0
-                                    && u < cam.width as f64
-                                    && v < cam.height as f64 =>
-                            {
-                                [u, v, 1.0]
-                            }
-                            _ => [0.0, 0.0, 0.0],
-                        })
-                        .collect()
-                })
-                .collect(),
-            None => Vec::new(),
-        };
-        let path = args.output.join(format!("{i:05}.npz"));
-        write_sample(
-            &path,
-            (&scene.hor, [t, d, w]),
-            (&scene.ver, [t, d, h]),
-            &Labels {
-                boxes: joints.iter().map(|p| box_of(p)).collect(),
-                joints,
-                keypoints,
-                image_boxes: Vec::new(),
-            },
-            k,
-        )?;
-        sample_sha256.push(raptr::digest::file_sha256(&path)?);
-    }
-    let info = DatasetInfo {
-        format: FORMAT.into(),
-        samples: args.count,
-        num_frames: t,
-        hor_shape: cfg.hor_shape,
-        ver_shape: cfg.ver_shape,
-        joint_names: cfg.joint_names.clone(),
-        calibration: calib,
-        sample_sha256,
-    };
-    write_atomic(&args.output.join("dataset.json"), |out| {
-        Ok(serde_json::to_writer_pretty(out, &info)?)
-    })
-    .map_err(Failure::bad_input)?;
+    write_synthetic(&args.output, &options, &weights.config, &calib).map_err(option_flag)?;
     eprintln!(
         "raptr-infer: wrote {} samples to {}",
         args.count,
         args.output.display()
     );
     Ok(())
-}
-
-/// The 3D box label of a synthetic person: the box enclosing its joints.
-fn box_of(joints: &[[f64; 3]]) -> raptr::data::Box3 {
-    let (centre, size) = raptr::eval::enclosing_box(joints);
-    raptr::data::Box3 { centre, size }
 }
 
 /// `eval`: the library's evaluation of a model (or saved predictions) over a dataset shard,

@@ -6,8 +6,7 @@ use std::path::Path;
 use anyhow::Context;
 use raptr::radar::capture::encode_frame;
 use raptr::radar::{
-    simulate_frame, Dca1000Reader, Grid, HeatmapChain, RadarDescription, RawFrame, Reflector,
-    UdpFrame, UdpReader, View,
+    capture_heatmaps, simulate_frame, Grid, HeatmapChain, RadarDescription, Reflector, View,
 };
 use raptr::synth::{bone_middles, Rng, SceneSpec};
 use raptr::window::stacked_positions;
@@ -26,56 +25,6 @@ fn descriptions(radar: &Path, ver: Option<&Path>) -> Result<[RadarDescription; 2
         None => hor.clone(),
     };
     Ok([hor, ver])
-}
-
-/// Every frame of one capture, as heatmaps on `chain`'s grid.
-fn capture_heatmaps(
-    path: &Path,
-    radar: &RadarDescription,
-    chain: &HeatmapChain,
-    args: &HeatmapsArgs,
-) -> Result<Vec<Vec<f32>>, Failure> {
-    let mut maps = Vec::new();
-    let mut push = |frame: &RawFrame| -> Result<(), Failure> {
-        maps.push(chain.heatmap(frame)?);
-        Ok(())
-    };
-    match args.capture {
-        CaptureFormat::Bin => {
-            let mut reader = Dca1000Reader::open(path, radar)?;
-            while let Some(frame) = reader.next_frame()? {
-                push(&frame)?;
-            }
-        }
-        CaptureFormat::Udp => {
-            let mut reader = UdpReader::open(path, radar, args.packet_bytes)?;
-            while let Some(frame) = reader.next_frame()? {
-                match frame {
-                    UdpFrame::Complete(frame) => push(&frame)?,
-                    UdpFrame::Incomplete {
-                        index, lost_bytes, ..
-                    } => {
-                        let gaps: Vec<String> = reader
-                            .gaps()
-                            .iter()
-                            .map(|g| {
-                                format!(
-                                    "{} packets after sequence {}",
-                                    g.missing_packets, g.after_sequence
-                                )
-                            })
-                            .collect();
-                        return Err(usage(format!(
-                            "{}: frame {index} lost {lost_bytes} bytes (lost: {})",
-                            path.display(),
-                            gaps.join(", ")
-                        )));
-                    }
-                }
-            }
-        }
-    }
-    Ok(maps)
 }
 
 /// `heatmaps`: both captures through the chain, stacked T frames a sample by the readers'
@@ -110,7 +59,13 @@ pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
         .zip(&grids)
     {
         let chain = HeatmapChain::new(radar, grid)?;
-        views.push(capture_heatmaps(path, radar, &chain, &args)?);
+        let format = match args.capture {
+            CaptureFormat::Bin => raptr::radar::CaptureFormat::Bin,
+            CaptureFormat::Udp => raptr::radar::CaptureFormat::Udp {
+                packet_bytes: args.packet_bytes,
+            },
+        };
+        views.push(capture_heatmaps(path, radar, &chain, format)?);
     }
     let (hor, ver) = (&views[0], &views[1]);
     if hor.len() != ver.len() || hor.is_empty() {
