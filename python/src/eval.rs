@@ -118,6 +118,18 @@ impl Dataset {
             .collect()
     }
 
+    /// The names of the samples of `shard` (`"i/n"` or `(i, n)`: every n-th sample from the
+    /// i-th), in order: the library's one definition of a shard, for drivers that plan them.
+    fn shard_names(&self, shard: &Bound<'_, PyAny>) -> PyResult<Vec<String>> {
+        let shard = shard_of(Some(shard))?;
+        Ok(self
+            .inner
+            .shard(shard)
+            .into_iter()
+            .map(|s| s.name)
+            .collect())
+    }
+
     /// `raptr`, `mmvr` or `hiber`.
     #[getter]
     fn layout(&self) -> &'static str {

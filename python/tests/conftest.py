@@ -7,6 +7,7 @@ repository's `target/release/raptr-infer`, which `cargo build --release` makes.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 from pathlib import Path
@@ -39,6 +40,22 @@ def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
 
 def cli_json(*args: str | Path) -> dict:
     return json.loads(cli(*args, "-o", "-", "-q").stdout)
+
+
+def assert_reports_equal(a: dict, b: dict) -> None:
+    """Counts exact, sums within 1e-12 relative (a merge adds them in another order)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_reports_equal(a[k], b[k])
+    elif isinstance(a, list):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert_reports_equal(x, y)
+    elif isinstance(a, float) and not isinstance(b, int):
+        assert math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-300), (a, b)
+    else:
+        assert a == b
 
 
 def golden_input(fixture: Path, tmp_path: Path) -> Path:

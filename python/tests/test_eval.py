@@ -3,29 +3,12 @@
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
 
 import raptr
-from conftest import cli, cli_json
-
-
-def assert_reports_equal(a: dict, b: dict) -> None:
-    """Counts exact, sums within 1e-12 relative (a merge adds them in another order)."""
-    if isinstance(a, dict):
-        assert a.keys() == b.keys()
-        for k in a:
-            assert_reports_equal(a[k], b[k])
-    elif isinstance(a, list):
-        assert len(a) == len(b)
-        for x, y in zip(a, b):
-            assert_reports_equal(x, y)
-    elif isinstance(a, float) and not isinstance(b, int):
-        assert math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-300), (a, b)
-    else:
-        assert a == b
+from conftest import assert_reports_equal, cli
 
 
 def test_the_dataset_reads_its_samples(synthetic):

@@ -7,12 +7,15 @@ import sys
 
 import pytest
 
+from conftest import ROOT
+
 pytest.importorskip("mypy", reason="mypy checks the stubs: pip install mypy")
 
 
 def test_stubs_match_the_module():
     run = subprocess.run(
-        [sys.executable, "-m", "mypy.stubtest", "raptr"],
+        [sys.executable, "-m", "mypy.stubtest", "raptr", "--mypy-config-file",
+         str(ROOT / "python/pyproject.toml")],
         capture_output=True,
         text=True,
         check=False,
