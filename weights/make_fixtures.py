@@ -1,6 +1,6 @@
 """Regenerate every golden fixture under `weights/fixtures/` from nothing.
 
-    python weights/make_fixtures.py
+    python weights/make_fixtures.py [--only hiber-layout]
 
 For each fixture preset (`tiny`: small non-square maps with K=5; `mmvr-small`: 64 x 32 maps shaped
 like MMVR's, K=17, two layers everywhere, log preprocessing and NaN in the input) it writes:
@@ -11,6 +11,9 @@ like MMVR's, K=17, two layers everywhere, log preprocessing and NaN in the input
   the f32 weights: backbone levels, projected levels, positions, encoder memory after each layer,
   pose-decoder references, scores and view-mask logits after each layer, joint-decoder joints after
   each layer, and the final joints in radar, world and image coordinates.
+
+`weights/fixtures/hiber-layout/model.safetensors`: the `tiny` preset with HIBER's 14 joints (seed
+4), for evaluations of HIBER's layout (the Python package's distributed tests build the dataset);
 
 and in `weights/fixtures/onnx/`, for the ONNX import (`tests/onnx.rs`), the `micro` preset's
 `model.safetensors` and its exports by both references (`raptr_ref.Raptr` and the differently
@@ -54,6 +57,7 @@ ONNX_FIXTURES = {
     "alt-torchscript-folded": ("alt", "torchscript-folded", {}),
 }
 ONNX_SEED = 2
+HIBER_LAYOUT_SEED = 4
 BATCH = 2
 MARGIN = 1e-4
 
@@ -102,7 +106,26 @@ def outside_fraction(model: Raptr, stages: dict) -> float:
     return ((loc < 0) | (loc > 1)).any(-1).double().mean().item()
 
 
+def make_hiber_layout_model(out: Path) -> None:
+    """The `tiny` preset with HIBER's 14 joints, seeded random weights (f32)."""
+    from dataclasses import replace
+
+    from raptr_ref import HIBER14
+
+    cfg = replace(preset("tiny"), num_joints=14, joint_names=list(HIBER14))
+    out.mkdir(parents=True, exist_ok=True)
+    model = Raptr(cfg).eval()
+    random_init(model, HIBER_LAYOUT_SEED)
+    with torch.no_grad():
+        model.float()
+        save_safetensors(model, out / "model.safetensors", "f32")
+    print(f"hiber-layout: {out / 'model.safetensors'}")
+
+
 def main() -> None:
+    if sys.argv[1:] == ["--only", "hiber-layout"]:
+        make_hiber_layout_model(HERE / "fixtures" / "hiber-layout")
+        return
     calib = Calibration.load(HERE / "fixtures" / "calib.json")
     for name, seed in FIXTURES.items():
         cfg = preset(name)
@@ -133,6 +156,7 @@ def main() -> None:
         arrays.update({k: v.detach().numpy() for k, v in stages.items()})
         np.savez_compressed(out / "golden.npz", **arrays)
         print(f"{name}: {len(arrays)} arrays, encoder points outside the maps: {frac:.0%}")
+    make_hiber_layout_model(HERE / "fixtures" / "hiber-layout")
     make_onnx_fixtures(HERE / "fixtures" / "onnx")
 
 

@@ -88,14 +88,46 @@ def test_a_killed_worker_is_replaced_and_its_shard_retried(engine, scenes, whole
     assert_reports_equal(comparable(json.loads(report.to_json())), comparable(whole[0]))
 
 
+HIBER_MODEL = ROOT / "weights/fixtures/hiber-layout/model.safetensors"
+
+
+def hiber_layout(root, files: int = 6):
+    """A HIBER-layout category of one sequence: `files` heatmap files of 2 frames each at the
+    hiber-layout model's map shapes, and its 3D poses (one person a file)."""
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    est = raptr.Estimator(HIBER_MODEL)
+    (d, w), (_, h) = est.config["hor_shape"], est.config["ver_shape"]
+    for view, cols in [("HORIZONTAL", w), ("VERTICAL", h)]:
+        folder = root / "WALK" / f"{view}_HEATMAPS" / "01_01"
+        folder.mkdir(parents=True)
+        for f in range(files):
+            np.save(folder / f"{f:04d}.npy", rng.random((2, d, cols)) + 0.1)
+    poses = np.stack([rng.uniform([-1, -1, 2], [1, 1, 5], (1, 14, 3)) for _ in range(files)])
+    (root / "WALK/ANNOTATIONS/3DPOSE").mkdir(parents=True)
+    np.save(root / "WALK/ANNOTATIONS/3DPOSE/01_01.npy", poses)
+    return root
+
+
 @pytest.mark.cluster
 @pytest.mark.parametrize("engine", ENGINES)
-@pytest.mark.parametrize("layout", ["raptr", "mmvr"])
+@pytest.mark.parametrize("layout", ["raptr", "mmvr", "hiber"])
 def test_every_layout_equals_the_cli(engine, layout, scenes, tmp_path):
     engine_available(engine)
-    path = scenes if layout == "raptr" else ROOT / "weights/fixtures/mmvr-sample"
-    cli("eval", path, "-o", tmp_path / "cli.json", "-q")
-    report = raptr.distributed.evaluate(path, engine=engine, workers=2, progress=False)
+    weights = None
+    if layout == "raptr":
+        path = scenes
+    elif layout == "mmvr":
+        path = ROOT / "weights/fixtures/mmvr-sample"
+    else:
+        path, weights = hiber_layout(tmp_path / "hiber"), HIBER_MODEL
+    flags = [] if weights is None else ["--weights", weights]
+    cli("eval", path, *flags, "--threshold", "0.05", "-o", tmp_path / "cli.json", "-q")
+    report = raptr.distributed.evaluate(path, weights, engine=engine, workers=2,
+                                        threshold=0.05, progress=False)
+    if layout == "hiber":
+        assert report.metrics["frames"] == report.metrics["labelled"] == 6
     assert_reports_equal(comparable(json.loads(report.to_json())),
                          comparable(json.loads((tmp_path / "cli.json").read_text())))
 
