@@ -417,7 +417,7 @@ impl Split {
             .collect();
         if !unmatched.is_empty() || split.entries.is_empty() {
             return Err(Error::Input(format!(
-                "--split {}: entries that match no segment or sequence: {}",
+                "split {}: entries that match no segment or sequence: {}",
                 split.file.display(),
                 if unmatched.is_empty() {
                     "(the file lists none)".to_string()
@@ -479,7 +479,7 @@ impl Source {
         if dir.join("dataset.json").is_file() {
             if let Some(split) = split {
                 return Err(Error::Input(format!(
-                    "--split {}: {} is in raptr's layout, which has no segments to split",
+                    "split {}: {} is in raptr's layout, which has no segments to split",
                     split.display(),
                     dir.display()
                 )));

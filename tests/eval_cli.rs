@@ -609,7 +609,7 @@ fn shards_of_other_settings_do_not_merge() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
-        err.contains("--threshold differs: Some(0.5) here, Some(0.1)"),
+        err.contains("threshold differs: Some(0.5) here, Some(0.1)"),
         "{err}"
     );
     ok(&[
@@ -624,7 +624,7 @@ fn shards_of_other_settings_do_not_merge() {
         &path("c.json"),
     ]);
     let o = run(&["eval-merge", &path("c.json"), &path("b.json")]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--max-people differs"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("max_people differs"));
     // The kernel path and the batch size change nothing beyond rounding: those merge.
     ok(&[
         "eval",

@@ -283,7 +283,7 @@ fn the_library_gives_the_cli_report_and_its_shards_merge_to_the_whole() {
     let err = EvalReport::merge(vec![shard(0), ("odd".into(), odd), shard(2)], false)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("--threshold differs"), "{err}");
+    assert!(err.contains("threshold differs"), "{err}");
 }
 
 #[test]

@@ -247,14 +247,14 @@ impl EvalSettings {
     fn difference(&self, other: &Self) -> Option<String> {
         let show = |v: &dyn fmt::Debug| format!("{v:?}");
         let fields = [
-            ("--threshold", show(&self.threshold), show(&other.threshold)),
+            ("threshold", show(&self.threshold), show(&other.threshold)),
             (
-                "--max-people",
+                "max_people",
                 show(&self.max_people),
                 show(&other.max_people),
             ),
             (
-                "--max-non-finite",
+                "max_non_finite",
                 show(&self.max_non_finite),
                 show(&other.max_non_finite),
             ),
@@ -264,12 +264,12 @@ impl EvalSettings {
                 show(&other.calibration),
             ),
             (
-                "--preprocess",
+                "the preprocessing",
                 show(&self.preprocess),
                 show(&other.preprocess),
             ),
             (
-                "the --split file (SHA-256)",
+                "the split file (SHA-256)",
                 show(&self.split_sha256),
                 show(&other.split_sha256),
             ),
@@ -385,7 +385,7 @@ impl EvalReport {
         let (covered, of) = merged.coverage()?;
         if covered < of && !partial {
             return Err(Error::Evaluation(format!(
-                "{covered} of {of} shards given ({}): pass --partial to merge an incomplete set",
+                "{covered} of {of} shards given ({}): an incomplete set merges only as partial",
                 merged.shards.join(", ")
             )));
         }
@@ -589,8 +589,8 @@ pub fn evaluate(
     };
     if config.is_none() && !matches!(source, Source::Raptr(_)) {
         return Err(Error::Evaluation(format!(
-            "--predictions: its header has no model config, which reading {} labels needs \
-             (write the predictions with eval --save-predictions)",
+            "saved predictions: their header has no model config, which reading {} labels \
+             needs (save them again with this raptr)",
             source.layout()
         )));
     }
@@ -621,8 +621,8 @@ pub fn evaluate(
     if let Predictor::Saved(saved) = predictor {
         if let Some(named) = saved.dataset.as_ref().filter(|d| **d != identity) {
             return Err(Error::Evaluation(format!(
-                "--predictions {}: its header names another dataset ({named}; this one has \
-                 {identity})",
+                "the saved-predictions file {}: its header names another dataset ({named}; \
+                 this one has {identity})",
                 saved.path
             )));
         }
@@ -751,7 +751,10 @@ fn score_saved(
     let source = run.dataset.source();
     let key = run.dataset.sample_key(&s.name).unwrap_or_default();
     let outcome = saved.outcome(&key).ok_or_else(|| {
-        Error::Evaluation(format!("--predictions has no entry for {} ({key})", s.name))
+        Error::Evaluation(format!(
+            "the saved predictions have no entry for {} ({key})",
+            s.name
+        ))
     })?;
     let labels = match (source, config) {
         (Source::Raptr(d), _) => d.labels(s.position()),
@@ -768,7 +771,7 @@ fn score_saved(
     };
     if let Some(predicted_from) = saved.input_sha256(&key).filter(|p| *p != sha256) {
         return Err(Error::Evaluation(format!(
-            "--predictions: {} was predicted from an input of SHA-256 {predicted_from}, the \
+            "saved predictions: {} was predicted from an input of SHA-256 {predicted_from}, the \
              dataset's sample has {sha256}: predictions of another dataset",
             s.name
         )));

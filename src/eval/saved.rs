@@ -94,7 +94,7 @@ impl SavedPredictions {
             path: path.to_path_buf(),
             source,
         })?;
-        let fail = |m: String| Error::Input(format!("--predictions {}: {m}", path.display()));
+        let fail = |m: String| Error::Input(format!("saved predictions {}: {m}", path.display()));
         let read = crate::report::read_report::<AnyHeader, SavedPose>(&text)
             .map_err(|e| fail(e.to_string()))?;
         let header = read.header;
