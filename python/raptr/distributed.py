@@ -237,6 +237,10 @@ def evaluate(
     if workers < 1 or threads_per_worker < 1 or max_retries < 0:
         raise raptr.OptionsError("workers and threads_per_worker must be at least 1, "
                                  "max_retries at least 0")
+    unknown = set(infer_options) - {"threshold", "max_people", "max_non_finite"}
+    if unknown:
+        raise raptr.OptionsError(f"unknown options {sorted(unknown)}: evaluate takes threshold, "
+                                 "max_people and max_non_finite")
     if shards is not None and shards < 1:
         raise raptr.OptionsError(f"shards {shards} must be at least 1")
     path = str(Path(dataset_path).resolve())

@@ -77,6 +77,15 @@ def test_a_shard_that_keeps_failing_fails_the_run_naming_it(engine, scenes, tmp_
                                    progress=False, _fault=(1, "raise", str(tmp_path / "m")))
 
 
+def test_bad_options_are_refused_before_any_cluster_starts(scenes):
+    with pytest.raises(raptr.OptionsError, match="engine"):
+        raptr.distributed.evaluate(scenes, engine="spark")
+    with pytest.raises(raptr.OptionsError, match="thresold"):
+        raptr.distributed.evaluate(scenes, thresold=0.3)
+    with pytest.raises(raptr.OptionsError, match="workers"):
+        raptr.distributed.evaluate(scenes, workers=0)
+
+
 @pytest.mark.cluster
 @pytest.mark.parametrize("engine", ENGINES)
 def test_a_killed_worker_is_replaced_and_its_shard_retried(engine, scenes, whole, tmp_path):
