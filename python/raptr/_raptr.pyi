@@ -29,6 +29,7 @@ __all__ = [
     "synthesize",
     "_input_address",
     "RadarDescription",
+    "CaptureReader",
     "radar_heatmaps",
 ]
 
@@ -254,3 +255,16 @@ def radar_heatmaps(
     format: str = "bin",
     packet_bytes: int | None = None,
 ) -> _F32: ...
+
+@final
+class CaptureReader:
+    def __new__(
+        cls,
+        path: _Path,
+        description: RadarDescription,
+        *,
+        format: str = "bin",
+        packet_bytes: int | None = None,
+    ) -> CaptureReader: ...
+    def __iter__(self) -> CaptureReader: ...
+    def __next__(self) -> npt.NDArray[np.complex64]: ...

@@ -4,9 +4,12 @@ grid). Present when the package was built with its ``radar`` feature (the defaul
 
 >>> desc = raptr.radar.Description("weights/radar/iwr1843.json")
 >>> hor = raptr.radar.heatmaps("h.bin", desc, grid="mmvr", view="horizontal")  # [N, D, L]
+>>> for frame in raptr.radar.CaptureReader("h.bin", desc):  # complex64 [chirps, rx, samples]
+...     pass
 """
 
+from raptr._raptr import CaptureReader
 from raptr._raptr import RadarDescription as Description
 from raptr._raptr import radar_heatmaps as heatmaps
 
-__all__ = ["Description", "heatmaps"]
+__all__ = ["CaptureReader", "Description", "heatmaps"]

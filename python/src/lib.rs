@@ -36,6 +36,7 @@ fn _raptr(m: &Bound<'_, PyModule>) -> PyResult<()> {
     #[cfg(feature = "radar")]
     {
         m.add_class::<radar::Description>()?;
+        m.add_class::<radar::CaptureReader>()?;
         m.add_function(wrap_pyfunction!(radar::radar_heatmaps, m)?)?;
     }
     Ok(())

@@ -2,9 +2,10 @@
 //! `raptr.radar`.
 
 use std::path::PathBuf;
+use std::sync::Mutex;
 
 use numpy::ndarray::Array3;
-use numpy::{IntoPyArray, PyArray3};
+use numpy::{Complex32, IntoPyArray, PyArray3};
 use pyo3::prelude::*;
 
 use raptr::radar::{capture_heatmaps, CaptureFormat, Grid, HeatmapChain, RadarDescription, View};
@@ -55,6 +56,72 @@ impl Description {
     }
 }
 
+/// A capture's format from Python: `"bin"` or `"udp"` (with its packet size; None: 1466).
+fn capture_format(format: &str, packet_bytes: Option<usize>) -> PyResult<CaptureFormat> {
+    match format {
+        "bin" => Ok(CaptureFormat::Bin),
+        "udp" => Ok(CaptureFormat::Udp {
+            packet_bytes: packet_bytes.unwrap_or(raptr::radar::udp::UDP_PACKET_BYTES),
+        }),
+        other => Err(raise(
+            "OptionsError",
+            format!("format {other:?}: \"bin\" or \"udp\""),
+            None,
+        )),
+    }
+}
+
+/// The raw frames of a capture file, one at a time (memory: one frame): iterate for complex64
+/// arrays `[chirps, rx, adc_samples]`. A UDP frame that lost packets is an error naming it.
+#[pyclass(module = "raptr._raptr")]
+pub struct CaptureReader {
+    inner: Mutex<raptr::radar::CaptureReader>,
+    shape: (usize, usize, usize),
+}
+
+#[pymethods]
+impl CaptureReader {
+    /// Opens the capture at `path` of `description`'s radar (`format` `"bin"` or `"udp"`).
+    #[new]
+    #[pyo3(signature = (path, description, *, format="bin", packet_bytes=None))]
+    fn new(
+        path: PathBuf,
+        description: &Description,
+        format: &str,
+        packet_bytes: Option<usize>,
+    ) -> PyResult<Self> {
+        let radar = &description.inner;
+        let format = capture_format(format, packet_bytes)?;
+        let inner = raptr::radar::CaptureReader::open(&path, radar, format).or_raise()?;
+        Ok(Self {
+            inner: Mutex::new(inner),
+            shape: (radar.chirps_per_frame, radar.rx, radar.adc_samples),
+        })
+    }
+
+    fn __iter__(slf: PyRef<'_, Self>) -> PyRef<'_, Self> {
+        slf
+    }
+
+    fn __next__<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyArray3<Complex32>>>> {
+        let frame = py
+            .detach(|| {
+                self.inner
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .next_frame()
+            })
+            .or_raise()?;
+        frame
+            .map(|f| {
+                Array3::from_shape_vec(self.shape, f.samples)
+                    .map(|a| a.into_pyarray(py))
+                    .map_err(|e| raise("TensorError", format!("a frame: {e}"), None))
+            })
+            .transpose()
+    }
+}
+
 /// Every frame of the capture at `path` (`format` `"bin"`: the DCA1000's file; `"udp"`: its
 /// packets back to back, reassembled by their byte counts) through the chain onto the `grid`
 /// preset (`"mmvr"`, `"hiber"`) of `view` (`"horizontal"`, `"vertical"`): `[N, D, L]` float32.
@@ -82,19 +149,7 @@ pub fn radar_heatmaps<'py>(
             ))
         }
     };
-    let format = match format {
-        "bin" => CaptureFormat::Bin,
-        "udp" => CaptureFormat::Udp {
-            packet_bytes: packet_bytes.unwrap_or(raptr::radar::udp::UDP_PACKET_BYTES),
-        },
-        other => {
-            return Err(raise(
-                "OptionsError",
-                format!("format {other:?}: \"bin\" or \"udp\""),
-                None,
-            ))
-        }
-    };
+    let format = capture_format(format, packet_bytes)?;
     let radar = &description.inner;
     let (maps, grid) = py
         .detach(|| {

@@ -35,6 +35,23 @@ def test_heatmaps_equal_the_cli(captures, grid):
         np.testing.assert_array_equal(got, want[key][:, 0])
 
 
+def test_the_capture_reader_gives_each_raw_frame(captures, tmp_path):
+    _, hor, _ = captures
+    desc = raptr.radar.Description(IWR1843)
+    d = desc.to_dict()
+    frames = list(raptr.radar.CaptureReader(hor, desc))
+    assert len(frames) == 3
+    assert frames[0].shape == (d["chirps_per_frame"], d["rx"], d["adc_samples"])
+    assert frames[0].dtype == np.complex64 and np.abs(frames[0]).max() > 0
+    # A capture cut inside a frame: the reader says how many bytes the last one has.
+    cut = tmp_path / "cut.bin"
+    cut.write_bytes(hor.read_bytes()[: desc.frame_bytes + 100])
+    reader = raptr.radar.CaptureReader(cut, desc)
+    next(reader)
+    with pytest.raises(raptr.InputError, match="frame 1 is truncated: 100 of"):
+        next(reader)
+
+
 def test_bad_options_are_refused(captures):
     _, hor, _ = captures
     desc = raptr.radar.Description(IWR1843)

@@ -28,6 +28,7 @@ def test_every_public_name_is_exported():
     import raptr._raptr as native
 
     public = {n for n in native.__all__ if not n.startswith("_")}
-    radar = {"RadarDescription": raptr.radar.Description, "radar_heatmaps": raptr.radar.heatmaps}
+    radar = {"RadarDescription": raptr.radar.Description, "radar_heatmaps": raptr.radar.heatmaps,
+             "CaptureReader": raptr.radar.CaptureReader}
     assert public - set(radar) <= set(raptr.__all__)
     assert all(getattr(native, name) is obj for name, obj in radar.items())

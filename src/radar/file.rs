@@ -1,7 +1,9 @@
 //! A whole capture file through the chain: the frames of a DCA1000 `.bin` file or of a dump of
 //! its UDP packets, as heatmaps.
 
-use std::path::Path;
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
 
 use super::capture::{Dca1000Reader, RawFrame};
 use super::chain::HeatmapChain;
@@ -22,54 +24,72 @@ pub enum CaptureFormat {
     },
 }
 
+/// A capture file of either format read one whole frame at a time (memory: one frame). A UDP
+/// frame that lost packets is an error naming it and the gaps: its bytes are never filled in
+/// as data.
+pub enum CaptureReader {
+    /// A DCA1000 `.bin` file.
+    Bin(Dca1000Reader<BufReader<File>>),
+    /// A dump of UDP packets, with its path for errors.
+    Udp(UdpReader<BufReader<File>>, PathBuf),
+}
+
+impl CaptureReader {
+    /// Opens the capture at `path` of `radar`'s frames in `format`.
+    pub fn open(path: &Path, radar: &RadarDescription, format: CaptureFormat) -> Result<Self> {
+        Ok(match format {
+            CaptureFormat::Bin => Self::Bin(Dca1000Reader::open(path, radar)?),
+            CaptureFormat::Udp { packet_bytes } => Self::Udp(
+                UdpReader::open(path, radar, packet_bytes)?,
+                path.to_path_buf(),
+            ),
+        })
+    }
+
+    /// The next frame; `None` at the end.
+    pub fn next_frame(&mut self) -> Result<Option<RawFrame>> {
+        match self {
+            Self::Bin(reader) => reader.next_frame(),
+            Self::Udp(reader, path) => match reader.next_frame()? {
+                None => Ok(None),
+                Some(UdpFrame::Complete(frame)) => Ok(Some(frame)),
+                Some(UdpFrame::Incomplete {
+                    index, lost_bytes, ..
+                }) => {
+                    let gaps: Vec<String> = reader
+                        .gaps()
+                        .iter()
+                        .map(|g| {
+                            format!(
+                                "{} packets after sequence {}",
+                                g.missing_packets, g.after_sequence
+                            )
+                        })
+                        .collect();
+                    Err(Error::Input(format!(
+                        "{}: frame {index} lost {lost_bytes} bytes (lost: {})",
+                        path.display(),
+                        gaps.join(", ")
+                    )))
+                }
+            },
+        }
+    }
+}
+
 /// Every frame of the capture at `path` through `chain`, one heatmap (row-major, on the
-/// chain's grid) a frame. A frame that lost packets is an error naming it and the gaps: its
-/// bytes are never filled in as data.
+/// chain's grid) a frame ([`CaptureReader`]'s frames: a UDP frame that lost packets is an
+/// error).
 pub fn capture_heatmaps(
     path: &Path,
     radar: &RadarDescription,
     chain: &HeatmapChain,
     format: CaptureFormat,
 ) -> Result<Vec<Vec<f32>>> {
+    let mut reader = CaptureReader::open(path, radar, format)?;
     let mut maps = Vec::new();
-    let mut push = |frame: &RawFrame| -> Result<()> {
-        maps.push(chain.heatmap(frame)?);
-        Ok(())
-    };
-    match format {
-        CaptureFormat::Bin => {
-            let mut reader = Dca1000Reader::open(path, radar)?;
-            while let Some(frame) = reader.next_frame()? {
-                push(&frame)?;
-            }
-        }
-        CaptureFormat::Udp { packet_bytes } => {
-            let mut reader = UdpReader::open(path, radar, packet_bytes)?;
-            while let Some(frame) = reader.next_frame()? {
-                match frame {
-                    UdpFrame::Complete(frame) => push(&frame)?,
-                    UdpFrame::Incomplete {
-                        index, lost_bytes, ..
-                    } => {
-                        let gaps: Vec<String> = reader
-                            .gaps()
-                            .iter()
-                            .map(|g| {
-                                format!(
-                                    "{} packets after sequence {}",
-                                    g.missing_packets, g.after_sequence
-                                )
-                            })
-                            .collect();
-                        return Err(Error::Input(format!(
-                            "{}: frame {index} lost {lost_bytes} bytes (lost: {})",
-                            path.display(),
-                            gaps.join(", ")
-                        )));
-                    }
-                }
-            }
-        }
+    while let Some(frame) = reader.next_frame()? {
+        maps.push(chain.heatmap(&frame)?);
     }
     Ok(maps)
 }

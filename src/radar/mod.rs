@@ -21,7 +21,7 @@ pub mod udp;
 pub use capture::{Dca1000Reader, RawFrame};
 pub use chain::{HeatmapChain, PolarMap};
 pub use description::{LaneLayout, Processing, RadarDescription, Window};
-pub use file::{capture_heatmaps, CaptureFormat};
+pub use file::{capture_heatmaps, CaptureFormat, CaptureReader};
 pub use grid::{Grid, View};
 /// A complex sample (rustfft's `Complex<f32>`).
 pub use rustfft::num_complex::Complex32;
