@@ -21,6 +21,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -188,20 +189,21 @@ def _gather(finished: Iterable[tuple[int, Callable[[], str]]], tasks: list[_Task
 
 def _gather_predictions(parts: list[Path], sizes: list[int], out: Path) -> None:
     """The shards' saved predictions as one JSON-lines file in the dataset's sample order
-    (shard i holds samples i, i + n, ...), with the header once; written whole or not at all."""
-    lines = []
+    (shard i holds samples i, i + n, ...), with the header once; written whole or not at all,
+    a line at a time (memory: one line, whatever the dataset's size)."""
     for part, size in zip(parts, sizes):
-        text = part.read_text().splitlines()
-        if len(text) != 1 + size:
-            raise raptr.EvaluationError(
-                f"{part}: {len(text) - 1} saved samples, the shard has {size}"
-            )
-        lines.append(text)
-    n = len(parts)
-    total = sum(sizes)
-    body = [lines[p % n][1 + p // n] for p in range(total)]
+        with part.open() as f:
+            count = sum(1 for _ in f) - 1
+        if count != size:
+            raise raptr.EvaluationError(f"{part}: {count} saved samples, the shard has {size}")
     staged = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    staged.write_text("\n".join([lines[0][0], *body]) + "\n")
+    with ExitStack() as files:
+        readers = [files.enter_context(p.open()) for p in parts]
+        headers = [r.readline() for r in readers]
+        with staged.open("w") as w:
+            w.write(headers[0])
+            for position in range(sum(sizes)):
+                w.write(readers[position % len(readers)].readline())
     staged.replace(out)
 
 

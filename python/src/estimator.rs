@@ -9,13 +9,11 @@ use numpy::{IntoPyArray, PyArray2, PyArray4};
 use pyo3::prelude::*;
 
 use raptr::report::WeightsInfo;
-use raptr::{
-    bundled, Calibration, Config, InferOptions, KernelPath, LoadOptions, Model, MAX_THREADS,
-};
+use raptr::{bundled, Calibration, Config, InferOptions, KernelPath, LoadOptions, Model};
 
 use crate::arrays::Maps;
 use crate::errors::{forked, raise, OrRaise};
-use crate::pool::on_process_pool;
+use crate::pool::{default_threads, on_process_pool};
 
 /// A RAPTR model with its calibration: load once, infer many times, from any number of Python
 /// threads. Every call runs on the estimator's own pool of worker threads, with the GIL released.
@@ -45,9 +43,7 @@ fn load_options(kernels: Option<String>, threads: Option<usize>) -> PyResult<Loa
         None => KernelPath::from_env(),
     }
     .map_err(|e| raise("OptionsError", format!("kernels: {e}"), None))?;
-    let threads = threads.unwrap_or_else(|| {
-        std::thread::available_parallelism().map_or(1, |n| n.get().min(MAX_THREADS))
-    });
+    let threads = threads.unwrap_or_else(default_threads);
     let options = LoadOptions {
         kernels,
         threads: Some(threads),

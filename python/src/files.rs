@@ -1,7 +1,7 @@
 //! Heatmap input files: `raptr.read_heatmaps` and the batch-by-batch `raptr.HeatmapReader`.
 
 use std::path::PathBuf;
-use std::sync::Mutex;
+use std::sync::{Mutex, OnceLock};
 
 use numpy::{IntoPyArray, PyArray4};
 use pyo3::prelude::*;
@@ -11,13 +11,25 @@ use raptr::Config;
 
 use crate::errors::OrRaise;
 use crate::estimator::Estimator;
+use crate::pool::on_process_pool;
 
 /// The config input files are checked against: the estimator's, or the bundled model's.
 pub(crate) fn config_of(estimator: Option<&Estimator>) -> PyResult<Config> {
     match estimator {
         Some(e) => Ok(e.get()?.model().config().clone()),
-        None => Ok(raptr::bundled::weights().or_raise()?.config),
+        None => bundled_config(),
     }
+}
+
+/// The bundled model's config, read once a process. Reading the weight file converts its
+/// tensors in parallel: on the process's own pool, as every load here.
+fn bundled_config() -> PyResult<Config> {
+    static CONFIG: OnceLock<Config> = OnceLock::new();
+    if let Some(cfg) = CONFIG.get() {
+        return Ok(cfg.clone());
+    }
+    let cfg = on_process_pool(|| Ok(raptr::bundled::weights()?.config)).or_raise()?;
+    Ok(CONFIG.get_or_init(|| cfg).clone())
 }
 
 /// Two views as NumPy arrays.

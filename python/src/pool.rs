@@ -10,6 +10,12 @@ use raptr::MAX_THREADS;
 /// The pool of this process, with the id of the process that made it.
 static POOL: Mutex<Option<(u32, Arc<rayon::ThreadPool>)>> = Mutex::new(None);
 
+/// One worker a CPU (at most the library's [`MAX_THREADS`]): this pool's size, and an
+/// estimator's when the caller names none.
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get().min(MAX_THREADS))
+}
+
 /// Runs `work` on this process's pool (made on first use, and again in a forked child).
 pub fn on_process_pool<T: Send>(
     work: impl FnOnce() -> raptr::Result<T> + Send,
@@ -20,8 +26,7 @@ pub fn on_process_pool<T: Send>(
         match &*slot {
             Some((owner, pool)) if *owner == pid => Arc::clone(pool),
             _ => {
-                let threads =
-                    std::thread::available_parallelism().map_or(1, |n| n.get().min(MAX_THREADS));
+                let threads = default_threads();
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
