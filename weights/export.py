@@ -139,13 +139,14 @@ ONNX_STYLES = {
 
 
 def save_onnx(model: Raptr, path: Path, batch: int = 1, style: str = "dynamo",
-              external_data: bool | None = None, half: bool = False) -> None:
+              external_data: bool | None = None, half: bool = False, verify: bool = True) -> None:
     """The whole forward pass as ONNX in one of `ONNX_STYLES`, the config (`raptr_config`) and the
     torch version (`torch_version`) in `metadata_props`.
 
     `external_data=True` writes the weights to `<path>.data` beside the model, `False` inside it;
     `None` does what torch does by default (the dynamo exporter: external, TorchScript: inside).
-    raptr reads both. `half=True` exports `model.half()` (f16 weights and inputs).
+    raptr reads both. `half=True` exports `model.half()` (f16 weights and inputs). `verify` runs
+    the file through ONNX Runtime against the model (`verify_onnx`).
     """
     import onnx
 
@@ -181,13 +182,45 @@ def save_onnx(model: Raptr, path: Path, batch: int = 1, style: str = "dynamo",
     if data.exists():
         data.unlink()
     if external_data:
+        # Small tensors (shapes, indices) stay inline, as torch writes them: ONNX Runtime's shape
+        # inference reads them from the model itself. The model's `location` names the file.
         onnx.save(proto, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
-                  location=data.name, size_threshold=0)
+                  location=data.name, size_threshold=1024)
         os.chmod(data, 0o644)
     else:
         onnx.save(proto, str(path))
     os.chmod(path, 0o644)
+    if verify:
+        verify_onnx(model, path, batch)
     model.float()
+
+
+# Largest joint or score difference between ONNX Runtime running an export and PyTorch running
+# the model it came from: f32 arithmetic in another order; f16 exports round every activation.
+VERIFY_TOL = {torch.float32: 1e-4, torch.float16: 2e-2}
+
+
+def verify_onnx(model: Raptr, path: Path, batch: int) -> None:
+    """Runs the export through ONNX Runtime on one seeded input and compares its outputs with
+    the model's; fails naming the difference."""
+    try:
+        import onnxruntime
+    except ImportError:
+        raise SystemExit("verifying the ONNX export needs onnxruntime (pip install onnxruntime), "
+                         "or pass --no-verify")
+    cfg = model.cfg
+    dtype = next(model.parameters()).dtype
+    g = torch.Generator().manual_seed(7)
+    hor = torch.randn(batch, cfg.num_frames, *cfg.hor_shape, generator=g).to(dtype)
+    ver = torch.randn(batch, cfg.num_frames, *cfg.ver_shape, generator=g).to(dtype)
+    with torch.no_grad():
+        want = [t.float().numpy() for t in model(hor, ver)]
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = session.run(["joints", "scores"], {"hor": hor.numpy(), "ver": ver.numpy()})
+    gap = max(float(abs(o.astype("float32") - w).max()) for o, w in zip(got, want))
+    if not gap <= VERIFY_TOL[dtype]:
+        raise SystemExit(f"{path}: ONNX Runtime's outputs differ from PyTorch's by {gap:.2e} "
+                         f"(tolerance {VERIFY_TOL[dtype]:.0e}); the export is not faithful")
 
 
 def parse_args(argv=None):
@@ -218,6 +251,8 @@ def parse_args(argv=None):
                                        "dynamo*)")
     data.add_argument("--onnx-inline-data", dest="onnx_external", action="store_const",
                       const=False, help="weights inside model.onnx (TorchScript's default)")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip running model.onnx through ONNX Runtime against PyTorch")
     p.add_argument("--preprocess-days", metavar="mmvr|none|FILE",
                    help="per-recording-day preprocessing: `mmvr` (RETR's statistics of MMVR's days "
                         "1-9), `none`, or a JSON file {\"DAY\": {\"hor\": {...}, \"ver\": {...}}} "
@@ -251,7 +286,8 @@ def main(argv=None):
     save_safetensors(model, out / "model.safetensors", args.dtype, keep_f32 or None)
     if not args.no_onnx:
         save_onnx(model, out / "model.onnx", style=args.onnx_style,
-                  external_data=args.onnx_external, half=args.dtype == "f16")
+                  external_data=args.onnx_external, half=args.dtype == "f16",
+                  verify=not args.no_verify)
     print(f"wrote {out}")
 
 
