@@ -109,6 +109,45 @@ fn every_export_style_of_both_references_matches_the_safetensors_model() {
     }
 }
 
+/// The exports whose folds depend on the torch that made them (`python weights/make_fixtures.py
+/// --only onnx-torch`, under each torch): `STEM-torchVERSION.onnx.gz`, with PyTorch's inputs and
+/// outputs in `torchVERSION.outputs.npz`. `variant-*`: the third reference
+/// (`weights/raptr_ref_variant.py`) in every style at batch 2; `ref-dynamo-wide`: `raptr_ref`
+/// with MMVR's map size at batch 1 (torch's optimiser then folds positions level by level).
+const TORCH_EXPORTS: [&str; 5] = [
+    "variant-dynamo",
+    "variant-dynamo-unoptimized",
+    "variant-torchscript",
+    "variant-torchscript-folded",
+    "ref-dynamo-wide",
+];
+const TORCHES: [&str; 2] = ["2.15", "2.16"];
+
+#[test]
+fn exports_by_each_torch_give_the_outputs_pytorch_gave() {
+    for torch in TORCHES {
+        let saved =
+            common::npz_arrays(&fixture_dir("onnx").join(format!("torch{torch}.outputs.npz")));
+        for stem in TORCH_EXPORTS {
+            let name = format!("{stem}-torch{torch}");
+            let wf = Model::read_weights(export(&name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let model = Model::from_weights(wf).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let input = |key: &str| common::tensor(&saved[&format!("{stem}.{key}")]);
+            let out = model.forward(&input("hor"), &input("ver")).unwrap();
+            for (what, got) in [("joints", &out.joints), ("scores", &out.scores)] {
+                let want = &saved[&format!("{stem}.{what}")];
+                assert_eq!(got.dims(), want.shape(), "{name}: {what}' shape");
+                let want: Vec<f64> = want.iter().copied().collect();
+                let (err, _) = max_abs_error(&values(got), &want);
+                assert!(
+                    err <= TOL,
+                    "{name}: {what} off PyTorch's by {err:.2e} (tolerance {TOL:.0e})"
+                );
+            }
+        }
+    }
+}
+
 #[test]
 fn folded_forms_are_read_back_not_made_up() {
     // TorchScript's constant folding puts BatchNorm into the convolutions: the convolution's
@@ -143,11 +182,177 @@ fn folded_forms_are_read_back_not_made_up() {
 
 /// Writes a copy of the folded TorchScript fixture after `edit`.
 fn edited(name: &str, edit: impl FnOnce(&mut candle_onnx::onnx::ModelProto)) -> PathBuf {
-    let mut model = candle_onnx::read_file(export("ref-torchscript-folded")).unwrap();
+    edited_export("ref-torchscript-folded", name, edit)
+}
+
+/// Writes a copy of export `source` after `edit`, beside its external data.
+fn edited_export(
+    source: &str,
+    name: &str,
+    edit: impl FnOnce(&mut candle_onnx::onnx::ModelProto),
+) -> PathBuf {
+    let mut model = candle_onnx::read_file(export(source)).unwrap();
     edit(&mut model);
     let path = scratch().join(name);
     std::fs::write(&path, model.encode_to_vec()).unwrap();
     path
+}
+
+/// The f32 values of initializer `t` of the export `source` (inline or in its external data).
+fn float_values(source: &str, t: &candle_onnx::onnx::TensorProto) -> Vec<f32> {
+    let entry = |key: &str| {
+        t.external_data
+            .iter()
+            .find(|e| e.key == key)
+            .map(|e| e.value.clone())
+    };
+    let bytes = match entry("location") {
+        Some(location) => {
+            let data = std::fs::read(scratch().join(location)).unwrap();
+            let offset: usize = entry("offset").map_or(0, |o| o.parse().unwrap());
+            let length: usize = entry("length").unwrap().parse().unwrap();
+            data[offset..offset + length].to_vec()
+        }
+        None if !t.raw_data.is_empty() => t.raw_data.clone(),
+        None => return t.float_data.clone(),
+    };
+    assert_eq!(t.data_type, 1, "{source}: {} is not f32", t.name);
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect()
+}
+
+/// Initializer `t` now holds `values` inline.
+fn set_values(t: &mut candle_onnx::onnx::TensorProto, values: &[f32]) {
+    t.raw_data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    t.float_data.clear();
+    t.external_data.clear();
+    t.data_location = 0;
+}
+
+/// Export `source` copied into folder `out` of the scratch folder, byte for byte but for the
+/// values of initializer `name` in its external data, after `change`. (Re-encoding the model
+/// would drop the node metadata that holds the dynamo exporter's scopes.)
+fn change_external(source: &str, out: &str, name: &str, change: impl Fn(&mut [f32])) -> PathBuf {
+    let path = export(source);
+    let model = candle_onnx::read_file(&path).unwrap();
+    let t = model
+        .graph
+        .as_ref()
+        .unwrap()
+        .initializer
+        .iter()
+        .find(|t| t.name == name)
+        .unwrap();
+    let entry = |key: &str| &t.external_data.iter().find(|e| e.key == key).unwrap().value;
+    let offset: usize = entry("offset").parse().unwrap();
+    let mut values = float_values(source, t);
+    change(&mut values);
+    let mut data = std::fs::read(scratch().join(entry("location"))).unwrap();
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    data[offset..offset + bytes.len()].copy_from_slice(&bytes);
+    let dir = scratch().join(out);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join(entry("location")), data).unwrap();
+    let copy = dir.join(path.file_name().unwrap());
+    std::fs::copy(&path, &copy).unwrap();
+    copy
+}
+
+#[test]
+fn folded_constants_are_verified_against_the_contract() {
+    // A view's folded positions that are not sine positions plus one vector per level are an
+    // error (running the contract's would compute something else), naming what was tried.
+    let source = "variant-dynamo-torch2.16";
+    for positions in ["expand_6", "expand_20"] {
+        // One value off, in both of its batch copies.
+        let broken = change_external(source, positions, positions, |v| {
+            let copy = v.len() / 2;
+            v[40] += 0.3;
+            v[copy + 40] += 0.3;
+        });
+        let e = err(&broken);
+        let tried = format!(
+            "initializer {positions} [2, 28, 32] is where a view's positions go, but is not the \
+             contract's sine positions plus one vector per level: not the positions of the \
+             horizontal view's levels (its remainder varies by 2.9e-1)"
+        );
+        assert!(e.contains(&tried), "{e}");
+    }
+
+    // Two constants that give one row of level_embed different values: an error naming both.
+    let source = "ref-dynamo-wide-torch2.16";
+    let wf = Model::read_weights(export(source)).unwrap();
+    let rows = wf.sources["level_embed"].clone();
+    assert!(
+        rows.contains("row 0 of level_embed, added to that level's sine positions"),
+        "{rows}"
+    );
+    assert!(rows.contains("level 1 of the horizontal view"), "{rows}");
+    let shifted = change_external(source, "row-off", "add_28", |v| {
+        v.iter_mut().for_each(|x| *x += 0.5)
+    });
+    let e = err(&shifted);
+    assert!(
+        e.contains("level_embed: initializers add_11 and add_28 give row 1 different values"),
+        "{e}"
+    );
+}
+
+#[test]
+fn initial_references_are_read_after_the_sigmoid_too() {
+    // ref-dynamo holds the initial references' logits (`log`); the same export with the
+    // references after the sigmoid, and the inverse sigmoid written out, gives them back.
+    let source = "ref-dynamo";
+    let want = Model::read_weights(export(source)).unwrap();
+    let logits = values(
+        &want.tensors["pose_decoder.initial_reference_logits"]
+            .to_tensor()
+            .unwrap(),
+    );
+    let path = edited_export(source, "sigmoid-refs.onnx", |m| {
+        use candle_onnx::onnx::NodeProto;
+        let t = initializer(m, |t| t.name == "log");
+        let sigmoid: Vec<f32> = logits
+            .iter()
+            .map(|&l| (1.0 / (1.0 + (-l).exp())) as f32)
+            .collect();
+        set_values(t, &sigmoid);
+        t.name = "refs".into();
+        let mut one = t.clone();
+        one.name = "one".into();
+        one.dims.clear();
+        set_values(&mut one, &[1.0]);
+        let graph = m.graph.as_mut().unwrap();
+        graph.initializer.push(one);
+        let node = |op: &str, inputs: &[&str], output: &str| NodeProto {
+            op_type: op.into(),
+            name: format!("inverse_sigmoid_{output}"),
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec![output.into()],
+            ..Default::default()
+        };
+        let inverse = [
+            node("Sub", &["one", "refs"], "one_minus"),
+            node("Div", &["refs", "one_minus"], "ratio"),
+            node("Log", &["ratio"], "log"),
+        ];
+        graph.node.splice(0..0, inverse);
+    });
+    let got = Model::read_weights(&path).unwrap_or_else(|e| panic!("{e}"));
+    let source = &got.sources["pose_decoder.initial_reference_logits"];
+    assert!(
+        source.contains("refs") && source.contains("sigmoid(ref_pose_head"),
+        "{source}"
+    );
+    let read = values(
+        &got.tensors["pose_decoder.initial_reference_logits"]
+            .to_tensor()
+            .unwrap(),
+    );
+    let (gap, _) = max_abs_error(&read, &logits);
+    assert!(gap <= 1e-4, "logits read back off by {gap:.2e}");
 }
 
 /// The first initializer of `m` that `pick` selects.

@@ -1,6 +1,7 @@
 """Regenerate every golden fixture under `weights/fixtures/` from nothing.
 
-    python weights/make_fixtures.py [--only hiber-layout]
+    python weights/make_fixtures.py [--only hiber-layout]     # under torch 2.15
+    python weights/make_fixtures.py --only onnx-torch          # once under torch 2.15, once 2.16
 
 For each fixture preset (`tiny`: small non-square maps with K=5; `mmvr-small`: 64 x 32 maps shaped
 like MMVR's, K=17, two layers everywhere, log preprocessing and NaN in the input) it writes:
@@ -20,6 +21,11 @@ and in `weights/fixtures/onnx/`, for the ONNX import (`tests/onnx.rs`), the `mic
 written `raptr_ref_alt.RaptrAlt`, same weights), gzipped (`NAME.onnx.gz`, external data in
 `NAME.onnx.data.gz`): see `ONNX_FIXTURES`. TorchScript's `training=PRESERVE` export of the eval-mode
 model is checked to be byte-identical to its `EVAL` export, so the latter stands for both.
+`--only onnx-torch` adds the exports whose folds depend on the torch that made them (see
+`TORCH_EXPORTS`: a third reference, `raptr_ref_variant.RaptrVariant`, in every style, and both
+references at MMVR's map size), each verified through ONNX Runtime, with PyTorch's outputs beside
+them; run it under each torch of `TORCHES` (a virtual environment per torch: `pip install
+torch==2.16.0 torchvision onnx onnxscript onnxruntime safetensors numpy`).
 
 The script checks what the fixtures must exercise (all four view-mask patterns, sampling points
 outside the maps, no mask logit or score within a hair of its threshold) and fails otherwise.
@@ -28,7 +34,6 @@ Rerunning it reproduces the committed values (within 1e-6; the arithmetic is det
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -40,6 +45,7 @@ sys.path.insert(0, str(HERE))
 from export import random_init, save_onnx, save_safetensors  # noqa: E402
 from raptr_ref import Raptr, preprocess, preset  # noqa: E402
 from raptr_ref_alt import RaptrAlt  # noqa: E402
+from raptr_ref_variant import RaptrVariant  # noqa: E402
 from calibration import Calibration  # noqa: E402
 
 # preset -> seed. f16/bf16 files are made by the tests.
@@ -57,6 +63,21 @@ ONNX_FIXTURES = {
     "alt-torchscript-folded": ("alt", "torchscript-folded", {}),
 }
 ONNX_SEED = 2
+
+# Exports that depend on the torch that makes them, written by each torch in `TORCHES`
+# (`--only onnx-torch`, run once under each): stem -> (reference, style, batch, preset). The
+# `micro-wide` preset is `micro` with MMVR's 256 x 128 maps (the same weights), where torch's
+# optimiser folds the positions level by level instead of whole. File names end in the torch's
+# version: `variant-dynamo-torch2.16.onnx.gz`; `torch2.16.outputs.npz` holds each export's inputs
+# and PyTorch's outputs (`STEM.hor`, `STEM.ver`, `STEM.joints`, `STEM.scores`).
+TORCHES = ("2.15", "2.16")
+TORCH_EXPORTS = {
+    "variant-dynamo": ("variant", "dynamo", 2, "micro"),
+    "variant-dynamo-unoptimized": ("variant", "dynamo-unoptimized", 2, "micro"),
+    "variant-torchscript": ("variant", "torchscript", 2, "micro"),
+    "variant-torchscript-folded": ("variant", "torchscript-folded", 2, "micro"),
+    "ref-dynamo-wide": ("ref", "dynamo", 1, "micro-wide"),
+}
 HIBER_LAYOUT_SEED = 4
 BATCH = 2
 MARGIN = 1e-4
@@ -126,6 +147,9 @@ def main() -> None:
     if sys.argv[1:] == ["--only", "hiber-layout"]:
         make_hiber_layout_model(HERE / "fixtures" / "hiber-layout")
         return
+    if sys.argv[1:] == ["--only", "onnx-torch"]:
+        make_torch_exports(HERE / "fixtures" / "onnx")
+        return
     calib = Calibration.load(HERE / "fixtures" / "calib.json")
     for name, seed in FIXTURES.items():
         cfg = preset(name)
@@ -177,15 +201,11 @@ def make_onnx_fixtures(out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.gz"):
-        old.unlink()
-    cfg = preset("micro")
-    ref = Raptr(cfg).eval()
-    random_init(ref, ONNX_SEED)
-    ref.float()
-    alt = RaptrAlt(cfg).eval()
-    alt.load_state_dict(ref.state_dict(), strict=True)
+        if "-torch" not in old.name:  # those of `make_torch_exports`
+            old.unlink()
+    ref, alt = micro_model("ref", False), micro_model("alt", False)
     save_safetensors(ref, out / "model.safetensors", "f32")
-    hor, ver = make_inputs(cfg, ONNX_SEED)
+    hor, ver = make_inputs(ref.cfg, ONNX_SEED)
     with torch.no_grad():
         (j_ref, s_ref), (j_alt, s_alt) = ref(hor, ver), alt(hor, ver)
     gap = max((j_ref - j_alt).abs().max().item(), (s_ref - s_alt).abs().max().item())
@@ -206,6 +226,61 @@ def make_onnx_fixtures(out: Path) -> None:
         if eval_.read_bytes() != preserve.read_bytes():
             raise SystemExit("the PRESERVE export differs from the EVAL one: commit it as well")
     print(f"onnx: micro preset, {len(ONNX_FIXTURES)} exports; references agree to {gap:.1e}")
+
+
+def torch_version() -> str:
+    """The running torch's `major.minor`, which must be one of `TORCHES`."""
+    version = ".".join(torch.__version__.split("+")[0].split(".")[:2])
+    if version not in TORCHES:
+        raise SystemExit(f"torch {torch.__version__}: the fixtures are made by torch {TORCHES}")
+    return version
+
+
+def micro_model(kind: str, wide: bool) -> Raptr:
+    """The micro preset's seeded model (`ONNX_SEED`) as reference `kind`; `wide`: MMVR's maps."""
+    from dataclasses import replace
+
+    cfg = preset("micro")
+    if wide:
+        cfg = replace(cfg, hor_shape=[256, 128], ver_shape=[256, 128])
+    ref = Raptr(cfg).eval()
+    random_init(ref, ONNX_SEED)
+    ref.float()
+    if kind == "ref":
+        return ref
+    model = {"alt": RaptrAlt, "variant": RaptrVariant}[kind](cfg).eval()
+    model.load_state_dict(ref.state_dict(), strict=True)
+    return model
+
+
+def make_torch_exports(out: Path) -> None:
+    """`TORCH_EXPORTS` by the running torch, each verified through ONNX Runtime, with the
+    outputs PyTorch gives on their inputs; the variant checked against `raptr_ref` first."""
+    version = torch_version()
+    arrays = {}
+    for stem, (kind, style, batch, name) in TORCH_EXPORTS.items():
+        model = micro_model(kind, name == "micro-wide")
+        hor, ver = (x[:batch] for x in make_inputs(model.cfg, ONNX_SEED))
+        if name == "micro-wide":
+            # Blocks of 8 x 8 cells in eighths: stored beside the exports, they compress.
+            hor, ver = ((x[..., ::8, ::8] * 8).round().repeat_interleave(8, -2)
+                        .repeat_interleave(8, -1) / 8 for x in (hor, ver))
+        with torch.no_grad():
+            joints, scores = model(hor, ver)
+            if kind != "ref":
+                want, _ = micro_model("ref", name == "micro-wide")(hor, ver)
+                gap = (joints - want).abs().max().item()
+                if gap > 1e-5:
+                    raise SystemExit(f"{stem}: {kind} differs from raptr_ref by {gap:.2e}")
+        path = out / f"{stem}-torch{version}.onnx"
+        save_onnx(model, path, batch=batch, style=style)
+        gzip_file(path)
+        if Path(f"{path}.data").exists():
+            gzip_file(Path(f"{path}.data"))
+        arrays.update({f"{stem}.hor": hor.numpy(), f"{stem}.ver": ver.numpy(),
+                       f"{stem}.joints": joints.numpy(), f"{stem}.scores": scores.numpy()})
+    np.savez_compressed(out / f"torch{version}.outputs.npz", **arrays)
+    print(f"onnx: {len(TORCH_EXPORTS)} exports by torch {torch.__version__}")
 
 
 if __name__ == "__main__":

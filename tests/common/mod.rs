@@ -46,8 +46,13 @@ pub fn onnx_export(name: &str, dir: &std::path::Path) -> PathBuf {
 
 /// Every array of a fixture's `golden.npz`, as f64.
 pub fn golden(name: &str) -> BTreeMap<String, ArrayD<f64>> {
-    let path = fixture_dir(name).join("golden.npz");
-    let mut npz = npyz::npz::NpzArchive::open(&path).expect("golden.npz");
+    npz_arrays(&fixture_dir(name).join("golden.npz"))
+}
+
+/// Every array of an `.npz` fixture (f64, f32 or bool), as f64.
+pub fn npz_arrays(path: &std::path::Path) -> BTreeMap<String, ArrayD<f64>> {
+    let mut npz =
+        npyz::npz::NpzArchive::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let names: Vec<String> = npz.array_names().map(str::to_string).collect();
     let mut out = BTreeMap::new();
     for key in names {

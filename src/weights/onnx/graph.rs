@@ -326,6 +326,77 @@ impl<'g> Graph<'g> {
         )
     }
 
+    /// Whether `value` is computed from a node whose operator is one of `ops`, at most `steps`
+    /// nodes back through any of their inputs.
+    pub(super) fn computed_from(&self, value: &str, ops: &[&str], steps: usize) -> bool {
+        let mut frontier = vec![value];
+        let mut seen = HashSet::new();
+        for _ in 0..steps {
+            let mut next = Vec::new();
+            for v in frontier {
+                let Some(p) = self.producer(v).filter(|&p| seen.insert(p)) else {
+                    continue;
+                };
+                let n = &self.nodes[p];
+                if ops.contains(&n.op_type.as_str()) {
+                    return true;
+                }
+                next.extend(n.input.iter().map(String::as_str));
+            }
+            if next.len() > MAX_VISITS {
+                return false;
+            }
+            frontier = next;
+        }
+        false
+    }
+
+    /// The input slot at which the output of `node` enters a `Concat`, through layout
+    /// operators; `None` when it enters none, or several at different slots.
+    pub(super) fn concat_slot(&self, node: usize) -> Option<usize> {
+        let mut frontier = vec![node];
+        let mut seen = HashSet::from([node]);
+        let mut slots = HashSet::new();
+        for _ in 0..MAX_DEPTH {
+            let mut next = Vec::new();
+            for &n in &frontier {
+                for out in &self.nodes[n].output {
+                    for &(r, slot) in self.readers(out) {
+                        match self.nodes[r].op_type.as_str() {
+                            "Concat" => {
+                                slots.insert(slot);
+                            }
+                            op if slot == 0 && LAYOUT.contains(&op) && seen.insert(r) => {
+                                next.push(r)
+                            }
+                            _ => {}
+                        }
+                    }
+                }
+            }
+            frontier = next;
+        }
+        match slots.into_iter().collect::<Vec<_>>().as_slice() {
+            [one] => Some(*one),
+            _ => None,
+        }
+    }
+
+    /// The initializer or graph input that `value` is, through layout operators.
+    pub(super) fn layout_source<'v>(&'v self, value: &'v str) -> &'v str {
+        let mut value = value;
+        for _ in 0..MAX_DEPTH {
+            let Some(n) = self.producer(value).map(|p| &self.nodes[p]) else {
+                break;
+            };
+            match n.input.first() {
+                Some(i) if LAYOUT.contains(&n.op_type.as_str()) => value = i,
+                _ => break,
+            }
+        }
+        value
+    }
+
     /// Whether `value` is the output of an `op` node, at most `steps` nodes back through first
     /// inputs of nodes that `through` accepts.
     fn comes_from(
@@ -368,6 +439,18 @@ const PASS_THROUGH: [&str; 13] = [
     "Identity",
     "Expand",
     "Split",
+];
+
+/// Operators that only move or copy their first input's values.
+const LAYOUT: [&str; 8] = [
+    "Reshape",
+    "Transpose",
+    "Flatten",
+    "Unsqueeze",
+    "Squeeze",
+    "Expand",
+    "Identity",
+    "Cast",
 ];
 
 /// Of those, the ones whose every input is data (the others take shapes or axes after slot 0).

@@ -113,7 +113,10 @@ pub(crate) fn read_onnx(
     let unmapped = initializers
         .iter()
         .filter(|(name, _)| !resolved.used.contains(*name))
-        .map(|(name, t)| format!("{name} {:?}", t.dims()))
+        .map(|(name, t)| match resolved.notes.get(name) {
+            Some(why) => format!("{name} {:?} ({})", t.dims(), why.join("; ")),
+            None => format!("{name} {:?}", t.dims()),
+        })
         .collect();
     Ok(WeightFile {
         path: path.to_path_buf(),

@@ -30,6 +30,8 @@ pub(super) struct Resolved {
     pub sources: BTreeMap<String, String>,
     /// The initializers that gave a tensor.
     pub used: BTreeSet<String>,
+    /// Why initializers that gave none were not read as the folded forms they could have been.
+    pub notes: BTreeMap<String, Vec<String>>,
 }
 
 /// What the product of a `MatMul` or `Gemm` node (or the scale `Mul` of a GroupNorm) belongs to,
@@ -141,6 +143,11 @@ pub(super) fn resolve(
         query_halves: BTreeMap::new(),
         pending_blocks: Vec::new(),
         contract,
+        level_rows: Vec::new(),
+        level_spread: 0.0,
+        sine_levels: HashMap::new(),
+        initial_refs: Vec::new(),
+        notes: BTreeMap::new(),
         err: Vec::new(),
     };
     for (name, uses) in &uses {
@@ -154,23 +161,43 @@ pub(super) fn resolve(
             resolver.bias_use(name, u);
         }
     }
+    // Pass 3a: folded positions, read first: a row of `level_embed` added to sine positions
+    // is known by them.
+    let mut rest = Vec::new();
     for (name, uses) in &uses {
-        if resolver.claims.used.contains(*name)
-            || resolver.in_proj_member(name)
-            || resolver.query_half(name, uses)
+        if resolver.claims.used.contains(*name) || resolver.in_proj_member(name) {
+            continue;
+        }
+        let sixteen = sixteen_bit.contains(*name);
+        if !uses
+            .iter()
+            .any(|u| resolver.positions_use(name, u, cfg, sixteen))
         {
+            rest.push((*name, uses));
+        }
+    }
+    // Pass 3b: the other folded forms, then embeddings.
+    for (name, uses) in rest {
+        if resolver.query_half(name, uses) {
             continue;
         }
         for u in uses {
-            if !resolver.folded_use(name, u, cfg, sixteen_bit.contains(*name)) {
+            let sixteen = sixteen_bit.contains(name);
+            if !(resolver.level_row_use(name, u, cfg, sixteen) || resolver.folded_use(name, u, cfg))
+            {
                 resolver.embedding_use(name, u);
             }
         }
     }
     resolver.assemble_in_projections();
     resolver.assemble_query_embeddings();
+    resolver.assemble_level_embed(cfg);
+    resolver.assemble_initial_references();
     let Resolver {
-        claims, mut err, ..
+        claims,
+        mut err,
+        notes,
+        ..
     } = resolver;
     err.extend(claims.problems);
     if !err.is_empty() {
@@ -180,6 +207,7 @@ pub(super) fn resolve(
         tensors: HashMap::new(),
         sources: BTreeMap::new(),
         used: claims.used,
+        notes,
     };
     for (name, (t, inits, how)) in claims.tensors {
         let init = inits.join(", ");
@@ -205,6 +233,16 @@ struct Resolver<'a, 'g> {
     contract: &'a dyn Contract,
     /// Query embeddings found as halves by module: (position, content).
     query_halves: BTreeMap<String, [Option<(Tensor, String)>; 2]>,
+    /// Rows of `level_embed` found in folded forms, by level, and the largest spread allowed
+    /// between two readings of one (16-bit exports round them).
+    level_rows: Vec<Option<folded::LevelRow>>,
+    level_spread: f32,
+    /// Constants read as one level's sine positions alone: their level.
+    sine_levels: HashMap<String, usize>,
+    /// The pose decoder's initial references found folded.
+    initial_refs: Vec<folded::InitialReferences>,
+    /// Why initializers were not read as a folded form they could have been.
+    notes: BTreeMap<String, Vec<String>>,
     err: Vec<String>,
 }
 
@@ -541,6 +579,12 @@ impl Resolver<'_, '_> {
             .module_downstream(u.node)
             .unwrap_or_else(|| self.graph.scope(u.node).to_string());
         let dims = without_leading_ones(u.value.dims());
+        // The embedding as it is, or expanded to the batch (copies along a first axis).
+        let fits = |shape: &[usize]| {
+            (dims == shape || dims.len() == shape.len() + 1 && dims.ends_with(shape))
+                .then(|| folded::fit(&u.value, shape.iter().product()))
+                .flatten()
+        };
         // The embedding's owner (`pose_decoder` of `pose_decoder.query_embed.weight`, the root
         // for `level_embed`) holds the use.
         let under = |name: &str| {
@@ -556,7 +600,7 @@ impl Resolver<'_, '_> {
             .filter(|(name, shape)| {
                 under(name)
                     && (name.ends_with("embed") || name.ends_with("embed.weight"))
-                    && **shape == dims
+                    && fits(shape).is_some()
                     && !self.claims.has(name)
             })
             .map(|(name, _)| name)
@@ -566,7 +610,8 @@ impl Resolver<'_, '_> {
             [] => {}
             [one] => {
                 let name = (*one).clone();
-                if let Ok(v) = u.value.reshape(dims.as_slice()) {
+                let shape = self.wanted[&name].clone();
+                if let Some(Ok(v)) = fits(&shape).map(|v| v.reshape(shape.as_slice())) {
                     let how = self.how(u, "the module's one embedding of this shape");
                     self.claim(name, v, init, how);
                 }
