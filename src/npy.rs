@@ -169,6 +169,7 @@ impl FloatStream {
 /// arrays give the same bytes.
 pub struct NpzWriter<W: Write + Seek> {
     npz: npyz::npz::NpzWriter<W>,
+    compression: zip::CompressionMethod,
 }
 
 impl<W: Write + Seek> std::fmt::Debug for NpzWriter<W> {
@@ -185,10 +186,20 @@ impl NpzWriter<BufWriter<File>> {
 }
 
 impl<W: Write + Seek> NpzWriter<W> {
-    /// An archive written to `writer`.
+    /// An archive written to `writer`, each array deflated (as `numpy.savez_compressed`).
     pub fn new(writer: W) -> Self {
         Self {
             npz: npyz::npz::NpzWriter::new(writer),
+            compression: zip::CompressionMethod::Deflated,
+        }
+    }
+
+    /// An archive written to `writer`, each array stored as it is (as `numpy.savez`): for
+    /// arrays that barely compress, such as raw radar power.
+    pub fn stored(writer: W) -> Self {
+        Self {
+            compression: zip::CompressionMethod::Stored,
+            ..Self::new(writer)
         }
     }
 
@@ -199,18 +210,25 @@ impl<W: Write + Seek> NpzWriter<W> {
         shape: &[usize],
         values: impl IntoIterator<Item = f32>,
     ) -> std::io::Result<()> {
+        // An entry of 4 GiB or more needs ZIP64 (numpy reads it).
+        let bytes = shape.iter().product::<usize>().saturating_mul(4);
         let options = zip::write::FileOptions::default()
-            .compression_method(zip::CompressionMethod::Deflated)
+            .compression_method(self.compression)
+            .large_file(bytes >= u32::MAX as usize - 4096)
             .last_modified_time(zip::DateTime::default());
         let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
-        let mut writer = self
-            .npz
-            .array::<f32>(name, options)?
+        let zip = self.npz.zip_writer();
+        zip.start_file(npyz::npz::file_name_from_array_name(name), options)?;
+        // Values reach the archive in blocks, not one 4-byte write (and checksum) each.
+        let mut block = BufWriter::with_capacity(1 << 16, zip);
+        let mut writer = npyz::WriteOptions::<f32>::new()
             .default_dtype()
             .shape(&shape)
+            .writer(&mut block)
             .begin_nd()?;
         writer.extend(values)?;
-        writer.finish()
+        writer.finish()?;
+        block.flush()
     }
 
     /// Writes the archive's directory and flushes; returns the writer.

@@ -715,7 +715,37 @@ fn simulated_captures_become_the_main_commands_input() {
     let o = ok(&[
         "heatmaps", "--hor", &h, "--ver", &v, "--radar", radar, "-o", &maps,
     ]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("mean log power"));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("mean log power"), "{stderr}");
+    assert!(
+        stderr.contains("3 frame pairs in ") && stderr.contains("ms a pair"),
+        "{stderr}"
+    );
+    // Stored as it is by default: the file holds every value's 4 bytes; `--compress` deflates
+    // to the same arrays.
+    let raw = 2 * 3 * 4 * 256 * 128 * 4;
+    let stored = std::fs::metadata(&maps).unwrap().len();
+    assert!(stored >= raw && stored < raw + 4096, "{stored} bytes");
+    let deflated = path("deflated.npz");
+    ok(&[
+        "heatmaps",
+        "--hor",
+        &h,
+        "--ver",
+        &v,
+        "--radar",
+        radar,
+        "-o",
+        &deflated,
+        "--compress",
+    ]);
+    assert!(std::fs::metadata(&deflated).unwrap().len() < stored);
+    for key in ["hor", "ver"] {
+        assert_eq!(
+            expected::<f32>(Path::new(&deflated), key),
+            expected::<f32>(Path::new(&maps), key)
+        );
+    }
     let (shape, hor) = expected::<f32>(Path::new(&maps), "hor");
     assert_eq!(
         shape,

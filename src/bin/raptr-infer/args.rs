@@ -313,6 +313,9 @@ pub struct HeatmapsArgs {
     /// Output `.npz` (`hor` [B, T, D, W] and `ver` [B, T, D, H], raw power, one sample a frame).
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
+    /// Deflate the arrays (raw power barely compresses: about 15% smaller, many times slower).
+    #[arg(long)]
+    pub compress: bool,
 }
 
 #[cfg(feature = "radar")]

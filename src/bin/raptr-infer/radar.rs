@@ -53,6 +53,7 @@ pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
             ]
         }
     };
+    let started = std::time::Instant::now();
     let mut views = Vec::new();
     for ((path, radar), grid) in [(&args.hor, &hor_radar), (&args.ver, &ver_radar)]
         .into_iter()
@@ -77,8 +78,14 @@ pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
             ver.len()
         )));
     }
+    let chained = started.elapsed();
     write_regular(&args.output, |file| {
-        let mut npz = raptr::npy::NpzWriter::new(std::io::BufWriter::new(file));
+        let file = std::io::BufWriter::new(file);
+        let mut npz = if args.compress {
+            raptr::npy::NpzWriter::new(file)
+        } else {
+            raptr::npy::NpzWriter::stored(file)
+        };
         for (name, maps, grid) in [("hor", hor, &grids[0]), ("ver", ver, &grids[1])] {
             let shape = [maps.len(), t, grid.rows, grid.columns];
             let stacked = (0..maps.len())
@@ -90,6 +97,17 @@ pub fn heatmaps(args: HeatmapsArgs) -> Result<(), Failure> {
         Ok(())
     })
     .map_err(Failure::bad_input)?;
+    let total = started.elapsed();
+    let per_pair = |d: std::time::Duration| d.as_secs_f64() * 1e3 / hor.len() as f64;
+    eprintln!(
+        "raptr-infer: {} frame pairs in {:.0} ms: {:.1} ms a pair ({:.1} ms reading and the chain, \
+         {:.1} ms writing)",
+        hor.len(),
+        total.as_secs_f64() * 1e3,
+        per_pair(total),
+        per_pair(chained),
+        per_pair(total - chained)
+    );
     for (name, maps) in [("horizontal", hor), ("vertical", ver)] {
         let (sum, n) = maps
             .iter()
