@@ -63,6 +63,11 @@ impl PoseStream {
         })
     }
 
+    /// The estimator the stream runs on.
+    pub fn estimator(&self) -> &Estimator {
+        &self.estimator
+    }
+
     /// The config of the stream's model (its frame shapes).
     pub fn config(&self) -> &crate::Config {
         self.estimator.model().config()

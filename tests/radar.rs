@@ -838,3 +838,117 @@ fn simulated_captures_become_the_main_commands_input() {
         "{err}"
     );
 }
+
+/// Raw frames through `RadarPoseStream` give the poses of the offline path (each frame's chain,
+/// the windows stacked as `heatmaps` stacks them, `Estimator::infer`) bit for bit; a lost frame
+/// restarts the window, and its windows are those of a new recording.
+#[test]
+fn a_radar_stream_gives_the_offline_paths_poses_and_restarts_at_a_gap() {
+    use raptr::radar::{decode_adc, RadarPoseStream};
+    use raptr::window::stacked_positions;
+    use raptr::{Estimator, InferOptions, LoadOptions};
+    use std::sync::Arc;
+
+    let radar = iwr1843();
+    let estimator = Arc::new(Estimator::bundled(&LoadOptions::default()).unwrap());
+    let t = estimator.model().config().num_frames;
+    let views = [View::Horizontal, View::Vertical];
+    let grids = views.map(|v| Grid::preset("mmvr", v).unwrap());
+    let reflectors = [
+        moving([0.2, 0.1, 3.0], 300.0),
+        moving([-0.1, 0.6, 3.1], 200.0),
+    ];
+    // Frames 0-3, then 5-6: frame 4 was lost.
+    let ids = [0u64, 1, 2, 3, 5, 6];
+    let frames: Vec<[RawFrame; 2]> = ids
+        .iter()
+        .map(|&id| {
+            views.map(|view| {
+                let mut rng = Rng::new(id * 2 + view as u64);
+                let frame =
+                    simulate_frame(&radar, view, &reflectors, id as f64 / 20.0, 2.0, &mut rng);
+                // As a DCA1000 sends it: int16 values.
+                decode_frame(&encode_frame(&frame, &radar), &radar).unwrap()
+            })
+        })
+        .collect();
+    let options = InferOptions {
+        threshold: 0.0,
+        ..InferOptions::default()
+    };
+    let mut stream = RadarPoseStream::new(
+        Arc::clone(&estimator),
+        [radar.clone(), radar.clone()],
+        grids.clone(),
+        options.clone(),
+    )
+    .unwrap();
+    let online: Vec<_> = ids
+        .iter()
+        .zip(&frames)
+        .map(|(&id, [h, v])| stream.push(id, h, v).unwrap())
+        .collect();
+    let restarted: Vec<bool> = online.iter().map(|w| w.restarted).collect();
+    assert_eq!(restarted, [true, false, false, false, true, false]);
+
+    // Offline: each recording's maps, stacked a sample a frame.
+    let chains = [0, 1].map(|v| HeatmapChain::new(&radar, &grids[v]).unwrap());
+    let maps: Vec<[Vec<f32>; 2]> = frames
+        .iter()
+        .map(|pair| [0, 1].map(|v| chains[v].heatmap(&pair[v]).unwrap()))
+        .collect();
+    let mut offline = Vec::new();
+    for recording in [0..4, 4..6] {
+        let n = recording.len();
+        let stack = |v: usize| {
+            let grid = &grids[v];
+            let values: Vec<f32> = (0..n)
+                .flat_map(|b| stacked_positions(b, t))
+                .flat_map(|f| maps[recording.start + f][v].iter().copied())
+                .collect();
+            ndarray::Array4::from_shape_vec((n, t, grid.rows, grid.columns), values).unwrap()
+        };
+        let (hor, ver) = (stack(0), stack(1));
+        offline.extend(estimator.infer(&hor, &ver, &options).unwrap());
+    }
+    for ((window, want), id) in online.iter().zip(&offline).zip(ids) {
+        assert_eq!(window.poses.frame_id, id);
+        let got = window.poses.outcome.as_ref().unwrap();
+        let want = want.as_ref().unwrap();
+        assert!(!want.is_empty(), "threshold 0 reports every query");
+        assert_eq!(got.len(), want.len(), "frame {id}");
+        for (g, w) in got.iter().zip(want) {
+            assert_eq!(
+                (g.score, &g.joints),
+                (w.score, &w.joints),
+                "frame {id}: not bit-identical"
+            );
+        }
+    }
+
+    // ADC values as the DCA1000 sends them give the same window; a frame of the wrong length
+    // is an error naming the frame and radar, and leaves the stream as it was.
+    let adc = |frame: &RawFrame| -> Vec<i16> {
+        encode_frame(frame, &radar)
+            .chunks_exact(2)
+            .map(|b| i16::from_le_bytes([b[0], b[1]]))
+            .collect()
+    };
+    let (hor, ver) = (adc(&frames[5][0]), adc(&frames[5][1]));
+    assert_eq!(decode_adc(&hor, &radar).unwrap(), frames[5][0]);
+    let e = stream.push_adc(7, &hor[1..], &ver).unwrap_err().to_string();
+    assert!(
+        e.contains("frame 7, horizontal radar") && e.contains("int16 values"),
+        "{e}"
+    );
+    stream.reset();
+    let again = stream
+        .push_adc(0, &adc(&frames[0][0]), &adc(&frames[0][1]))
+        .unwrap();
+    assert!(again.restarted);
+    let scores_and_joints = |w: &raptr::radar::RadarWindow| -> Vec<_> {
+        let poses = w.poses.outcome.as_ref().unwrap();
+        poses.iter().map(|p| (p.score, p.joints.clone())).collect()
+    };
+    assert_eq!(scores_and_joints(&again), scores_and_joints(&online[0]));
+}

@@ -377,8 +377,9 @@ impl Model {
 
     /// Runs `work` on the model's own pool, when it has one; else on the calling thread (on
     /// one of the global pool's, the forward pass's memory would come from glibc's arenas of
-    /// those threads: peak RSS 163 -> 180-240 MiB for hiber, no faster).
-    fn in_pool<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
+    /// those threads: peak RSS 163 -> 180-240 MiB for hiber, no faster). Work beside the model
+    /// (the radar chain) runs here too, so that both share its threads.
+    pub fn in_pool<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
         match &self.pool {
             Some(pool) => pool.install(work),
             None => work(),

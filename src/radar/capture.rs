@@ -25,7 +25,28 @@ pub fn decode_frame(bytes: &[u8], radar: &RadarDescription) -> Result<RawFrame> 
             radar.frame_bytes()
         )));
     }
-    let value = |i: usize| i16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]) as f32;
+    Ok(decode_with(
+        |i| i16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]),
+        radar,
+    ))
+}
+
+/// Decodes one frame of int16 ADC values in the capture's order (exactly
+/// [`RadarDescription::frame_bytes`] / 2 of them), as a DCA1000 sends them.
+pub fn decode_adc(values: &[i16], radar: &RadarDescription) -> Result<RawFrame> {
+    if values.len() * 2 != radar.frame_bytes() {
+        return Err(Error::Input(format!(
+            "a frame holds {} int16 values, expected {}",
+            values.len(),
+            radar.frame_bytes() / 2
+        )));
+    }
+    Ok(decode_with(|i| values[i], radar))
+}
+
+/// The frame whose `i`-th int16 value in the capture's order is `value(i)`.
+fn decode_with(value: impl Fn(usize) -> i16, radar: &RadarDescription) -> RawFrame {
+    let value = |i: usize| f32::from(value(i));
     let (n, rx) = (radar.adc_samples, radar.rx);
     let mut samples = vec![Complex32::new(0.0, 0.0); radar.samples_per_frame()];
     match radar.lanes {
@@ -49,7 +70,7 @@ pub fn decode_frame(bytes: &[u8], radar: &RadarDescription) -> Result<RawFrame> 
             }
         }
     }
-    Ok(RawFrame { samples })
+    RawFrame { samples }
 }
 
 /// Encodes a frame as a DCA1000 capture stores it (the inverse of [`decode_frame`]); values

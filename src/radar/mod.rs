@@ -8,7 +8,8 @@
 //!   window, duplicates dropped, loss reported), and dumps of them read frame by frame;
 //! - [`chain`]: clutter removal, range, Doppler and angle FFTs, resampling onto the grid;
 //! - [`file`]: a whole capture file (either format) through the chain;
-//! - [`simulate`]: the beat signal of moving point reflectors, for tests and demos.
+//! - [`simulate`]: the beat signal of moving point reflectors, for tests and demos;
+//! - [`stream`]: raw frames of both radars to the poses of each window.
 
 pub mod capture;
 pub mod chain;
@@ -16,9 +17,10 @@ pub mod description;
 pub mod file;
 pub mod grid;
 pub mod simulate;
+pub mod stream;
 pub mod udp;
 
-pub use capture::{Dca1000Reader, RawFrame};
+pub use capture::{decode_adc, decode_frame, Dca1000Reader, RawFrame};
 pub use chain::{HeatmapChain, PolarMap};
 pub use description::{LaneLayout, Processing, RadarDescription, Window};
 pub use file::{capture_heatmaps, CaptureFormat, CaptureReader};
@@ -26,4 +28,5 @@ pub use grid::{Grid, View};
 /// A complex sample (rustfft's `Complex<f32>`).
 pub use rustfft::num_complex::Complex32;
 pub use simulate::{simulate_frame, Reflector};
+pub use stream::{RadarPoseStream, RadarWindow};
 pub use udp::{PacketCounts, PacketGap, Reassembler, UdpFrame, UdpReader};

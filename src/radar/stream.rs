@@ -1,0 +1,130 @@
+//! A pose stream fed raw radar frames: each radar's frame through its chain onto the model's
+//! grids, on the model's worker pool, then the window of a [`PoseStream`].
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use ndarray::ArrayView2;
+
+use super::capture::{decode_adc, RawFrame};
+use super::chain::HeatmapChain;
+use super::description::RadarDescription;
+use super::grid::Grid;
+use crate::error::{Error, Result};
+use crate::estimator::{Estimator, InferOptions};
+use crate::stream::{PoseStream, WindowPoses};
+
+/// The poses of the window ending at a frame pair, and where the time went.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RadarWindow {
+    /// The window's poses, as [`PoseStream::push`] gives them.
+    pub poses: WindowPoses,
+    /// Whether the window started afresh at this frame: the first frame, or frame ids skipped
+    /// (frames lost on either radar), so the window holds no frame from before the gap.
+    pub restarted: bool,
+    /// Both radars' chains.
+    pub chain: Duration,
+    /// The model on the window.
+    pub model: Duration,
+}
+
+/// Raw frames of two radars (horizontal and vertical) to poses: each frame pair's chains, then
+/// the window of T frames that ends there. The chains run on the model's worker pool.
+pub struct RadarPoseStream {
+    radars: [RadarDescription; 2],
+    chains: [HeatmapChain; 2],
+    stream: PoseStream,
+    last_id: Option<u64>,
+}
+
+impl RadarPoseStream {
+    /// A stream on `estimator` for the radars `[horizontal, vertical]` resampled onto `grids`
+    /// (whose shapes must be the model's map shapes), with `options`.
+    pub fn new(
+        estimator: Arc<Estimator>,
+        radars: [RadarDescription; 2],
+        grids: [Grid; 2],
+        options: InferOptions,
+    ) -> Result<Self> {
+        let cfg = estimator.model().config();
+        for ((grid, shape), view) in grids
+            .iter()
+            .zip([cfg.hor_shape, cfg.ver_shape])
+            .zip(["horizontal", "vertical"])
+        {
+            if [grid.rows, grid.columns] != shape {
+                return Err(Error::Config(format!(
+                    "the {view} grid is {} x {} cells; the model reads {} x {} maps",
+                    grid.rows, grid.columns, shape[0], shape[1]
+                )));
+            }
+        }
+        let [hor_grid, ver_grid] = grids;
+        let chains = [
+            HeatmapChain::new(&radars[0], &hor_grid)?,
+            HeatmapChain::new(&radars[1], &ver_grid)?,
+        ];
+        Ok(Self {
+            stream: PoseStream::new(estimator, options)?,
+            radars,
+            chains,
+            last_id: None,
+        })
+    }
+
+    /// Adds frame pair `frame_id` and returns the poses of the window ending at it. Frame ids
+    /// increase; skipped ids start a new window ([`RadarWindow::restarted`]). An error leaves
+    /// the stream as it was.
+    pub fn push(&mut self, frame_id: u64, hor: &RawFrame, ver: &RawFrame) -> Result<RadarWindow> {
+        let started = Instant::now();
+        let model = self.stream.estimator().model();
+        let [hor_chain, ver_chain] = &self.chains;
+        let (hor_map, ver_map) = model
+            .in_pool(|| -> Result<_> { Ok((hor_chain.heatmap(hor)?, ver_chain.heatmap(ver)?)) })?;
+        let chained = Instant::now();
+        let (hor_view, ver_view) = (
+            grid_view(&hor_map, hor_chain.grid())?,
+            grid_view(&ver_map, ver_chain.grid())?,
+        );
+        let restarted = self
+            .last_id
+            .is_none_or(|last| frame_id != last.wrapping_add(1));
+        let poses = self.stream.push(frame_id, hor_view, ver_view)?;
+        self.last_id = Some(frame_id);
+        Ok(RadarWindow {
+            poses,
+            restarted,
+            chain: chained - started,
+            model: chained.elapsed(),
+        })
+    }
+
+    /// [`RadarPoseStream::push`] of frames given as the int16 ADC values a DCA1000 sends, in
+    /// the capture's order (each [`RadarDescription::frame_bytes`] / 2 values).
+    pub fn push_adc(&mut self, frame_id: u64, hor: &[i16], ver: &[i16]) -> Result<RadarWindow> {
+        let named = |view: &str, e: Error| match e {
+            Error::Input(m) => Error::Input(format!("frame {frame_id}, {view} radar: {m}")),
+            other => other,
+        };
+        let hor = decode_adc(hor, &self.radars[0]).map_err(|e| named("horizontal", e))?;
+        let ver = decode_adc(ver, &self.radars[1]).map_err(|e| named("vertical", e))?;
+        self.push(frame_id, &hor, &ver)
+    }
+
+    /// Forgets the window: the next frame starts a new recording.
+    pub fn reset(&mut self) {
+        self.stream.reset();
+        self.last_id = None;
+    }
+
+    /// The radars `[horizontal, vertical]`.
+    pub fn radars(&self) -> &[RadarDescription; 2] {
+        &self.radars
+    }
+}
+
+/// A chain's heatmap as the `[rows, columns]` view of its grid.
+fn grid_view<'a>(map: &'a [f32], grid: &Grid) -> Result<ArrayView2<'a, f32>> {
+    ArrayView2::from_shape((grid.rows, grid.columns), map)
+        .map_err(|e| Error::Input(format!("heatmap: {e}")))
+}
