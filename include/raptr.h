@@ -87,6 +87,11 @@ typedef enum RaptrStatus {
 typedef struct RaptrModel RaptrModel;
 
 /*
+ A stream of raw frame pairs from one pair of radars, each frame through its radar's chain.
+ */
+typedef struct RaptrRadarStream RaptrRadarStream;
+
+/*
  The poses of the window that ends at one pushed frame.
  */
 typedef struct RaptrResult RaptrResult;
@@ -275,6 +280,68 @@ const char *raptr_result_json(const struct RaptrResult *result);
  `result` is NULL or a live handle of `raptr_stream_push`, not used afterwards.
  */
 void raptr_result_free(struct RaptrResult *result);
+
+/*
+ A new radar stream on `model` into `*out` (NULL on failure): `hor_radar_json` describes the
+ horizontal radar (the radar description JSON of README's radar front end, as text),
+ `ver_radar_json` the vertical one (NULL: the same); `grid` is `"mmvr"` or `"hiber"`, or NULL
+ for the model calibration's axes at the model's map shapes; poses whose score is at least
+ `threshold` are reported. Thread-safe for the model.
+
+ # Safety
+ `model` is NULL or a live handle; the strings are NULL or NUL-terminated; `out` points to
+ writable storage.
+ */
+enum RaptrStatus raptr_radar_stream_new(const struct RaptrModel *model,
+                                        const char *hor_radar_json,
+                                        const char *ver_radar_json,
+                                        const char *grid,
+                                        float threshold,
+                                        struct RaptrRadarStream **out);
+
+/*
+ Pushes frame pair `frame_id`: each radar's frame as the int16 ADC values its DCA1000 sends,
+ in the capture's order (`hor_len` and `ver_len` values: each radar's frame bytes / 2), and
+ puts the poses of the window ending there into `*out` (NULL on failure). Frame ids must
+ increase; skipped ids (a frame lost on either radar) start a new window. Statuses as
+ `raptr_stream_push`. One thread at a time per stream.
+
+ # Safety
+ `stream` is NULL or a live handle; `hor_adc` and `ver_adc` point to `hor_len` and `ver_len`
+ readable int16 values; `out` points to writable storage.
+ */
+enum RaptrStatus raptr_radar_stream_push(struct RaptrRadarStream *stream,
+                                         uint64_t frame_id,
+                                         const int16_t *hor_adc,
+                                         size_t hor_len,
+                                         const int16_t *ver_adc,
+                                         size_t ver_len,
+                                         struct RaptrResult **out);
+
+/*
+ Int16 values of one frame of the stream's horizontal (`view` 0) or vertical (1) radar, or 0
+ for NULL or another view.
+
+ # Safety
+ `stream` is NULL or a live handle.
+ */
+size_t raptr_radar_stream_frame_len(const struct RaptrRadarStream *stream, uint32_t view);
+
+/*
+ Forgets the stream's window: the next frame starts a new recording.
+
+ # Safety
+ `stream` is NULL or a live handle, used by this thread only.
+ */
+enum RaptrStatus raptr_radar_stream_reset(struct RaptrRadarStream *stream);
+
+/*
+ Frees a radar stream (NULL is allowed).
+
+ # Safety
+ `stream` is NULL or a live handle of `raptr_radar_stream_new`, not used afterwards.
+ */
+void raptr_radar_stream_free(struct RaptrRadarStream *stream);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -22,7 +22,11 @@ use std::sync::Arc;
 use ndarray::ArrayView2;
 use raptr::{
     Calibration, Estimator, InferOptions, LoadOptions, Model, Pose, PoseStream, SampleErrorKind,
+    WindowPoses,
 };
+
+#[cfg(feature = "radar")]
+mod radar;
 
 /// The version of this ABI: raised whenever a signature or a struct changes.
 pub const RAPTR_ABI_VERSION: u32 = 3;
@@ -103,6 +107,27 @@ pub struct RaptrResult {
 }
 
 impl RaptrResult {
+    /// The result of a pushed window, or the status and message of why it has no poses.
+    fn of_window(window: WindowPoses) -> Result<Self, Failure> {
+        let frame_id = window.frame_id;
+        // The stream's own line type: f32 values print as they read back.
+        let json = window.line().to_json();
+        let poses = window.outcome.map_err(|e| {
+            let status = match e.kind {
+                SampleErrorKind::NonFiniteInput => RaptrStatus::RaptrNonFiniteInput,
+                SampleErrorKind::NonFiniteOutput => RaptrStatus::RaptrNonFiniteOutput,
+                SampleErrorKind::BadFrame => RaptrStatus::RaptrBadFrame,
+                _ => RaptrStatus::RaptrSampleFailed,
+            };
+            Failure(status, format!("frame {frame_id}: {e}"))
+        })?;
+        Ok(Self {
+            frame_id,
+            poses,
+            json: CString::new(json).expect("JSON has no NUL"),
+        })
+    }
+
     /// Pose `index`, or an error naming how many the result has.
     fn pose(&self, index: usize) -> Result<&Pose, Failure> {
         self.poses.get(index).ok_or_else(|| {
@@ -188,17 +213,25 @@ fn null(what: &str) -> Failure {
 /// # Safety
 /// `s` is NULL or a NUL-terminated string valid for the call.
 unsafe fn path_arg<'a>(s: *const c_char, what: &str) -> Result<&'a Path, Failure> {
+    // SAFETY: as this function's contract.
+    unsafe { str_arg(s, what) }.map(Path::new)
+}
+
+/// A C string argument as UTF-8 text.
+///
+/// # Safety
+/// `s` is NULL or a NUL-terminated string valid for the call.
+unsafe fn str_arg<'a>(s: *const c_char, what: &str) -> Result<&'a str, Failure> {
     if s.is_null() {
         return Err(null(what));
     }
     // SAFETY: non-NULL and NUL-terminated, by the caller's contract.
-    let text = unsafe { CStr::from_ptr(s) }.to_str().map_err(|_| {
+    unsafe { CStr::from_ptr(s) }.to_str().map_err(|_| {
         Failure(
             RaptrStatus::RaptrInvalidArgument,
             format!("{what} is not UTF-8"),
         )
-    })?;
-    Ok(Path::new(text))
+    })
 }
 
 /// The version of the ABI this library implements ([`RAPTR_ABI_VERSION`] of its header).
@@ -377,22 +410,7 @@ pub unsafe extern "C" fn raptr_stream_push(
         // SAFETY: as above.
         let ver = unsafe { view_arg(ver, ver_len, ver_shape, "ver") }?;
         let window = stream.stream.push(frame_id, hor, ver)?;
-        // The stream's own line type: f32 values print as they read back.
-        let json = window.line().to_json();
-        let poses = window.outcome.map_err(|e| {
-            let status = match e.kind {
-                SampleErrorKind::NonFiniteInput => RaptrStatus::RaptrNonFiniteInput,
-                SampleErrorKind::NonFiniteOutput => RaptrStatus::RaptrNonFiniteOutput,
-                SampleErrorKind::BadFrame => RaptrStatus::RaptrBadFrame,
-                _ => RaptrStatus::RaptrSampleFailed,
-            };
-            Failure(status, format!("frame {frame_id}: {e}"))
-        })?;
-        let result = RaptrResult {
-            frame_id,
-            poses,
-            json: CString::new(json).expect("JSON has no NUL"),
-        };
+        let result = RaptrResult::of_window(window)?;
         // SAFETY: `out` was checked writable above.
         unsafe { *out = Box::into_raw(Box::new(result)) };
         Ok(())
