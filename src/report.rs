@@ -286,9 +286,10 @@ pub fn read_report<H: DeserializeOwned, P: DeserializeOwned>(
     })
 }
 
-/// One line of `raptr-infer stream` (and the C ABI's result JSON): the poses of the window
-/// ending at a frame, its error, or that the frame was added without inference.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+/// One line of `raptr-infer stream` and `live` (and the C ABI's result JSON): the poses of the
+/// window ending at a frame, its error, that the frame was added without inference, or that
+/// frames were lost.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct StreamLine {
     /// The frame the window ends at.
     pub frame_id: u64,
@@ -307,6 +308,29 @@ pub struct StreamLine {
     /// Why the window has no poses.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<SampleError>,
+    /// The window started afresh at this frame: the frames before it were lost.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub restarted: bool,
+    /// Frames `frame_id..frame_id + lost_frames` were lost on a radar (packets missing): no
+    /// window ends at them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lost_frames: Option<u64>,
+    /// Where a live frame pair's time went.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stages_ms: Option<StageTimes>,
+}
+
+/// Where a live frame pair's time went, milliseconds (`raptr-infer live`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageTimes {
+    /// From the first bytes of the pair's frames to the last packet of the later one: their
+    /// arrival, reassembly and pairing.
+    pub reassembly: f64,
+    /// Both radars' chains.
+    pub chain: f64,
+    /// The model on the window (0 for a frame added without inference).
+    pub model: f64,
 }
 
 impl StreamLine {

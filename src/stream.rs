@@ -29,11 +29,9 @@ impl WindowPoses {
     pub fn line(&self) -> StreamLine {
         StreamLine {
             frame_id: self.frame_id,
-            timestamp_ns: None,
-            latency_ms: None,
-            skipped: false,
             poses: self.outcome.as_ref().ok().cloned(),
             error: self.outcome.as_ref().err().cloned(),
+            ..StreamLine::default()
         }
     }
 }

@@ -105,7 +105,7 @@ pub fn encode_frame(frame: &RawFrame, radar: &RadarDescription) -> Vec<u8> {
 }
 
 /// Reads `buf.len()` bytes or up to the end; returns how many were read.
-pub(super) fn read_up_to(input: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+pub fn read_up_to(input: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
     let mut filled = 0;
     while filled < buf.len() {
         match input.read(&mut buf[filled..]) {

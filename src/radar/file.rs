@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use super::capture::{Dca1000Reader, RawFrame};
 use super::chain::HeatmapChain;
 use super::description::RadarDescription;
-use super::udp::{UdpFrame, UdpReader};
+use super::udp::{PacketDump, UdpFrame, UdpReader};
 use crate::error::{Error, Result};
 
 /// How a capture file stores its frames.
@@ -29,18 +29,18 @@ pub enum CaptureFormat {
 /// as data.
 pub enum CaptureReader {
     /// A DCA1000 `.bin` file.
-    Bin(Dca1000Reader<BufReader<File>>),
+    Bin(Box<Dca1000Reader<BufReader<File>>>),
     /// A dump of UDP packets, with its path for errors.
-    Udp(UdpReader<BufReader<File>>, PathBuf),
+    Udp(Box<UdpReader<PacketDump<BufReader<File>>>>, PathBuf),
 }
 
 impl CaptureReader {
     /// Opens the capture at `path` of `radar`'s frames in `format`.
     pub fn open(path: &Path, radar: &RadarDescription, format: CaptureFormat) -> Result<Self> {
         Ok(match format {
-            CaptureFormat::Bin => Self::Bin(Dca1000Reader::open(path, radar)?),
+            CaptureFormat::Bin => Self::Bin(Box::new(Dca1000Reader::open(path, radar)?)),
             CaptureFormat::Udp { packet_bytes } => Self::Udp(
-                UdpReader::open(path, radar, packet_bytes)?,
+                Box::new(UdpReader::open(path, radar, packet_bytes)?),
                 path.to_path_buf(),
             ),
         })

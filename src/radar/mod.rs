@@ -9,13 +9,15 @@
 //! - [`chain`]: clutter removal, range, Doppler and angle FFTs, resampling onto the grid;
 //! - [`file`]: a whole capture file (either format) through the chain;
 //! - [`simulate`]: the beat signal of moving point reflectors, for tests and demos;
-//! - [`stream`]: raw frames of both radars to the poses of each window.
+//! - [`stream`]: raw frames of both radars to the poses of each window;
+//! - [`live`]: both radars' UDP packets received on sockets, their frames paired by index.
 
 pub mod capture;
 pub mod chain;
 pub mod description;
 pub mod file;
 pub mod grid;
+pub mod live;
 pub mod simulate;
 pub mod stream;
 pub mod udp;
@@ -25,8 +27,12 @@ pub use chain::{HeatmapChain, PolarMap};
 pub use description::{LaneLayout, Processing, RadarDescription, Window};
 pub use file::{capture_heatmaps, CaptureFormat, CaptureReader};
 pub use grid::{Grid, View};
+pub use live::{FramePair, FramePairer, LiveEvent, LiveRadars, RadarCounts, ReceivedFrame};
 /// A complex sample (rustfft's `Complex<f32>`).
 pub use rustfft::num_complex::Complex32;
 pub use simulate::{simulate_frame, Reflector};
 pub use stream::{RadarPoseStream, RadarWindow};
-pub use udp::{PacketCounts, PacketGap, Reassembler, UdpFrame, UdpReader};
+pub use udp::{
+    PacketCounts, PacketDump, PacketGap, PacketSource, Packetizer, Reassembler, SocketPackets,
+    UdpFrame, UdpReader,
+};

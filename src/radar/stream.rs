@@ -76,27 +76,58 @@ impl RadarPoseStream {
     /// increase; skipped ids start a new window ([`RadarWindow::restarted`]). An error leaves
     /// the stream as it was.
     pub fn push(&mut self, frame_id: u64, hor: &RawFrame, ver: &RawFrame) -> Result<RadarWindow> {
+        let ([hor_map, ver_map], chain) = self.heatmaps(hor, ver)?;
         let started = Instant::now();
-        let model = self.stream.estimator().model();
-        let [hor_chain, ver_chain] = &self.chains;
-        let (hor_map, ver_map) = model
-            .in_pool(|| -> Result<_> { Ok((hor_chain.heatmap(hor)?, ver_chain.heatmap(ver)?)) })?;
-        let chained = Instant::now();
-        let (hor_view, ver_view) = (
-            grid_view(&hor_map, hor_chain.grid())?,
-            grid_view(&ver_map, ver_chain.grid())?,
-        );
-        let restarted = self
-            .last_id
-            .is_none_or(|last| frame_id != last.wrapping_add(1));
-        let poses = self.stream.push(frame_id, hor_view, ver_view)?;
+        let restarted = self.restarts_at(frame_id);
+        let poses = self.stream.push(
+            frame_id,
+            grid_view(&hor_map, self.chains[0].grid())?,
+            grid_view(&ver_map, self.chains[1].grid())?,
+        )?;
         self.last_id = Some(frame_id);
         Ok(RadarWindow {
             poses,
             restarted,
-            chain: chained - started,
-            model: chained.elapsed(),
+            chain,
+            model: started.elapsed(),
         })
+    }
+
+    /// Adds frame pair `frame_id` to the window without inferring it (for a caller that skips
+    /// stale windows when inference falls behind): its chains run, as the window needs its
+    /// heatmaps. Returns whether the window restarted, and the chains' time.
+    pub fn add(
+        &mut self,
+        frame_id: u64,
+        hor: &RawFrame,
+        ver: &RawFrame,
+    ) -> Result<(bool, Duration)> {
+        let ([hor_map, ver_map], chain) = self.heatmaps(hor, ver)?;
+        let restarted = self.restarts_at(frame_id);
+        self.stream.add(
+            frame_id,
+            grid_view(&hor_map, self.chains[0].grid())?,
+            grid_view(&ver_map, self.chains[1].grid())?,
+        )?;
+        self.last_id = Some(frame_id);
+        Ok((restarted, chain))
+    }
+
+    /// Both frames' heatmaps, on the model's worker pool, and the time they took.
+    fn heatmaps(&self, hor: &RawFrame, ver: &RawFrame) -> Result<([Vec<f32>; 2], Duration)> {
+        let started = Instant::now();
+        let [hor_chain, ver_chain] = &self.chains;
+        let maps =
+            self.stream.estimator().model().in_pool(|| -> Result<_> {
+                Ok([hor_chain.heatmap(hor)?, ver_chain.heatmap(ver)?])
+            })?;
+        Ok((maps, started.elapsed()))
+    }
+
+    /// Whether frame `frame_id` starts a new window.
+    fn restarts_at(&self, frame_id: u64) -> bool {
+        self.last_id
+            .is_none_or(|last| frame_id != last.wrapping_add(1))
     }
 
     /// [`RadarPoseStream::push`] of frames given as the int16 ADC values a DCA1000 sends, in

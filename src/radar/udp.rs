@@ -5,7 +5,11 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Read;
+use std::net::UdpSocket;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
 
 use super::capture::{decode_frame, read_up_to, RawFrame};
 use super::description::RadarDescription;
@@ -65,6 +69,9 @@ pub struct PacketCounts {
     pub duplicates: u64,
     /// Packets that arrived after their bytes had been declared lost, dropped.
     pub late: u64,
+    /// Packets that conflicted with the stream (see [`Reassembler::push`]), dropped by a
+    /// reader that rejects bad packets instead of failing ([`UdpReader::rejecting`]).
+    pub rejected: u64,
 }
 
 /// Puts packets back into the capture's byte stream by their byte counts. Memory is bounded:
@@ -302,11 +309,12 @@ impl Reassembler {
     }
 }
 
-/// One frame of a UDP capture.
+/// One frame of a UDP capture: decoded (`RawFrame`), or its bytes (`Vec<u8>`, from
+/// [`UdpReader::next_frame_bytes`]).
 #[derive(Clone, Debug, PartialEq)]
-pub enum UdpFrame {
+pub enum UdpFrame<F = RawFrame> {
     /// Every byte arrived.
-    Complete(RawFrame),
+    Complete(F),
     /// Packets carrying some of its bytes were lost.
     Incomplete {
         /// Frame index in the capture.
@@ -319,20 +327,115 @@ pub enum UdpFrame {
     },
 }
 
-/// A dump of raw DCA1000 UDP packets (each its header and data, back to back, every packet
-/// `packet_bytes` long but the capture's last), reassembled into frames by a [`Reassembler`].
-/// Lost packets are recorded as [`PacketGap`]s and spoil only the frames they touch.
-pub struct UdpReader<R> {
-    input: R,
+/// Cuts a capture's bytes into DCA1000 packets as the DCA1000 sends them: sequence numbers
+/// from 1, byte counts from 0, every packet full but the last (for replays and tests).
+#[derive(Clone, Debug)]
+pub struct Packetizer {
+    data: usize,
+    sequence: u32,
+    sent: u64,
+}
+
+impl Packetizer {
+    /// Packets of `packet_bytes` (header and data) at most.
+    pub fn new(packet_bytes: usize) -> Result<Self> {
+        Reassembler::new(packet_bytes)?;
+        Ok(Self {
+            data: packet_bytes - UDP_HEADER_BYTES,
+            sequence: 0,
+            sent: 0,
+        })
+    }
+
+    /// The packets carrying `bytes`, the next part of the capture.
+    pub fn packets(&mut self, bytes: &[u8]) -> Vec<Vec<u8>> {
+        bytes
+            .chunks(self.data)
+            .map(|chunk| {
+                self.sequence = self.sequence.wrapping_add(1);
+                let mut packet = Vec::with_capacity(UDP_HEADER_BYTES + chunk.len());
+                packet.extend_from_slice(&self.sequence.to_le_bytes());
+                packet.extend_from_slice(&self.sent.to_le_bytes()[..6]);
+                packet.extend_from_slice(chunk);
+                self.sent += chunk.len() as u64;
+                packet
+            })
+            .collect()
+    }
+}
+
+/// Where a [`UdpReader`] takes its packets from.
+pub trait PacketSource {
+    /// Reads the next packet into `buf`, which holds one byte more than the largest packet (so
+    /// that a longer one shows); its length, or `None` at the end.
+    fn next_packet(&mut self, buf: &mut [u8]) -> std::io::Result<Option<usize>>;
+}
+
+/// A dump of packets back to back, every one the largest packet's length but the last.
+#[derive(Debug)]
+pub struct PacketDump<R>(pub R);
+
+impl<R: Read> PacketSource for PacketDump<R> {
+    fn next_packet(&mut self, buf: &mut [u8]) -> std::io::Result<Option<usize>> {
+        let packet = buf.len().saturating_sub(1);
+        let got = read_up_to(&mut self.0, &mut buf[..packet])?;
+        Ok((got > 0).then_some(got))
+    }
+}
+
+/// A bound UDP socket, one datagram a packet. Its reads must time out
+/// ([`UdpSocket::set_read_timeout`]): at each timeout the source ends if `stop` is set.
+#[derive(Debug)]
+pub struct SocketPackets {
+    /// The socket the radar's DCA1000 sends to.
+    pub socket: UdpSocket,
+    /// Set to end the source.
+    pub stop: Arc<AtomicBool>,
+}
+
+impl PacketSource for SocketPackets {
+    fn next_packet(&mut self, buf: &mut [u8]) -> std::io::Result<Option<usize>> {
+        loop {
+            match self.socket.recv(buf) {
+                Ok(n) => return Ok(Some(n)),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock
+                            | std::io::ErrorKind::TimedOut
+                            | std::io::ErrorKind::Interrupted
+                    ) =>
+                {
+                    if self.stop.load(Ordering::Relaxed) {
+                        return Ok(None);
+                    }
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+}
+
+/// Raw DCA1000 UDP packets (each its header and data) from a [`PacketSource`] (a dump file, or
+/// a socket), reassembled into frames by a [`Reassembler`]. Lost packets are recorded as
+/// [`PacketGap`]s and spoil only the frames they touch.
+pub struct UdpReader<S> {
+    input: S,
     name: String,
     radar: RadarDescription,
     packet: Vec<u8>,
     reassembler: Reassembler,
     frames: usize,
     ended: bool,
+    /// Drop (and count) packets that conflict with the stream instead of failing.
+    rejecting: bool,
+    /// The last rejected packet's problem.
+    last_rejection: Option<String>,
+    /// When the last frame's first bytes and its last packet arrived.
+    arrivals: Option<(Instant, Instant)>,
 }
 
-impl UdpReader<std::io::BufReader<std::fs::File>> {
+impl UdpReader<PacketDump<std::io::BufReader<std::fs::File>>> {
     /// Opens a dump of packets of `packet_bytes` (e.g. [`UDP_PACKET_BYTES`]).
     pub fn open(path: &Path, radar: &RadarDescription, packet_bytes: usize) -> Result<Self> {
         let file = std::fs::File::open(path).map_err(|source| Error::Io {
@@ -348,10 +451,22 @@ impl UdpReader<std::io::BufReader<std::fs::File>> {
     }
 }
 
-impl<R: Read> UdpReader<R> {
-    /// Reads packets of `packet_bytes` from `input`; `name` names it in errors.
+impl<R: Read> UdpReader<PacketDump<R>> {
+    /// Reads a dump of packets of `packet_bytes` from `input`; `name` names it in errors.
     pub fn new(
         input: R,
+        name: &str,
+        radar: &RadarDescription,
+        packet_bytes: usize,
+    ) -> Result<Self> {
+        Self::from_source(PacketDump(input), name, radar, packet_bytes)
+    }
+}
+
+impl<S: PacketSource> UdpReader<S> {
+    /// Reads packets of at most `packet_bytes` from `input`; `name` names it in errors.
+    pub fn from_source(
+        input: S,
         name: &str,
         radar: &RadarDescription,
         packet_bytes: usize,
@@ -360,16 +475,43 @@ impl<R: Read> UdpReader<R> {
             input,
             name: name.to_string(),
             radar: radar.clone(),
-            packet: vec![0; packet_bytes],
+            packet: vec![0; packet_bytes + 1],
             reassembler: Reassembler::new(packet_bytes)?,
             frames: 0,
             ended: false,
+            rejecting: false,
+            last_rejection: None,
+            arrivals: None,
         })
+    }
+
+    /// This reader drops a packet that conflicts with the stream (counted in
+    /// [`PacketCounts::rejected`]) instead of failing: for a live socket, where any host may
+    /// send anything.
+    pub fn rejecting(mut self) -> Self {
+        self.rejecting = true;
+        self
+    }
+
+    /// The last rejected packet's problem, if any.
+    pub fn last_rejection(&self) -> Option<&str> {
+        self.last_rejection.as_deref()
+    }
+
+    /// When the bytes of the frame [`UdpReader::next_frame`] last returned began to be placed
+    /// and when its last packet arrived.
+    pub fn arrivals(&self) -> Option<(Instant, Instant)> {
+        self.arrivals
     }
 
     /// The gaps found so far.
     pub fn gaps(&self) -> &[PacketGap] {
         self.reassembler.gaps()
+    }
+
+    /// Frames read so far (whole or not).
+    pub fn frames_read(&self) -> usize {
+        self.frames
     }
 
     /// What the packets said so far: received, duplicates, late ones.
@@ -383,22 +525,30 @@ impl<R: Read> UdpReader<R> {
             if self.ended {
                 return Ok(false);
             }
-            let got = read_up_to(&mut self.input, &mut self.packet)
+            let got = self
+                .input
+                .next_packet(&mut self.packet)
                 .map_err(|e| Error::Input(format!("{}: {e}", self.name)))?;
-            if got == 0 {
+            let Some(got) = got else {
                 self.ended = true;
                 self.reassembler.finish()?;
                 continue;
-            }
+            };
             let packets = self.reassembler.counts().received + 1;
-            self.reassembler
-                .push(&self.packet[..got])
-                .map_err(|e| match e {
-                    Error::Input(m) => {
-                        Error::Input(format!("{}: packet {packets} of the dump: {m}", self.name))
-                    }
-                    other => other,
-                })?;
+            match self.reassembler.push(&self.packet[..got]) {
+                Ok(()) => {}
+                Err(Error::Input(m)) if self.rejecting => {
+                    self.reassembler.counts.rejected += 1;
+                    self.last_rejection = Some(format!("{}: packet {packets}: {m}", self.name));
+                }
+                Err(Error::Input(m)) => {
+                    return Err(Error::Input(format!(
+                        "{}: packet {packets} of the dump: {m}",
+                        self.name
+                    )))
+                }
+                Err(other) => return Err(other),
+            }
         }
         Ok(true)
     }
@@ -406,10 +556,31 @@ impl<R: Read> UdpReader<R> {
     /// The next frame: complete, or incomplete with its lost byte count; `None` at the end. A
     /// last frame that the capture ends inside is an error saying how many bytes it has.
     pub fn next_frame(&mut self) -> Result<Option<UdpFrame>> {
+        Ok(match self.next_frame_bytes()? {
+            None => None,
+            Some(UdpFrame::Complete(bytes)) => {
+                Some(UdpFrame::Complete(decode_frame(&bytes, &self.radar)?))
+            }
+            Some(UdpFrame::Incomplete {
+                index,
+                frames,
+                lost_bytes,
+            }) => Some(UdpFrame::Incomplete {
+                index,
+                frames,
+                lost_bytes,
+            }),
+        })
+    }
+
+    /// [`UdpReader::next_frame`] with the frame's bytes, not decoded (for a reader that must
+    /// go back to its socket at once).
+    pub fn next_frame_bytes(&mut self) -> Result<Option<UdpFrame<Vec<u8>>>> {
         let frame_bytes = self.radar.frame_bytes();
         if !self.fill()? {
             return Ok(None);
         }
+        let first = Instant::now();
         let swallowed = self.reassembler.take_lost_frames(frame_bytes as u64);
         if swallowed > 0 {
             // A gap that swallowed whole frames: one entry for all of them.
@@ -436,6 +607,7 @@ impl<R: Read> UdpReader<R> {
             )));
         }
         self.frames += 1;
+        self.arrivals = Some((first, Instant::now()));
         if lost > 0 {
             return Ok(Some(UdpFrame::Incomplete {
                 index,
@@ -443,6 +615,6 @@ impl<R: Read> UdpReader<R> {
                 lost_bytes: lost as u64,
             }));
         }
-        Ok(Some(UdpFrame::Complete(decode_frame(&frame, &self.radar)?)))
+        Ok(Some(UdpFrame::Complete(frame)))
     }
 }

@@ -21,6 +21,7 @@ use crate::args::StreamArgs;
 use crate::failure::usage;
 use crate::failure::Failure;
 use crate::output::write_atomic;
+use crate::terminal::latency_percentiles;
 
 /// The first four bytes of every frame.
 const MAGIC: &[u8; 4] = b"RPF1";
@@ -236,11 +237,6 @@ fn open_input(args: &StreamArgs) -> Result<(Input, Option<TcpStream>), Failure> 
     Ok((input, Some(writer)))
 }
 
-/// The `p`-th percentile of sorted, non-empty values.
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
-
 /// What a run did, for the summary line.
 #[derive(Default)]
 struct Counts {
@@ -299,10 +295,8 @@ fn write_batch(
             let line = StreamLine {
                 frame_id: frame.id,
                 timestamp_ns: Some(frame.timestamp_ns),
-                latency_ms: None,
                 skipped: true,
-                poses: None,
-                error: None,
+                ..StreamLine::default()
             };
             writeln!(out, "{}", line.to_json())?;
             continue;
@@ -362,13 +356,6 @@ fn summary(counts: &mut Counts, elapsed: Duration) -> String {
         counts.received as f64 / seconds,
         inferred as f64 / seconds,
     );
-    counts.latencies.sort_by(f64::total_cmp);
-    if inferred > 0 {
-        line += &format!(
-            ", latency p50 {:.1} ms, p99 {:.1} ms",
-            percentile(&counts.latencies, 0.5),
-            percentile(&counts.latencies, 0.99)
-        );
-    }
+    line += &latency_percentiles(&mut counts.latencies, "latency");
     line
 }

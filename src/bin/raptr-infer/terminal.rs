@@ -1,4 +1,5 @@
-//! What the binary shows people on the terminal: progress bars and counted nouns.
+//! What the binary shows people on the terminal: progress bars, counted nouns, percentiles of
+//! summary lines.
 
 use std::io::IsTerminal;
 
@@ -22,4 +23,22 @@ pub fn count(n: usize, noun: &str) -> String {
         1 => format!("1 {noun}"),
         _ => format!("{n} {noun}s"),
     }
+}
+
+/// The `p`-th percentile of sorted, non-empty values.
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// `", {what} p50 X ms, p99 Y ms"` of latencies in ms (sorted here); empty for none.
+pub fn latency_percentiles(latencies: &mut [f64], what: &str) -> String {
+    latencies.sort_by(f64::total_cmp);
+    if latencies.is_empty() {
+        return String::new();
+    }
+    format!(
+        ", {what} p50 {:.1} ms, p99 {:.1} ms",
+        percentile(latencies, 0.5),
+        percentile(latencies, 0.99)
+    )
 }
