@@ -72,6 +72,10 @@ pub enum Command {
     /// Write simulated raw captures (DCA1000 .bin) of moving point reflectors.
     #[cfg(feature = "radar")]
     SimulateRaw(SimulateRawArgs),
+    /// Estimate poses of two live radars from their DCA1000 UDP packets (or a paced replay of
+    /// captures), a JSON line per frame pair.
+    #[cfg(feature = "radar")]
+    Live(LiveArgs),
     /// Draw one sample: its heatmaps with the predicted (and labelled) skeletons, a 3D view and
     /// the camera's image plane, as PNG or SVG.
     #[cfg(feature = "render")]
@@ -316,6 +320,59 @@ pub struct HeatmapsArgs {
     /// Deflate the arrays (raw power barely compresses: about 15% smaller, many times slower).
     #[arg(long)]
     pub compress: bool,
+}
+
+#[cfg(feature = "radar")]
+/// `live`: both radars' DCA1000 UDP packets in, a JSON line per frame pair out.
+#[derive(Debug, Args)]
+pub struct LiveArgs {
+    /// Radar description JSON (both radars, unless --ver-radar).
+    #[arg(long, value_name = "FILE")]
+    pub radar: PathBuf,
+    /// The vertical radar's description, when it differs.
+    #[arg(long, value_name = "FILE")]
+    pub ver_radar: Option<PathBuf>,
+    /// The address the horizontal radar's DCA1000 sends its data packets to.
+    #[arg(long, default_value = "127.0.0.1:4098", value_name = "HOST:PORT")]
+    pub hor_udp: String,
+    /// The address the vertical radar's DCA1000 sends its data packets to.
+    #[arg(long, default_value = "127.0.0.1:4099", value_name = "HOST:PORT")]
+    pub ver_udp: String,
+    /// Allow addresses that are not loopback.
+    #[arg(long)]
+    pub listen_any: bool,
+    /// Bytes of one UDP packet at most, header included.
+    #[arg(long, default_value_t = UDP_PACKET_BYTES, value_name = "N")]
+    pub packet_bytes: usize,
+    /// Replay two DCA1000 captures (.bin) to the two addresses at --fps, through the same
+    /// sockets, reassembly and pairing as live packets.
+    #[arg(long, num_args = 2, value_names = ["HOR", "VER"])]
+    pub replay: Option<Vec<PathBuf>>,
+    /// The replay's frame rate.
+    #[arg(long, default_value_t = 20.0, value_name = "FPS", requires = "replay")]
+    pub fps: f64,
+    /// Stop after this many frame pairs (default: when the replay ends, or never).
+    #[arg(long, value_name = "N")]
+    pub frames: Option<u64>,
+    /// Stop when no frame pair arrives for this many seconds.
+    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+    pub idle_timeout: f64,
+    /// The first pair's two frames must arrive within this many milliseconds of each other.
+    #[arg(long, default_value_t = 25.0, value_name = "MS")]
+    pub align_tolerance: f64,
+    /// The grid: `mmvr` or `hiber` (default: the calibration's axes at the model's map shapes).
+    #[arg(long, value_name = "NAME")]
+    pub grid: Option<String>,
+    /// Infer the window of every frame pair, however far behind; without it, pairs that queued
+    /// up while the model ran are added to the window and only the newest is inferred.
+    #[arg(long)]
+    pub every_frame: bool,
+    /// Where the lines go; `-` for standard output (the default).
+    #[arg(short, long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// The model and how to run it.
+    #[command(flatten)]
+    pub model: ModelArgs,
 }
 
 #[cfg(feature = "radar")]

@@ -9,6 +9,8 @@ mod evaluate;
 mod failure;
 mod infer;
 mod inspect;
+#[cfg(feature = "radar")]
+mod live;
 mod load;
 mod output;
 #[cfg(feature = "radar")]
@@ -68,6 +70,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Some(Command::Heatmaps(args)) => radar::heatmaps(args),
         #[cfg(feature = "radar")]
         Some(Command::SimulateRaw(args)) => radar::simulate_raw(args),
+        #[cfg(feature = "radar")]
+        Some(Command::Live(args)) => live::live(args),
         #[cfg(feature = "render")]
         Some(Command::Render(args)) => render::render(args),
         None => infer::infer(infer::Settings::resolve(cli.infer)?),

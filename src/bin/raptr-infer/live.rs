@@ -1,0 +1,389 @@
+//! `raptr-infer live`: two radars' DCA1000 UDP packets (or a paced replay of two captures,
+//! sent to the same sockets) to a JSON line per frame pair. The library's `LiveRadars`
+//! reassembles and pairs the frames, its `RadarPoseStream` runs the chains and the model; pairs
+//! that queued up while the model ran are added to the window without inference, as `stream`
+//! does, and frames lost on a radar get a line saying so.
+
+use std::io::Write;
+use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use raptr::radar::capture::read_up_to;
+use raptr::radar::{
+    FramePair, Grid, LiveEvent, LiveRadars, Packetizer, RadarCounts, RadarDescription,
+    RadarPoseStream, View,
+};
+use raptr::report::{StageTimes, StreamLine};
+
+use crate::args::LiveArgs;
+use crate::failure::{usage, Failure};
+use crate::output::{refuse_input_as_output, write_atomic};
+use crate::terminal::latency_percentiles;
+
+/// How long the loop waits for an event before looking at the clock.
+const TICK: Duration = Duration::from_millis(100);
+/// After a replay has sent its last packet, how long its last frames may take to arrive.
+const REPLAY_GRACE: Duration = Duration::from_millis(500);
+/// Packets a replay sends back to back before pausing (within a socket's receive buffer).
+const BURST: usize = 16;
+
+/// `live`: both radars' packets in, a JSON line per frame pair out.
+pub fn live(args: LiveArgs) -> Result<(), Failure> {
+    let replay = args.replay.clone().unwrap_or_default();
+    let mut inputs: Vec<Option<&Path>> =
+        vec![Some(args.radar.as_path()), args.ver_radar.as_deref()];
+    inputs.extend(replay.iter().map(|p| Some(p.as_path())));
+    inputs.extend(args.model.files());
+    if let Some(output) = &args.output {
+        refuse_input_as_output("--output", output, &inputs)?;
+    }
+    if !(args.idle_timeout.is_finite() && args.idle_timeout > 0.0) {
+        return Err(usage("--idle-timeout must be positive".into()));
+    }
+    if !(args.align_tolerance.is_finite() && args.align_tolerance >= 0.0) {
+        return Err(usage(
+            "--align-tolerance must be a number of milliseconds, at least 0".into(),
+        ));
+    }
+    if !(args.fps.is_finite() && args.fps > 0.0 && args.fps <= 1000.0) {
+        return Err(usage("--fps must be within (0, 1000]".into()));
+    }
+    let hor = RadarDescription::load(&args.radar)?;
+    let ver = match &args.ver_radar {
+        Some(path) => RadarDescription::load(path)?,
+        None => hor.clone(),
+    };
+    let radars = [hor, ver];
+    let (estimator, options, _) = args.model.load()?;
+    let grids = match &args.grid {
+        Some(name) => [
+            Grid::preset(name, View::Horizontal)?,
+            Grid::preset(name, View::Vertical)?,
+        ],
+        None => {
+            let (cfg, axes) = (estimator.model().config(), &estimator.calibration().axes);
+            [
+                Grid::of_view(axes, View::Horizontal, cfg.hor_shape)?,
+                Grid::of_view(axes, View::Vertical, cfg.ver_shape)?,
+            ]
+        }
+    };
+    let mut stream = RadarPoseStream::new(Arc::new(estimator), radars.clone(), grids, options)?;
+    let sockets = [
+        bind(&args, "--hor-udp", &args.hor_udp)?,
+        bind(&args, "--ver-udp", &args.ver_udp)?,
+    ];
+    let local = [0, 1].map(|v| sockets[v].local_addr().ok());
+    let tolerance = Duration::from_secs_f64(args.align_tolerance / 1e3);
+    let mut radios = LiveRadars::spawn(sockets, radars.clone(), args.packet_bytes, tolerance)?;
+    if !args.model.quiet {
+        if let [Some(h), Some(v)] = local {
+            eprintln!("raptr-infer: receiving the horizontal radar on {h}, the vertical on {v}");
+        }
+    }
+    let replaying = match (replay.as_slice(), local) {
+        ([h, v], [Some(ha), Some(va)]) => Some(spawn_replay(
+            [h.clone(), v.clone()],
+            &radars,
+            [ha, va],
+            args.fps,
+            args.packet_bytes,
+        )?),
+        _ => None,
+    };
+    let started = Instant::now();
+    let mut counts = Counts::default();
+    let output = args.output.clone().unwrap_or_else(|| PathBuf::from("-"));
+    let outcome = write_atomic(&output, |out| {
+        run(
+            &mut radios,
+            &mut stream,
+            &args,
+            replaying.as_ref(),
+            out,
+            &mut counts,
+        )
+    });
+    let radar_counts = radios.finish();
+    let replayed = replaying.map(Replay::join);
+    if !args.model.quiet {
+        eprintln!("raptr-infer: {}", summary(&mut counts, started.elapsed()));
+        if let Ok(radar_counts) = &radar_counts {
+            for (name, c) in ["horizontal", "vertical"].iter().zip(radar_counts) {
+                eprintln!("raptr-infer: {name} radar: {}", packets(c));
+            }
+        }
+    }
+    outcome.map_err(Failure::bad_input)?;
+    radar_counts?;
+    if let Some(Err(e)) = replayed {
+        return Err(usage(format!("the replay stopped: {e}")));
+    }
+    Ok(())
+}
+
+/// A UDP socket bound to `addr` (the flag `flag`'s), which must be loopback unless
+/// `--listen-any`.
+fn bind(args: &LiveArgs, flag: &str, addr: &str) -> Result<UdpSocket, Failure> {
+    let addrs: Vec<SocketAddr> = addr
+        .to_socket_addrs()
+        .map_err(|e| usage(format!("{flag} {addr}: {e} (expected HOST:PORT)")))?
+        .collect();
+    let Some(&first) = addrs.first() else {
+        return Err(usage(format!("{flag} {addr}: resolves to no address")));
+    };
+    if !args.listen_any && !first.ip().is_loopback() {
+        return Err(usage(format!(
+            "{flag} {addr} ({first}) is not a loopback address: add --listen-any to receive \
+             from other hosts"
+        )));
+    }
+    UdpSocket::bind(first).map_err(|e| usage(format!("{flag} {first}: {e}")))
+}
+
+/// What a run did, for the summary line.
+#[derive(Default)]
+struct Counts {
+    pairs: u64,
+    skipped: u64,
+    lost: u64,
+    /// Last-packet-to-line latency of every inferred window, ms.
+    latencies: Vec<f64>,
+    /// When the first pair's last packet arrived, and when the last pair's line was made.
+    span: Option<(Instant, Instant)>,
+}
+
+/// Writes a line per frame pair (and per run of lost frames) until the pairs asked for have
+/// come, the replay has ended, or no pair arrived for the idle timeout.
+fn run(
+    radios: &mut LiveRadars,
+    stream: &mut RadarPoseStream,
+    args: &LiveArgs,
+    replay: Option<&Replay>,
+    out: &mut dyn Write,
+    counts: &mut Counts,
+) -> anyhow::Result<()> {
+    let idle = Duration::from_secs_f64(args.idle_timeout);
+    let mut last_event = Instant::now();
+    let mut replay_ended: Option<Instant> = None;
+    loop {
+        if args.frames.is_some_and(|n| counts.pairs >= n) {
+            return Ok(());
+        }
+        let Some(first) = radios.next(TICK)? else {
+            if radios.ended() {
+                return Ok(());
+            }
+            if let Some(replay) = replay {
+                if replay.done.load(Ordering::Relaxed) {
+                    let since = *replay_ended.get_or_insert_with(Instant::now);
+                    if since.elapsed() > REPLAY_GRACE {
+                        return Ok(());
+                    }
+                }
+            }
+            if last_event.elapsed() > idle {
+                if counts.pairs == 0 {
+                    anyhow::bail!(
+                        "no frame pair arrived within {} s (--idle-timeout)",
+                        args.idle_timeout
+                    );
+                }
+                return Ok(());
+            }
+            continue;
+        };
+        last_event = Instant::now();
+        let mut batch = vec![first];
+        while !args.every_frame && radios.ready()? {
+            match radios.next(Duration::ZERO)? {
+                Some(event) => batch.push(event),
+                None => break,
+            }
+        }
+        let newest = batch.iter().rposition(|e| matches!(e, LiveEvent::Pair(_)));
+        for (k, event) in batch.into_iter().enumerate() {
+            match event {
+                LiveEvent::Lost { first, count } => {
+                    counts.lost += count;
+                    let line = StreamLine {
+                        frame_id: first,
+                        lost_frames: Some(count),
+                        ..StreamLine::default()
+                    };
+                    writeln!(out, "{}", line.to_json())?;
+                }
+                LiveEvent::Pair(pair) => {
+                    let line = pair_line(stream, &pair, Some(k) != newest, counts)?;
+                    writeln!(out, "{}", line.to_json())?;
+                }
+            }
+        }
+        out.flush()?;
+    }
+}
+
+/// A pair's line: inferred, or (`skip`) added to the window without inference.
+fn pair_line(
+    stream: &mut RadarPoseStream,
+    pair: &FramePair,
+    skip: bool,
+    counts: &mut Counts,
+) -> anyhow::Result<StreamLine> {
+    counts.pairs += 1;
+    let first = counts.span.map_or(pair.arrived.1, |(first, _)| first);
+    counts.span = Some((first, Instant::now()));
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    let reassembly = ms(pair.arrived.1 - pair.arrived.0);
+    let [hor, ver] = &pair.frames;
+    if skip {
+        counts.skipped += 1;
+        let (restarted, chain) = stream.add(pair.index, hor, ver)?;
+        return Ok(StreamLine {
+            frame_id: pair.index,
+            skipped: true,
+            restarted,
+            stages_ms: Some(StageTimes {
+                reassembly,
+                chain: ms(chain),
+                model: 0.0,
+            }),
+            ..StreamLine::default()
+        });
+    }
+    let window = stream.push(pair.index, hor, ver)?;
+    let latency_ms = ms(pair.arrived.1.elapsed());
+    counts.latencies.push(latency_ms);
+    Ok(StreamLine {
+        latency_ms: Some(latency_ms),
+        restarted: window.restarted,
+        stages_ms: Some(StageTimes {
+            reassembly,
+            chain: ms(window.chain),
+            model: ms(window.model),
+        }),
+        ..window.poses.line()
+    })
+}
+
+/// The summary line: pairs, their rate from the first pair's arrival to the last line,
+/// skipped and lost frames, the latency.
+fn summary(counts: &mut Counts, elapsed: Duration) -> String {
+    let inferred = counts.latencies.len();
+    let mut line = format!(
+        "{} frame pairs in {:.2} s ({inferred} inferred, {} skipped as stale, {} frames lost)",
+        counts.pairs,
+        elapsed.as_secs_f64(),
+        counts.skipped,
+        counts.lost,
+    );
+    if let (Some((first, last)), true) = (counts.span, counts.pairs > 1) {
+        let seconds = (last - first).as_secs_f64().max(1e-9);
+        let rate = |n: f64| (n - 1.0).max(0.0) / seconds;
+        line += &format!(
+            ": {:.1} pairs/s, {:.1} windows/s inferred",
+            rate(counts.pairs as f64),
+            rate(inferred as f64)
+        );
+    }
+    line += &latency_percentiles(&mut counts.latencies, "last packet to line");
+    line
+}
+
+/// One radar's packet counts, for the summary.
+fn packets(c: &RadarCounts) -> String {
+    let mut line = format!(
+        "{} packets ({} duplicates, {} late, {} rejected), {} gaps ({} bytes lost)",
+        c.packets.received,
+        c.packets.duplicates,
+        c.packets.late,
+        c.packets.rejected,
+        c.gaps,
+        c.lost_bytes
+    );
+    if let Some(why) = &c.last_rejection {
+        line += &format!("; last rejected: {why}");
+    }
+    line
+}
+
+/// A replay sending two captures' frames as DCA1000 packets.
+struct Replay {
+    done: Arc<AtomicBool>,
+    thread: JoinHandle<Result<u64, String>>,
+}
+
+impl Replay {
+    /// Waits for the replay; the frame pairs it sent, or why it stopped.
+    fn join(self) -> Result<u64, String> {
+        self.thread
+            .join()
+            .unwrap_or_else(|_| Err("the replay thread panicked".into()))
+    }
+}
+
+/// Sends the captures `[hor, ver]` to `to` as the radars' DCA1000s would (packets of
+/// `packet_bytes`), frame pair `k` starting at `k / fps` s, in bursts of [`BURST`] packets a
+/// radar spread over most of the frame period.
+fn spawn_replay(
+    captures: [PathBuf; 2],
+    radars: &[RadarDescription; 2],
+    to: [SocketAddr; 2],
+    fps: f64,
+    packet_bytes: usize,
+) -> Result<Replay, Failure> {
+    let mut files = Vec::new();
+    for path in &captures {
+        let file = std::fs::File::open(path).map_err(|source| raptr::Error::Io {
+            path: path.clone(),
+            source,
+        })?;
+        files.push(std::io::BufReader::new(file));
+    }
+    let mut packetizers = [
+        Packetizer::new(packet_bytes)?,
+        Packetizer::new(packet_bytes)?,
+    ];
+    let frame_bytes = [radars[0].frame_bytes(), radars[1].frame_bytes()];
+    let socket = UdpSocket::bind(("127.0.0.1", 0)).map_err(Failure::bad_input)?;
+    let done = Arc::new(AtomicBool::new(false));
+    let finished = Arc::clone(&done);
+    let thread = std::thread::spawn(move || {
+        let period = Duration::from_secs_f64(1.0 / fps);
+        let start = Instant::now();
+        let mut frames = frame_bytes.map(|n| vec![0u8; n]);
+        let result = (|| {
+            for k in 0u64.. {
+                for (file, frame) in files.iter_mut().zip(&mut frames) {
+                    if read_up_to(file, frame).map_err(|e| e.to_string())? < frame.len() {
+                        return Ok(k);
+                    }
+                }
+                let packets = [0, 1].map(|v| packetizers[v].packets(&frames[v]));
+                let bursts = packets
+                    .iter()
+                    .map(|p| p.len().div_ceil(BURST))
+                    .max()
+                    .unwrap_or(1);
+                let frame_start = start + period.mul_f64(k as f64);
+                for b in 0..bursts {
+                    let at = frame_start + period.mul_f64(0.8 * b as f64 / bursts as f64);
+                    std::thread::sleep(at.saturating_duration_since(Instant::now()));
+                    for (v, radar_packets) in packets.iter().enumerate() {
+                        for packet in radar_packets.iter().skip(b * BURST).take(BURST) {
+                            socket.send_to(packet, to[v]).map_err(|e| e.to_string())?;
+                        }
+                    }
+                }
+            }
+            Ok(0)
+        })();
+        finished.store(true, Ordering::Relaxed);
+        result
+    });
+    Ok(Replay { done, thread })
+}
