@@ -367,7 +367,23 @@ fn a_hostile_sender_neither_crashes_it_nor_grows_its_memory() {
         peak = peak.max(resident_kib(pid));
         std::thread::sleep(Duration::from_millis(5));
     }
+    // A flood that goes on while the run ends (no pair within the idle timeout) must not keep
+    // it running.
+    let flooding = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let flood = {
+        let flooding = std::sync::Arc::clone(&flooding);
+        std::thread::spawn(move || {
+            let junk = vec![0xAB; 1466];
+            while flooding.load(std::sync::atomic::Ordering::Relaxed) {
+                for port in ports {
+                    let _ = socket.send_to(&junk, ("127.0.0.1", port));
+                }
+            }
+        })
+    };
     let (code, _, stderr) = live.finish();
+    flooding.store(false, std::sync::atomic::Ordering::Relaxed);
+    flood.join().unwrap();
     // No pair ever formed: a clean refusal, not a crash.
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("no frame pair arrived"), "{stderr}");
@@ -377,4 +393,43 @@ fn a_hostile_sender_neither_crashes_it_nor_grows_its_memory() {
         "resident memory peaked at {peak} KiB"
     );
     assert!(started.elapsed() < Duration::from_secs(60));
+}
+
+/// The pairing on its own: pairs in index order, a frame lost on one radar a gap, and radars
+/// too far apart before their first pair an error.
+#[test]
+fn frames_pair_by_index_and_radars_out_of_step_are_refused() {
+    use raptr::radar::{FramePairer, LiveEvent, ReceivedFrame};
+    let now = Instant::now();
+    let frame = |index: u64, whole: bool| ReceivedFrame {
+        index,
+        frame: whole.then(|| vec![index as u8; 4]),
+        frames: 1,
+        arrived: (now, now),
+    };
+    let mut pairer = FramePairer::new(Duration::from_millis(25));
+    let mut events = Vec::new();
+    for k in 0..4 {
+        events.extend(pairer.push(0, frame(k, true)).unwrap());
+        // The vertical radar loses frame 2.
+        events.extend(pairer.push(1, frame(k, k != 2)).unwrap());
+    }
+    let summary: Vec<String> = events
+        .iter()
+        .map(|e| match e {
+            LiveEvent::Pair(p) => {
+                assert_eq!(p.frames, [vec![p.index as u8; 4], vec![p.index as u8; 4]]);
+                format!("pair {}", p.index)
+            }
+            LiveEvent::Lost { first, count } => format!("lost {first}+{count}"),
+        })
+        .collect();
+    assert_eq!(summary, ["pair 0", "pair 1", "lost 2+1", "pair 3"]);
+
+    let mut pairer = FramePairer::new(Duration::from_millis(25));
+    for k in 0..20 {
+        pairer.push(0, frame(k, true)).unwrap();
+    }
+    let e = pairer.push(1, frame(0, true)).unwrap_err().to_string();
+    assert!(e.contains("19 apart before their first pair"), "{e}");
 }

@@ -18,8 +18,8 @@ use super::description::RadarDescription;
 use super::udp::{PacketCounts, PacketSource, SocketPackets, UdpFrame, UdpReader};
 use crate::error::{Error, Result};
 
-/// Frames a receiver may hand over ahead of the pairing; beyond, it stops reading its socket
-/// (whose packets the kernel then drops: a loss, reported as such).
+/// Frames the two receivers together may hand over ahead of the pairing; beyond, a receiver
+/// stops reading its socket (whose packets the kernel then drops: a loss, reported as such).
 pub const QUEUE: usize = 8;
 /// Frames of one radar that may wait for the other radar's frame of the same index; the
 /// oldest beyond are dropped as unpaired.
@@ -29,7 +29,8 @@ const RECEIVE_BUFFER: usize = 8 << 20;
 /// How often a receiver looks at the stop flag while its socket is silent.
 const POLL: Duration = Duration::from_millis(50);
 
-/// When a frame's first bytes began to be placed, and when its last packet arrived.
+/// When a receiver began a frame and when it had reassembled it (right after its last packet,
+/// unless the receiver was waiting for the pairing to take its previous frame).
 pub type Arrival = (Instant, Instant);
 
 /// One radar's frame as received.
@@ -82,6 +83,8 @@ pub struct FramePairer {
     done: u64,
     tolerance: Duration,
     aligned: bool,
+    /// Whether each radar has given a frame yet.
+    started: [bool; 2],
 }
 
 impl FramePairer {
@@ -93,6 +96,7 @@ impl FramePairer {
             done: 0,
             tolerance,
             aligned: false,
+            started: [false, false],
         }
     }
 
@@ -101,7 +105,17 @@ impl FramePairer {
     /// apart than the tolerance (the captures did not start together).
     pub fn push(&mut self, view: usize, frame: ReceivedFrame) -> Result<Vec<LiveEvent<Vec<u8>>>> {
         let other = 1 - view;
-        self.next[view] = self.next[view].max(frame.index + frame.frames);
+        self.next[view] = self.next[view].max(frame.index.saturating_add(frame.frames));
+        self.started[view] = true;
+        // Before the first pair, radars further apart than the pairing can wait for never
+        // pair: their captures did not start together.
+        let apart = self.next[view].abs_diff(self.next[other]);
+        if !self.aligned && self.started[other] && apart > PAIR_WINDOW as u64 {
+            return Err(Error::Input(format!(
+                "the radars' frame indices are {apart} apart before their first pair (at most \
+                 {PAIR_WINDOW} can wait): their captures did not start together"
+            )));
+        }
         let mut events = Vec::new();
         if let Some(raw) = frame.frame {
             match self.waiting[other].remove(&frame.index) {
@@ -138,7 +152,7 @@ impl FramePairer {
                         frames,
                         arrived: (first, last),
                     }));
-                    self.done = frame.index + 1;
+                    self.done = frame.index.saturating_add(1);
                 }
                 // The other radar passed this index without it: lost there.
                 None if self.next[other] > frame.index => {}
@@ -190,10 +204,12 @@ enum Received {
 pub struct RadarCounts {
     /// Received, duplicate, late and rejected packets.
     pub packets: PacketCounts,
-    /// How many gaps lost packets left, and how many bytes they held.
-    pub gaps: usize,
+    /// How many gaps lost packets left.
+    pub gaps: u64,
     /// Bytes lost in those gaps.
     pub lost_bytes: u64,
+    /// Datagrams dropped because a host other than the radar's sent them.
+    pub foreign: u64,
     /// The last rejected packet's problem.
     pub last_rejection: Option<String>,
 }
@@ -220,7 +236,8 @@ impl LiveRadars {
     ) -> Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let (send, received) = sync_channel(QUEUE);
-        let mut threads = Vec::new();
+        // Both readers are made before any thread starts: a failure leaves none running.
+        let mut readers = Vec::new();
         for (view, (socket, radar)) in sockets.into_iter().zip(&radars).enumerate() {
             let name = ["horizontal radar", "vertical radar"][view];
             socket
@@ -229,11 +246,11 @@ impl LiveRadars {
             // Room for a few frames while this thread is descheduled (the kernel caps it at
             // net.core.rmem_max; the default 208 KiB holds a fifth of an IWR1843 frame).
             let _ = socket2::SockRef::from(&socket).set_recv_buffer_size(RECEIVE_BUFFER);
-            let source = SocketPackets {
-                socket,
-                stop: Arc::clone(&stop),
-            };
-            let mut reader = UdpReader::from_source(source, name, radar, packet_bytes)?.rejecting();
+            let source = SocketPackets::new(socket, Arc::clone(&stop));
+            readers.push(UdpReader::from_source(source, name, radar, packet_bytes)?.rejecting());
+        }
+        let mut threads = Vec::new();
+        for (view, mut reader) in readers.into_iter().enumerate() {
             let send = send.clone();
             let stopping = Arc::clone(&stop);
             threads.push(std::thread::spawn(move || {
@@ -270,7 +287,10 @@ impl LiveRadars {
     /// The next pair (decoded) or gap, waiting at most `timeout`; `Ok(None)` when it passed
     /// with none, or both receivers have ended ([`LiveRadars::ended`]).
     pub fn next(&mut self, timeout: Duration) -> Result<Option<LiveEvent>> {
-        let deadline = Instant::now() + timeout;
+        let now = Instant::now();
+        let deadline = now
+            .checked_add(timeout)
+            .unwrap_or(now + Duration::from_secs(3600));
         loop {
             if let Some(event) = self.queued.pop_front() {
                 return self.decoded(event).map(Some);
@@ -286,7 +306,13 @@ impl LiveRadars {
                 }
                 Ok(Received::Ended(view, counts)) => self.ended[view] = Some(counts?),
                 Err(RecvTimeoutError::Timeout) => return Ok(None),
-                Err(RecvTimeoutError::Disconnected) => return Ok(None),
+                // Both receivers are gone without saying so (a panic): nothing more will come.
+                Err(RecvTimeoutError::Disconnected) => {
+                    for e in &mut self.ended {
+                        e.get_or_insert_with(RadarCounts::default);
+                    }
+                    return Ok(None);
+                }
             }
         }
     }
@@ -378,11 +404,13 @@ fn received_frame<S: PacketSource>(
 }
 
 /// A reader's counts at its end.
-fn counts_of<S: PacketSource>(reader: &UdpReader<S>) -> RadarCounts {
+fn counts_of(reader: &UdpReader<SocketPackets>) -> RadarCounts {
+    let (gaps, lost_bytes) = reader.gap_totals();
     RadarCounts {
         packets: reader.counts().clone(),
-        gaps: reader.gaps().len(),
-        lost_bytes: reader.gaps().iter().map(|g| g.missing_bytes).sum(),
+        gaps,
+        lost_bytes,
+        foreign: reader.source().foreign(),
         last_rejection: reader.last_rejection().map(str::to_string),
     }
 }

@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Read;
-use std::net::UdpSocket;
+use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -24,6 +24,9 @@ pub const UDP_PACKET_BYTES: usize = UDP_HEADER_BYTES + 1456;
 /// that arrives later than this many others sent after it is late (dropped, its bytes already
 /// reported lost). Also how many delivered packets are remembered to recognise duplicates.
 pub const REORDER_WINDOW: usize = 64;
+
+/// Gaps a reassembler remembers at least (the most recent); older ones are only counted.
+pub const KEPT_GAPS: usize = 1024;
 
 /// Packets that never arrived.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -89,7 +92,9 @@ pub struct Reassembler {
     /// The sequence number of the last packet placed (0 before any).
     last_sequence: u32,
     stream: VecDeque<Chunk>,
+    /// The most recent gaps (at most `2 * KEPT_GAPS`), and all gaps' count and bytes.
     gaps: Vec<PacketGap>,
+    gap_totals: (u64, u64),
     counts: PacketCounts,
 }
 
@@ -110,13 +115,20 @@ impl Reassembler {
             last_sequence: 0,
             stream: VecDeque::new(),
             gaps: Vec::new(),
+            gap_totals: (0, 0),
             counts: PacketCounts::default(),
         })
     }
 
-    /// The gaps found so far.
+    /// The gaps found so far: the most recent ones, at least [`KEPT_GAPS`] of them (a live
+    /// stream's loss must not grow memory).
     pub fn gaps(&self) -> &[PacketGap] {
         &self.gaps
+    }
+
+    /// How many gaps there were in all, and how many bytes they lost.
+    pub fn gap_totals(&self) -> (u64, u64) {
+        self.gap_totals
     }
 
     /// What the packets said so far: received, duplicates, late ones.
@@ -240,6 +252,11 @@ impl Reassembler {
                 // ordering checks keep this packet's sequence above every placed one.
                 let missing_bytes = first.count - self.placed;
                 let missing_packets = first.sequence - self.last_sequence - 1;
+                self.gap_totals.0 += 1;
+                self.gap_totals.1 += missing_bytes;
+                if self.gaps.len() >= 2 * KEPT_GAPS {
+                    self.gaps.drain(..KEPT_GAPS);
+                }
                 self.gaps.push(PacketGap {
                     after_sequence: self.last_sequence,
                     missing_packets,
@@ -383,33 +400,52 @@ impl<R: Read> PacketSource for PacketDump<R> {
     }
 }
 
-/// A bound UDP socket, one datagram a packet. Its reads must time out
-/// ([`UdpSocket::set_read_timeout`]): at each timeout the source ends if `stop` is set.
+/// A bound UDP socket, one datagram a packet, from one sender: the first host and port that
+/// sends to it is the radar's DCA1000, and datagrams from any other are dropped (counted in
+/// [`SocketPackets::foreign`]). The source ends once `stop` is set, at the next packet or read
+/// timeout (its reads must time out: [`UdpSocket::set_read_timeout`]).
 #[derive(Debug)]
 pub struct SocketPackets {
-    /// The socket the radar's DCA1000 sends to.
-    pub socket: UdpSocket,
-    /// Set to end the source.
-    pub stop: Arc<AtomicBool>,
+    socket: UdpSocket,
+    stop: Arc<AtomicBool>,
+    sender: Option<SocketAddr>,
+    foreign: u64,
+}
+
+impl SocketPackets {
+    /// Packets of `socket` until `stop` is set.
+    pub fn new(socket: UdpSocket, stop: Arc<AtomicBool>) -> Self {
+        Self {
+            socket,
+            stop,
+            sender: None,
+            foreign: 0,
+        }
+    }
+
+    /// Datagrams dropped because another host sent them.
+    pub fn foreign(&self) -> u64 {
+        self.foreign
+    }
 }
 
 impl PacketSource for SocketPackets {
     fn next_packet(&mut self, buf: &mut [u8]) -> std::io::Result<Option<usize>> {
         loop {
-            match self.socket.recv(buf) {
-                Ok(n) => return Ok(Some(n)),
+            // Before every read: a peer that never stops sending must not keep it running.
+            if self.stop.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
+            match self.socket.recv_from(buf) {
+                Ok((n, from)) if *self.sender.get_or_insert(from) == from => return Ok(Some(n)),
+                Ok(_) => self.foreign += 1,
                 Err(e)
                     if matches!(
                         e.kind(),
                         std::io::ErrorKind::WouldBlock
                             | std::io::ErrorKind::TimedOut
                             | std::io::ErrorKind::Interrupted
-                    ) =>
-                {
-                    if self.stop.load(Ordering::Relaxed) {
-                        return Ok(None);
-                    }
-                }
+                    ) => {}
                 Err(e) => return Err(e),
             }
         }
@@ -512,6 +548,16 @@ impl<S: PacketSource> UdpReader<S> {
     /// Frames read so far (whole or not).
     pub fn frames_read(&self) -> usize {
         self.frames
+    }
+
+    /// How many gaps there were in all, and how many bytes they lost.
+    pub fn gap_totals(&self) -> (u64, u64) {
+        self.reassembler.gap_totals()
+    }
+
+    /// Where the packets come from.
+    pub fn source(&self) -> &S {
+        &self.input
     }
 
     /// What the packets said so far: received, duplicates, late ones.

@@ -41,12 +41,14 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
     if let Some(output) = &args.output {
         refuse_input_as_output("--output", output, &inputs)?;
     }
-    if !(args.idle_timeout.is_finite() && args.idle_timeout > 0.0) {
-        return Err(usage("--idle-timeout must be positive".into()));
-    }
-    if !(args.align_tolerance.is_finite() && args.align_tolerance >= 0.0) {
+    if !(args.idle_timeout > 0.0 && args.idle_timeout <= 86_400.0) {
         return Err(usage(
-            "--align-tolerance must be a number of milliseconds, at least 0".into(),
+            "--idle-timeout must be within (0, 86400] seconds".into(),
+        ));
+    }
+    if !(args.align_tolerance >= 0.0 && args.align_tolerance <= 60_000.0) {
+        return Err(usage(
+            "--align-tolerance must be within [0, 60000] milliseconds".into(),
         ));
     }
     if !(args.fps.is_finite() && args.fps > 0.0 && args.fps <= 1000.0) {
@@ -109,7 +111,7 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
         )
     });
     let radar_counts = radios.finish();
-    let replayed = replaying.map(Replay::join);
+    let replayed = replaying.map(Replay::stop);
     if !args.model.quiet {
         eprintln!("raptr-infer: {}", summary(&mut counts, started.elapsed()));
         if let Ok(radar_counts) = &radar_counts {
@@ -168,13 +170,15 @@ fn run(
     counts: &mut Counts,
 ) -> anyhow::Result<()> {
     let idle = Duration::from_secs_f64(args.idle_timeout);
-    let mut last_event = Instant::now();
+    // Gaps do not count: a run that only ever loses frames ends at the idle timeout too.
+    let mut last_pair = Instant::now();
     let mut replay_ended: Option<Instant> = None;
     loop {
         if args.frames.is_some_and(|n| counts.pairs >= n) {
             return Ok(());
         }
         let Some(first) = radios.next(TICK)? else {
+            // No event: the run may be over.
             if radios.ended() {
                 return Ok(());
             }
@@ -186,7 +190,7 @@ fn run(
                     }
                 }
             }
-            if last_event.elapsed() > idle {
+            if last_pair.elapsed() > idle {
                 if counts.pairs == 0 {
                     anyhow::bail!(
                         "no frame pair arrived within {} s (--idle-timeout)",
@@ -197,7 +201,6 @@ fn run(
             }
             continue;
         };
-        last_event = Instant::now();
         let mut batch = vec![first];
         while !args.every_frame && radios.ready()? {
             match radios.next(Duration::ZERO)? {
@@ -207,6 +210,9 @@ fn run(
         }
         let newest = batch.iter().rposition(|e| matches!(e, LiveEvent::Pair(_)));
         for (k, event) in batch.into_iter().enumerate() {
+            if args.frames.is_some_and(|n| counts.pairs >= n) {
+                break;
+            }
             match event {
                 LiveEvent::Lost { first, count } => {
                     counts.lost += count;
@@ -218,6 +224,7 @@ fn run(
                     writeln!(out, "{}", line.to_json())?;
                 }
                 LiveEvent::Pair(pair) => {
+                    last_pair = Instant::now();
                     let line = pair_line(stream, &pair, Some(k) != newest, counts)?;
                     writeln!(out, "{}", line.to_json())?;
                 }
@@ -297,11 +304,13 @@ fn summary(counts: &mut Counts, elapsed: Duration) -> String {
 /// One radar's packet counts, for the summary.
 fn packets(c: &RadarCounts) -> String {
     let mut line = format!(
-        "{} packets ({} duplicates, {} late, {} rejected), {} gaps ({} bytes lost)",
+        "{} packets ({} duplicates, {} late, {} rejected, {} from other hosts), {} gaps ({} \
+         bytes lost)",
         c.packets.received,
         c.packets.duplicates,
         c.packets.late,
         c.packets.rejected,
+        c.foreign,
         c.gaps,
         c.lost_bytes
     );
@@ -313,13 +322,18 @@ fn packets(c: &RadarCounts) -> String {
 
 /// A replay sending two captures' frames as DCA1000 packets.
 struct Replay {
+    /// Set by the replay when it has sent everything.
     done: Arc<AtomicBool>,
+    /// Set to stop it early (the run ended first).
+    stop: Arc<AtomicBool>,
     thread: JoinHandle<Result<u64, String>>,
 }
 
 impl Replay {
-    /// Waits for the replay; the frame pairs it sent, or why it stopped.
-    fn join(self) -> Result<u64, String> {
+    /// Stops the replay at its next burst and waits for it; the frame pairs it sent, or why
+    /// it stopped.
+    fn stop(self) -> Result<u64, String> {
+        self.stop.store(true, Ordering::Relaxed);
         self.thread
             .join()
             .unwrap_or_else(|_| Err("the replay thread panicked".into()))
@@ -351,7 +365,8 @@ fn spawn_replay(
     let frame_bytes = [radars[0].frame_bytes(), radars[1].frame_bytes()];
     let socket = UdpSocket::bind(("127.0.0.1", 0)).map_err(Failure::bad_input)?;
     let done = Arc::new(AtomicBool::new(false));
-    let finished = Arc::clone(&done);
+    let stop = Arc::new(AtomicBool::new(false));
+    let (finished, stopping) = (Arc::clone(&done), Arc::clone(&stop));
     let thread = std::thread::spawn(move || {
         let period = Duration::from_secs_f64(1.0 / fps);
         let start = Instant::now();
@@ -371,6 +386,9 @@ fn spawn_replay(
                     .unwrap_or(1);
                 let frame_start = start + period.mul_f64(k as f64);
                 for b in 0..bursts {
+                    if stopping.load(Ordering::Relaxed) {
+                        return Ok(k);
+                    }
                     let at = frame_start + period.mul_f64(0.8 * b as f64 / bursts as f64);
                     std::thread::sleep(at.saturating_duration_since(Instant::now()));
                     for (v, radar_packets) in packets.iter().enumerate() {
@@ -385,5 +403,5 @@ fn spawn_replay(
         finished.store(true, Ordering::Relaxed);
         result
     });
-    Ok(Replay { done, thread })
+    Ok(Replay { done, stop, thread })
 }

@@ -148,6 +148,7 @@ pub(super) fn resolve(
         sine_levels: HashMap::new(),
         initial_refs: Vec::new(),
         notes: BTreeMap::new(),
+        unread_positions: Vec::new(),
         err: Vec::new(),
     };
     for (name, uses) in &uses {
@@ -193,6 +194,7 @@ pub(super) fn resolve(
     resolver.assemble_query_embeddings();
     resolver.assemble_level_embed(cfg);
     resolver.assemble_initial_references();
+    resolver.refuse_unread_positions();
     let Resolver {
         claims,
         mut err,
@@ -243,6 +245,9 @@ struct Resolver<'a, 'g> {
     initial_refs: Vec<folded::InitialReferences>,
     /// Why initializers were not read as a folded form they could have been.
     notes: BTreeMap<String, Vec<String>>,
+    /// View-sized constants at a positions consumer that fit no positions reading, with the
+    /// error they are unless another folded form reads them.
+    unread_positions: Vec<(String, String)>,
     err: Vec<String>,
 }
 

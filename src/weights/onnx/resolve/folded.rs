@@ -108,6 +108,11 @@ impl Resolver<'_, '_> {
         let mut view_sized = false;
         for (label, span) in spans {
             let tokens: usize = span.iter().map(|&(_, r, c)| r * c).sum();
+            // One token leaves nothing to check (any vector is sine plus a constant): such a
+            // level is read with the others, or as a row of its own.
+            if tokens < 2 {
+                continue;
+            }
             let Some(values) = fit(&u.value, tokens * d) else {
                 continue;
             };
@@ -143,15 +148,20 @@ impl Resolver<'_, '_> {
         let readings = distinct;
         match readings.as_slice() {
             [] if view_sized => {
-                // A view's positions the contract cannot express: running the contract's
-                // instead would silently compute something else.
-                self.err.push(format!(
-                    "initializer {init} {:?} is where a view's positions go, but is not the \
-                     contract's sine positions plus one vector per level: not the positions of {}",
-                    u.value.dims(),
-                    failed.join(", ")
+                // A view's positions the contract cannot express (running the contract's
+                // instead would silently compute something else), unless another folded
+                // form reads it: judged once those have had their turn.
+                self.unread_positions.push((
+                    init.to_string(),
+                    format!(
+                        "initializer {init} {:?} is where a view's positions go, but is not the \
+                         contract's sine positions plus one vector per level: not the positions \
+                         of {}",
+                        u.value.dims(),
+                        failed.join(", ")
+                    ),
                 ));
-                true
+                false
             }
             [] => {
                 if !failed.is_empty() {
@@ -543,6 +553,15 @@ impl Resolver<'_, '_> {
                 Some((l.logits.clone(), &l.init, l.how.clone()))
             }
             None => sigmoids.first().and_then(|s| {
+                for other in &sigmoids[1..] {
+                    if !super::within(&other.logits, &s.logits, 1e-6) {
+                        self.err.push(format!(
+                            "pose_decoder.{INITIAL_LOGITS}: {} and {} (the references after the \
+                             sigmoid) differ",
+                            s.init, other.init
+                        ));
+                    }
+                }
                 let logit = inverse_sigmoid(&s.logits).ok()?;
                 Some((logit, &s.init, s.how.clone()))
             }),
@@ -623,6 +642,15 @@ impl Resolver<'_, '_> {
                     if pos.is_some() { "position" } else { "content" },
                     pos.or(tgt).map(|(_, i)| i).unwrap_or_default()
                 )),
+            }
+        }
+    }
+
+    /// The view-sized positions constants no folded form read: errors.
+    pub(super) fn refuse_unread_positions(&mut self) {
+        for (init, message) in std::mem::take(&mut self.unread_positions) {
+            if !self.claims.used.contains(&init) {
+                self.err.push(message);
             }
         }
     }
