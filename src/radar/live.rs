@@ -42,7 +42,7 @@ pub struct ReceivedFrame {
     pub frame: Option<Vec<u8>>,
     /// How many frames this stands for: 1, or more when lost packets swallowed whole frames.
     pub frames: u64,
-    /// When its bytes began to be placed, and when its last packet arrived.
+    /// When the receiver began it, and when it had reassembled it ([`Arrival`]).
     pub arrived: Arrival,
 }
 
@@ -53,7 +53,7 @@ pub struct FramePair<F = RawFrame> {
     pub index: u64,
     /// The horizontal and vertical radars' frames (their bytes, while paired).
     pub frames: [F; 2],
-    /// When the pair's first bytes began to be placed, and when its last packet arrived.
+    /// When the earlier frame was begun, and when the later one was reassembled.
     pub arrived: Arrival,
 }
 

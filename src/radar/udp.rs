@@ -534,8 +534,9 @@ impl<S: PacketSource> UdpReader<S> {
         self.last_rejection.as_deref()
     }
 
-    /// When the bytes of the frame [`UdpReader::next_frame`] last returned began to be placed
-    /// and when its last packet arrived.
+    /// For the frame [`UdpReader::next_frame`] last returned: when this reader began it (its
+    /// first bytes were placed then or earlier) and when it had it whole (right after the
+    /// packet that completed it arrived).
     pub fn arrivals(&self) -> Option<(Instant, Instant)> {
         self.arrivals
     }
