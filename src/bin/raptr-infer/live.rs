@@ -5,7 +5,7 @@
 //! does, and frames lost on a radar get a line saying so.
 
 use std::io::Write;
-use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -21,6 +21,7 @@ use raptr::report::{StageTimes, StreamLine};
 
 use crate::args::LiveArgs;
 use crate::failure::{usage, Failure};
+use crate::load::listen_address;
 use crate::output::{refuse_input_as_output, write_atomic};
 use crate::terminal::latency_percentiles;
 
@@ -131,20 +132,8 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
 /// A UDP socket bound to `addr` (the flag `flag`'s), which must be loopback unless
 /// `--listen-any`.
 fn bind(args: &LiveArgs, flag: &str, addr: &str) -> Result<UdpSocket, Failure> {
-    let addrs: Vec<SocketAddr> = addr
-        .to_socket_addrs()
-        .map_err(|e| usage(format!("{flag} {addr}: {e} (expected HOST:PORT)")))?
-        .collect();
-    let Some(&first) = addrs.first() else {
-        return Err(usage(format!("{flag} {addr}: resolves to no address")));
-    };
-    if !args.listen_any && !first.ip().is_loopback() {
-        return Err(usage(format!(
-            "{flag} {addr} ({first}) is not a loopback address: add --listen-any to receive \
-             from other hosts"
-        )));
-    }
-    UdpSocket::bind(first).map_err(|e| usage(format!("{flag} {first}: {e}")))
+    let addr = listen_address(flag, addr, args.listen_any)?;
+    UdpSocket::bind(addr).map_err(|e| usage(format!("{flag} {addr}: {e}")))
 }
 
 /// What a run did, for the summary line.

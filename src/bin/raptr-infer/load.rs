@@ -2,6 +2,7 @@
 //! calibration, the estimator and its options. The ranges of options are the library's to
 //! check; a refusal is shown with the flag that set the option.
 
+use std::net::{SocketAddr, ToSocketAddrs};
 use std::path::Path;
 
 use raptr::config::ViewPreprocess;
@@ -26,6 +27,27 @@ pub fn load_weights(
         }
         None => Ok((bundled::weights()?, WeightsInfo::bundled())),
     }
+}
+
+/// The address `addr` that flag `flag` names (`stream --listen`, `live --hor-udp`, ...):
+/// every address it resolves to must be loopback unless `listen_any` (`--listen-any`).
+pub fn listen_address(flag: &str, addr: &str, listen_any: bool) -> Result<SocketAddr, Failure> {
+    let addrs: Vec<SocketAddr> = addr
+        .to_socket_addrs()
+        .map_err(|e| usage(format!("{flag} {addr}: {e} (expected HOST:PORT)")))?
+        .collect();
+    let Some(&first) = addrs.first() else {
+        return Err(usage(format!("{flag} {addr}: resolves to no address")));
+    };
+    if let Some(other) = addrs.iter().find(|a| !a.ip().is_loopback()) {
+        if !listen_any {
+            return Err(usage(format!(
+                "{flag} {addr} ({other}) is not a loopback address: add --listen-any to \
+                 accept other hosts"
+            )));
+        }
+    }
+    Ok(first)
 }
 
 /// Reads a calibration file, or the bundled one.

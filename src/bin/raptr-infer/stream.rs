@@ -8,7 +8,7 @@
 //! horizontal view's f32 values row by row and the vertical view's.
 
 use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::net::{TcpListener, TcpStream};
 use std::path::Path;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -20,6 +20,7 @@ use raptr::PoseStream;
 use crate::args::StreamArgs;
 use crate::failure::usage;
 use crate::failure::Failure;
+use crate::load::listen_address;
 use crate::output::write_atomic;
 use crate::terminal::latency_percentiles;
 
@@ -183,27 +184,6 @@ fn spawn_reader(
     receive
 }
 
-/// The address `--listen` names: every address it resolves to must be loopback unless
-/// `--listen-any`.
-fn listen_address(args: &StreamArgs, listen: &str) -> Result<SocketAddr, Failure> {
-    let addrs: Vec<SocketAddr> = listen
-        .to_socket_addrs()
-        .map_err(|e| usage(format!("--listen {listen}: {e} (expected HOST:PORT)")))?
-        .collect();
-    let Some(&first) = addrs.first() else {
-        return Err(usage(format!("--listen {listen}: resolves to no address")));
-    };
-    if let Some(other) = addrs.iter().find(|a| !a.ip().is_loopback()) {
-        if !args.listen_any {
-            return Err(usage(format!(
-                "--listen {listen} ({other}) is not a loopback address: add --listen-any to \
-                 accept other hosts"
-            )));
-        }
-    }
-    Ok(first)
-}
-
 /// The input, and the connection when the lines go back on it.
 fn open_input(args: &StreamArgs) -> Result<(Input, Option<TcpStream>), Failure> {
     let Some(listen) = &args.listen else {
@@ -217,7 +197,7 @@ fn open_input(args: &StreamArgs) -> Result<(Input, Option<TcpStream>), Failure> 
     if !(args.read_timeout.is_finite() && args.read_timeout > 0.0) {
         return Err(usage("--read-timeout must be positive".into()));
     }
-    let addr = listen_address(args, listen)?;
+    let addr = listen_address("--listen", listen, args.listen_any)?;
     let listener = TcpListener::bind(addr).map_err(|e| usage(format!("--listen {addr}: {e}")))?;
     eprintln!(
         "raptr-infer: listening on {}",
