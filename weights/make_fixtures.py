@@ -127,6 +127,14 @@ def outside_fraction(model: Raptr, stages: dict) -> float:
     return ((loc < 0) | (loc > 1)).any(-1).double().mean().item()
 
 
+def seeded_model(cfg, seed: int) -> Raptr:
+    """`raptr_ref.Raptr` of `cfg` in eval mode with `export.random_init`'s weights for `seed`,
+    rounded to f32 (the f32 file is the model)."""
+    model = Raptr(cfg).eval()
+    random_init(model, seed)
+    return model.float()
+
+
 def make_hiber_layout_model(out: Path) -> None:
     """The `tiny` preset with HIBER's 14 joints, seeded random weights (f32)."""
     from dataclasses import replace
@@ -135,10 +143,8 @@ def make_hiber_layout_model(out: Path) -> None:
 
     cfg = replace(preset("tiny"), num_joints=14, joint_names=list(HIBER14))
     out.mkdir(parents=True, exist_ok=True)
-    model = Raptr(cfg).eval()
-    random_init(model, HIBER_LAYOUT_SEED)
+    model = seeded_model(cfg, HIBER_LAYOUT_SEED)
     with torch.no_grad():
-        model.float()
         save_safetensors(model, out / "model.safetensors", "f32")
     print(f"hiber-layout: {out / 'model.safetensors'}")
 
@@ -155,11 +161,8 @@ def main() -> None:
         cfg = preset(name)
         out = HERE / "fixtures" / name
         out.mkdir(parents=True, exist_ok=True)
-        model = Raptr(cfg).eval()
-        random_init(model, seed)
+        model = seeded_model(cfg, seed)
         with torch.no_grad():
-            # Weights are rounded to f32 first: the f32 file is the model.
-            model.float()
             save_safetensors(model, out / "model.safetensors", "f32")
             hor, ver = make_inputs(cfg, seed)
             model.double()
@@ -243,9 +246,7 @@ def micro_model(kind: str, wide: bool) -> Raptr:
     cfg = preset("micro")
     if wide:
         cfg = replace(cfg, hor_shape=[256, 128], ver_shape=[256, 128])
-    ref = Raptr(cfg).eval()
-    random_init(ref, ONNX_SEED)
-    ref.float()
+    ref = seeded_model(cfg, ONNX_SEED)
     if kind == "ref":
         return ref
     model = {"alt": RaptrAlt, "variant": RaptrVariant}[kind](cfg).eval()
