@@ -374,16 +374,9 @@ fn a_truncated_last_frame_is_reported_not_guessed() {
 
 /// A capture's bytes as UDP packets of `data` bytes each: (sequence from 1, byte count).
 fn packets(stream: &[u8], data: usize) -> Vec<Vec<u8>> {
-    stream
-        .chunks(data)
-        .enumerate()
-        .map(|(i, chunk)| {
-            let mut p = ((i + 1) as u32).to_le_bytes().to_vec();
-            p.extend(&((i * data) as u64).to_le_bytes()[..6]);
-            p.extend(chunk);
-            p
-        })
-        .collect()
+    raptr::radar::Packetizer::new(UDP_HEADER_BYTES + data)
+        .unwrap()
+        .packets(stream)
 }
 
 #[test]
