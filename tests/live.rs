@@ -252,6 +252,58 @@ fn send(socket: &UdpSocket, ports: [u16; 2], packets: &[Vec<Vec<u8>>; 2]) {
 }
 
 #[test]
+fn send_feeds_a_listening_gateway_and_refuses_other_hosts_unless_asked() {
+    let dir = common::scratch("live", "send");
+    let caps = captures(4);
+    let want = offline(&dir, &caps, 0..4);
+    let [h, v] = ["h", "v"].map(|n| dir.join(format!("{n}0-4.bin")).display().to_string());
+    let radar = radar_path();
+    let live = listening(&["--every-frame", "--frames", "4", "--idle-timeout", "20"]);
+    let [hor_to, ver_to] = live.ports.map(|p| format!("127.0.0.1:{p}"));
+    let fps = if SLOW { "1" } else { "20" };
+    let sent = common::run_ok(&[
+        "send",
+        &h,
+        &v,
+        "--radar",
+        &radar,
+        "--hor-udp",
+        &hor_to,
+        "--ver-udp",
+        &ver_to,
+        "--fps",
+        fps,
+    ]);
+    assert!(
+        sent.is_empty(),
+        "the summary goes to standard error: {sent}"
+    );
+    let (code, stdout, stderr) = live.finish();
+    assert_eq!(code, Some(0), "{stderr}");
+    let got = lines(&stdout);
+    assert_eq!(got.len(), 4, "{stdout}");
+    for (k, line) in got.iter().enumerate() {
+        assert_eq!(poses_of(line), want[k], "frame {k}: not the offline poses");
+    }
+    // A destination that is not loopback is a usage error naming the flag that allows it.
+    let o = common::run(&[
+        "send",
+        &h,
+        &v,
+        "--radar",
+        &radar,
+        "--hor-udp",
+        "192.0.2.1:4098",
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("192.0.2.1:4098") && stderr.contains("--remote"),
+        "{stderr}"
+    );
+}
+
+#[test]
 fn reordered_and_duplicated_packets_change_nothing_and_a_lost_frame_is_a_gap() {
     let dir = common::scratch("live", "loss");
     let caps = captures(7);

@@ -24,10 +24,11 @@ pub const QUEUE: usize = 8;
 /// Frames of one radar that may wait for the other radar's frame of the same index; the
 /// oldest beyond are dropped as unpaired.
 pub const PAIR_WINDOW: usize = 16;
+/// How far apart the first pair's two frames may arrive by default (`raptr-infer live
+/// --align-tolerance`, the C ABI's live stream).
+pub const ALIGN_TOLERANCE: Duration = Duration::from_millis(25);
 /// The receive buffer asked for each socket, bytes.
 const RECEIVE_BUFFER: usize = 8 << 20;
-/// How often a receiver looks at the stop flag while its socket is silent.
-const POLL: Duration = Duration::from_millis(50);
 
 /// When a receiver began a frame and when it had reassembled it (right after its last packet,
 /// unless the receiver was waiting for the pairing to take its previous frame).
@@ -240,13 +241,11 @@ impl LiveRadars {
         let mut readers = Vec::new();
         for (view, (socket, radar)) in sockets.into_iter().zip(&radars).enumerate() {
             let name = ["horizontal radar", "vertical radar"][view];
-            socket
-                .set_read_timeout(Some(POLL))
-                .map_err(|e| Error::Input(format!("{name}: {e}")))?;
             // Room for a few frames while this thread is descheduled (the kernel caps it at
             // net.core.rmem_max; the default 208 KiB holds a fifth of an IWR1843 frame).
             let _ = socket2::SockRef::from(&socket).set_recv_buffer_size(RECEIVE_BUFFER);
-            let source = SocketPackets::new(socket, Arc::clone(&stop));
+            let source = SocketPackets::new(socket, Arc::clone(&stop))
+                .map_err(|e| Error::Input(format!("{name}: {e}")))?;
             readers.push(UdpReader::from_source(source, name, radar, packet_bytes)?.rejecting());
         }
         let mut threads = Vec::new();

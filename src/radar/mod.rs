@@ -10,12 +10,14 @@
 //! - [`file`]: a whole capture file (either format) through the chain;
 //! - [`simulate`]: the beat signal of moving point reflectors, for tests and demos;
 //! - [`stream`]: raw frames of both radars to the poses of each window;
-//! - [`live`]: both radars' UDP packets received on sockets, their frames paired by index.
+//! - [`live`]: both radars' UDP packets received on sockets, their frames paired by index;
+//! - [`gateway`]: live radars to a line of poses per frame pair, stale pairs skipped.
 
 pub mod capture;
 pub mod chain;
 pub mod description;
 pub mod file;
+pub mod gateway;
 pub mod grid;
 pub mod live;
 pub mod simulate;
@@ -26,6 +28,7 @@ pub use capture::{decode_adc, decode_frame, Dca1000Reader, RawFrame};
 pub use chain::{HeatmapChain, PolarMap};
 pub use description::{LaneLayout, Processing, RadarDescription, Window};
 pub use file::{capture_heatmaps, CaptureFormat, CaptureReader};
+pub use gateway::RadarGateway;
 pub use grid::{Grid, View};
 pub use live::{FramePair, FramePairer, LiveEvent, LiveRadars, RadarCounts, ReceivedFrame};
 /// A complex sample (rustfft's `Complex<f32>`).

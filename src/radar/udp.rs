@@ -9,7 +9,7 @@ use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::capture::{decode_frame, read_up_to, RawFrame};
 use super::description::RadarDescription;
@@ -402,8 +402,9 @@ impl<R: Read> PacketSource for PacketDump<R> {
 
 /// A bound UDP socket, one datagram a packet, from one sender: the first host and port that
 /// sends to it is the radar's DCA1000, and datagrams from any other are dropped (counted in
-/// [`SocketPackets::foreign`]). The source ends once `stop` is set, at the next packet or read
-/// timeout (its reads must time out: [`UdpSocket::set_read_timeout`]).
+/// [`SocketPackets::foreign`]). The socket is read without blocking: while it is empty, the
+/// source sleeps [`SocketPackets::POLL`] between looks (one wake-up per look, however many
+/// packets queued meanwhile, instead of one per packet), and it ends once `stop` is set.
 #[derive(Debug)]
 pub struct SocketPackets {
     socket: UdpSocket,
@@ -413,14 +414,19 @@ pub struct SocketPackets {
 }
 
 impl SocketPackets {
-    /// Packets of `socket` until `stop` is set.
-    pub fn new(socket: UdpSocket, stop: Arc<AtomicBool>) -> Self {
-        Self {
+    /// How long the source sleeps while its socket is empty: the most a frame's arrival time
+    /// can lag its last packet.
+    pub const POLL: Duration = Duration::from_millis(1);
+
+    /// Packets of `socket` (made non-blocking) until `stop` is set.
+    pub fn new(socket: UdpSocket, stop: Arc<AtomicBool>) -> std::io::Result<Self> {
+        socket.set_nonblocking(true)?;
+        Ok(Self {
             socket,
             stop,
             sender: None,
             foreign: 0,
-        }
+        })
     }
 
     /// Datagrams dropped because another host sent them.
@@ -445,7 +451,10 @@ impl PacketSource for SocketPackets {
                         std::io::ErrorKind::WouldBlock
                             | std::io::ErrorKind::TimedOut
                             | std::io::ErrorKind::Interrupted
-                    ) => {}
+                    ) =>
+                {
+                    std::thread::sleep(Self::POLL)
+                }
                 Err(e) => return Err(e),
             }
         }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 #[cfg(feature = "radar")]
-use raptr::radar::udp::UDP_PACKET_BYTES;
+use raptr::radar::{live::ALIGN_TOLERANCE, udp::UDP_PACKET_BYTES};
 
 /// Output formats.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -76,6 +76,10 @@ pub enum Command {
     /// captures), a JSON line per frame pair.
     #[cfg(feature = "radar")]
     Live(LiveArgs),
+    /// Send two DCA1000 captures to two UDP addresses as the radars' DCA1000s would, at a real
+    /// pace: a loopback sender for `live` or a gateway of your own.
+    #[cfg(feature = "radar")]
+    Send(SendArgs),
     /// Draw one sample: its heatmaps with the predicted (and labelled) skeletons, a 3D view and
     /// the camera's image plane, as PNG or SVG.
     #[cfg(feature = "render")]
@@ -326,24 +330,12 @@ pub struct HeatmapsArgs {
 /// `live`: both radars' DCA1000 UDP packets in, a JSON line per frame pair out.
 #[derive(Debug, Args)]
 pub struct LiveArgs {
-    /// Radar description JSON (both radars, unless --ver-radar).
-    #[arg(long, value_name = "FILE")]
-    pub radar: PathBuf,
-    /// The vertical radar's description, when it differs.
-    #[arg(long, value_name = "FILE")]
-    pub ver_radar: Option<PathBuf>,
-    /// The address the horizontal radar's DCA1000 sends its data packets to.
-    #[arg(long, default_value = "127.0.0.1:4098", value_name = "HOST:PORT")]
-    pub hor_udp: String,
-    /// The address the vertical radar's DCA1000 sends its data packets to.
-    #[arg(long, default_value = "127.0.0.1:4099", value_name = "HOST:PORT")]
-    pub ver_udp: String,
+    /// The radars and their UDP addresses.
+    #[command(flatten)]
+    pub link: RadarLinkArgs,
     /// Allow addresses that are not loopback.
     #[arg(long)]
     pub listen_any: bool,
-    /// Bytes of one UDP packet at most, header included.
-    #[arg(long, default_value_t = UDP_PACKET_BYTES, value_name = "N")]
-    pub packet_bytes: usize,
     /// Replay two DCA1000 captures (.bin) to the two addresses at --fps, through the same
     /// sockets, reassembly and pairing as live packets.
     #[arg(long, num_args = 2, value_names = ["HOR", "VER"])]
@@ -358,7 +350,7 @@ pub struct LiveArgs {
     #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
     pub idle_timeout: f64,
     /// The first pair's two frames must arrive within this many milliseconds of each other.
-    #[arg(long, default_value_t = 25.0, value_name = "MS")]
+    #[arg(long, default_value_t = ALIGN_TOLERANCE.as_secs_f64() * 1e3, value_name = "MS")]
     pub align_tolerance: f64,
     /// The grid: `mmvr` or `hiber` (default: the calibration's axes at the model's map shapes).
     #[arg(long, value_name = "NAME")]
@@ -373,6 +365,51 @@ pub struct LiveArgs {
     /// The model and how to run it.
     #[command(flatten)]
     pub model: ModelArgs,
+}
+
+#[cfg(feature = "radar")]
+/// Two radars' descriptions and the UDP addresses their DCA1000s send to (`live`, `send`).
+#[derive(Debug, Args)]
+pub struct RadarLinkArgs {
+    /// Radar description JSON (both radars, unless --ver-radar).
+    #[arg(long, value_name = "FILE")]
+    pub radar: PathBuf,
+    /// The vertical radar's description, when it differs.
+    #[arg(long, value_name = "FILE")]
+    pub ver_radar: Option<PathBuf>,
+    /// The address the horizontal radar's DCA1000 sends its data packets to.
+    #[arg(long, default_value = "127.0.0.1:4098", value_name = "HOST:PORT")]
+    pub hor_udp: String,
+    /// The address the vertical radar's DCA1000 sends its data packets to.
+    #[arg(long, default_value = "127.0.0.1:4099", value_name = "HOST:PORT")]
+    pub ver_udp: String,
+    /// Bytes of one UDP packet at most, header included.
+    #[arg(long, default_value_t = UDP_PACKET_BYTES, value_name = "N")]
+    pub packet_bytes: usize,
+}
+
+#[cfg(feature = "radar")]
+/// `send`: two captures as DCA1000 UDP packets, paced.
+#[derive(Debug, Args)]
+pub struct SendArgs {
+    /// The horizontal radar's capture (.bin).
+    #[arg(value_name = "HOR.bin")]
+    pub hor: PathBuf,
+    /// The vertical radar's capture (.bin).
+    #[arg(value_name = "VER.bin")]
+    pub ver: PathBuf,
+    /// The radars and their UDP addresses.
+    #[command(flatten)]
+    pub link: RadarLinkArgs,
+    /// Allow addresses that are not loopback.
+    #[arg(long)]
+    pub remote: bool,
+    /// Frame pairs per second.
+    #[arg(long, default_value_t = 20.0, value_name = "FPS")]
+    pub fps: f64,
+    /// No summary line.
+    #[arg(short, long)]
+    pub quiet: bool,
 }
 
 #[cfg(feature = "radar")]

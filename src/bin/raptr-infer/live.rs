@@ -1,8 +1,9 @@
 //! `raptr-infer live`: two radars' DCA1000 UDP packets (or a paced replay of two captures,
-//! sent to the same sockets) to a JSON line per frame pair. The library's `LiveRadars`
-//! reassembles and pairs the frames, its `RadarPoseStream` runs the chains and the model; pairs
-//! that queued up while the model ran are added to the window without inference, as `stream`
-//! does, and frames lost on a radar get a line saying so.
+//! sent to the same sockets) to a JSON line per frame pair, from the library's `RadarGateway`
+//! (`LiveRadars` reassembles and pairs the frames, `RadarPoseStream` runs the chains and the
+//! model, pairs that queued up while the model ran are added to the window without inference,
+//! frames lost on a radar get a line saying so); this command binds the sockets, runs the
+//! replay and decides when the run ends.
 
 use std::io::Write;
 use std::net::{SocketAddr, UdpSocket};
@@ -14,15 +15,16 @@ use std::time::{Duration, Instant};
 
 use raptr::radar::capture::read_up_to;
 use raptr::radar::{
-    FramePair, Grid, LiveEvent, LiveRadars, Packetizer, RadarCounts, RadarDescription,
-    RadarPoseStream, View,
+    Grid, LiveRadars, Packetizer, RadarCounts, RadarDescription, RadarGateway, RadarPoseStream,
+    View,
 };
-use raptr::report::{StageTimes, StreamLine};
+use raptr::report::StreamLine;
 
-use crate::args::LiveArgs;
+use crate::args::{LiveArgs, SendArgs};
 use crate::failure::{usage, Failure};
-use crate::load::listen_address;
+use crate::load::loopback_address;
 use crate::output::{refuse_input_as_output, write_atomic};
+use crate::radar::descriptions;
 use crate::terminal::latency_percentiles;
 
 /// How long the loop waits for an event before looking at the clock.
@@ -35,8 +37,10 @@ const BURST: usize = 16;
 /// `live`: both radars' packets in, a JSON line per frame pair out.
 pub fn live(args: LiveArgs) -> Result<(), Failure> {
     let replay = args.replay.clone().unwrap_or_default();
-    let mut inputs: Vec<Option<&Path>> =
-        vec![Some(args.radar.as_path()), args.ver_radar.as_deref()];
+    let mut inputs: Vec<Option<&Path>> = vec![
+        Some(args.link.radar.as_path()),
+        args.link.ver_radar.as_deref(),
+    ];
     inputs.extend(replay.iter().map(|p| Some(p.as_path())));
     inputs.extend(args.model.files());
     if let Some(output) = &args.output {
@@ -52,15 +56,8 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
             "--align-tolerance must be within [0, 60000] milliseconds".into(),
         ));
     }
-    if !(args.fps.is_finite() && args.fps > 0.0 && args.fps <= 1000.0) {
-        return Err(usage("--fps must be within (0, 1000]".into()));
-    }
-    let hor = RadarDescription::load(&args.radar)?;
-    let ver = match &args.ver_radar {
-        Some(path) => RadarDescription::load(path)?,
-        None => hor.clone(),
-    };
-    let radars = [hor, ver];
+    check_fps(args.fps)?;
+    let radars = descriptions(&args.link.radar, args.link.ver_radar.as_deref())?;
     let (estimator, options, _) = args.model.load()?;
     let grids = match &args.grid {
         Some(name) => [
@@ -75,14 +72,15 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
             ]
         }
     };
-    let mut stream = RadarPoseStream::new(Arc::new(estimator), radars.clone(), grids, options)?;
+    let stream = RadarPoseStream::new(Arc::new(estimator), radars.clone(), grids, options)?;
     let sockets = [
-        bind(&args, "--hor-udp", &args.hor_udp)?,
-        bind(&args, "--ver-udp", &args.ver_udp)?,
+        bind(&args, "--hor-udp", &args.link.hor_udp)?,
+        bind(&args, "--ver-udp", &args.link.ver_udp)?,
     ];
     let local = [0, 1].map(|v| sockets[v].local_addr().ok());
     let tolerance = Duration::from_secs_f64(args.align_tolerance / 1e3);
-    let mut radios = LiveRadars::spawn(sockets, radars.clone(), args.packet_bytes, tolerance)?;
+    let radios = LiveRadars::spawn(sockets, radars.clone(), args.link.packet_bytes, tolerance)?;
+    let mut gateway = RadarGateway::new(radios, stream, args.every_frame);
     if !args.model.quiet {
         if let [Some(h), Some(v)] = local {
             eprintln!("raptr-infer: receiving the horizontal radar on {h}, the vertical on {v}");
@@ -94,7 +92,7 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
             &radars,
             [ha, va],
             args.fps,
-            args.packet_bytes,
+            args.link.packet_bytes,
         )?),
         _ => None,
     };
@@ -102,16 +100,9 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
     let mut counts = Counts::default();
     let output = args.output.clone().unwrap_or_else(|| PathBuf::from("-"));
     let outcome = write_atomic(&output, |out| {
-        run(
-            &mut radios,
-            &mut stream,
-            &args,
-            replaying.as_ref(),
-            out,
-            &mut counts,
-        )
+        run(&mut gateway, &args, replaying.as_ref(), out, &mut counts)
     });
-    let radar_counts = radios.finish();
+    let radar_counts = gateway.finish();
     let replayed = replaying.map(Replay::stop);
     if !args.model.quiet {
         eprintln!("raptr-infer: {}", summary(&mut counts, started.elapsed()));
@@ -129,10 +120,50 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
     Ok(())
 }
 
+/// `send`: two captures to two addresses as DCA1000 packets, at `--fps`, until they end.
+pub fn send(args: SendArgs) -> Result<(), Failure> {
+    check_fps(args.fps)?;
+    let radars = descriptions(&args.link.radar, args.link.ver_radar.as_deref())?;
+    let to = [
+        loopback_address("--hor-udp", &args.link.hor_udp, args.remote, "--remote")?,
+        loopback_address("--ver-udp", &args.link.ver_udp, args.remote, "--remote")?,
+    ];
+    let started = Instant::now();
+    let replay = spawn_replay(
+        [args.hor.clone(), args.ver.clone()],
+        &radars,
+        to,
+        args.fps,
+        args.link.packet_bytes,
+    )?;
+    let pairs = replay
+        .thread
+        .join()
+        .unwrap_or_else(|_| Err("the sending thread panicked".into()))
+        .map_err(|e| Failure::bad_input(anyhow::anyhow!("sending: {e}")))?;
+    if !args.quiet {
+        eprintln!(
+            "raptr-infer: sent {pairs} frame pairs to {} and {} in {:.2} s",
+            to[0],
+            to[1],
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+/// `--fps` within its range.
+fn check_fps(fps: f64) -> Result<(), Failure> {
+    if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
+        return Err(usage("--fps must be within (0, 1000]".into()));
+    }
+    Ok(())
+}
+
 /// A UDP socket bound to `addr` (the flag `flag`'s), which must be loopback unless
 /// `--listen-any`.
 fn bind(args: &LiveArgs, flag: &str, addr: &str) -> Result<UdpSocket, Failure> {
-    let addr = listen_address(flag, addr, args.listen_any)?;
+    let addr = loopback_address(flag, addr, args.listen_any, "--listen-any")?;
     UdpSocket::bind(addr).map_err(|e| usage(format!("{flag} {addr}: {e}")))
 }
 
@@ -144,15 +175,31 @@ struct Counts {
     lost: u64,
     /// Last-packet-to-line latency of every inferred window, ms.
     latencies: Vec<f64>,
-    /// When the first pair's last packet arrived, and when the last pair's line was made.
+    /// When the first pair's line and the last pair's line were made.
     span: Option<(Instant, Instant)>,
 }
 
-/// Writes a line per frame pair (and per run of lost frames) until the pairs asked for have
-/// come, the replay has ended, or no pair arrived for the idle timeout.
+impl Counts {
+    /// Counts a line the gateway gave.
+    fn count(&mut self, line: &StreamLine) {
+        if let Some(lost) = line.lost_frames {
+            self.lost += lost;
+            return;
+        }
+        self.pairs += 1;
+        let now = Instant::now();
+        self.span = Some((self.span.map_or(now, |(first, _)| first), now));
+        if line.skipped {
+            self.skipped += 1;
+        }
+        self.latencies.extend(line.latency_ms);
+    }
+}
+
+/// Writes the gateway's lines until the pairs asked for have come, the replay has ended, or no
+/// pair arrived for the idle timeout.
 fn run(
-    radios: &mut LiveRadars,
-    stream: &mut RadarPoseStream,
+    gateway: &mut RadarGateway,
     args: &LiveArgs,
     replay: Option<&Replay>,
     out: &mut dyn Write,
@@ -166,9 +213,9 @@ fn run(
         if args.frames.is_some_and(|n| counts.pairs >= n) {
             return Ok(());
         }
-        let Some(first) = radios.next(TICK)? else {
-            // No event: the run may be over.
-            if radios.ended() {
+        let Some(line) = gateway.next(TICK)? else {
+            // No line: the run may be over.
+            if gateway.ended() {
                 return Ok(());
             }
             if let Some(replay) = replay {
@@ -190,83 +237,16 @@ fn run(
             }
             continue;
         };
-        let mut batch = vec![first];
-        while !args.every_frame && radios.ready()? {
-            match radios.next(Duration::ZERO)? {
-                Some(event) => batch.push(event),
-                None => break,
-            }
+        if line.lost_frames.is_none() {
+            last_pair = Instant::now();
         }
-        let newest = batch.iter().rposition(|e| matches!(e, LiveEvent::Pair(_)));
-        for (k, event) in batch.into_iter().enumerate() {
-            if args.frames.is_some_and(|n| counts.pairs >= n) {
-                break;
-            }
-            match event {
-                LiveEvent::Lost { first, count } => {
-                    counts.lost += count;
-                    let line = StreamLine {
-                        frame_id: first,
-                        lost_frames: Some(count),
-                        ..StreamLine::default()
-                    };
-                    writeln!(out, "{}", line.to_json())?;
-                }
-                LiveEvent::Pair(pair) => {
-                    last_pair = Instant::now();
-                    let line = pair_line(stream, &pair, Some(k) != newest, counts)?;
-                    writeln!(out, "{}", line.to_json())?;
-                }
-            }
-        }
+        counts.count(&line);
+        writeln!(out, "{}", line.to_json())?;
         out.flush()?;
     }
 }
 
-/// A pair's line: inferred, or (`skip`) added to the window without inference.
-fn pair_line(
-    stream: &mut RadarPoseStream,
-    pair: &FramePair,
-    skip: bool,
-    counts: &mut Counts,
-) -> anyhow::Result<StreamLine> {
-    counts.pairs += 1;
-    let first = counts.span.map_or(pair.arrived.1, |(first, _)| first);
-    counts.span = Some((first, Instant::now()));
-    let ms = |d: Duration| d.as_secs_f64() * 1e3;
-    let reassembly = ms(pair.arrived.1 - pair.arrived.0);
-    let [hor, ver] = &pair.frames;
-    if skip {
-        counts.skipped += 1;
-        let (restarted, chain) = stream.add(pair.index, hor, ver)?;
-        return Ok(StreamLine {
-            frame_id: pair.index,
-            skipped: true,
-            restarted,
-            stages_ms: Some(StageTimes {
-                reassembly,
-                chain: ms(chain),
-                model: 0.0,
-            }),
-            ..StreamLine::default()
-        });
-    }
-    let window = stream.push(pair.index, hor, ver)?;
-    let latency_ms = ms(pair.arrived.1.elapsed());
-    counts.latencies.push(latency_ms);
-    Ok(StreamLine {
-        latency_ms: Some(latency_ms),
-        restarted: window.restarted,
-        stages_ms: Some(StageTimes {
-            reassembly,
-            chain: ms(window.chain),
-            model: ms(window.model),
-        }),
-        ..window.poses.line()
-    })
-}
-
-/// The summary line: pairs, their rate from the first pair's arrival to the last line,
+/// The summary line: pairs, their rate from the first pair's line to the last,
 /// skipped and lost frames, the latency.
 fn summary(counts: &mut Counts, elapsed: Duration) -> String {
     let inferred = counts.latencies.len();

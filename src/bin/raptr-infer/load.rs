@@ -29,9 +29,15 @@ pub fn load_weights(
     }
 }
 
-/// The address `addr` that flag `flag` names (`stream --listen`, `live --hor-udp`, ...):
-/// every address it resolves to must be loopback unless `listen_any` (`--listen-any`).
-pub fn listen_address(flag: &str, addr: &str, listen_any: bool) -> Result<SocketAddr, Failure> {
+/// The address `addr` that flag `flag` names (`stream --listen`, `live --hor-udp`, `send
+/// --hor-udp`, ...): every address it resolves to must be loopback unless `any_host`, which the
+/// flag `any_flag` (`--listen-any`, `--remote`) sets.
+pub fn loopback_address(
+    flag: &str,
+    addr: &str,
+    any_host: bool,
+    any_flag: &str,
+) -> Result<SocketAddr, Failure> {
     let addrs: Vec<SocketAddr> = addr
         .to_socket_addrs()
         .map_err(|e| usage(format!("{flag} {addr}: {e} (expected HOST:PORT)")))?
@@ -40,10 +46,10 @@ pub fn listen_address(flag: &str, addr: &str, listen_any: bool) -> Result<Socket
         return Err(usage(format!("{flag} {addr}: resolves to no address")));
     };
     if let Some(other) = addrs.iter().find(|a| !a.ip().is_loopback()) {
-        if !listen_any {
+        if !any_host {
             return Err(usage(format!(
-                "{flag} {addr} ({other}) is not a loopback address: add --listen-any to \
-                 accept other hosts"
+                "{flag} {addr} ({other}) is not a loopback address: add {any_flag} to allow \
+                 other hosts"
             )));
         }
     }

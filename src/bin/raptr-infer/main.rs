@@ -72,6 +72,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Some(Command::SimulateRaw(args)) => radar::simulate_raw(args),
         #[cfg(feature = "radar")]
         Some(Command::Live(args)) => live::live(args),
+        #[cfg(feature = "radar")]
+        Some(Command::Send(args)) => live::send(args),
         #[cfg(feature = "render")]
         Some(Command::Render(args)) => render::render(args),
         None => infer::infer(infer::Settings::resolve(cli.infer)?),

@@ -17,8 +17,9 @@ use crate::failure::Failure;
 use crate::load::{load_calibration, load_weights};
 use crate::output::{refuse_input_as_output, write_atomic, write_regular};
 
-/// The two radars' descriptions.
-fn descriptions(radar: &Path, ver: Option<&Path>) -> Result<[RadarDescription; 2], Failure> {
+/// The two radars' descriptions: `radar`'s, and `ver`'s for the vertical one (default: the
+/// same).
+pub fn descriptions(radar: &Path, ver: Option<&Path>) -> Result<[RadarDescription; 2], Failure> {
     let hor = RadarDescription::load(radar)?;
     let ver = match ver {
         Some(path) => RadarDescription::load(path)?,

@@ -20,7 +20,7 @@ use raptr::PoseStream;
 use crate::args::StreamArgs;
 use crate::failure::usage;
 use crate::failure::Failure;
-use crate::load::listen_address;
+use crate::load::loopback_address;
 use crate::output::write_atomic;
 use crate::terminal::latency_percentiles;
 
@@ -197,7 +197,7 @@ fn open_input(args: &StreamArgs) -> Result<(Input, Option<TcpStream>), Failure> 
     if !(args.read_timeout.is_finite() && args.read_timeout > 0.0) {
         return Err(usage("--read-timeout must be positive".into()));
     }
-    let addr = listen_address("--listen", listen, args.listen_any)?;
+    let addr = loopback_address("--listen", listen, args.listen_any, "--listen-any")?;
     let listener = TcpListener::bind(addr).map_err(|e| usage(format!("--listen {addr}: {e}")))?;
     eprintln!(
         "raptr-infer: listening on {}",
