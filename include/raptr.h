@@ -82,9 +82,42 @@ typedef enum RaptrStatus {
 } RaptrStatus;
 
 /*
+ What `raptr_radar_live_next` gave.
+ */
+typedef enum RaptrLiveKind {
+  /*
+   Nothing within the timeout.
+   */
+  RAPTR_LIVE_NONE = 0,
+  /*
+   A frame pair whose window was inferred: its poses are in the result.
+   */
+  RAPTR_LIVE_POSES = 1,
+  /*
+   A frame pair added to the window without inference: newer pairs were waiting.
+   */
+  RAPTR_LIVE_SKIPPED = 2,
+  /*
+   Frames `frame_id .. frame_id + lost_frames` were lost on a radar: no window ends at
+   them, and the next one restarts.
+   */
+  RAPTR_LIVE_LOST = 3,
+  /*
+   Both receivers have ended: nothing more will come.
+   */
+  RAPTR_LIVE_ENDED = 4,
+} RaptrLiveKind;
+
+/*
  A loaded model with its calibration and preprocessing.
  */
 typedef struct RaptrModel RaptrModel;
+
+/*
+ Two live radars' DCA1000 UDP sockets to poses: the library's radar gateway (reassembly,
+ pairing by frame index, lost frames, stale pairs skipped) behind one call an event.
+ */
+typedef struct RaptrRadarLive RaptrRadarLive;
 
 /*
  A stream of raw frame pairs from one pair of radars, each frame through its radar's chain.
@@ -130,6 +163,46 @@ typedef struct RaptrModelInfo {
    */
   size_t joints;
 } RaptrModelInfo;
+
+/*
+ One event of a live stream, with where its time went (milliseconds; 0 where it does not
+ apply).
+ */
+typedef struct RaptrLiveEvent {
+  /*
+   What happened.
+   */
+  enum RaptrLiveKind kind;
+  /*
+   The frame pair's index (bytes each radar sent before it / its frame bytes), or the
+   first lost one.
+   */
+  uint64_t frame_id;
+  /*
+   How many frames were lost (`RAPTR_LIVE_LOST`).
+   */
+  uint64_t lost_frames;
+  /*
+   The window started afresh at this pair (after lost frames, or at the first).
+   */
+  bool restarted;
+  /*
+   From the later frame's last packet to the poses (`RAPTR_LIVE_POSES`).
+   */
+  double latency_ms;
+  /*
+   From the pair's first bytes to the later frame's last packet.
+   */
+  double reassembly_ms;
+  /*
+   Both radars' chains.
+   */
+  double chain_ms;
+  /*
+   The model on the window.
+   */
+  double model_ms;
+} RaptrLiveEvent;
 
 #ifdef __cplusplus
 extern "C" {
@@ -342,6 +415,60 @@ enum RaptrStatus raptr_radar_stream_reset(struct RaptrRadarStream *stream);
  `stream` is NULL or a live handle of `raptr_radar_stream_new`, not used afterwards.
  */
 void raptr_radar_stream_free(struct RaptrRadarStream *stream);
+
+/*
+ A new live stream on `model` into `*out` (NULL on failure): the radars and grid as
+ `raptr_radar_stream_new`'s, each radar's DCA1000 packets received on a UDP socket bound to
+ `hor_addr` and `ver_addr` (`"HOST:PORT"`, any host: the caller chooses; port 0 picks a free
+ one, see `raptr_radar_live_port`), packets of the DCA1000's 1466 bytes, the first pair's
+ frames within 25 ms of each other. With `every_frame` every pair's window is inferred,
+ however far behind; without it pairs that queued up while the model ran enter the window
+ without inference. A receiver thread per socket starts here.
+
+ # Safety
+ As `raptr_radar_stream_new`; `hor_addr` and `ver_addr` are NULL or NUL-terminated.
+ */
+enum RaptrStatus raptr_radar_live_new(const struct RaptrModel *model,
+                                      const char *hor_radar_json,
+                                      const char *ver_radar_json,
+                                      const char *grid,
+                                      float threshold,
+                                      const char *hor_addr,
+                                      const char *ver_addr,
+                                      bool every_frame,
+                                      struct RaptrRadarLive **out);
+
+/*
+ The UDP port the horizontal (`view` 0) or vertical (1) radar's socket is bound to, or 0 for
+ NULL or another view.
+
+ # Safety
+ `live` is NULL or a live handle.
+ */
+uint16_t raptr_radar_live_port(const struct RaptrRadarLive *live, uint32_t view);
+
+/*
+ Waits at most `timeout_ms` for the next event into `*event`; for `RAPTR_LIVE_POSES` the
+ window's poses go into `*out` (NULL otherwise). A window without poses (non-finite values,
+ an unusable frame) fills `*event` and returns its status as `raptr_stream_push` does; a
+ receiver's or the stream's failure returns its status with `*event` `RAPTR_LIVE_NONE`.
+ One thread at a time per live stream.
+
+ # Safety
+ `live` is NULL or a live handle; `event` and `out` point to writable storage.
+ */
+enum RaptrStatus raptr_radar_live_next(struct RaptrRadarLive *live,
+                                       uint32_t timeout_ms,
+                                       struct RaptrLiveEvent *event,
+                                       struct RaptrResult **out);
+
+/*
+ Stops the receivers, waits for their threads and frees the live stream (NULL is allowed).
+
+ # Safety
+ `live` is NULL or a live handle of `raptr_radar_live_new`, not used afterwards.
+ */
+void raptr_radar_live_free(struct RaptrRadarLive *live);
 
 #ifdef __cplusplus
 }  // extern "C"

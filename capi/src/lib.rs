@@ -20,6 +20,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use ndarray::ArrayView2;
+use raptr::report::StreamLine;
 use raptr::{
     Calibration, Estimator, InferOptions, LoadOptions, Model, Pose, PoseStream, SampleErrorKind,
     WindowPoses,
@@ -109,21 +110,27 @@ pub struct RaptrResult {
 impl RaptrResult {
     /// The result of a pushed window, or the status and message of why it has no poses.
     fn of_window(window: WindowPoses) -> Result<Self, Failure> {
-        let frame_id = window.frame_id;
+        Self::of_line(window.line())
+    }
+
+    /// The result of a window's line (its JSON kept as it is), or the status and message of
+    /// why the window has no poses.
+    fn of_line(line: StreamLine) -> Result<Self, Failure> {
+        let frame_id = line.frame_id;
         // The stream's own line type: f32 values print as they read back.
-        let json = window.line().to_json();
-        let poses = window.outcome.map_err(|e| {
+        let json = line.to_json();
+        if let Some(e) = line.error {
             let status = match e.kind {
                 SampleErrorKind::NonFiniteInput => RaptrStatus::RaptrNonFiniteInput,
                 SampleErrorKind::NonFiniteOutput => RaptrStatus::RaptrNonFiniteOutput,
                 SampleErrorKind::BadFrame => RaptrStatus::RaptrBadFrame,
                 _ => RaptrStatus::RaptrSampleFailed,
             };
-            Failure(status, format!("frame {frame_id}: {e}"))
-        })?;
+            return Err(Failure(status, format!("frame {frame_id}: {e}")));
+        }
         Ok(Self {
             frame_id,
-            poses,
+            poses: line.poses.unwrap_or_default(),
             json: CString::new(json).expect("JSON has no NUL"),
         })
     }

@@ -10,32 +10,7 @@
  *
  * Arguments: HOR.bin VER.bin [RADAR.json [WEIGHTS [CALIBRATION]]] (defaults: the IWR1843-like
  * description, the bundled model and calibration, MMVR's grid). */
-#include <stdio.h>
-#include <stdlib.h>
-
-#include "raptr.h"
-
-static int fail(const char *what, RaptrStatus status) {
-    fprintf(stderr, "%s: status %d: %s\n", what, (int)status, raptr_last_error());
-    return 1;
-}
-
-/* The whole file at `path` as a NUL-terminated string, NULL if it cannot be read. */
-static char *read_text(const char *path) {
-    FILE *file = fopen(path, "rb");
-    if (file == NULL) return NULL;
-    fseek(file, 0, SEEK_END);
-    long size = ftell(file);
-    fseek(file, 0, SEEK_SET);
-    char *text = size >= 0 ? malloc((size_t)size + 1) : NULL;
-    if (text != NULL && fread(text, 1, (size_t)size, file) != (size_t)size) {
-        free(text);
-        text = NULL;
-    }
-    if (text != NULL) text[size] = '\0';
-    fclose(file);
-    return text;
-}
+#include "example.h"
 
 int main(int argc, char **argv) {
     if (argc < 3) {
@@ -83,15 +58,8 @@ int main(int argc, char **argv) {
            fread(ver, sizeof(int16_t), ver_len, ver_file) == ver_len) {
         status = raptr_radar_stream_push(stream, frames, hor, hor_len, ver, ver_len, &result);
         if (status != RAPTR_OK) return fail("raptr_radar_stream_push", status);
-        size_t people = raptr_result_count(result);
-        float score = 0.0f;
-        if (people > 0) { /* the first is the highest-scoring */
-            status = raptr_result_pose(result, 0, &score, world, 3 * info.joints);
-            if (status != RAPTR_OK) return fail("raptr_result_pose", status);
-        }
-        printf("frame %llu: %zu poses, the first at score %.3f, its first joint at (%.2f, %.2f, "
-               "%.2f) m\n", (unsigned long long)raptr_result_frame_id(result), people, score,
-               world[0], world[1], world[2]);
+        status = print_window(result, info.joints, world);
+        if (status != RAPTR_OK) return fail("raptr_result_pose", status);
         raptr_result_free(result);
         frames++;
     }

@@ -10,12 +10,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 
-#include "raptr.h"
-
-static int fail(const char *what, RaptrStatus status) {
-    fprintf(stderr, "%s: status %d: %s\n", what, (int)status, raptr_last_error());
-    return 1;
-}
+#include "example.h"
 
 /* Reads `n` floats from `file` into a new buffer, NULL on a short file. */
 static float *read_floats(FILE *file, size_t n) {
