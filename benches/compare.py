@@ -345,9 +345,12 @@ def main() -> None:
           f"backbone {backbone_ms:.1f} ms, {backbone_gflops:.0f} GFLOP/s, "
           f"{backbone_gflops / sgemm:.0%} of the sgemm rate")
     r = results["raptr"]
-    print(f"raptr streaming (one sample at a time, {r['stream_frames']} frames): "
+    print(f"raptr streaming (PoseStream::push, one window a frame, {r['stream_frames']} frames): "
           f"{r['stream_fps']:.1f} frames/s, p50 {r['stream_p50_ms']:.1f} ms, "
           f"p99 {r['stream_p99_ms']:.1f} ms")
+    print(f"raptr at batch 1 by stage: backbone {r['backbone_ms_b1']:.1f} ms, encoder "
+          f"{r['encoder_ms_b1']:.1f} ms, pose decoder {r['pose_decoder_ms_b1']:.1f} ms, joint "
+          f"decoder {r['joint_decoder_ms_b1']:.1f} ms (of {r['latency_ms_b1']:.1f} ms)")
     peers = [n for n in RUNNERS if n in results]
     print(f"\ntargets (issue 11), from this run ({kernels}):")
     checks = []

@@ -5,7 +5,7 @@
 //! cargo run --release --example timing -- WEIGHTS INPUT.npz [ITERATIONS] [JOINTS_OUT.npy]
 //! ```
 //!
-//! Also times a stream of single samples (fps, p50 and p99 latency).
+//! Also times a stream (`PoseStream::push`, one window a frame: fps, p50 and p99 latency).
 //!
 //! INPUT holds preprocessed `hor`, `ver` `[B, T, D, L]`; the first sample is the batch-1 input,
 //! all B samples the batch input. The joints of the batch (`[B, N, K, 3]`, normalised) are
@@ -13,10 +13,12 @@
 //! `RAPTR_KERNELS` (the fastest this CPU runs when unset), reported as `kernels`.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use raptr::{KernelPath, LoadOptions, Model, Workspace};
+use ndarray::Axis;
+use raptr::{Estimator, InferOptions, KernelPath, LoadOptions, Model, PoseStream, Workspace};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -95,21 +97,6 @@ fn main() -> anyhow::Result<()> {
     let pose_ms = median_ms(iterations, || model.decode_poses(&memory))?;
     let joint_ms = median_ms(iterations, || model.refine_joints(&poses, &memory))?;
     let bn = median(time(&hor, &ver, (iterations / 4).max(3))?);
-    // Streaming: one sample at a time, back to back, cycling through the batch's samples as
-    // frames arrive from a radar that never waits.
-    let frames = 4 * iterations;
-    let started = Instant::now();
-    let mut stream: Vec<f64> = (0..frames)
-        .map(|i| {
-            let (h, v) = (hor.narrow(0, i % batch, 1)?, ver.narrow(0, i % batch, 1)?);
-            let t = Instant::now();
-            model.forward_in(&h, &v, &mut workspace)?;
-            Ok(t.elapsed().as_secs_f64() * 1e3)
-        })
-        .collect::<anyhow::Result<_>>()?;
-    let stream_fps = frames as f64 / started.elapsed().as_secs_f64();
-    stream.sort_by(f64::total_cmp);
-    let percentile = |q: f64| stream[((frames - 1) as f64 * q).round() as usize];
     if let Some(out) = rest.get(1) {
         let joints = model.forward(&hor, &ver)?.joints;
         let shape: Vec<u64> = joints.dims().iter().map(|&d| d as u64).collect();
@@ -123,6 +110,31 @@ fn main() -> anyhow::Result<()> {
         w.extend(data)?;
         w.finish()?;
     }
+    // Streaming as a gateway streams: `PoseStream::push`, one frame pair and one window a
+    // frame (preprocessing, the window's stacking, the model, the poses and their tracks), back
+    // to back as from a radar that never waits, the frames taken in turn from the input's
+    // samples. The calibration only places joints in the world: the bundled one serves.
+    let frames = 4 * iterations;
+    let estimator = Arc::new(Estimator::new(model, raptr::bundled::calibration()?));
+    let mut pose_stream = PoseStream::new(estimator, InferOptions::default())?;
+    let t = maps.hor.dim().1;
+    let frame = |a: &ndarray::Array4<f32>, k: usize| {
+        a.index_axis(Axis(0), (k / t) % batch)
+            .index_axis(Axis(0), k % t)
+            .to_owned()
+    };
+    let started = Instant::now();
+    let mut stream: Vec<f64> = (0..frames)
+        .map(|k| {
+            let (h, v) = (frame(&maps.hor, k), frame(&maps.ver, k));
+            let at = Instant::now();
+            pose_stream.push(k as u64, h.view(), v.view())?;
+            Ok(at.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let stream_fps = frames as f64 / started.elapsed().as_secs_f64();
+    stream.sort_by(f64::total_cmp);
+    let percentile = |q: f64| stream[((frames - 1) as f64 * q).round() as usize];
     println!(
         "{}",
         serde_json::json!({
