@@ -94,6 +94,63 @@ fn point_targets_land_in_their_cell_in_both_views() {
     }
 }
 
+#[test]
+fn a_lone_point_target_is_brightest_in_the_cell_that_holds_it() {
+    // Noise-free, barely moving (clutter removal keeps it; TDM-MIMO's motion bias stays below a
+    // millimetre), at ranges between range bins and angles across both grids, above and in
+    // the radar's plane. Its place in a view: along the array as lateral, its distance from the
+    // array's axis as depth. The brightest cell holds it, up to half a zero-padded range bin
+    // (the range lobe's sampling) and the 3.4 mm · |sin θ| by which the array's middle, not its
+    // first antenna, sees the range. Beyond |sin θ| = 2 / stretch - 1 (72.7° here) a target's
+    // array phases are those of a mirror target towards the other end-fire (the antennas are
+    // half a wavelength of the sweep's start apart, more than half of its middle's): no chain
+    // tells them apart, so those angles are left out.
+    let radar = iwr1843();
+    let unambiguous = 2.0 * radar.start_frequency_hz / radar.centre_frequency_hz() - 1.0;
+    let mut checked = 0;
+    for name in ["mmvr", "hiber"] {
+        for view in [View::Horizontal, View::Vertical] {
+            let grid = Grid::preset(name, view).unwrap();
+            let chain = HeatmapChain::new(&radar, &grid).unwrap();
+            let [l0, l1] = [grid.lateral.0, grid.lateral.1];
+            for (k, depth) in [0.83, 2.47, 4.61, 7.38].into_iter().enumerate() {
+                for f in [0.11, 0.47, 0.86] {
+                    let lateral = l0 + (l1 - l0) * f;
+                    let across: f64 = if k % 2 == 0 { 0.0 } else { 0.35 };
+                    let seen = (depth * depth - across * across).sqrt();
+                    let position = match view {
+                        View::Horizontal => [lateral, across, seen],
+                        View::Vertical => [across, lateral, seen],
+                    };
+                    let target = Reflector {
+                        position,
+                        velocity: [0.0, 0.0, -0.005],
+                        amplitude: 500.0,
+                    };
+                    let sin = lateral / depth.hypot(lateral);
+                    if sin.abs() > unambiguous {
+                        continue;
+                    }
+                    let frame = simulate_frame(&radar, view, &[target], 0.0, 0.0, &mut Rng::new(0));
+                    let map = chain.heatmap(&frame).unwrap();
+                    let (row, column) = peak(&map, grid.columns);
+                    let ([z0, z1], [x0, x1]) = grid.cell_bounds(row, column);
+                    checked += 1;
+                    let slack = radar.range_bin_m() / 2.0 + 3.4e-3 * sin.abs() + 1e-4;
+                    assert!(
+                        (z0 - slack..=z1 + slack).contains(&depth)
+                            && (x0 - slack..=x1 + slack).contains(&lateral),
+                        "{name} {view}: a target at depth {depth}, lateral {lateral:.3} is \
+                         brightest in the cell of depths {z0:.3}..{z1:.3}, lateral \
+                         {x0:.3}..{x1:.3}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(checked >= 40, "{checked} targets checked");
+}
+
 /// `(range, sin θ)` of a `(depth, lateral)` point.
 fn polar_of(depth: f64, lateral: f64) -> (f64, f64) {
     let range = depth.hypot(lateral);
@@ -124,11 +181,13 @@ fn range_and_angle_resolutions_are_c_over_2b_and_the_aperture() {
     );
     let grid = Grid::preset("mmvr", View::Horizontal).unwrap();
     let chain = HeatmapChain::new(&radar, &grid).unwrap();
-    // A static target on bin 60's range at broadside: its first nulls lie one range bin
-    // (c / 2B) away, and 2 / 8 in sin θ (64 / 8 = 8 angle columns) away.
-    let bin = 60;
+    // A static target at 60 range resolutions at broadside: its first nulls lie one
+    // resolution (c / 2B: `pad` zero-padded range bins) away, and 2 / 8 in sin θ (64 / 8 = 8
+    // angle columns) away.
+    let pad = radar.range_bins() / radar.adc_samples;
+    let bin = 60 * pad;
     let target = Reflector {
-        position: [0.0, 0.0, bin as f64 * radar.range_resolution_m()],
+        position: [0.0, 0.0, bin as f64 * radar.range_bin_m()],
         velocity: [0.0; 3],
         amplitude: 1000.0,
     };
@@ -154,8 +213,8 @@ fn range_and_angle_resolutions_are_c_over_2b_and_the_aperture() {
     }
     assert_eq!(best, (bin, centre), "the peak is the target's bin");
     for (m, j) in [
-        (bin - 1, centre),
-        (bin + 1, centre),
+        (bin - pad, centre),
+        (bin + pad, centre),
         (bin, centre - 8),
         (bin, centre + 8),
     ] {
@@ -226,7 +285,7 @@ fn two_targets_farther_apart_than_the_resolution_give_two_peaks() {
         &mut rng,
     );
     let polar = chain.polar(&frame).unwrap();
-    let bin = (r / dr).round() as usize;
+    let bin = (r / radar.range_bin_m()).round() as usize;
     let cut: Vec<f32> = (0..polar.angles).map(|j| polar.at(bin, j)).collect();
     let found = peaks(&cut, 0.3);
     assert_eq!(found.len(), 2, "angle cut {cut:?}");
@@ -568,7 +627,7 @@ fn the_chain_and_the_simulator_equal_the_numpy_reference() {
         for f in 0..frames {
             let frame = reader.next_frame().unwrap().unwrap();
             let polar = chain.polar(&frame).unwrap();
-            let map = chain.resample(&polar);
+            let map = chain.heatmap(&frame).unwrap();
             for (got, want, what) in [
                 (
                     &polar.power,

@@ -2,8 +2,9 @@
 
     python weights/make_radar_fixtures.py
 
-Per case (`two-lane`: no Doppler FFT, Hann range window, Hamming angle window; `four-lane`: a
-Hann Doppler FFT without the zero bin, Blackman range window): `CASE.json` (the radar
+Per case (`two-lane`: no Doppler FFT, Hann range window, Hamming angle window, the range FFT
+zero-padded to twice the samples; `four-lane`: a Hann Doppler FFT without the zero bin, Blackman
+range window, no padding): `CASE.json` (the radar
 description, the grid, the view, the reflectors and each frame's start time), `CASE.bin` (the
 noise-free simulated frames as a DCA1000 capture) and `CASE-expected.npz` (`polar`
 [frames, range bins, angle bins] and `heatmap` [frames, rows, columns], float64). The Rust tests
@@ -42,7 +43,7 @@ CASES = {
     "two-lane": {
         "radar": {**BASE, "lanes": "two_lane", "processing": {
             "clutter_removal": True, "range_window": "hann", "angle_window": "hamming",
-            "angle_bins": 32, "doppler": None}},
+            "angle_bins": 32, "range_bins": 128, "doppler": None}},
         "view": "horizontal",
         "grid": {"depth": [4.0, 0.0], "lateral": [-2.0, 2.0], "rows": 24, "columns": 20},
     },
@@ -74,7 +75,7 @@ def main() -> None:
         frame_bytes = len(raw) // len(frames)
         decoded = [ref.decode(raw[i * frame_bytes:(i + 1) * frame_bytes], radar) for i in range(len(frames))]
         polar = np.stack([ref.polar(f, radar) for f in decoded])
-        heatmap = np.stack([ref.resample(p, radar, case["grid"]) for p in polar])
+        heatmap = np.stack([ref.heatmap(f, radar, case["grid"]) for f in decoded])
         np.savez(OUT / f"{name}-expected.npz", polar=polar, heatmap=heatmap)
         spec = {**case, "reflectors": REFLECTORS, "frame_starts": FRAME_STARTS}
         (OUT / f"{name}.json").write_text(json.dumps(spec, indent=1) + "\n")

@@ -84,16 +84,25 @@ def range_resolution(radar: dict) -> float:
     return C / (2 * bandwidth)
 
 
-def polar(frame: np.ndarray, radar: dict) -> np.ndarray:
-    """Power [range bin, angle column], column j at sin(theta) = 2 j / N - 1."""
+def range_bins(radar: dict) -> int:
+    return radar["processing"].get("range_bins") or radar["adc_samples"]
+
+
+def range_bin_m(radar: dict) -> float:
+    return range_resolution(radar) * radar["adc_samples"] / range_bins(radar)
+
+
+def array_profiles(frame: np.ndarray, radar: dict) -> tuple[np.ndarray, list, float]:
+    """The azimuth array's range profiles [element, slow (loop or kept Doppler bin), range bin]
+    with the angle window applied, the array, and the power scale."""
     p = radar["processing"]
-    tx, n, L, N = radar["tx"], radar["adc_samples"], loops(radar), p["angle_bins"]
+    tx, n, L = radar["tx"], radar["adc_samples"], loops(radar)
     array = azimuth_array(radar)
     # x[element, loop, sample]
     x = np.stack([frame[np.arange(L) * tx + slot, r, :] for slot, r, _ in array])
     if p.get("clutter_removal", True):
         x = x - x.mean(axis=1, keepdims=True)
-    profiles = np.fft.fft(x * window(p.get("range_window", "none"), n), axis=2)
+    profiles = np.fft.fft(x * window(p.get("range_window", "none"), n), n=range_bins(radar), axis=2)
     scale = 1.0
     if p.get("doppler"):
         d = p["doppler"]
@@ -102,38 +111,112 @@ def polar(frame: np.ndarray, radar: dict) -> np.ndarray:
         k = np.fft.fftfreq(L, 1.0 / L)  # signed bin indices
         profiles = profiles[:, np.abs(k) >= d.get("exclude_bins", 0), :]
         scale = 1.0 / L
-    spectrum_in = np.zeros((N, profiles.shape[1], n), dtype=complex)
     aw = window(p.get("angle_window", "none"), len(array))
+    return profiles * aw[:, None, None], array, scale
+
+
+def polar(frame: np.ndarray, radar: dict) -> np.ndarray:
+    """Power [range bin, angle column], column j at sin(theta) = 2 j / N - 1: the zero-padded
+    array's angle FFT, its power summed over the slow axis."""
+    N = radar["processing"]["angle_bins"]
+    profiles, array, scale = array_profiles(frame, radar)
+    spectrum_in = np.zeros((N,) + profiles.shape[1:], dtype=complex)
     for i, (_, _, pos) in enumerate(array):
-        spectrum_in[pos] = profiles[i] * aw[i]
+        spectrum_in[pos] = profiles[i]
     spectrum = np.fft.fft(spectrum_in, axis=0)  # [angle bin, slow, range]
     power = (np.abs(spectrum) ** 2).sum(axis=1) * scale  # [angle bin, range]
     columns = (N // 2 - np.arange(N)) % N  # column j <- FFT bin (N/2 - j) mod N
     return power[columns].T
 
 
-def resample(power: np.ndarray, radar: dict, grid: dict) -> np.ndarray:
-    """Bilinear (range, sin theta) -> the grid's (depth row, lateral column) cells."""
-    M, N = power.shape
+def lag_sums(frame: np.ndarray, radar: dict) -> np.ndarray:
+    """[range bin, lag] sums of x_p conj(x_q) over the slow axis and the element pairs whose
+    positions differ by the lag: P(s) = sum over l of R_l e^{i pi l s} (R_-l = conj R_l)."""
+    profiles, array, scale = array_profiles(frame, radar)
+    positions = [pos for _, _, pos in array]
+    sums = np.zeros((profiles.shape[2], max(positions) + 1), dtype=complex)
+    for a, pa in enumerate(positions):
+        for b, pb in enumerate(positions):
+            if pa >= pb:
+                sums[:, pa - pb] += (profiles[a] * profiles[b].conj()).sum(axis=0)
+    return sums * scale
+
+
+MAX_PIECE = 0.01  # the widest piece of a cell's arc, in sin(theta)
+
+
+def arcs(r: float, x: tuple[float, float], z: tuple[float, float]) -> list[tuple[float, float]]:
+    """The sin(theta) intervals of the points at range r inside the rectangle x by z."""
+    (x0, x1), (z0, z1) = x, z
+    if r < z0:
+        return []
+    inner = np.sqrt(max(0.0, 1 - (z1 / r) ** 2))
+    outer = np.sqrt(max(0.0, 1 - (z0 / r) ** 2))
+    lo, hi = max(x0 / r, -1.0), min(x1 / r, 1.0)
+    bands = [(-outer, outer)] if inner == 0 else [(-outer, -inner), (inner, outer)]
+    return [(max(a, lo), min(b, hi)) for a, b in bands if min(b, hi) > max(a, lo)]
+
+
+def cell_max(sums: np.ndarray, pieces: list[tuple[int, float, float]]) -> float:
+    """The most power over a cell's pieces (bin, middle and half width in the spectral variable
+    u): per piece the most of P's second-order Taylor expansion about its middle on the piece."""
+    best = 0.0
+    lags = np.arange(sums.shape[1])
+    for m, s, h in pieces:
+        w = sums[m] * np.exp(1j * np.pi * lags * s)
+        value = w[0].real + 2 * w[1:].real.sum()
+        slope = -2 * np.pi * (lags * w.imag).sum()
+        curvature = -2 * np.pi**2 * (lags**2 * w.real).sum()
+        if curvature < 0 and abs(slope) <= -curvature * h:
+            top = value - slope**2 / (2 * curvature)
+        else:
+            top = value + abs(slope) * h + curvature * h * h / 2
+        best = max(best, top)
+    return best
+
+
+def stretch(radar: dict) -> float:
+    """The angle spectrum's variable over sin(theta): the sweep's centre frequency (the phases a
+    symmetric range window keeps are the middle sample's) over its start frequency (whose half
+    wavelengths space the antennas)."""
+    f0 = radar["start_frequency_hz"]
+    middle = radar["chirp_slope_hz_per_s"] * (radar["adc_samples"] - 1) / (2 * radar["sample_rate_hz"])
+    return (f0 + middle) / f0
+
+
+def heatmap(frame: np.ndarray, radar: dict, grid: dict) -> np.ndarray:
+    """The grid's cells (depth row, lateral column), each the most power inside it: over every
+    range bin crossing the cell, the arc of the cell at that range in pieces of at most
+    MAX_PIECE in sin(theta), evaluated at the spectral variable sin(theta) * stretch."""
+    sums = lag_sums(frame, radar)
+    bins, bin_m = sums.shape[0], range_bin_m(radar)
     (d0, d1), (l0, l1) = grid["depth"], grid["lateral"]
     rows, cols = grid["rows"], grid["columns"]
-    depth = d0 + (d1 - d0) * (np.arange(rows) + 0.5) / rows
-    lateral = l0 + (l1 - l0) * (np.arange(cols) + 0.5) / cols
+    depth_edges = d0 + (d1 - d0) * np.arange(rows + 1) / rows
+    lateral_edges = l0 + (l1 - l0) * np.arange(cols + 1) / cols
     out = np.zeros((rows, cols))
-    for i, z in enumerate(depth):
-        for j, x in enumerate(lateral):
-            r = np.hypot(z, x)
-            if z <= 0:
-                continue
-            m = r / range_resolution(radar)
-            a = (x / r + 1) * N / 2
-            m0, a0 = int(np.floor(m)), int(np.floor(a))
-            if m0 + 1 >= M:
-                continue
-            tm, ta = m - m0, a - a0
-            a0, a1 = a0 % N, (a0 + 1) % N
-            out[i, j] = ((1 - tm) * (1 - ta) * power[m0, a0] + (1 - tm) * ta * power[m0, a1]
-                         + tm * (1 - ta) * power[m0 + 1, a0] + tm * ta * power[m0 + 1, a1])
+    for i in range(rows):
+        z0, z1 = sorted(depth_edges[i:i + 2])
+        z0 = max(z0, 0.0)
+        if z1 <= 0:
+            continue
+        for j in range(cols):
+            x0, x1 = sorted(lateral_edges[j:j + 2])
+            near = np.hypot(min(max(0.0, x0), x1), z0)
+            far = np.hypot(max(abs(x0), abs(x1)), z1)
+            pieces = []
+            for m in range(max(1, int(np.ceil(near / bin_m))), min(bins - 1, int(np.floor(far / bin_m))) + 1):
+                for s0, s1 in arcs(m * bin_m, (x0, x1), (z0, z1)):
+                    count = max(1, int(np.ceil((s1 - s0) / MAX_PIECE)))
+                    width = (s1 - s0) / count
+                    pieces += [(m, s0 + width * (k + 0.5), width / 2) for k in range(count)]
+            if not pieces:
+                zc, xc = (z0 + z1) / 2, (x0 + x1) / 2
+                m = int(round(np.hypot(zc, xc) / bin_m))
+                if 1 <= m < bins:
+                    pieces = [(m, xc / np.hypot(zc, xc), 0.0)]
+            k = stretch(radar)
+            out[i, j] = cell_max(sums, [(m, u * k, h * k) for m, u, h in pieces])
     return out
 
 

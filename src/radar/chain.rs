@@ -1,13 +1,28 @@
 //! The signal chain: one radar frame to a heatmap of raw power on a metric grid.
 //!
 //! Per frame: static clutter removal (each virtual channel's mean over the chirp loops
-//! subtracted), range FFT over each chirp's samples, the TDM-MIMO azimuth array gathered from the
-//! chirp slots, optionally a Doppler FFT over the loops with bins left out, a zero-padded angle
-//! FFT over the array, power summed over loops (or kept Doppler bins, divided by the loop count,
-//! so that keeping every bin gives the same power: Parseval), then bilinear resampling of the
-//! (range, sin θ) map onto the grid. FFTs are unnormalised; the output is raw power in ADC counts²
-//! (README.md, "Radar front end", states its scale against MMVR's).
+//! subtracted), a range FFT over each chirp's samples zero-padded to `processing.range_bins`,
+//! the TDM-MIMO azimuth array gathered from the chirp slots, optionally a Doppler FFT over the
+//! loops with bins left out, then per range bin the array's lag sums (the sum over loops, or
+//! kept Doppler bins divided by the loop count, of `x_p conj(x_q)` by lag `p - q`): the angle
+//! spectrum of the power summed over loops is their Fourier series, `P(u) = Σ_l R_l e^{iπ l u}`,
+//! exactly, at any angle, `u` being `sin θ` times the sweep's centre frequency over its start
+//! (the antennas are spaced in the start frequency's half wavelengths; the phases the range
+//! FFT keeps are those of the sweep's middle). FFTs are unnormalised; the output is raw power
+//! in ADC counts² (docs/radar.md states its scale against MMVR's).
+//!
+//! **A cell's value is the most power anywhere inside it**: over every range bin whose range
+//! crosses the cell, the largest `P(u)` over the arc of the cell at that range (cut into pieces
+//! of at most [`MAX_PIECE`] in `sin θ`; on each, the most of `P`'s second-order Taylor
+//! expansion about the piece's middle: for an 8-antenna array within 1e-5 of the peak power of
+//! the exact maximum that `weights/radar_ref.py`'s dense sampling finds). Sampling a cell at
+//! its centre instead lets the brightest cell of a point target slide along its range arc to
+//! wherever a cell centre happens to meet the narrow range lobe; the most power inside a cell
+//! puts it in the cell that holds the target, up to half a range bin in range. The angle FFT
+//! (`processing.angle_bins`) only makes the polar map ([`HeatmapChain::polar`]), for
+//! inspection.
 
+use std::f32::consts::PI;
 use std::sync::Arc;
 
 use rayon::prelude::*;
@@ -19,25 +34,35 @@ use super::description::{ArrayElement, RadarDescription};
 use super::grid::Grid;
 use crate::error::{Error, Result};
 
-/// Power over range bins by angle bins, before resampling: bin `m` is at range
-/// `m * range_resolution`, angle column `j` at `sin θ = 2 j / angles - 1` (positive towards
+/// The widest piece of a cell's arc, in `sin θ`, on which `P`'s second-order expansion stands
+/// for it: far narrower than the angle lobe of any array of up to 16 antennas per transmitter.
+pub const MAX_PIECE: f64 = 0.01;
+
+/// Range bins a worker sums the lags of at a time.
+const BIN_BLOCK: usize = 64;
+
+/// Power over range bins by angle bins: bin `m` is at range `m * range_bin_m`, angle column `j`
+/// at the spectral variable `2 j / angles - 1`, `sin θ` times `stretch` (positive towards
 /// increasing `along` positions of the array).
 #[derive(Clone, Debug, PartialEq)]
 pub struct PolarMap {
-    /// Range bins (the ADC samples per chirp).
+    /// Range bins (the range FFT's length).
     pub ranges: usize,
     /// Angle bins (the angle FFT's length).
     pub angles: usize,
     /// Range-bin spacing, m.
-    pub range_resolution_m: f64,
+    pub range_bin_m: f64,
+    /// The angle spectrum's variable over `sin θ`: the sweep's centre frequency over its start
+    /// ([`RadarDescription::centre_frequency_hz`]).
+    pub stretch: f64,
     /// `[range][angle]` power.
     pub power: Vec<f32>,
 }
 
 impl PolarMap {
-    /// `sin θ` of angle column `j`.
+    /// `sin θ` of angle column `j`, whose spectral variable is `2 j / angles - 1`.
     pub fn sin_theta(&self, j: usize) -> f64 {
-        2.0 * j as f64 / self.angles as f64 - 1.0
+        (2.0 * j as f64 / self.angles as f64 - 1.0) / self.stretch
     }
 
     /// Power at range bin `m`, angle column `j`.
@@ -46,14 +71,29 @@ impl PolarMap {
     }
 }
 
-/// The four polar taps of one grid cell (weights 0 outside the radar's field).
-#[derive(Clone, Copy, Debug, Default)]
-struct CellTaps {
-    index: [u32; 4],
-    weight: [f32; 4],
+/// A piece of one cell's arc at one range bin: the spectral variable `u` within `half` of the
+/// middle `u`, whose `e^{iπ u}` it keeps.
+#[derive(Clone, Copy, Debug)]
+struct Piece {
+    bin: u32,
+    middle: Complex32,
+    half: f32,
 }
 
-/// A radar's chain to one grid: FFT plans, windows and the resampling table, built once.
+/// Per range bin, the azimuth array's lag sums `R_0 .. R_{L-1}` (`R_{-l}` is `conj(R_l)`).
+struct LagSums {
+    lags: usize,
+    sums: Vec<Complex32>,
+}
+
+impl LagSums {
+    /// Range bin `m`'s lag sums.
+    fn bin(&self, m: usize) -> &[Complex32] {
+        &self.sums[m * self.lags..][..self.lags]
+    }
+}
+
+/// A radar's chain to one grid: FFT plans, windows and each cell's pieces, built once.
 pub struct HeatmapChain {
     radar: RadarDescription,
     grid: Grid,
@@ -64,7 +104,13 @@ pub struct HeatmapChain {
     range_fft: Arc<dyn Fft<f32>>,
     angle_fft: Arc<dyn Fft<f32>>,
     doppler_fft: Arc<dyn Fft<f32>>,
-    taps: Vec<CellTaps>,
+    /// Lags of the array: its last position + 1.
+    lags: usize,
+    /// Every pair of array elements `(p, q)` with `position(p) >= position(q)`, and their lag.
+    pairs: Vec<(usize, usize, usize)>,
+    /// Every cell's pieces, cell after cell: cell `k`'s are `pieces[starts[k]..starts[k + 1]]`.
+    pieces: Vec<Piece>,
+    starts: Vec<usize>,
 }
 
 impl std::fmt::Debug for HeatmapChain {
@@ -85,7 +131,14 @@ impl HeatmapChain {
         let p = &radar.processing;
         let mut planner = FftPlanner::new();
         let doppler = p.doppler.as_ref();
-        let mut chain = Self {
+        let lags = array.last().map_or(1, |e| e.position + 1);
+        let pairs = (0..array.len())
+            .flat_map(|a| (0..=a).map(move |b| (a, b)))
+            .map(|(a, b)| (a, b, array[a].position - array[b].position))
+            .collect();
+        let stretch = radar.centre_frequency_hz() / radar.start_frequency_hz;
+        let (pieces, starts) = cell_pieces(grid, radar.range_bin_m(), radar.range_bins(), stretch);
+        Ok(Self {
             radar: radar.clone(),
             grid: grid.clone(),
             range_window: p.range_window.coefficients(radar.adc_samples),
@@ -93,14 +146,15 @@ impl HeatmapChain {
             doppler_window: doppler
                 .map(|d| d.window.coefficients(radar.loops()))
                 .unwrap_or_default(),
-            range_fft: planner.plan_fft_forward(radar.adc_samples),
+            range_fft: planner.plan_fft_forward(radar.range_bins()),
             angle_fft: planner.plan_fft_forward(p.angle_bins),
             doppler_fft: planner.plan_fft_forward(radar.loops()),
             array,
-            taps: Vec::new(),
-        };
-        chain.taps = chain.resampling_taps();
-        Ok(chain)
+            lags,
+            pairs,
+            pieces,
+            starts,
+        })
     }
 
     /// The grid this chain resamples onto.
@@ -108,67 +162,55 @@ impl HeatmapChain {
         &self.grid
     }
 
-    /// Per grid cell, the bilinear taps into the polar map.
-    fn resampling_taps(&self) -> Vec<CellTaps> {
-        let (ranges, angles) = (self.radar.adc_samples, self.radar.processing.angle_bins);
-        let resolution = self.radar.range_resolution_m();
-        let mut taps = vec![CellTaps::default(); self.grid.rows * self.grid.columns];
-        for i in 0..self.grid.rows {
-            let depth = self.grid.row_depth(i);
-            for j in 0..self.grid.columns {
-                let lateral = self.grid.column_lateral(j);
-                let range = depth.hypot(lateral);
-                if depth <= 0.0 {
-                    continue;
-                }
-                let m = range / resolution;
-                let a = (lateral / range + 1.0) * angles as f64 / 2.0;
-                let (m0, a0) = (m.floor() as usize, a.floor() as usize);
-                if m0 + 1 >= ranges {
-                    continue;
-                }
-                let (tm, ta) = ((m - m0 as f64) as f32, (a - a0 as f64) as f32);
-                // The angle spectrum is periodic: sin θ = 1 is sin θ = -1.
-                let (a0, a1) = (a0 % angles, (a0 + 1) % angles);
-                let index = |m: usize, a: usize| (m * angles + a) as u32;
-                taps[i * self.grid.columns + j] = CellTaps {
-                    index: [
-                        index(m0, a0),
-                        index(m0, a1),
-                        index(m0 + 1, a0),
-                        index(m0 + 1, a1),
-                    ],
-                    weight: [
-                        (1.0 - tm) * (1.0 - ta),
-                        (1.0 - tm) * ta,
-                        tm * (1.0 - ta),
-                        tm * ta,
-                    ],
-                };
-            }
-        }
-        taps
-    }
-
-    /// The frame's heatmap: `rows * columns` values of raw power, row-major.
+    /// The frame's heatmap: `rows * columns` values of raw power, row-major, each the most
+    /// power inside its cell.
     pub fn heatmap(&self, frame: &RawFrame) -> Result<Vec<f32>> {
-        Ok(self.resample(&self.polar(frame)?))
+        let sums = self.lag_sums(frame)?;
+        let mut map = vec![0.0f32; self.grid.rows * self.grid.columns];
+        map.par_iter_mut().enumerate().for_each(|(k, cell)| {
+            *cell = self.pieces[self.starts[k]..self.starts[k + 1]]
+                .iter()
+                .map(|p| piece_max(sums.bin(p.bin as usize), p))
+                .fold(0.0, f32::max);
+        });
+        Ok(map)
     }
 
-    /// Resamples a polar map of this chain onto its grid.
-    pub fn resample(&self, polar: &PolarMap) -> Vec<f32> {
-        self.taps
-            .iter()
-            .map(|t| {
-                (0..4)
-                    .map(|k| t.weight[k] * polar.power[t.index[k] as usize])
-                    .sum()
-            })
-            .collect()
-    }
-
-    /// The frame's power over range and angle.
+    /// The frame's power over range and angle: per range bin, the angle spectrum at the angle
+    /// FFT's columns (the lag sums' Fourier series, which equals the power of the zero-padded
+    /// array's FFT summed over loops).
     pub fn polar(&self, frame: &RawFrame) -> Result<PolarMap> {
+        let sums = self.lag_sums(frame)?;
+        let (ranges, angles) = (self.radar.range_bins(), self.radar.processing.angle_bins);
+        let mut power = vec![0.0f32; ranges * angles];
+        power.par_chunks_mut(angles).enumerate().for_each_init(
+            || vec![Complex32::new(0.0, 0.0); angles],
+            |series, (m, out)| {
+                series.fill(Complex32::new(0.0, 0.0));
+                for (l, r) in sums.bin(m).iter().enumerate() {
+                    series[l % angles] += r;
+                    if l > 0 {
+                        series[(angles - l % angles) % angles] += r.conj();
+                    }
+                }
+                self.angle_fft.process(series);
+                for (j, o) in out.iter_mut().enumerate() {
+                    // Column j (u = 2j/N - 1) is FFT bin (N/2 - j) mod N.
+                    *o = series[(angles + angles / 2 - j) % angles].re;
+                }
+            },
+        );
+        Ok(PolarMap {
+            ranges,
+            angles,
+            range_bin_m: self.radar.range_bin_m(),
+            stretch: self.radar.centre_frequency_hz() / self.radar.start_frequency_hz,
+            power,
+        })
+    }
+
+    /// The azimuth array's lag sums per range bin.
+    fn lag_sums(&self, frame: &RawFrame) -> Result<LagSums> {
         let r = &self.radar;
         if frame.samples.len() != r.samples_per_frame() {
             return Err(Error::Input(format!(
@@ -177,24 +219,25 @@ impl HeatmapChain {
                 r.samples_per_frame()
             )));
         }
-        let (n, loops, angles) = (r.adc_samples, r.loops(), r.processing.angle_bins);
+        let (n, bins, loops) = (r.adc_samples, r.range_bins(), r.loops());
         // Range profiles of the azimuth array: [element][loop][range bin].
-        let mut profiles = vec![Complex32::new(0.0, 0.0); self.array.len() * loops * n];
+        let mut profiles = vec![Complex32::new(0.0, 0.0); self.array.len() * loops * bins];
         profiles
-            .par_chunks_mut(loops * n)
-            .zip(&self.array)
-            .for_each(|(element_rows, e)| {
-                for (l, row) in element_rows.chunks_exact_mut(n).enumerate() {
+            .par_chunks_mut(loops * bins)
+            .zip(self.array.par_iter().zip(&self.angle_window))
+            .for_each(|(element_rows, (e, angle_weight))| {
+                for (l, row) in element_rows.chunks_exact_mut(bins).enumerate() {
                     let chirp = l * r.tx + e.slot;
                     let start = (chirp * r.rx + e.rx) * n;
-                    row.copy_from_slice(&frame.samples[start..start + n]);
+                    row[..n].copy_from_slice(&frame.samples[start..start + n]);
                 }
                 if r.processing.clutter_removal {
-                    remove_mean_over_rows(element_rows, n);
+                    remove_mean_over_rows(element_rows, bins);
                 }
-                for row in element_rows.chunks_exact_mut(n) {
+                // The element's angle-window weight with the range window.
+                for row in element_rows.chunks_exact_mut(bins) {
                     for (x, w) in row.iter_mut().zip(&self.range_window) {
-                        *x *= w;
+                        *x *= w * angle_weight;
                     }
                 }
                 self.range_fft.process(element_rows);
@@ -202,53 +245,55 @@ impl HeatmapChain {
         let (slow, scale) = match &r.processing.doppler {
             None => ((0..loops).collect::<Vec<_>>(), 1.0),
             Some(d) => {
-                self.doppler_transform(&mut profiles, n, loops);
+                self.doppler_transform(&mut profiles, bins, loops);
                 let kept = (0..loops)
                     .filter(|&k| signed_bin(k, loops).unsigned_abs() >= d.exclude_bins)
                     .collect();
                 (kept, 1.0 / loops as f32)
             }
         };
-        let mut power = vec![0.0f32; n * angles];
-        power.par_chunks_mut(angles).enumerate().for_each_init(
-            || vec![Complex32::new(0.0, 0.0); slow.len() * angles],
-            |spectra, (m, out)| {
-                spectra.fill(Complex32::new(0.0, 0.0));
-                for (spectrum, &d) in spectra.chunks_exact_mut(angles).zip(&slow) {
-                    for ((e, w), element) in self.array.iter().zip(&self.angle_window).zip(0..) {
-                        spectrum[e.position] = profiles[(element * loops + d) * n + m] * w;
+        // A block of range bins at a time, each element's profile read along the bins, each
+        // lag's sums along them too (lag-major), then put bin-major.
+        let mut sums = vec![Complex32::new(0.0, 0.0); bins * self.lags];
+        sums.par_chunks_mut(BIN_BLOCK * self.lags)
+            .enumerate()
+            .for_each(|(block, out)| {
+                let first = block * BIN_BLOCK;
+                let width = out.len() / self.lags;
+                let mut by_lag = vec![Complex32::new(0.0, 0.0); self.lags * width];
+                for &d in &slow {
+                    let row = |e: usize| &profiles[(e * loops + d) * bins + first..][..width];
+                    for &(a, b, lag) in &self.pairs {
+                        let acc = &mut by_lag[lag * width..][..width];
+                        for ((o, p), q) in acc.iter_mut().zip(row(a)).zip(row(b)) {
+                            *o += p * q.conj();
+                        }
                     }
                 }
-                self.angle_fft.process(spectra);
-                for spectrum in spectra.chunks_exact(angles) {
-                    for (j, o) in out.iter_mut().enumerate() {
-                        // Column j (sin θ = 2j/N - 1) is FFT bin (N/2 - j) mod N.
-                        let k = (angles + angles / 2 - j) % angles;
-                        *o += spectrum[k].norm_sqr() * scale;
+                for (lag, column) in by_lag.chunks_exact(width).enumerate() {
+                    for (k, v) in column.iter().enumerate() {
+                        out[k * self.lags + lag] = v * scale;
                     }
                 }
-            },
-        );
-        Ok(PolarMap {
-            ranges: n,
-            angles,
-            range_resolution_m: r.range_resolution_m(),
-            power,
+            });
+        Ok(LagSums {
+            lags: self.lags,
+            sums,
         })
     }
 
     /// Replaces each element's `[loop][range]` profiles by `[Doppler bin][range]` (a windowed
     /// FFT over the loops).
-    fn doppler_transform(&self, profiles: &mut [Complex32], n: usize, loops: usize) {
-        profiles.par_chunks_mut(loops * n).for_each(|rows| {
+    fn doppler_transform(&self, profiles: &mut [Complex32], bins: usize, loops: usize) {
+        profiles.par_chunks_mut(loops * bins).for_each(|rows| {
             let mut column = vec![Complex32::new(0.0, 0.0); loops];
-            for m in 0..n {
+            for m in 0..bins {
                 for (l, c) in column.iter_mut().enumerate() {
-                    *c = rows[l * n + m] * self.doppler_window[l];
+                    *c = rows[l * bins + m] * self.doppler_window[l];
                 }
                 self.doppler_fft.process(&mut column);
                 for (k, c) in column.iter().enumerate() {
-                    rows[k * n + m] = *c;
+                    rows[k * bins + m] = *c;
                 }
             }
         });
@@ -279,4 +324,110 @@ fn remove_mean_over_rows(rows: &mut [Complex32], width: usize) {
             *x -= m;
         }
     }
+}
+
+/// `P(u) = R_0 + 2 Re Σ_{l ≥ 1} R_l z^l` at `z = e^{iπ u}`, with its first and second
+/// derivatives in `u`.
+fn power_and_slopes(sums: &[Complex32], z: Complex32) -> (f32, f32, f32) {
+    let (mut value, mut slope, mut curvature) = (0.0f32, 0.0f32, 0.0f32);
+    let mut zl = z;
+    for (l, r) in sums.iter().enumerate().skip(1) {
+        let w = r * zl;
+        let l = l as f32;
+        value += w.re;
+        slope += l * w.im;
+        curvature += l * l * w.re;
+        zl *= z;
+    }
+    let r0 = sums.first().map_or(0.0, |r| r.re);
+    (
+        r0 + 2.0 * value,
+        -2.0 * PI * slope,
+        -2.0 * PI * PI * curvature,
+    )
+}
+
+/// The most power on a piece of arc, by `P`'s second-order Taylor expansion about the piece's
+/// middle: at its vertex where `P` is concave and the vertex lies on the piece, else at the
+/// end the slope points to.
+fn piece_max(sums: &[Complex32], piece: &Piece) -> f32 {
+    let (value, slope, curvature) = power_and_slopes(sums, piece.middle);
+    let h = piece.half;
+    if curvature < 0.0 && slope.abs() <= -curvature * h {
+        value - slope * slope / (2.0 * curvature)
+    } else {
+        value + slope.abs() * h + curvature * h * h / 2.0
+    }
+}
+
+/// Every cell's pieces of arc (row-major, cell after cell) and where each cell's begin: for
+/// each range bin `m` (at `m * bin_m`, `0 < m < bins`) whose range crosses the cell, the arc of
+/// the cell at that range, cut into pieces of at most [`MAX_PIECE`] in `sin θ`, kept in the
+/// angle spectrum's variable `sin θ · stretch` (the centre frequency over the start one). A cell that no
+/// range bin crosses (smaller than a bin) takes the bin nearest its centre, at its centre's
+/// angle; a cell wholly behind the radar has none (power 0).
+fn cell_pieces(grid: &Grid, bin_m: f64, bins: usize, stretch: f64) -> (Vec<Piece>, Vec<usize>) {
+    let mut pieces = Vec::new();
+    let mut starts = vec![0];
+    // A piece in the spectrum's variable, `sin θ` times `stretch`.
+    let piece = |m: usize, s: f64, half: f64| {
+        let (sin, cos) = (std::f64::consts::PI * s * stretch).sin_cos();
+        Piece {
+            bin: m as u32,
+            middle: Complex32::new(cos as f32, sin as f32),
+            half: (half * stretch) as f32,
+        }
+    };
+    for i in 0..grid.rows {
+        for j in 0..grid.columns {
+            let ([z0, z1], [x0, x1]) = grid.cell_bounds(i, j);
+            let z0 = z0.max(0.0);
+            let first = pieces.len();
+            if z1 > 0.0 {
+                let nearest_x = 0.0f64.clamp(x0, x1);
+                let (near, far) = (nearest_x.hypot(z0), x0.abs().max(x1.abs()).hypot(z1));
+                let lowest = ((near / bin_m).ceil() as usize).max(1);
+                let highest = ((far / bin_m).floor() as usize).min(bins - 1);
+                for m in lowest..=highest {
+                    for [s0, s1] in arcs(m as f64 * bin_m, [x0, x1], [z0, z1]) {
+                        let count = ((s1 - s0) / MAX_PIECE).ceil().max(1.0);
+                        let width = (s1 - s0) / count;
+                        for k in 0..count as usize {
+                            let middle = s0 + width * (k as f64 + 0.5);
+                            pieces.push(piece(m, middle, width / 2.0));
+                        }
+                    }
+                }
+                let (zc, xc) = ((z0 + z1) / 2.0, (x0 + x1) / 2.0);
+                let m = (zc.hypot(xc) / bin_m).round() as usize;
+                if pieces.len() == first && (1..bins).contains(&m) {
+                    pieces.push(piece(m, xc / zc.hypot(xc), 0.0));
+                }
+            }
+            starts.push(pieces.len());
+        }
+    }
+    (pieces, starts)
+}
+
+/// The `sin θ` intervals of the points at range `r` inside the rectangle `x0..x1` by `z0..z1`
+/// (`z0 >= 0`): `x = r s` and `z = r sqrt(1 - s²)`; at most two (either side of `s = 0` when the
+/// arc leaves through the far edge).
+fn arcs(r: f64, [x0, x1]: [f64; 2], [z0, z1]: [f64; 2]) -> Vec<[f64; 2]> {
+    if r < z0 {
+        return Vec::new();
+    }
+    let inner = (1.0 - (z1 / r).powi(2)).max(0.0).sqrt();
+    let outer = (1.0 - (z0 / r).powi(2)).max(0.0).sqrt();
+    let (lo, hi) = ((x0 / r).max(-1.0), (x1 / r).min(1.0));
+    let bands = if inner == 0.0 {
+        vec![[-outer, outer]]
+    } else {
+        vec![[-outer, -inner], [inner, outer]]
+    };
+    bands
+        .into_iter()
+        .map(|[a, b]| [a.max(lo), b.min(hi)])
+        .filter(|[a, b]| b > a)
+        .collect()
 }

@@ -16,6 +16,8 @@ const MAX_SAMPLES: usize = 4096;
 const MAX_CHIRPS: usize = 4096;
 const MAX_ANTENNAS: usize = 16;
 const MAX_ANGLE_BINS: usize = 1024;
+/// The most range FFT bins (`processing.range_bins`).
+const MAX_RANGE_BINS: usize = 16384;
 /// Most complex samples in one frame (64 MiB of int16 I/Q; an IWR1843 frame holds 196 608).
 const MAX_FRAME_SAMPLES: usize = 1 << 24;
 
@@ -94,8 +96,13 @@ pub struct Processing {
     /// Window over the azimuth virtual array.
     #[serde(default)]
     pub angle_window: Window,
-    /// Angle FFT length (the array zero-padded to it); even.
+    /// Angle FFT length of the polar map (the array zero-padded to it); even.
     pub angle_bins: usize,
+    /// Range FFT length: each chirp's samples zero-padded to it, at least `adc_samples` and
+    /// even (default `adc_samples`: no padding). Padding samples the range profile finer, so a
+    /// target between range bins keeps its peak.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_bins: Option<usize>,
     /// A Doppler FFT over the loops with bins left out; without it the power is summed over the
     /// chirp loops, which equals the sum over all Doppler bins (Parseval).
     #[serde(default)]
@@ -182,6 +189,7 @@ impl RadarDescription {
                 self.processing.angle_bins,
                 MAX_ANGLE_BINS,
             ),
+            ("processing.range_bins", self.range_bins(), MAX_RANGE_BINS),
         ] {
             if value == 0 || value > max {
                 return bad(format!("`{key}` {value} must be within [1, {max}]"));
@@ -193,6 +201,13 @@ impl RadarDescription {
                 self.samples_per_frame()
             ));
         }
+        let padded = self.chirps_per_frame * self.rx * self.range_bins();
+        if padded > MAX_FRAME_SAMPLES {
+            return bad(format!(
+                "a frame padded to `processing.range_bins` holds {padded} complex samples \
+                 (chirps x rx x range bins), more than {MAX_FRAME_SAMPLES}"
+            ));
+        }
         if !self.chirps_per_frame.is_multiple_of(self.tx) {
             return bad(format!(
                 "`chirps_per_frame` {} is not a multiple of `tx` {}",
@@ -201,6 +216,13 @@ impl RadarDescription {
         }
         if !self.adc_samples.is_multiple_of(2) {
             return bad(format!("`adc_samples` {} must be even", self.adc_samples));
+        }
+        if self.range_bins() < self.adc_samples || !self.range_bins().is_multiple_of(2) {
+            return bad(format!(
+                "`processing.range_bins` {} must be even and at least `adc_samples` {}",
+                self.range_bins(),
+                self.adc_samples
+            ));
         }
         if !self.processing.angle_bins.is_multiple_of(2) {
             return bad(format!(
@@ -304,9 +326,30 @@ impl RadarDescription {
         self.chirp_slope_hz_per_s * self.adc_samples as f64 / self.sample_rate_hz
     }
 
+    /// The frequency in the middle of the sampled sweep, Hz: the carrier that the array's
+    /// phases seen through a symmetric range window belong to (a DFT of the beat signal puts
+    /// the phase of its middle sample on every bin), so the angle spectrum's `sin θ` is its
+    /// spatial frequency over `centre / start`, the antennas being spaced in the start
+    /// frequency's half wavelengths.
+    pub fn centre_frequency_hz(&self) -> f64 {
+        self.start_frequency_hz
+            + self.chirp_slope_hz_per_s * (self.adc_samples as f64 - 1.0)
+                / (2.0 * self.sample_rate_hz)
+    }
+
     /// Range resolution and range-bin spacing `c / 2B`, m.
     pub fn range_resolution_m(&self) -> f64 {
         SPEED_OF_LIGHT / (2.0 * self.bandwidth_hz())
+    }
+
+    /// The range FFT's length (`processing.range_bins`, default `adc_samples`).
+    pub fn range_bins(&self) -> usize {
+        self.processing.range_bins.unwrap_or(self.adc_samples)
+    }
+
+    /// The spacing of the range FFT's bins, m: the range resolution over the padding factor.
+    pub fn range_bin_m(&self) -> f64 {
+        self.range_resolution_m() * self.adc_samples as f64 / self.range_bins() as f64
     }
 
     /// The carrier wavelength at the start frequency, m.

@@ -110,6 +110,14 @@ impl Grid {
         centre(self.lateral, j, self.columns)
     }
 
+    /// Cell `(i, j)`'s extent: its depths `[low, high]` and lateral positions `[low, high]`, m.
+    pub fn cell_bounds(&self, i: usize, j: usize) -> ([f64; 2], [f64; 2]) {
+        (
+            edges(self.depth, i, self.rows),
+            edges(self.lateral, j, self.columns),
+        )
+    }
+
     /// The `(row, column)` cell holding a metric `(depth, lateral)` point, if inside.
     pub fn cell_of(&self, depth: f64, lateral: f64) -> Option<(usize, usize)> {
         let index = |r: AxisRange, n: usize, v: f64| {
@@ -126,4 +134,11 @@ impl Grid {
 /// The centre of cell `i` of `n` over `range`.
 fn centre(range: AxisRange, i: usize, n: usize) -> f64 {
     range.0 + (range.1 - range.0) * (i as f64 + 0.5) / n as f64
+}
+
+/// The edges of cell `i` of `n` over `range`, in increasing order.
+fn edges(range: AxisRange, i: usize, n: usize) -> [f64; 2] {
+    let at = |k: usize| range.0 + (range.1 - range.0) * k as f64 / n as f64;
+    let (a, b) = (at(i), at(i + 1));
+    [a.min(b), a.max(b)]
 }
