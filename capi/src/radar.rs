@@ -334,7 +334,7 @@ pub unsafe extern "C" fn raptr_radar_live_new(
         let ports = [port(&sockets[0]), port(&sockets[1])];
         let radars = stream.radars().clone();
         let radios = LiveRadars::spawn(sockets, radars, UDP_PACKET_BYTES, ALIGN_TOLERANCE)?;
-        let gateway = Some(RadarGateway::new(radios, stream, every_frame));
+        let gateway = Some(RadarGateway::new(radios, stream, every_frame)?);
         // SAFETY: `out` was checked writable above.
         unsafe { *out = Box::into_raw(Box::new(RaptrRadarLive { gateway, ports })) };
         Ok(())

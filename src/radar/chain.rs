@@ -93,7 +93,9 @@ impl LagSums {
     }
 }
 
-/// A radar's chain to one grid: FFT plans, windows and each cell's pieces, built once.
+/// A radar's chain to one grid: FFT plans, windows and each cell's pieces, built once (a clone
+/// shares the plans).
+#[derive(Clone)]
 pub struct HeatmapChain {
     radar: RadarDescription,
     grid: Grid,

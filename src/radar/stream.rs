@@ -76,13 +76,24 @@ impl RadarPoseStream {
     /// increase; skipped ids start a new window ([`RadarWindow::restarted`]). An error leaves
     /// the stream as it was.
     pub fn push(&mut self, frame_id: u64, hor: &RawFrame, ver: &RawFrame) -> Result<RadarWindow> {
-        let ([hor_map, ver_map], chain) = self.heatmaps(hor, ver)?;
+        let (maps, chain) = self.heatmaps(hor, ver)?;
+        self.push_heatmaps(frame_id, &maps, chain)
+    }
+
+    /// [`RadarPoseStream::push`] of a frame pair whose chains already ran elsewhere: each
+    /// radar's heatmap as [`RadarPoseStream::chains`] make it, and the time they took.
+    pub fn push_heatmaps(
+        &mut self,
+        frame_id: u64,
+        [hor, ver]: &[Vec<f32>; 2],
+        chain: Duration,
+    ) -> Result<RadarWindow> {
         let started = Instant::now();
         let restarted = self.restarts_at(frame_id);
         let poses = self.stream.push(
             frame_id,
-            grid_view(&hor_map, self.chains[0].grid())?,
-            grid_view(&ver_map, self.chains[1].grid())?,
+            grid_view(hor, self.chains[0].grid())?,
+            grid_view(ver, self.chains[1].grid())?,
         )?;
         self.last_id = Some(frame_id);
         Ok(RadarWindow {
@@ -102,15 +113,26 @@ impl RadarPoseStream {
         hor: &RawFrame,
         ver: &RawFrame,
     ) -> Result<(bool, Duration)> {
-        let ([hor_map, ver_map], chain) = self.heatmaps(hor, ver)?;
+        let (maps, chain) = self.heatmaps(hor, ver)?;
+        Ok((self.add_heatmaps(frame_id, &maps)?, chain))
+    }
+
+    /// [`RadarPoseStream::add`] of a frame pair whose chains already ran elsewhere; whether
+    /// the window restarted.
+    pub fn add_heatmaps(&mut self, frame_id: u64, [hor, ver]: &[Vec<f32>; 2]) -> Result<bool> {
         let restarted = self.restarts_at(frame_id);
         self.stream.add(
             frame_id,
-            grid_view(&hor_map, self.chains[0].grid())?,
-            grid_view(&ver_map, self.chains[1].grid())?,
+            grid_view(hor, self.chains[0].grid())?,
+            grid_view(ver, self.chains[1].grid())?,
         )?;
         self.last_id = Some(frame_id);
-        Ok((restarted, chain))
+        Ok(restarted)
+    }
+
+    /// Both radars' chains `[horizontal, vertical]`.
+    pub fn chains(&self) -> &[HeatmapChain; 2] {
+        &self.chains
     }
 
     /// Both frames' heatmaps, on the model's worker pool, and the time they took.

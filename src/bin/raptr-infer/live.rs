@@ -80,7 +80,7 @@ pub fn live(args: LiveArgs) -> Result<(), Failure> {
     let local = [0, 1].map(|v| sockets[v].local_addr().ok());
     let tolerance = Duration::from_secs_f64(args.align_tolerance / 1e3);
     let radios = LiveRadars::spawn(sockets, radars.clone(), args.link.packet_bytes, tolerance)?;
-    let mut gateway = RadarGateway::new(radios, stream, args.every_frame);
+    let mut gateway = RadarGateway::new(radios, stream, args.every_frame)?;
     if !args.model.quiet {
         if let [Some(h), Some(v)] = local {
             eprintln!("raptr-infer: receiving the horizontal radar on {h}, the vertical on {v}");
