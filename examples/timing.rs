@@ -18,6 +18,7 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use ndarray::Axis;
+use raptr::config::ViewPreprocess;
 use raptr::{Estimator, InferOptions, KernelPath, LoadOptions, Model, PoseStream, Workspace};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -113,9 +114,13 @@ fn main() -> anyhow::Result<()> {
     // Streaming as a gateway streams: `PoseStream::push`, one frame pair and one window a
     // frame (preprocessing, the window's stacking, the model, the poses and their tracks), back
     // to back as from a radar that never waits, the frames taken in turn from the input's
-    // samples. The calibration only places joints in the world: the bundled one serves.
+    // samples. The input is preprocessed already, so the stream's preprocessing is the
+    // identity; the calibration only places joints in the world: the bundled one serves.
     let frames = 4 * iterations;
-    let estimator = Arc::new(Estimator::new(model, raptr::bundled::calibration()?));
+    let estimator = Arc::new(
+        Estimator::new(model, raptr::bundled::calibration()?)
+            .with_preprocess(ViewPreprocess::identity()),
+    );
     let mut pose_stream = PoseStream::new(estimator, InferOptions::default())?;
     let t = maps.hor.dim().1;
     let frame = |a: &ndarray::Array4<f32>, k: usize| {

@@ -419,8 +419,8 @@ void raptr_radar_stream_free(struct RaptrRadarStream *stream);
 /*
  A new live stream on `model` into `*out` (NULL on failure): the radars and grid as
  `raptr_radar_stream_new`'s, each radar's DCA1000 packets received on a UDP socket bound to
- `hor_addr` and `ver_addr` (`"HOST:PORT"`, any host: the caller chooses; port 0 picks a free
- one, see `raptr_radar_live_port`), packets of the DCA1000's 1466 bytes, the first pair's
+ `hor_addr` and `ver_addr` (an IP address and port, `"127.0.0.1:4098"`, no host names; any
+ address: the caller chooses; port 0 picks a free one, see `raptr_radar_live_port`), packets of the DCA1000's 1466 bytes, the first pair's
  frames within 25 ms of each other. With `every_frame` every pair's window is inferred,
  however far behind; without it pairs that queued up while the model ran enter the window
  without inference. A receiver thread per socket starts here.

@@ -711,6 +711,14 @@ fn bad_descriptions_name_the_key() {
             serde_json::json!({"processing": {"angle_bins": 64, "doppler": {"exclude_bins": 40}}}),
             "exclude_bins",
         ),
+        (
+            serde_json::json!({"processing": {"angle_bins": 64, "range_bins": 100}}),
+            "`processing.range_bins` 100 must be even and at least `adc_samples` 256",
+        ),
+        (
+            serde_json::json!({"processing": {"angle_bins": 64, "range_bins": 32768}}),
+            "`processing.range_bins` 32768 must be within",
+        ),
     ];
     for (patch, want) in cases {
         let mut json = good.clone();
@@ -722,6 +730,20 @@ fn bad_descriptions_name_the_key() {
             .to_string();
         assert!(e.contains(want), "{patch}: expected {want:?} in {e}");
     }
+}
+
+#[test]
+fn a_chain_that_would_take_too_long_a_frame_is_refused_before_it_is_built() {
+    // The most range bins and an antenna 1023 half wavelengths out: millions of pieces of arc of
+    // 1024 lags a frame. Refused, naming why, without building them.
+    let mut radar = iwr1843();
+    radar.processing.range_bins = Some(16384);
+    radar.processing.angle_bins = 1024;
+    radar.virtual_antennas[11] = [1023.0, 0.0];
+    radar.validate().unwrap();
+    let grid = Grid::preset("mmvr", View::Horizontal).unwrap();
+    let e = HeatmapChain::new(&radar, &grid).unwrap_err().to_string();
+    assert!(e.contains("lag terms") && e.contains("1024 lags"), "{e}");
 }
 
 #[test]

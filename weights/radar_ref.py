@@ -1,14 +1,13 @@
 """NumPy reference of raptr's radar front end: DCA1000 captures, the signal chain, simulation.
 
-Written from the description in README.md ("Radar front end"), independently of the Rust code,
-in float64. The radar description is the same JSON the engine reads:
+Written from the description in docs/radar.md, independently of the Rust code, in float64. The radar description is the same JSON the engine reads:
 
     {"adc_samples", "chirps_per_frame", "tx", "tdm_order" (optional), "rx",
      "virtual_antennas": [[along, across], ...]   (index tx * rx + r, half wavelengths),
      "sample_rate_hz", "chirp_slope_hz_per_s", "start_frequency_hz", "chirp_period_s",
      "lanes": "two_lane" | "four_lane",
      "processing": {"clutter_removal", "range_window", "angle_window", "angle_bins",
-                    "doppler": null | {"window", "exclude_bins"}}}
+                    "range_bins" (optional), "doppler": null | {"window", "exclude_bins"}}}
 
 and a grid is {"depth": [row 0 edge, last row edge], "lateral": [a, b], "rows", "columns"}.
 """
@@ -116,8 +115,9 @@ def array_profiles(frame: np.ndarray, radar: dict) -> tuple[np.ndarray, list, fl
 
 
 def polar(frame: np.ndarray, radar: dict) -> np.ndarray:
-    """Power [range bin, angle column], column j at sin(theta) = 2 j / N - 1: the zero-padded
-    array's angle FFT, its power summed over the slow axis."""
+    """Power [range bin, angle column], column j at the spectral variable u = 2 j / N - 1
+    (sin(theta) * stretch): the zero-padded array's angle FFT, its power summed over the slow
+    axis."""
     N = radar["processing"]["angle_bins"]
     profiles, array, scale = array_profiles(frame, radar)
     spectrum_in = np.zeros((N,) + profiles.shape[1:], dtype=complex)
@@ -142,7 +142,7 @@ def lag_sums(frame: np.ndarray, radar: dict) -> np.ndarray:
     return sums * scale
 
 
-MAX_PIECE = 0.01  # the widest piece of a cell's arc, in sin(theta)
+MAX_PIECE = 0.01  # the widest piece of a cell's arc, in sin(theta), or 0.25 / lags if narrower
 
 
 def arcs(r: float, x: tuple[float, float], z: tuple[float, float]) -> list[tuple[float, float]]:
@@ -190,6 +190,7 @@ def heatmap(frame: np.ndarray, radar: dict, grid: dict) -> np.ndarray:
     MAX_PIECE in sin(theta), evaluated at the spectral variable sin(theta) * stretch."""
     sums = lag_sums(frame, radar)
     bins, bin_m = sums.shape[0], range_bin_m(radar)
+    widest = min(MAX_PIECE, 0.25 / sums.shape[1])
     (d0, d1), (l0, l1) = grid["depth"], grid["lateral"]
     rows, cols = grid["rows"], grid["columns"]
     depth_edges = d0 + (d1 - d0) * np.arange(rows + 1) / rows
@@ -207,7 +208,7 @@ def heatmap(frame: np.ndarray, radar: dict, grid: dict) -> np.ndarray:
             pieces = []
             for m in range(max(1, int(np.ceil(near / bin_m))), min(bins - 1, int(np.floor(far / bin_m))) + 1):
                 for s0, s1 in arcs(m * bin_m, (x0, x1), (z0, z1)):
-                    count = max(1, int(np.ceil((s1 - s0) / MAX_PIECE)))
+                    count = max(1, int(np.ceil((s1 - s0) / widest)))
                     width = (s1 - s0) / count
                     pieces += [(m, s0 + width * (k + 0.5), width / 2) for k in range(count)]
             if not pieces:

@@ -281,7 +281,8 @@ impl RaptrLiveEvent {
     }
 }
 
-/// A UDP socket bound to the C string `addr` (`"HOST:PORT"`; port 0 picks a free one).
+/// A UDP socket bound to the C string `addr` (an IP address and port; port 0 picks a free
+/// one).
 ///
 /// # Safety
 /// `addr` is NULL or NUL-terminated.
@@ -291,7 +292,7 @@ unsafe fn bind(addr: *const c_char, what: &str) -> Result<UdpSocket, Failure> {
     let addr: SocketAddr = text.parse().map_err(|e| {
         Failure(
             RaptrStatus::RaptrInvalidArgument,
-            format!("{what} {text:?}: {e} (expected HOST:PORT)"),
+            format!("{what} {text:?}: {e} (expected an IP address and port)"),
         )
     })?;
     UdpSocket::bind(addr).map_err(|e| Failure(RaptrStatus::RaptrIo, format!("{what} {addr}: {e}")))
@@ -299,8 +300,8 @@ unsafe fn bind(addr: *const c_char, what: &str) -> Result<UdpSocket, Failure> {
 
 /// A new live stream on `model` into `*out` (NULL on failure): the radars and grid as
 /// `raptr_radar_stream_new`'s, each radar's DCA1000 packets received on a UDP socket bound to
-/// `hor_addr` and `ver_addr` (`"HOST:PORT"`, any host: the caller chooses; port 0 picks a free
-/// one, see `raptr_radar_live_port`), packets of the DCA1000's 1466 bytes, the first pair's
+/// `hor_addr` and `ver_addr` (an IP address and port, `"127.0.0.1:4098"`, no host names; any
+/// address: the caller chooses; port 0 picks a free one, see `raptr_radar_live_port`), packets of the DCA1000's 1466 bytes, the first pair's
 /// frames within 25 ms of each other. With `every_frame` every pair's window is inferred,
 /// however far behind; without it pairs that queued up while the model ran enter the window
 /// without inference. A receiver thread per socket starts here.

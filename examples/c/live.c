@@ -40,7 +40,7 @@ int main(int argc, char **argv) {
     status = raptr_model_info(model, &info);
     if (status != RAPTR_OK) return fail("raptr_model_info", status);
     double *world = calloc(3 * info.joints, sizeof(double));
-    /* An address that is not HOST:PORT is refused, naming it, and leaves no stream. */
+    /* A host name, not an IP address and port, is refused, naming it, and leaves no stream. */
     RaptrRadarLive *live = NULL;
     status = raptr_radar_live_new(model, radar_json, NULL, "mmvr", 0.0f, "localhost",
                                   "127.0.0.1:0", true, &live);

@@ -13,14 +13,14 @@
 //!
 //! **A cell's value is the most power anywhere inside it**: over every range bin whose range
 //! crosses the cell, the largest `P(u)` over the arc of the cell at that range (cut into pieces
-//! of at most [`MAX_PIECE`] in `sin θ`; on each, the most of `P`'s second-order Taylor
-//! expansion about the piece's middle: for an 8-antenna array within 1e-5 of the peak power of
-//! the exact maximum that `weights/radar_ref.py`'s dense sampling finds). Sampling a cell at
-//! its centre instead lets the brightest cell of a point target slide along its range arc to
-//! wherever a cell centre happens to meet the narrow range lobe; the most power inside a cell
-//! puts it in the cell that holds the target, up to half a range bin in range. The angle FFT
-//! (`processing.angle_bins`) only makes the polar map ([`HeatmapChain::polar`]), for
-//! inspection.
+//! of at most [`MAX_PIECE`] in `sin θ`, or an eighth of the angle lobe for long arrays; on
+//! each, the most of `P`'s second-order Taylor expansion about the piece's middle: for an
+//! 8-antenna array within 1e-5 of the peak power of the exact maximum that
+//! `weights/radar_ref.py`'s dense sampling finds). Sampling a cell at its centre instead lets
+//! the brightest cell of a point target slide along its range arc to wherever a cell centre
+//! happens to meet the narrow range lobe; the most power inside a cell puts it in the cell that
+//! holds the target, up to half a range bin in range. The angle FFT (`processing.angle_bins`)
+//! only makes the polar map ([`HeatmapChain::polar`]), for inspection.
 
 use std::f32::consts::PI;
 use std::sync::Arc;
@@ -35,8 +35,14 @@ use super::grid::Grid;
 use crate::error::{Error, Result};
 
 /// The widest piece of a cell's arc, in `sin θ`, on which `P`'s second-order expansion stands
-/// for it: far narrower than the angle lobe of any array of up to 16 antennas per transmitter.
+/// for it; narrower still for long arrays: an eighth of the angle lobe, `0.25 / lags`
+/// ([`piece_width`]).
 pub const MAX_PIECE: f64 = 0.01;
+
+/// The most lag terms a chain may evaluate a frame (its pieces of arc by the array's lags):
+/// some 30 times the IWR1843-like description's on HIBER's grid, low enough that no hostile
+/// description makes a chain take gigabytes or minutes a frame.
+const MAX_WORK: usize = 1 << 25;
 
 /// Range bins a worker sums the lags of at a time.
 const BIN_BLOCK: usize = 64;
@@ -110,9 +116,10 @@ pub struct HeatmapChain {
     lags: usize,
     /// Every pair of array elements `(p, q)` with `position(p) >= position(q)`, and their lag.
     pairs: Vec<(usize, usize, usize)>,
-    /// Every cell's pieces, cell after cell: cell `k`'s are `pieces[starts[k]..starts[k + 1]]`.
-    pieces: Vec<Piece>,
-    starts: Vec<usize>,
+    /// Every cell's pieces, cell after cell: cell `k`'s are `pieces[starts[k]..starts[k + 1]]`
+    /// (shared by clones).
+    pieces: Arc<[Piece]>,
+    starts: Arc<[usize]>,
 }
 
 impl std::fmt::Debug for HeatmapChain {
@@ -139,7 +146,21 @@ impl HeatmapChain {
             .map(|(a, b)| (a, b, array[a].position - array[b].position))
             .collect();
         let stretch = radar.centre_frequency_hz() / radar.start_frequency_hz;
-        let (pieces, starts) = cell_pieces(grid, radar.range_bin_m(), radar.range_bins(), stretch);
+        let (pieces, starts) = cell_pieces(
+            grid,
+            radar.range_bin_m(),
+            radar.range_bins(),
+            stretch,
+            piece_width(lags),
+            MAX_WORK / lags,
+        )
+        .ok_or_else(|| {
+            Error::Input(format!(
+                "radar: its chain onto this grid would evaluate more than {MAX_WORK} lag terms \
+                 a frame (pieces of arc, one per range bin crossing each cell, by the array's \
+                 {lags} lags): fewer `processing.range_bins`, a shorter array or a coarser grid"
+            ))
+        })?;
         Ok(Self {
             radar: radar.clone(),
             grid: grid.clone(),
@@ -154,8 +175,8 @@ impl HeatmapChain {
             array,
             lags,
             pairs,
-            pieces,
-            starts,
+            pieces: pieces.into(),
+            starts: starts.into(),
         })
     }
 
@@ -362,13 +383,26 @@ fn piece_max(sums: &[Complex32], piece: &Piece) -> f32 {
     }
 }
 
+/// The widest piece of arc, in `sin θ`, for an array of `lags` lags: [`MAX_PIECE`], or an eighth
+/// of the angle lobe (`2 / lags`) when that is narrower.
+fn piece_width(lags: usize) -> f64 {
+    MAX_PIECE.min(0.25 / lags as f64)
+}
+
 /// Every cell's pieces of arc (row-major, cell after cell) and where each cell's begin: for
 /// each range bin `m` (at `m * bin_m`, `0 < m < bins`) whose range crosses the cell, the arc of
-/// the cell at that range, cut into pieces of at most [`MAX_PIECE`] in `sin θ`, kept in the
-/// angle spectrum's variable `sin θ · stretch` (the centre frequency over the start one). A cell that no
-/// range bin crosses (smaller than a bin) takes the bin nearest its centre, at its centre's
-/// angle; a cell wholly behind the radar has none (power 0).
-fn cell_pieces(grid: &Grid, bin_m: f64, bins: usize, stretch: f64) -> (Vec<Piece>, Vec<usize>) {
+/// the cell at that range, cut into pieces of at most `widest` in `sin θ`, kept in the angle
+/// spectrum's variable `sin θ · stretch` (the centre frequency over the start one). A cell that
+/// no range bin crosses (smaller than a bin) takes the bin nearest its centre, at its centre's
+/// angle; a cell wholly behind the radar has none (power 0). `None` past `most` pieces.
+fn cell_pieces(
+    grid: &Grid,
+    bin_m: f64,
+    bins: usize,
+    stretch: f64,
+    widest: f64,
+    most: usize,
+) -> Option<(Vec<Piece>, Vec<usize>)> {
     let mut pieces = Vec::new();
     let mut starts = vec![0];
     // A piece in the spectrum's variable, `sin θ` times `stretch`.
@@ -392,11 +426,14 @@ fn cell_pieces(grid: &Grid, bin_m: f64, bins: usize, stretch: f64) -> (Vec<Piece
                 let highest = ((far / bin_m).floor() as usize).min(bins - 1);
                 for m in lowest..=highest {
                     for [s0, s1] in arcs(m as f64 * bin_m, [x0, x1], [z0, z1]) {
-                        let count = ((s1 - s0) / MAX_PIECE).ceil().max(1.0);
+                        let count = ((s1 - s0) / widest).ceil().max(1.0);
                         let width = (s1 - s0) / count;
                         for k in 0..count as usize {
                             let middle = s0 + width * (k as f64 + 0.5);
                             pieces.push(piece(m, middle, width / 2.0));
+                            if pieces.len() > most {
+                                return None;
+                            }
                         }
                     }
                 }
@@ -409,7 +446,7 @@ fn cell_pieces(grid: &Grid, bin_m: f64, bins: usize, stretch: f64) -> (Vec<Piece
             starts.push(pieces.len());
         }
     }
-    (pieces, starts)
+    Some((pieces, starts))
 }
 
 /// The `sin θ` intervals of the points at range `r` inside the rectangle `x0..x1` by `z0..z1`

@@ -35,7 +35,7 @@ enum Chained {
     },
     /// Frames lost on either radar.
     Lost { first: u64, count: u64 },
-    /// The radars or a chain failed (the run goes on).
+    /// The radars or a chain failed (the gateway reports it; its caller may go on).
     Failed(Error),
     /// Both receivers have ended.
     Ended,
@@ -94,8 +94,10 @@ impl RadarGateway {
             }
         }
         if !self.every_frame {
-            // Whatever else is ready decides whether this pair is stale.
-            self.pending.extend(self.chained.try_iter());
+            // Whatever else is ready decides whether this pair is stale (a channel's worth at
+            // a time: at most twice [`CHAINED`] pairs wait here and there).
+            let room = CHAINED.saturating_sub(self.pending.len());
+            self.pending.extend(self.chained.try_iter().take(room));
         }
         let Some(event) = self.pending.pop_front() else {
             return Ok(None);

@@ -303,7 +303,7 @@ impl LiveRadars {
                     let events = self.pairer.push(view, frame)?;
                     self.queued.extend(events);
                 }
-                Ok(Received::Ended(view, counts)) => self.ended[view] = Some(counts?),
+                Ok(Received::Ended(view, counts)) => self.end(view, counts)?,
                 Err(RecvTimeoutError::Timeout) => return Ok(None),
                 // Both receivers are gone without saying so (a panic): nothing more will come.
                 Err(RecvTimeoutError::Disconnected) => {
@@ -335,27 +335,27 @@ impl LiveRadars {
         })
     }
 
-    /// Whether a pair or gap is ready without waiting.
-    pub fn ready(&mut self) -> Result<bool> {
-        while self.queued.is_empty() {
-            match self.received.try_recv() {
-                Ok(Received::Frame(view, frame)) => {
-                    let events = self.pairer.push(view, frame)?;
-                    self.queued.extend(events);
-                }
-                Ok(Received::Ended(view, counts)) => self.ended[view] = Some(counts?),
-                Err(_) => return Ok(false),
-            }
-        }
-        Ok(true)
+    /// Records that receiver `view` ended: with its counts, or (ended all the same) its error.
+    fn end(&mut self, view: usize, counts: Result<RadarCounts>) -> Result<()> {
+        let (counts, outcome) = match counts {
+            Ok(c) => (c, Ok(())),
+            Err(e) => (RadarCounts::default(), Err(e)),
+        };
+        self.ended[view] = Some(counts);
+        outcome
     }
 
-    /// Stops the receivers (at their next poll) and returns each radar's counts.
+    /// Stops the receivers (at their next poll), waits for their threads and returns each
+    /// radar's counts, or the first receiver's error.
     pub fn finish(mut self) -> Result<[RadarCounts; 2]> {
         self.stop.store(true, Ordering::Relaxed);
+        let mut failed = Ok(());
         while self.ended.iter().any(Option::is_none) {
             match self.received.recv() {
-                Ok(Received::Ended(view, counts)) => self.ended[view] = Some(counts?),
+                Ok(Received::Ended(view, counts)) => {
+                    let outcome = self.end(view, counts);
+                    failed = failed.and(outcome);
+                }
                 Ok(Received::Frame(..)) => {}
                 Err(_) => break,
             }
@@ -363,6 +363,7 @@ impl LiveRadars {
         for thread in std::mem::take(&mut self.threads) {
             let _ = thread.join();
         }
+        failed?;
         let [hor, ver] = std::mem::take(&mut self.ended);
         Ok([hor.unwrap_or_default(), ver.unwrap_or_default()])
     }

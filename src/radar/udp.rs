@@ -414,8 +414,8 @@ pub struct SocketPackets {
 }
 
 impl SocketPackets {
-    /// How long the source sleeps while its socket is empty: the most a frame's arrival time
-    /// can lag its last packet.
+    /// How long the source sleeps while its socket is empty: about how much a frame's arrival
+    /// time can lag its last packet (the sleep's own slack aside).
     pub const POLL: Duration = Duration::from_millis(1);
 
     /// Packets of `socket` (made non-blocking) until `stop` is set.

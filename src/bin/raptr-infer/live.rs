@@ -332,7 +332,19 @@ fn spawn_replay(
         Packetizer::new(packet_bytes)?,
     ];
     let frame_bytes = [radars[0].frame_bytes(), radars[1].frame_bytes()];
-    let socket = UdpSocket::bind(("127.0.0.1", 0)).map_err(Failure::bad_input)?;
+    // One socket a radar, as two DCA1000s are two hosts, bound to any address of the
+    // destination's family (a loopback-bound socket cannot reach another host).
+    let sockets = to
+        .iter()
+        .map(|addr| {
+            let any: SocketAddr = if addr.is_ipv4() {
+                (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
+            } else {
+                (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
+            };
+            UdpSocket::bind(any).map_err(Failure::bad_input)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     let done = Arc::new(AtomicBool::new(false));
     let stop = Arc::new(AtomicBool::new(false));
     let (finished, stopping) = (Arc::clone(&done), Arc::clone(&stop));
@@ -362,7 +374,9 @@ fn spawn_replay(
                     std::thread::sleep(at.saturating_duration_since(Instant::now()));
                     for (v, radar_packets) in packets.iter().enumerate() {
                         for packet in radar_packets.iter().skip(b * BURST).take(BURST) {
-                            socket.send_to(packet, to[v]).map_err(|e| e.to_string())?;
+                            sockets[v]
+                                .send_to(packet, to[v])
+                                .map_err(|e| e.to_string())?;
                         }
                     }
                 }
