@@ -37,8 +37,6 @@ enum Chained {
     Lost { first: u64, count: u64 },
     /// The radars or a chain failed (the gateway reports it; its caller may go on).
     Failed(Error),
-    /// Both receivers have ended.
-    Ended,
 }
 
 /// Live radars to poses: a [`StreamLine`] per frame pair (inferred, or skipped as stale) and per
@@ -84,7 +82,7 @@ impl RadarGateway {
     }
 
     /// The next line, waiting at most `timeout` for the radars; `Ok(None)` when it passed with
-    /// none, or both receivers have ended ([`RadarGateway::ended`]).
+    /// none, or both receivers have ended ([`RadarGateway::ended`]: the chain thread is gone).
     pub fn next(&mut self, timeout: Duration) -> Result<Option<StreamLine>> {
         if self.pending.is_empty() && !self.ended {
             match self.chained.recv_timeout(timeout) {
@@ -104,10 +102,6 @@ impl RadarGateway {
         };
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         Ok(Some(match event {
-            Chained::Ended => {
-                self.ended = true;
-                return self.next(Duration::ZERO);
-            }
             Chained::Failed(e) => return Err(e),
             Chained::Lost { first, count } => StreamLine {
                 frame_id: first,
@@ -160,11 +154,6 @@ impl RadarGateway {
         self.ended && self.pending.is_empty()
     }
 
-    /// The stream the pairs run through.
-    pub fn stream(&self) -> &RadarPoseStream {
-        &self.stream
-    }
-
     /// Stops the receivers and the chain thread and returns each radar's packet counts.
     pub fn finish(mut self) -> Result<[RadarCounts; 2]> {
         self.stop.store(true, Ordering::Relaxed);
@@ -186,7 +175,8 @@ impl Drop for RadarGateway {
 }
 
 /// The chain thread: each pair of `radios` through `chains`, handed on to `send`, until the
-/// receivers end, `stop` is set or the gateway is gone; the radars' counts.
+/// receivers end, `stop` is set or the gateway is gone; the radars' counts. The channel closes
+/// when it returns.
 fn chain_pairs(
     mut radios: LiveRadars,
     chains: &[HeatmapChain; 2],
@@ -209,10 +199,8 @@ fn chain_pairs(
                 }
             }
             Ok(Some(LiveEvent::Lost { first, count })) => Chained::Lost { first, count },
-            Ok(None) if radios.ended() => {
-                let _ = send.send(Chained::Ended);
-                break;
-            }
+            // Both receivers ended: this thread ends, and the gateway sees its channel close.
+            Ok(None) if radios.ended() => break,
             Ok(None) => continue,
             Err(e) => Chained::Failed(e),
         };
