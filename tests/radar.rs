@@ -106,7 +106,7 @@ fn a_lone_point_target_is_brightest_in_the_cell_that_holds_it() {
     // half a wavelength of the sweep's start apart, more than half of its middle's): no chain
     // tells them apart, so those angles are left out.
     let radar = iwr1843();
-    let unambiguous = 2.0 * radar.start_frequency_hz / radar.centre_frequency_hz() - 1.0;
+    let unambiguous = 2.0 / radar.angle_stretch() - 1.0;
     let mut checked = 0;
     for name in ["mmvr", "hiber"] {
         for view in [View::Horizontal, View::Vertical] {

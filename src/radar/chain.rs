@@ -58,8 +58,7 @@ pub struct PolarMap {
     pub angles: usize,
     /// Range-bin spacing, m.
     pub range_bin_m: f64,
-    /// The angle spectrum's variable over `sin θ`: the sweep's centre frequency over its start
-    /// ([`RadarDescription::centre_frequency_hz`]).
+    /// The angle spectrum's variable over `sin θ` ([`RadarDescription::angle_stretch`]).
     pub stretch: f64,
     /// `[range][angle]` power.
     pub power: Vec<f32>,
@@ -145,12 +144,11 @@ impl HeatmapChain {
             .flat_map(|a| (0..=a).map(move |b| (a, b)))
             .map(|(a, b)| (a, b, array[a].position - array[b].position))
             .collect();
-        let stretch = radar.centre_frequency_hz() / radar.start_frequency_hz;
         let (pieces, starts) = cell_pieces(
             grid,
             radar.range_bin_m(),
             radar.range_bins(),
-            stretch,
+            radar.angle_stretch(),
             piece_width(lags),
             MAX_WORK / lags,
         )
@@ -227,7 +225,7 @@ impl HeatmapChain {
             ranges,
             angles,
             range_bin_m: self.radar.range_bin_m(),
-            stretch: self.radar.centre_frequency_hz() / self.radar.start_frequency_hz,
+            stretch: self.radar.angle_stretch(),
             power,
         })
     }

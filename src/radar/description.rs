@@ -337,6 +337,12 @@ impl RadarDescription {
                 / (2.0 * self.sample_rate_hz)
     }
 
+    /// The angle spectrum's variable over `sin θ`: the centre frequency over the start one
+    /// (see [`RadarDescription::centre_frequency_hz`]).
+    pub fn angle_stretch(&self) -> f64 {
+        self.centre_frequency_hz() / self.start_frequency_hz
+    }
+
     /// Range resolution and range-bin spacing `c / 2B`, m.
     pub fn range_resolution_m(&self) -> f64 {
         SPEED_OF_LIGHT / (2.0 * self.bandwidth_hz())
