@@ -395,9 +395,10 @@ pub unsafe extern "C" fn raptr_radar_live_next(
             }
             return Ok(());
         };
+        let happened = RaptrLiveEvent::of_line(&line);
         // SAFETY: checked writable above.
-        unsafe { *event = RaptrLiveEvent::of_line(&line) };
-        if line.lost_frames.is_none() && !line.skipped {
+        unsafe { *event = happened };
+        if happened.kind == RaptrLiveKind::RaptrLivePoses {
             let result = RaptrResult::of_line(line)?;
             // SAFETY: `out` was checked writable above.
             unsafe { *out = Box::into_raw(Box::new(result)) };

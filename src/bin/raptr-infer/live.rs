@@ -137,9 +137,7 @@ pub fn send(args: SendArgs) -> Result<(), Failure> {
         args.link.packet_bytes,
     )?;
     let pairs = replay
-        .thread
-        .join()
-        .unwrap_or_else(|_| Err("the sending thread panicked".into()))
+        .wait()
         .map_err(|e| Failure::bad_input(anyhow::anyhow!("sending: {e}")))?;
     if !args.quiet {
         eprintln!(
@@ -299,10 +297,14 @@ struct Replay {
 }
 
 impl Replay {
-    /// Stops the replay at its next burst and waits for it; the frame pairs it sent, or why
-    /// it stopped.
+    /// Stops the replay at its next burst and waits for it ([`Replay::wait`]).
     fn stop(self) -> Result<u64, String> {
         self.stop.store(true, Ordering::Relaxed);
+        self.wait()
+    }
+
+    /// Waits for the replay to end: the frame pairs it sent, or why it stopped.
+    fn wait(self) -> Result<u64, String> {
         self.thread
             .join()
             .unwrap_or_else(|_| Err("the replay thread panicked".into()))
