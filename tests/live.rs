@@ -62,8 +62,13 @@ fn captures(frames: usize) -> [Vec<Vec<u8>>; 2] {
 }
 
 /// The offline path on frames `range` of the captures as one recording: `heatmaps` then
-/// inference at threshold 0; each sample's poses as `(score, world joints)`.
-fn offline(dir: &Path, caps: &[Vec<Vec<u8>>; 2], range: std::ops::Range<usize>) -> Vec<Vec<Value>> {
+/// inference at threshold 0; each sample's poses as `(score, world joints)`, and the two
+/// capture files it wrote for those frames.
+fn offline(
+    dir: &Path,
+    caps: &[Vec<Vec<u8>>; 2],
+    range: std::ops::Range<usize>,
+) -> (Vec<Vec<Value>>, [String; 2]) {
     let tag = format!("{}-{}", range.start, range.end);
     let [h, v] = ["h", "v"].map(|n| dir.join(format!("{n}{tag}.bin")).display().to_string());
     for (path, frames) in [(&h, &caps[0]), (&v, &caps[1])] {
@@ -76,7 +81,7 @@ fn offline(dir: &Path, caps: &[Vec<Vec<u8>>; 2], range: std::ops::Range<usize>) 
     ]);
     let report: Value =
         serde_json::from_str(&common::run_ok(&[&maps, "--threshold", "0", "-o", "-"])).unwrap();
-    report["samples"]
+    let poses = report["samples"]
         .as_array()
         .unwrap()
         .iter()
@@ -88,7 +93,8 @@ fn offline(dir: &Path, caps: &[Vec<Vec<u8>>; 2], range: std::ops::Range<usize>) 
                 .map(score_and_joints)
                 .collect()
         })
-        .collect()
+        .collect();
+    (poses, [h, v])
 }
 
 fn score_and_joints(pose: &Value) -> Value {
@@ -121,8 +127,7 @@ fn poses_of(line: &Value) -> Vec<Value> {
 fn a_paced_replay_gives_the_offline_poses_with_the_time_of_each_stage() {
     let dir = common::scratch("live", "replay");
     let caps = captures(6);
-    let want = offline(&dir, &caps, 0..6);
-    let [h, v] = ["h", "v"].map(|n| dir.join(format!("{n}0-6.bin")).display().to_string());
+    let (want, [h, v]) = offline(&dir, &caps, 0..6);
     let radar = radar_path();
     let o = common::run(&[
         "live",
@@ -255,8 +260,7 @@ fn send(socket: &UdpSocket, ports: [u16; 2], packets: &[Vec<Vec<u8>>; 2]) {
 fn send_feeds_a_listening_gateway_and_refuses_other_hosts_unless_asked() {
     let dir = common::scratch("live", "send");
     let caps = captures(4);
-    let want = offline(&dir, &caps, 0..4);
-    let [h, v] = ["h", "v"].map(|n| dir.join(format!("{n}0-4.bin")).display().to_string());
+    let (want, [h, v]) = offline(&dir, &caps, 0..4);
     let radar = radar_path();
     let live = listening(&["--every-frame", "--frames", "4", "--idle-timeout", "20"]);
     let [hor_to, ver_to] = live.ports.map(|p| format!("127.0.0.1:{p}"));
@@ -307,8 +311,8 @@ fn send_feeds_a_listening_gateway_and_refuses_other_hosts_unless_asked() {
 fn reordered_and_duplicated_packets_change_nothing_and_a_lost_frame_is_a_gap() {
     let dir = common::scratch("live", "loss");
     let caps = captures(7);
-    let before = offline(&dir, &caps, 0..3);
-    let after = offline(&dir, &caps, 4..7);
+    let (before, _) = offline(&dir, &caps, 0..3);
+    let (after, _) = offline(&dir, &caps, 4..7);
     let live = listening(&["--every-frame", "--frames", "6", "--idle-timeout", "5"]);
     let ports = live.ports;
     let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
