@@ -17,7 +17,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use ndarray::Axis;
+use ndarray::s;
 use raptr::config::ViewPreprocess;
 use raptr::{Estimator, InferOptions, KernelPath, LoadOptions, Model, PoseStream, Workspace};
 
@@ -123,17 +123,20 @@ fn main() -> anyhow::Result<()> {
     );
     let mut pose_stream = PoseStream::new(estimator, InferOptions::default())?;
     let t = maps.hor.dim().1;
-    let frame = |a: &ndarray::Array4<f32>, k: usize| {
-        a.index_axis(Axis(0), (k / t) % batch)
-            .index_axis(Axis(0), k % t)
-            .to_owned()
+    // Frame k: sample (k / T) % B's frame k % T, of both views.
+    let frame = |k: usize| {
+        let (sample, f) = ((k / t) % batch, k % t);
+        (
+            maps.hor.slice(s![sample, f, .., ..]),
+            maps.ver.slice(s![sample, f, .., ..]),
+        )
     };
     let started = Instant::now();
     let mut stream: Vec<f64> = (0..frames)
         .map(|k| {
-            let (h, v) = (frame(&maps.hor, k), frame(&maps.ver, k));
+            let (h, v) = frame(k);
             let at = Instant::now();
-            pose_stream.push(k as u64, h.view(), v.view())?;
+            pose_stream.push(k as u64, h, v)?;
             Ok(at.elapsed().as_secs_f64() * 1e3)
         })
         .collect::<anyhow::Result<_>>()?;
