@@ -1,6 +1,7 @@
 //! The radar front end on one frame pair: the IWR1843-like description of
 //! `weights/radar/iwr1843.json` (per view 256 samples, 192 chirps = 64 loops x 3 TX, 4 RX,
-//! 8 azimuth virtual antennas, a 64-point angle FFT) onto MMVR's 256 x 128 grids.
+//! 8 azimuth virtual antennas, a 64-point angle FFT) onto MMVR's 256 x 128 grids and HIBER's
+//! 160 x 200 ones.
 //!
 //! `cargo bench --bench radar` (threads: `RAYON_NUM_THREADS`, default all cores).
 
@@ -24,18 +25,23 @@ fn frame_pair(c: &mut Criterion) {
             amplitude: 300.0,
         })
         .collect();
-    let views = [View::Horizontal, View::Vertical].map(|view| {
-        let chain = HeatmapChain::new(&radar, &Grid::preset("mmvr", view).unwrap()).unwrap();
-        let frame = simulate_frame(&radar, view, &reflectors, 0.0, 2.0, &mut Rng::new(1));
-        (chain, frame)
-    });
-    c.bench_function("radar frame pair (2 views, iwr1843 -> mmvr grid)", |b| {
-        b.iter(|| {
-            for (chain, frame) in &views {
-                std::hint::black_box(chain.heatmap(frame).unwrap());
-            }
-        })
-    });
+    for grid in ["mmvr", "hiber"] {
+        let views = [View::Horizontal, View::Vertical].map(|view| {
+            let chain = HeatmapChain::new(&radar, &Grid::preset(grid, view).unwrap()).unwrap();
+            let frame = simulate_frame(&radar, view, &reflectors, 0.0, 2.0, &mut Rng::new(1));
+            (chain, frame)
+        });
+        c.bench_function(
+            &format!("radar frame pair (2 views, iwr1843 -> {grid} grid)"),
+            |b| {
+                b.iter(|| {
+                    for (chain, frame) in &views {
+                        std::hint::black_box(chain.heatmap(frame).unwrap());
+                    }
+                })
+            },
+        );
+    }
 }
 
 criterion_group! {

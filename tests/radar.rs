@@ -16,6 +16,7 @@ use raptr::radar::{
     RawFrame, Reflector, UdpFrame, UdpReader, View, Window,
 };
 use raptr::synth::Rng;
+use raptr::{Isa, KernelPath};
 
 mod common;
 
@@ -90,6 +91,34 @@ fn point_targets_land_in_their_cell_in_both_views() {
                 got.1,
                 want.1
             );
+        }
+    }
+}
+
+#[test]
+fn every_kernel_path_gives_the_same_maps_bit_for_bit() {
+    let radar = iwr1843();
+    let mut rng = Rng::new(3);
+    let targets = [
+        moving([0.4, 0.2, 3.1], 500.0),
+        moving([-1.1, 0.6, 5.3], 300.0),
+    ];
+    for (preset, view) in [("mmvr", View::Horizontal), ("hiber", View::Vertical)] {
+        let chain = HeatmapChain::new(&radar, &Grid::preset(preset, view).unwrap()).unwrap();
+        let frame = simulate_frame(&radar, view, &targets, 0.0, 5.0, &mut rng);
+        let portable = chain
+            .clone()
+            .with_kernels(KernelPath::new(Isa::Portable).unwrap())
+            .heatmap(&frame)
+            .unwrap();
+        assert!(portable.iter().any(|&v| v > 0.0));
+        for path in KernelPath::available() {
+            let map = chain.clone().with_kernels(path).heatmap(&frame).unwrap();
+            let differ = map
+                .iter()
+                .zip(&portable)
+                .filter(|(a, b)| a.to_bits() != b.to_bits());
+            assert_eq!(differ.count(), 0, "{preset} on {path} against portable");
         }
     }
 }

@@ -21,10 +21,18 @@
 //! happens to meet the narrow range lobe; the most power inside a cell puts it in the cell that
 //! holds the target, up to half a range bin in range. The angle FFT (`processing.angle_bins`)
 //! only makes the polar map ([`HeatmapChain::polar`]), for inspection.
+//!
+//! The pieces are evaluated [`LANES`] at a time: per block of grid rows, the pieces of each range
+//! bin side by side (one bin's lag sums for all of them), on AVX's registers where the kernel
+//! path has them; the lag sums run along the range bins in real and imaginary parts, compiled by
+//! [`KernelPath::vectorize`]. No multiply-add is fused and every lane does the operations a
+//! single piece (or sum) would, in the same order, so the maps are the same bit for bit on every
+//! path.
 
 use std::f32::consts::PI;
 use std::sync::Arc;
 
+use raptr_kernels::{Isa, KernelPath, Vectorized};
 use rayon::prelude::*;
 use rustfft::num_complex::Complex32;
 use rustfft::{Fft, FftPlanner};
@@ -46,6 +54,12 @@ const MAX_WORK: usize = 1 << 25;
 
 /// Range bins a worker sums the lags of at a time.
 const BIN_BLOCK: usize = 64;
+
+/// Pieces of arc of one range bin evaluated side by side (a vector register of f32 on AVX).
+const LANES: usize = 8;
+
+/// Grid rows whose cells a worker takes at a time.
+const BLOCK_ROWS: usize = 8;
 
 /// Power over range bins by angle bins: bin `m` is at range `m * range_bin_m`, angle column `j`
 /// at the spectral variable `2 j / angles - 1`, `sin θ` times `stretch` (positive towards
@@ -85,6 +99,149 @@ struct Piece {
     half: f32,
 }
 
+/// Every cell's pieces in groups of [`LANES`] of one range bin each: per block of
+/// [`BLOCK_ROWS`] grid rows, the groups of its cells' pieces bin after bin, the last group of a
+/// bin filled up with copies of its last piece (which leave the cell's maximum as it is).
+struct PieceGroups {
+    /// Each group's range bin.
+    bins: Vec<u32>,
+    /// Per lane (a group's [`LANES`] after the previous group's): the piece's middle
+    /// `e^{iπ u}`, real and imaginary parts, its half-width in `u` and its cell (row-major).
+    re: Vec<f32>,
+    im: Vec<f32>,
+    half: Vec<f32>,
+    cell: Vec<u32>,
+    /// Where each block's groups begin: block `b`'s are `blocks[b]..blocks[b + 1]`.
+    blocks: Vec<usize>,
+}
+
+impl PieceGroups {
+    /// The groups of `pieces` (cell after cell, cell `k`'s `pieces[starts[k]..starts[k + 1]]`)
+    /// on a grid of `columns` columns; `None` past `most` lanes.
+    fn new(pieces: &[Piece], starts: &[usize], columns: usize, most: usize) -> Option<Self> {
+        let mut groups = Self {
+            bins: Vec::new(),
+            re: Vec::new(),
+            im: Vec::new(),
+            half: Vec::new(),
+            cell: Vec::new(),
+            blocks: vec![0],
+        };
+        let cells = starts.len() - 1;
+        for first in (0..cells).step_by(BLOCK_ROWS * columns) {
+            let last = (first + BLOCK_ROWS * columns).min(cells);
+            let mut block: Vec<(u32, u32, &Piece)> = (first..last)
+                .flat_map(|k| pieces[starts[k]..starts[k + 1]].iter().map(move |p| (k, p)))
+                .map(|(k, p)| (p.bin, k as u32, p))
+                .collect();
+            block.sort_by_key(|&(bin, cell, _)| (bin, cell));
+            for same_bin in block.chunk_by(|a, b| a.0 == b.0) {
+                for group in same_bin.chunks(LANES) {
+                    groups.bins.push(group[0].0);
+                    for lane in 0..LANES {
+                        let (_, cell, p) = group[lane.min(group.len() - 1)];
+                        groups.re.push(p.middle.re);
+                        groups.im.push(p.middle.im);
+                        groups.half.push(p.half);
+                        groups.cell.push(cell);
+                    }
+                    if groups.cell.len() > most {
+                        return None;
+                    }
+                }
+            }
+            groups.blocks.push(groups.bins.len());
+        }
+        Some(groups)
+    }
+
+    /// Group `group`'s lanes of `field`.
+    fn lanes(&self, field: &[f32], group: usize) -> [f32; LANES] {
+        std::array::from_fn(|k| field[group * LANES + k])
+    }
+
+    /// Raises each cell of block `block` (`out`: the block's cells, from `first_cell` on) to
+    /// the most power of its pieces, each group by `evaluate`.
+    #[inline(always)]
+    fn block_maxima(
+        &self,
+        block: usize,
+        sums: &LagSums,
+        first_cell: usize,
+        out: &mut [f32],
+        evaluate: impl Fn(&Self, usize, &[Complex32]) -> [f32; LANES],
+    ) {
+        for group in self.blocks[block]..self.blocks[block + 1] {
+            let maxima = evaluate(self, group, sums.bin(self.bins[group] as usize));
+            let cells = &self.cell[group * LANES..(group + 1) * LANES];
+            for (&cell, v) in cells.iter().zip(maxima) {
+                let out = &mut out[cell as usize - first_cell];
+                *out = out.max(v);
+            }
+        }
+    }
+}
+
+/// The lag sums of one block of range bins (`width` bins from `first`) over the loops `slow` of
+/// a chain's range `profiles` (`[element][loop][bin]`), compiled for a kernel path: real parts
+/// lag after lag, then imaginary parts, each `width` long. Each element's row is split into real
+/// and imaginary parts first, so that the products run along the bins in whole vector
+/// registers; each sum takes `x_p conj(x_q)` as the complex product would, so the sums do not
+/// depend on the path.
+struct BlockLagSums<'a> {
+    chain: &'a HeatmapChain,
+    profiles: &'a [Complex32],
+    slow: &'a [usize],
+    first: usize,
+    width: usize,
+}
+
+impl Vectorized for BlockLagSums<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn run<const FMA: bool>(self) -> Vec<f32> {
+        let Self {
+            chain,
+            profiles,
+            slow,
+            first,
+            width,
+        } = self;
+        let (elements, lags) = (chain.array.len(), chain.lags);
+        let (bins, loops) = (chain.radar.range_bins(), chain.radar.loops());
+        let mut by_lag = vec![0.0f32; 2 * lags * width];
+        let (sum_re, sum_im) = by_lag.split_at_mut(lags * width);
+        let mut rows = vec![0.0f32; 2 * elements * width];
+        for &d in slow {
+            let (row_re, row_im) = rows.split_at_mut(elements * width);
+            for e in 0..elements {
+                let row = &profiles[(e * loops + d) * bins + first..][..width];
+                let (re, im) = (
+                    &mut row_re[e * width..][..width],
+                    &mut row_im[e * width..][..width],
+                );
+                for ((re, im), x) in re.iter_mut().zip(im.iter_mut()).zip(row) {
+                    (*re, *im) = (x.re, x.im);
+                }
+            }
+            for &(a, b, lag) in &chain.pairs {
+                let (pr, pi) = (&row_re[a * width..][..width], &row_im[a * width..][..width]);
+                let (qr, qi) = (&row_re[b * width..][..width], &row_im[b * width..][..width]);
+                let or = &mut sum_re[lag * width..][..width];
+                for k in 0..width {
+                    or[k] += pr[k] * qr[k] + pi[k] * qi[k];
+                }
+                let oi = &mut sum_im[lag * width..][..width];
+                for k in 0..width {
+                    oi[k] += pi[k] * qr[k] - pr[k] * qi[k];
+                }
+            }
+        }
+        by_lag
+    }
+}
+
 /// Per range bin, the azimuth array's lag sums `R_0 .. R_{L-1}` (`R_{-l}` is `conj(R_l)`).
 struct LagSums {
     lags: usize,
@@ -115,10 +272,10 @@ pub struct HeatmapChain {
     lags: usize,
     /// Every pair of array elements `(p, q)` with `position(p) >= position(q)`, and their lag.
     pairs: Vec<(usize, usize, usize)>,
-    /// Every cell's pieces, cell after cell: cell `k`'s are `pieces[starts[k]..starts[k + 1]]`
-    /// (shared by clones).
-    pieces: Arc<[Piece]>,
-    starts: Arc<[usize]>,
+    /// Every cell's pieces of arc, grouped by range bin (shared by clones).
+    groups: Arc<PieceGroups>,
+    /// The path the pieces are evaluated on (the maps do not depend on it).
+    kernels: KernelPath,
 }
 
 impl std::fmt::Debug for HeatmapChain {
@@ -144,14 +301,16 @@ impl HeatmapChain {
             .flat_map(|a| (0..=a).map(move |b| (a, b)))
             .map(|(a, b)| (a, b, array[a].position - array[b].position))
             .collect();
-        let (pieces, starts) = cell_pieces(
+        let most = MAX_WORK / lags;
+        let groups = cell_pieces(
             grid,
             radar.range_bin_m(),
             radar.range_bins(),
             radar.angle_stretch(),
             piece_width(lags),
-            MAX_WORK / lags,
+            most,
         )
+        .and_then(|(pieces, starts)| PieceGroups::new(&pieces, &starts, grid.columns, most))
         .ok_or_else(|| {
             Error::Input(format!(
                 "radar: its chain onto this grid would evaluate more than {MAX_WORK} lag terms \
@@ -173,9 +332,16 @@ impl HeatmapChain {
             array,
             lags,
             pairs,
-            pieces: pieces.into(),
-            starts: starts.into(),
+            groups: Arc::new(groups),
+            kernels: KernelPath::best(),
         })
+    }
+
+    /// The chain on kernel path `kernels` (the fastest this CPU runs by default): the maps are
+    /// the same bit for bit on every path, only their speed differs.
+    pub fn with_kernels(mut self, kernels: KernelPath) -> Self {
+        self.kernels = kernels;
+        self
     }
 
     /// The grid this chain resamples onto.
@@ -188,12 +354,23 @@ impl HeatmapChain {
     pub fn heatmap(&self, frame: &RawFrame) -> Result<Vec<f32>> {
         let sums = self.lag_sums(frame)?;
         let mut map = vec![0.0f32; self.grid.rows * self.grid.columns];
-        map.par_iter_mut().enumerate().for_each(|(k, cell)| {
-            *cell = self.pieces[self.starts[k]..self.starts[k + 1]]
-                .iter()
-                .map(|p| piece_max(sums.bin(p.bin as usize), p))
-                .fold(0.0, f32::max);
-        });
+        let block_cells = BLOCK_ROWS * self.grid.columns;
+        map.par_chunks_mut(block_cells)
+            .enumerate()
+            .for_each(|(block, out)| {
+                let first_cell = block * block_cells;
+                match self.kernels.isa() {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: a kernel path of AVX2 or AVX-512 is only made where the CPU has
+                    // it, and with it AVX.
+                    Isa::Avx2 | Isa::Avx512 => unsafe {
+                        avx::block_maxima(&self.groups, block, &sums, first_cell, out)
+                    },
+                    _ => self
+                        .groups
+                        .block_maxima(block, &sums, first_cell, out, group_max),
+                }
+            });
         Ok(map)
     }
 
@@ -279,21 +456,22 @@ impl HeatmapChain {
         sums.par_chunks_mut(BIN_BLOCK * self.lags)
             .enumerate()
             .for_each(|(block, out)| {
-                let first = block * BIN_BLOCK;
                 let width = out.len() / self.lags;
-                let mut by_lag = vec![Complex32::new(0.0, 0.0); self.lags * width];
-                for &d in &slow {
-                    let row = |e: usize| &profiles[(e * loops + d) * bins + first..][..width];
-                    for &(a, b, lag) in &self.pairs {
-                        let acc = &mut by_lag[lag * width..][..width];
-                        for ((o, p), q) in acc.iter_mut().zip(row(a)).zip(row(b)) {
-                            *o += p * q.conj();
-                        }
-                    }
-                }
-                for (lag, column) in by_lag.chunks_exact(width).enumerate() {
-                    for (k, v) in column.iter().enumerate() {
-                        out[k * self.lags + lag] = v * scale;
+                let by_lag = self.kernels.vectorize(BlockLagSums {
+                    chain: self,
+                    profiles: &profiles,
+                    slow: &slow,
+                    first: block * BIN_BLOCK,
+                    width,
+                });
+                let (re, im) = by_lag.split_at(self.lags * width);
+                for (lag, (re, im)) in re
+                    .chunks_exact(width)
+                    .zip(im.chunks_exact(width))
+                    .enumerate()
+                {
+                    for (k, (&re, &im)) in re.iter().zip(im).enumerate() {
+                        out[k * self.lags + lag] = Complex32::new(re, im) * scale;
                     }
                 }
             });
@@ -347,37 +525,120 @@ fn remove_mean_over_rows(rows: &mut [Complex32], width: usize) {
     }
 }
 
-/// `P(u) = R_0 + 2 Re Σ_{l ≥ 1} R_l z^l` at `z = e^{iπ u}`, with its first and second
-/// derivatives in `u`.
-fn power_and_slopes(sums: &[Complex32], z: Complex32) -> (f32, f32, f32) {
-    let (mut value, mut slope, mut curvature) = (0.0f32, 0.0f32, 0.0f32);
-    let mut zl = z;
+/// The most power on each of group `group`'s [`LANES`] pieces of arc of one range bin (lag sums
+/// `sums`), one lane after another: `P(u) = R_0 + 2 Re Σ_{l ≥ 1}
+/// R_l z^l` with its first and second derivatives in `u` at each middle, then the most of that
+/// second-order expansion on the piece (at its vertex where `P` is concave and the vertex lies
+/// on the piece, else at the end the slope points to).
+fn group_max(groups: &PieceGroups, group: usize, sums: &[Complex32]) -> [f32; LANES] {
+    let [re, im, half] = [&groups.re, &groups.im, &groups.half].map(|f| groups.lanes(f, group));
+    let (mut value, mut slope, mut curvature) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+    // z^l of each lane.
+    let (mut zr, mut zi) = (re, im);
     for (l, r) in sums.iter().enumerate().skip(1) {
-        let w = r * zl;
         let l = l as f32;
-        value += w.re;
-        slope += l * w.im;
-        curvature += l * l * w.re;
-        zl *= z;
+        for k in 0..LANES {
+            let wr = r.re * zr[k] - r.im * zi[k];
+            let wi = r.re * zi[k] + r.im * zr[k];
+            value[k] += wr;
+            slope[k] += l * wi;
+            curvature[k] += l * l * wr;
+            let next_re = zr[k] * re[k] - zi[k] * im[k];
+            zi[k] = zi[k] * re[k] + zr[k] * im[k];
+            zr[k] = next_re;
+        }
     }
     let r0 = sums.first().map_or(0.0, |r| r.re);
-    (
-        r0 + 2.0 * value,
-        -2.0 * PI * slope,
-        -2.0 * PI * PI * curvature,
-    )
+    let mut most = [0.0f32; LANES];
+    for k in 0..LANES {
+        let value = r0 + 2.0 * value[k];
+        let slope = -2.0 * PI * slope[k];
+        let curvature = -2.0 * PI * PI * curvature[k];
+        let h = half[k];
+        let vertex = value - slope * slope / (2.0 * curvature);
+        let end = value + slope.abs() * h + curvature * h * h / 2.0;
+        let on_piece = curvature < 0.0 && slope.abs() <= -curvature * h;
+        most[k] = if on_piece { vertex } else { end };
+    }
+    most
 }
 
-/// The most power on a piece of arc, by `P`'s second-order Taylor expansion about the piece's
-/// middle: at its vertex where `P` is concave and the vertex lies on the piece, else at the
-/// end the slope points to.
-fn piece_max(sums: &[Complex32], piece: &Piece) -> f32 {
-    let (value, slope, curvature) = power_and_slopes(sums, piece.middle);
-    let h = piece.half;
-    if curvature < 0.0 && slope.abs() <= -curvature * h {
-        value - slope * slope / (2.0 * curvature)
-    } else {
-        value + slope.abs() * h + curvature * h * h / 2.0
+/// [`group_max`] on AVX's registers, the same operations in the same order on all lanes at
+/// once (no fused multiply-adds), so that the maps are the same bit for bit.
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::*;
+
+    use super::{Complex32, LagSums, PieceGroups, LANES, PI};
+
+    /// [`PieceGroups::block_maxima`] with [`group_max`].
+    ///
+    /// # Safety
+    /// The CPU has AVX.
+    #[target_feature(enable = "avx")]
+    pub(super) unsafe fn block_maxima(
+        groups: &PieceGroups,
+        block: usize,
+        sums: &LagSums,
+        first_cell: usize,
+        out: &mut [f32],
+    ) {
+        // SAFETY: this function's target features are the caller's guarantee.
+        groups.block_maxima(block, sums, first_cell, out, |g, group, s| unsafe {
+            group_max(g, group, s)
+        })
+    }
+
+    /// [`super::group_max`] on AVX.
+    ///
+    /// # Safety
+    /// The CPU has AVX.
+    #[target_feature(enable = "avx")]
+    unsafe fn group_max(groups: &PieceGroups, group: usize, sums: &[Complex32]) -> [f32; LANES] {
+        let load = |field: &[f32]| {
+            let lanes = &field[group * LANES..(group + 1) * LANES];
+            // SAFETY: `lanes` holds LANES (8) floats; the load is unaligned.
+            unsafe { _mm256_loadu_ps(lanes.as_ptr()) }
+        };
+        let (re, im, half) = (load(&groups.re), load(&groups.im), load(&groups.half));
+        let zero = _mm256_setzero_ps();
+        let (mut value, mut slope, mut curvature) = (zero, zero, zero);
+        let (mut zr, mut zi) = (re, im);
+        for (l, r) in sums.iter().enumerate().skip(1) {
+            let l = l as f32;
+            let (rr, ri) = (_mm256_set1_ps(r.re), _mm256_set1_ps(r.im));
+            let wr = _mm256_sub_ps(_mm256_mul_ps(rr, zr), _mm256_mul_ps(ri, zi));
+            let wi = _mm256_add_ps(_mm256_mul_ps(rr, zi), _mm256_mul_ps(ri, zr));
+            value = _mm256_add_ps(value, wr);
+            slope = _mm256_add_ps(slope, _mm256_mul_ps(_mm256_set1_ps(l), wi));
+            curvature = _mm256_add_ps(curvature, _mm256_mul_ps(_mm256_set1_ps(l * l), wr));
+            let next_re = _mm256_sub_ps(_mm256_mul_ps(zr, re), _mm256_mul_ps(zi, im));
+            zi = _mm256_add_ps(_mm256_mul_ps(zi, re), _mm256_mul_ps(zr, im));
+            zr = next_re;
+        }
+        let r0 = sums.first().map_or(0.0, |r| r.re);
+        let two = _mm256_set1_ps(2.0);
+        let value = _mm256_add_ps(_mm256_set1_ps(r0), _mm256_mul_ps(two, value));
+        let slope = _mm256_mul_ps(_mm256_set1_ps(-2.0 * PI), slope);
+        let curvature = _mm256_mul_ps(_mm256_set1_ps(-2.0 * PI * PI), curvature);
+        let abs_slope = _mm256_andnot_ps(_mm256_set1_ps(-0.0), slope);
+        let vertex = _mm256_sub_ps(
+            value,
+            _mm256_div_ps(_mm256_mul_ps(slope, slope), _mm256_mul_ps(two, curvature)),
+        );
+        let end = _mm256_add_ps(
+            _mm256_add_ps(value, _mm256_mul_ps(abs_slope, half)),
+            _mm256_div_ps(_mm256_mul_ps(_mm256_mul_ps(curvature, half), half), two),
+        );
+        let concave = _mm256_cmp_ps::<_CMP_LT_OQ>(curvature, zero);
+        let reach = _mm256_mul_ps(_mm256_sub_ps(zero, curvature), half);
+        let inside = _mm256_cmp_ps::<_CMP_LE_OQ>(abs_slope, reach);
+        let on_piece = _mm256_and_ps(concave, inside);
+        let most = _mm256_blendv_ps(end, vertex, on_piece);
+        let mut lanes = [0.0f32; LANES];
+        // SAFETY: `lanes` holds LANES (8) floats; the store is unaligned.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), most) };
+        lanes
     }
 }
 
