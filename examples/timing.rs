@@ -7,6 +7,10 @@
 //!
 //! Also times a stream (`PoseStream::push`, one window a frame: fps, p50 and p99 latency).
 //!
+//! WEIGHTS is a weight file, or a config `.json` (a preset of `weights/presets/`) for a model of
+//! that config with seeded random weights (`Model::random`, seed 0), to time a preset without
+//! exporting one.
+//!
 //! INPUT holds preprocessed `hor`, `ver` `[B, T, D, L]`; the first sample is the batch-1 input,
 //! all B samples the batch input. The joints of the batch (`[B, N, K, 3]`, normalised) are
 //! written to JOINTS_OUT for the agreement check. Threads: `RAYON_NUM_THREADS`; kernel path:
@@ -54,13 +58,16 @@ fn main() -> anyhow::Result<()> {
     let iterations: usize = rest.first().map(|s| s.parse()).transpose()?.unwrap_or(20);
     let t0 = Instant::now();
     let kernels = KernelPath::from_env()?;
-    let model = Model::load_with(
-        PathBuf::from(weights),
-        &LoadOptions {
-            kernels,
-            ..Default::default()
-        },
-    )?;
+    let opts = LoadOptions {
+        kernels,
+        ..Default::default()
+    };
+    let model = if weights.ends_with(".json") {
+        let config = raptr::config::Config::from_json(&std::fs::read_to_string(weights)?)?;
+        Model::random(config, 0, &opts)?
+    } else {
+        Model::load_with(PathBuf::from(weights), &opts)?
+    };
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let maps = raptr::input::read_npz(input, model.config())?;
     let to_tensor = |a: &ndarray::Array4<f32>| -> anyhow::Result<Tensor> {
