@@ -144,6 +144,60 @@ fn a_pass_after_another_matches_reference() {
     }
 }
 
+/// Batches are no approximation: each of eight inputs in one batch (the reference input, itself
+/// a batch, scaled by a factor of its own, every other one negated) matches the same input run
+/// alone within 1e-6
+/// at every stage (relative to the stage's scale above 1), so that results, and reports made at
+/// different batch sizes, agree.
+#[test]
+fn each_sample_of_a_batch_matches_it_alone() {
+    const BATCH_TOL: f64 = 1e-6;
+    const BATCH: usize = 8;
+    for (name, kernels) in fixtures_on_every_path() {
+        let g = golden(name);
+        let model = fixture_model(name, kernels);
+        let sample = |x: &candle_core::Tensor, k: usize| {
+            let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+            (x * (sign * (1.0 + 0.25 * k as f64))).unwrap()
+        };
+        let (hor, ver) = (tensor(&g["pre.hor"]), tensor(&g["pre.ver"]));
+        let batch = |x: &candle_core::Tensor| {
+            let samples: Vec<_> = (0..BATCH).map(|k| sample(x, k)).collect();
+            candle_core::Tensor::cat(&samples, 0).unwrap()
+        };
+        let (_, together) = model
+            .forward_with_stages(&batch(&hor), &batch(&ver))
+            .unwrap();
+        for k in 0..BATCH {
+            let (_, alone) = model
+                .forward_with_stages(&sample(&hor, k), &sample(&ver, k))
+                .unwrap();
+            let mut checked = 0;
+            for (key, want) in &alone {
+                let got = &together[key];
+                // Batched stages hold the eight inputs' samples one input after another;
+                // the others (positions, embeddings) do not depend on the batch.
+                let per = want.dim(0).unwrap();
+                let got = if got.dim(0).unwrap() == BATCH * per {
+                    got.narrow(0, k * per, per).unwrap()
+                } else {
+                    got.clone()
+                };
+                assert_eq!(got.dims(), want.dims(), "{name} {key}: shape");
+                let (err, scale) = max_abs_error(&values(&got), &values(want));
+                let tol = BATCH_TOL * scale.max(1.0);
+                assert!(
+                    err <= tol,
+                    "{name} ({kernels}) sample {k} {key}: max error {err:.3e} > {tol:.1e} \
+                     against the sample alone"
+                );
+                checked += 1;
+            }
+            assert!(checked >= 20, "{name}: only {checked} stages compared");
+        }
+    }
+}
+
 /// World joints through the estimator (threshold 0: every query) against the reference:
 /// the largest world error in metres, and the largest pixel error relative to max(|pixel|, 100).
 fn world_error(name: &str, model: Model) -> (f64, f64) {
