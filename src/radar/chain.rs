@@ -32,7 +32,7 @@
 use std::f32::consts::PI;
 use std::sync::Arc;
 
-use raptr_kernels::{Isa, KernelPath, Vectorized};
+use raptr_kernels::{KernelPath, Vectorized};
 use rayon::prelude::*;
 use rustfft::num_complex::Complex32;
 use rustfft::{Fft, FftPlanner};
@@ -363,7 +363,7 @@ impl HeatmapChain {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: a kernel path of AVX2 or AVX-512 is only made where the CPU has
                     // it, and with it AVX.
-                    Isa::Avx2 | Isa::Avx512 => unsafe {
+                    raptr_kernels::Isa::Avx2 | raptr_kernels::Isa::Avx512 => unsafe {
                         avx::block_maxima(&self.groups, block, &sums, first_cell, out)
                     },
                     _ => self
