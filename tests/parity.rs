@@ -157,7 +157,7 @@ fn each_sample_of_a_batch_matches_it_alone() {
         let g = golden(name);
         let model = fixture_model(name, kernels);
         let sample = |x: &candle_core::Tensor, k: usize| {
-            let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let sign = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
             (x * (sign * (1.0 + 0.25 * k as f64))).unwrap()
         };
         let (hor, ver) = (tensor(&g["pre.hor"]), tensor(&g["pre.ver"]));
