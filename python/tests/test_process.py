@@ -62,11 +62,25 @@ def test_ctrl_c_interrupts_an_evaluation_within_a_batch(tmp_path):
     dataset = raptr.open_dataset(tmp_path / "scenes")
     est = raptr.Estimator(threads=1)
     seen = []
-    timer = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
-    timer.start()
+    # Ctrl-C once the first batch is done, from another thread, while the engine works on the
+    # next ones with the GIL released (a fixed delay raced a fast machine to the end).
+    begun, ended = threading.Event(), threading.Event()
+
+    def ctrl_c():
+        if begun.wait(30) and not ended.is_set():
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def progress(done, total):
+        seen.append(done)
+        begun.set()
+
+    killer = threading.Thread(target=ctrl_c)
+    killer.start()
     try:
         with pytest.raises(KeyboardInterrupt):
-            raptr.evaluate(dataset, est, batch_size=2, progress=lambda d, t: seen.append(d))
+            raptr.evaluate(dataset, est, batch_size=2, progress=progress)
     finally:
-        timer.cancel()
+        ended.set()
+        begun.set()
+        killer.join()
     assert seen and seen[-1] < len(dataset)
