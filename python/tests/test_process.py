@@ -74,6 +74,9 @@ def test_ctrl_c_interrupts_an_evaluation_within_a_batch(tmp_path):
         seen.append(done)
         begun.set()
 
+    # Python's own Ctrl-C handler, whatever this process inherited (a shell's background job
+    # starts with SIGINT ignored, and Python then keeps it ignored).
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
     killer = threading.Thread(target=ctrl_c)
     killer.start()
     try:
@@ -83,4 +86,5 @@ def test_ctrl_c_interrupts_an_evaluation_within_a_batch(tmp_path):
         ended.set()
         begun.set()
         killer.join()
+        signal.signal(signal.SIGINT, inherited)
     assert seen and seen[-1] < len(dataset)
