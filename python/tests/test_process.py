@@ -63,7 +63,7 @@ def test_ctrl_c_interrupts_an_evaluation_within_a_batch(tmp_path):
     est = raptr.Estimator(threads=1)
     seen = []
     # Ctrl-C once the first batch is done, from another thread, while the engine works on the
-    # next ones with the GIL released (a fixed delay raced a fast machine to the end).
+    # next ones with the GIL released (whatever the machine's speed, unlike a fixed delay).
     begun, ended = threading.Event(), threading.Event()
 
     def ctrl_c():

@@ -113,6 +113,8 @@ struct PieceGroups {
     cell: Vec<u32>,
     /// Where each block's groups begin: block `b`'s are `blocks[b]..blocks[b + 1]`.
     blocks: Vec<usize>,
+    /// Cells a block holds (the last may hold fewer).
+    block_cells: usize,
 }
 
 impl PieceGroups {
@@ -126,10 +128,11 @@ impl PieceGroups {
             half: Vec::new(),
             cell: Vec::new(),
             blocks: vec![0],
+            block_cells: BLOCK_ROWS * columns,
         };
         let cells = starts.len() - 1;
-        for first in (0..cells).step_by(BLOCK_ROWS * columns) {
-            let last = (first + BLOCK_ROWS * columns).min(cells);
+        for first in (0..cells).step_by(groups.block_cells) {
+            let last = (first + groups.block_cells).min(cells);
             let mut block: Vec<(u32, u32, &Piece)> = (first..last)
                 .flat_map(|k| pieces[starts[k]..starts[k + 1]].iter().map(move |p| (k, p)))
                 .map(|(k, p)| (p.bin, k as u32, p))
@@ -354,7 +357,7 @@ impl HeatmapChain {
     pub fn heatmap(&self, frame: &RawFrame) -> Result<Vec<f32>> {
         let sums = self.lag_sums(frame)?;
         let mut map = vec![0.0f32; self.grid.rows * self.grid.columns];
-        let block_cells = BLOCK_ROWS * self.grid.columns;
+        let block_cells = self.groups.block_cells;
         map.par_chunks_mut(block_cells)
             .enumerate()
             .for_each(|(block, out)| {
