@@ -4,6 +4,7 @@
 //!   the chain's settings, from JSON;
 //! - [`grid`]: the metric depth x lateral grid of each view, from a calibration's axes;
 //! - [`capture`]: DCA1000 `.bin` files, frame by frame;
+//! - [`datagrams`]: UDP datagrams a burst at a time (one system call for many);
 //! - [`udp`]: the DCA1000's UDP packets reassembled by their byte counts (reordering within a
 //!   window, duplicates dropped, loss reported), and dumps of them read frame by frame;
 //! - [`chain`]: clutter removal, range, Doppler and angle FFTs, resampling onto the grid;
@@ -15,6 +16,7 @@
 
 pub mod capture;
 pub mod chain;
+pub mod datagrams;
 pub mod description;
 pub mod file;
 pub mod gateway;

@@ -12,6 +12,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::capture::{decode_frame, read_up_to, RawFrame};
+use super::datagrams::DatagramBatch;
 use super::description::RadarDescription;
 use crate::error::{Error, Result};
 
@@ -411,6 +412,8 @@ pub struct SocketPackets {
     stop: Arc<AtomicBool>,
     sender: Option<SocketAddr>,
     foreign: u64,
+    /// Datagrams read a batch at a time, each cut to the first read's buffer.
+    batch: Option<DatagramBatch>,
 }
 
 impl SocketPackets {
@@ -426,6 +429,7 @@ impl SocketPackets {
             stop,
             sender: None,
             foreign: 0,
+            batch: None,
         })
     }
 
@@ -442,20 +446,17 @@ impl PacketSource for SocketPackets {
             if self.stop.load(Ordering::Relaxed) {
                 return Ok(None);
             }
-            match self.socket.recv_from(buf) {
-                Ok((n, from)) if *self.sender.get_or_insert(from) == from => return Ok(Some(n)),
-                Ok(_) => self.foreign += 1,
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::WouldBlock
-                            | std::io::ErrorKind::TimedOut
-                            | std::io::ErrorKind::Interrupted
-                    ) =>
-                {
-                    std::thread::sleep(Self::POLL)
+            let batch = self
+                .batch
+                .get_or_insert_with(|| DatagramBatch::new(buf.len()));
+            match batch.next(&self.socket)? {
+                Some((datagram, from)) if *self.sender.get_or_insert(from) == from => {
+                    let n = datagram.len().min(buf.len());
+                    buf[..n].copy_from_slice(&datagram[..n]);
+                    return Ok(Some(n));
                 }
-                Err(e) => return Err(e),
+                Some(_) => self.foreign += 1,
+                None => std::thread::sleep(Self::POLL),
             }
         }
     }

@@ -14,6 +14,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use raptr::radar::capture::read_up_to;
+use raptr::radar::datagrams::send_all;
 use raptr::radar::{
     Grid, LiveRadars, Packetizer, RadarCounts, RadarDescription, RadarGateway, RadarPoseStream,
     View,
@@ -375,11 +376,13 @@ fn spawn_replay(
                     let at = frame_start + period.mul_f64(0.8 * b as f64 / bursts as f64);
                     std::thread::sleep(at.saturating_duration_since(Instant::now()));
                     for (v, radar_packets) in packets.iter().enumerate() {
-                        for packet in radar_packets.iter().skip(b * BURST).take(BURST) {
-                            sockets[v]
-                                .send_to(packet, to[v])
-                                .map_err(|e| e.to_string())?;
-                        }
+                        let burst: Vec<&[u8]> = radar_packets
+                            .iter()
+                            .skip(b * BURST)
+                            .take(BURST)
+                            .map(Vec::as_slice)
+                            .collect();
+                        send_all(&sockets[v], to[v], &burst).map_err(|e| e.to_string())?;
                     }
                 }
             }

@@ -1,0 +1,272 @@
+//! UDP datagrams many at a time: a burst sent, or what a socket holds read, in one system call
+//! (`sendmmsg` and `recvmmsg` on Linux; one call a datagram elsewhere). A DCA1000 sends ~11,000
+//! packets a second a radar, and on a two-core gateway each system call is time the model
+//! does not get.
+
+use std::io;
+use std::net::{SocketAddr, UdpSocket};
+
+/// Datagrams a batch reads at most in one call.
+pub const BATCH: usize = 32;
+
+/// Sends every datagram of `datagrams` to `to` from `socket`, in as few calls as the system
+/// allows (blocking while the socket's send buffer is full).
+pub fn send_all(socket: &UdpSocket, to: SocketAddr, datagrams: &[&[u8]]) -> io::Result<()> {
+    #[cfg(target_os = "linux")]
+    {
+        linux::send_all(socket, to, datagrams)
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        for datagram in datagrams {
+            socket.send_to(datagram, to)?;
+        }
+        Ok(())
+    }
+}
+
+/// Datagrams read from a socket a batch at a time and handed out one by one, each cut to the
+/// batch's capacity (as `recv_from` cuts a datagram to its buffer).
+#[derive(Debug)]
+pub struct DatagramBatch {
+    capacity: usize,
+    /// [`BATCH`] buffers of `capacity` bytes, back to back.
+    buffers: Vec<u8>,
+    /// Each read datagram's length and sender.
+    received: Vec<(usize, SocketAddr)>,
+    /// The next datagram to hand out.
+    next: usize,
+}
+
+impl DatagramBatch {
+    /// A batch of datagrams of at most `capacity` bytes each.
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity,
+            buffers: vec![0; capacity * BATCH],
+            received: Vec::with_capacity(BATCH),
+            next: 0,
+        }
+    }
+
+    /// The next datagram and its sender: one already read, else those `socket` holds now
+    /// (up to [`BATCH`]). `Ok(None)` when none was left and the non-blocking socket had none
+    /// (or a blocking socket's read timed out or was interrupted).
+    pub fn next(&mut self, socket: &UdpSocket) -> io::Result<Option<(&[u8], SocketAddr)>> {
+        if self.next == self.received.len() {
+            self.received.clear();
+            self.next = 0;
+            match self.read(socket) {
+                Ok(()) => {}
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock
+                            | io::ErrorKind::TimedOut
+                            | io::ErrorKind::Interrupted
+                    ) =>
+                {
+                    return Ok(None)
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        let Some(&(len, from)) = self.received.get(self.next) else {
+            return Ok(None);
+        };
+        let start = self.next * self.capacity;
+        self.next += 1;
+        Ok(Some((&self.buffers[start..start + len], from)))
+    }
+
+    /// Reads what `socket` holds into the buffers.
+    fn read(&mut self, socket: &UdpSocket) -> io::Result<()> {
+        #[cfg(target_os = "linux")]
+        {
+            linux::receive(socket, &mut self.buffers, self.capacity, &mut self.received)
+        }
+        #[cfg(not(target_os = "linux"))]
+        {
+            let (len, from) = socket.recv_from(&mut self.buffers[..self.capacity])?;
+            self.received.push((len, from));
+            Ok(())
+        }
+    }
+}
+
+#[cfg(target_os = "linux")]
+mod linux {
+    use std::io;
+    use std::mem::MaybeUninit;
+    use std::net::{Ipv4Addr, Ipv6Addr, SocketAddr, SocketAddrV4, SocketAddrV6, UdpSocket};
+    use std::os::fd::AsRawFd;
+
+    use socket2::SockAddr;
+
+    use super::BATCH;
+
+    /// `sendmmsg` of every datagram (each with its own header naming `to`), repeated until
+    /// the kernel took them all.
+    pub(super) fn send_all(
+        socket: &UdpSocket,
+        to: SocketAddr,
+        datagrams: &[&[u8]],
+    ) -> io::Result<()> {
+        let to = SockAddr::from(to);
+        for burst in datagrams.chunks(BATCH) {
+            let mut iovecs: Vec<libc::iovec> = burst
+                .iter()
+                .map(|d| libc::iovec {
+                    iov_base: d.as_ptr() as *mut libc::c_void,
+                    iov_len: d.len(),
+                })
+                .collect();
+            let mut headers: Vec<libc::mmsghdr> = iovecs
+                .iter_mut()
+                .map(|iov| {
+                    // SAFETY: mmsghdr is plain data; all zeros is a valid empty header.
+                    let mut h: libc::mmsghdr = unsafe { std::mem::zeroed() };
+                    h.msg_hdr.msg_name = to.as_ptr() as *mut libc::c_void;
+                    h.msg_hdr.msg_namelen = to.len();
+                    h.msg_hdr.msg_iov = iov;
+                    h.msg_hdr.msg_iovlen = 1;
+                    h
+                })
+                .collect();
+            let mut sent = 0;
+            while sent < headers.len() {
+                let rest = &mut headers[sent..];
+                // SAFETY: each header points at `to` (alive for the call), one iovec of a
+                // datagram borrowed for the call, and no control data; `rest.len()` headers
+                // are valid and writable (the kernel writes their msg_len).
+                let n = unsafe {
+                    libc::sendmmsg(socket.as_raw_fd(), rest.as_mut_ptr(), rest.len() as _, 0)
+                };
+                if n < 0 {
+                    let e = io::Error::last_os_error();
+                    if e.kind() == io::ErrorKind::Interrupted {
+                        continue;
+                    }
+                    return Err(e);
+                }
+                sent += n as usize;
+            }
+        }
+        Ok(())
+    }
+
+    /// `recvmmsg` of up to [`BATCH`] datagrams into `buffers` (each `capacity` bytes), their
+    /// lengths and senders pushed onto `received`; an error when none was read.
+    pub(super) fn receive(
+        socket: &UdpSocket,
+        buffers: &mut [u8],
+        capacity: usize,
+        received: &mut Vec<(usize, SocketAddr)>,
+    ) -> io::Result<()> {
+        let mut names = [MaybeUninit::<libc::sockaddr_storage>::zeroed(); BATCH];
+        let mut iovecs: Vec<libc::iovec> = buffers
+            .chunks_exact_mut(capacity)
+            .take(BATCH)
+            .map(|b| libc::iovec {
+                iov_base: b.as_mut_ptr() as *mut libc::c_void,
+                iov_len: capacity,
+            })
+            .collect();
+        let mut headers: Vec<libc::mmsghdr> = iovecs
+            .iter_mut()
+            .zip(&mut names)
+            .map(|(iov, name)| {
+                // SAFETY: mmsghdr is plain data; all zeros is a valid empty header.
+                let mut h: libc::mmsghdr = unsafe { std::mem::zeroed() };
+                h.msg_hdr.msg_name = name.as_mut_ptr() as *mut libc::c_void;
+                h.msg_hdr.msg_namelen = std::mem::size_of::<libc::sockaddr_storage>() as _;
+                h.msg_hdr.msg_iov = iov;
+                h.msg_hdr.msg_iovlen = 1;
+                h
+            })
+            .collect();
+        let n = loop {
+            // SAFETY: each header points at its own sockaddr_storage and one iovec of a
+            // distinct `capacity`-byte buffer, all alive and writable for the call; no control
+            // data; no timeout (the socket's own blocking mode and timeout apply, to the first
+            // datagram only: MSG_WAITFORONE).
+            let n = unsafe {
+                libc::recvmmsg(
+                    socket.as_raw_fd(),
+                    headers.as_mut_ptr(),
+                    headers.len() as _,
+                    libc::MSG_WAITFORONE,
+                    std::ptr::null_mut(),
+                )
+            };
+            if n >= 0 {
+                break n as usize;
+            }
+            let e = io::Error::last_os_error();
+            if e.kind() != io::ErrorKind::Interrupted {
+                return Err(e);
+            }
+        };
+        for (h, name) in headers.iter().zip(&names).take(n) {
+            // SAFETY: the kernel wrote the sender's address into the first msg_namelen bytes
+            // of the zeroed storage.
+            let from = sender(unsafe { name.assume_init_ref() })?;
+            received.push(((h.msg_len as usize).min(capacity), from));
+        }
+        Ok(())
+    }
+
+    /// The socket address in `storage` (IPv4 or IPv6).
+    fn sender(storage: &libc::sockaddr_storage) -> io::Result<SocketAddr> {
+        match storage.ss_family as libc::c_int {
+            libc::AF_INET => {
+                // SAFETY: an AF_INET address is a sockaddr_in, which the storage outsizes.
+                let a = unsafe { &*(storage as *const _ as *const libc::sockaddr_in) };
+                Ok(SocketAddr::V4(SocketAddrV4::new(
+                    Ipv4Addr::from(u32::from_be(a.sin_addr.s_addr)),
+                    u16::from_be(a.sin_port),
+                )))
+            }
+            libc::AF_INET6 => {
+                // SAFETY: an AF_INET6 address is a sockaddr_in6, which the storage outsizes.
+                let a = unsafe { &*(storage as *const _ as *const libc::sockaddr_in6) };
+                Ok(SocketAddr::V6(SocketAddrV6::new(
+                    Ipv6Addr::from(a.sin6_addr.s6_addr),
+                    u16::from_be(a.sin6_port),
+                    a.sin6_flowinfo,
+                    a.sin6_scope_id,
+                )))
+            }
+            family => Err(io::Error::other(format!(
+                "a datagram from an address of family {family}"
+            ))),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_burst_sent_is_read_back_in_order_and_cut_to_capacity() {
+        let receiver = UdpSocket::bind("127.0.0.1:0").unwrap();
+        receiver
+            .set_read_timeout(Some(std::time::Duration::from_secs(5)))
+            .unwrap();
+        let sender = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let datagrams: Vec<Vec<u8>> = (0..BATCH as u8 + 7)
+            .map(|i| vec![i; 10 + i as usize])
+            .collect();
+        let views: Vec<&[u8]> = datagrams.iter().map(Vec::as_slice).collect();
+        send_all(&sender, receiver.local_addr().unwrap(), &views).unwrap();
+        let mut batch = DatagramBatch::new(20);
+        for d in &datagrams {
+            let (got, from) = batch.next(&receiver).unwrap().expect("a datagram");
+            assert_eq!(from, sender.local_addr().unwrap());
+            assert_eq!(got, &d[..d.len().min(20)]);
+        }
+        receiver.set_nonblocking(true).unwrap();
+        assert!(batch.next(&receiver).unwrap().is_none());
+    }
+}
