@@ -146,9 +146,9 @@ fn a_pass_after_another_matches_reference() {
 
 /// Batches are no approximation: each of eight inputs in one batch (the reference input, itself
 /// a batch, scaled by a factor of its own, every other one negated) matches the same input run
-/// alone within 1e-6
-/// at every stage (relative to the stage's scale above 1), so that results, and reports made at
-/// different batch sizes, agree.
+/// alone within 1e-6 at every stage (relative to the stage's scale above 1), and in its outputs
+/// when the batch is shared among workers a sample at a time, so that results, and reports made
+/// at different batch sizes, agree.
 #[test]
 fn each_sample_of_a_batch_matches_it_alone() {
     const BATCH_TOL: f64 = 1e-6;
@@ -194,6 +194,35 @@ fn each_sample_of_a_batch_matches_it_alone() {
                 checked += 1;
             }
             assert!(checked >= 20, "{name}: only {checked} stages compared");
+        }
+        // The batch shared among three workers a sample at a time, against each input alone.
+        let shared = Model::load_with(
+            fixture_dir(name).join("model.safetensors"),
+            &LoadOptions {
+                kernels,
+                threads: Some(3),
+            },
+        )
+        .unwrap();
+        let out = shared.forward(&batch(&hor), &batch(&ver)).unwrap();
+        for k in 0..BATCH {
+            let alone = model.forward(&sample(&hor, k), &sample(&ver, k)).unwrap();
+            for (what, got, want) in [
+                ("joints", &out.joints, &alone.joints),
+                ("initial joints", &out.initial_joints, &alone.initial_joints),
+                ("scores", &out.scores, &alone.scores),
+            ] {
+                let per = want.dim(0).unwrap();
+                let got = got.narrow(0, k * per, per).unwrap();
+                assert_eq!(got.dims(), want.dims(), "{name} {what}: shape");
+                let (err, scale) = max_abs_error(&values(&got), &values(want));
+                let tol = BATCH_TOL * scale.max(1.0);
+                assert!(
+                    err <= tol,
+                    "{name} ({kernels}) sample {k} {what}, shared among workers: max error \
+                     {err:.3e} > {tol:.1e} against the sample alone"
+                );
+            }
         }
     }
 }

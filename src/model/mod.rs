@@ -9,6 +9,7 @@
 //! inside: row-major f32 buffers (the backbone's NHWC maps, its `Level`s, then tokens), with
 //! candle tensors only at this module's public functions (inputs, outputs, stages).
 
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
@@ -62,6 +63,8 @@ pub struct Workspace {
     backbone: MapBuffers,
     /// The encoder's token buffers.
     encoder: MapBuffers,
+    /// One workspace a part of a batch split across the workers ([`Model::forward_in`]).
+    parts: Vec<Workspace>,
 }
 
 impl std::fmt::Debug for Workspace {
@@ -393,14 +396,67 @@ impl Model {
     }
 
     /// [`Model::forward`] with the scratch memory of `workspace`, which keeps it for the next
-    /// pass.
+    /// pass. A batch of at least as many samples as the model has workers is shared among them a
+    /// sample at a time (each sample's parallel loops left to its worker, and to the others
+    /// once idle), instead of every operation of the whole batch being shared out; a sample's
+    /// results do not depend on the batch it came in.
     pub fn forward_in(
         &self,
         hor: &Tensor,
         ver: &Tensor,
         workspace: &mut Workspace,
     ) -> Result<ModelOutput> {
-        self.in_pool(|| self.run(hor, ver, &mut None, workspace))
+        let threads = self.threads();
+        match (hor.dims(), ver.dims()) {
+            ([b, ..], [v, ..]) if b == v && threads > 1 && *b >= threads => {
+                self.forward_per_worker(hor, ver, threads, &mut workspace.parts)
+            }
+            _ => self.in_pool(|| self.run(hor, ver, &mut None, workspace)),
+        }
+    }
+
+    /// A batch of at least `threads` samples shared among the model's `threads` workers: each
+    /// runs its share of whole samples one by one, in a workspace of its own from `parts` (one
+    /// sample's maps stay in a core's caches, where a batch's do not).
+    fn forward_per_worker(
+        &self,
+        hor: &Tensor,
+        ver: &Tensor,
+        threads: usize,
+        parts: &mut Vec<Workspace>,
+    ) -> Result<ModelOutput> {
+        // Checked whole, so that an error names the batch's shapes, not a sample's.
+        let hor = self.check_input("hor", hor, self.config.hor_shape)?;
+        let ver = self.check_input("ver", ver, self.config.ver_shape)?;
+        let batch = hor.dim(0)?;
+        let shares: Vec<std::ops::Range<usize>> = (0..threads)
+            .map(|i| i * batch / threads..(i + 1) * batch / threads)
+            .collect();
+        parts.resize_with(threads, Workspace::default);
+        let outputs: Vec<Vec<ModelOutput>> = self.in_pool(|| {
+            shares
+                .into_par_iter()
+                .zip(parts.par_iter_mut())
+                .map(|(share, part)| {
+                    share
+                        .map(|k| {
+                            let sample = |x: &Tensor| x.narrow(0, k, 1);
+                            self.run(&sample(&hor)?, &sample(&ver)?, &mut None, part)
+                        })
+                        .collect()
+                })
+                .collect::<Result<_>>()
+        })?;
+        let outputs: Vec<ModelOutput> = outputs.into_iter().flatten().collect();
+        let joined = |field: fn(&ModelOutput) -> &Tensor| -> Result<Tensor> {
+            let samples: Vec<&Tensor> = outputs.iter().map(field).collect();
+            Ok(Tensor::cat(&samples, 0)?)
+        };
+        Ok(ModelOutput {
+            joints: joined(|o| &o.joints)?,
+            initial_joints: joined(|o| &o.initial_joints)?,
+            scores: joined(|o| &o.scores)?,
+        })
     }
 
     /// Like [`Model::forward`], also returning every intermediate result.
