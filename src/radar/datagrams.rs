@@ -248,16 +248,15 @@ mod linux {
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_burst_sent_is_read_back_in_order_and_cut_to_capacity() {
-        let receiver = UdpSocket::bind("127.0.0.1:0").unwrap();
+    /// A burst of more than a batch sent on `local` (an address to bind) comes back whole, in
+    /// order, each datagram cut to the batch's capacity, with its sender's address.
+    fn round_trip(local: &str) {
+        let receiver = UdpSocket::bind(local).unwrap();
         receiver
             .set_read_timeout(Some(std::time::Duration::from_secs(5)))
             .unwrap();
-        let sender = UdpSocket::bind("127.0.0.1:0").unwrap();
-        let datagrams: Vec<Vec<u8>> = (0..BATCH as u8 + 7)
-            .map(|i| vec![i; 10 + i as usize])
-            .collect();
+        let sender = UdpSocket::bind(local).unwrap();
+        let datagrams: Vec<Vec<u8>> = (0..BATCH + 7).map(|i| vec![i as u8; 10 + i]).collect();
         let views: Vec<&[u8]> = datagrams.iter().map(Vec::as_slice).collect();
         send_all(&sender, receiver.local_addr().unwrap(), &views).unwrap();
         let mut batch = DatagramBatch::new(20);
@@ -268,5 +267,14 @@ mod tests {
         }
         receiver.set_nonblocking(true).unwrap();
         assert!(batch.next(&receiver).unwrap().is_none());
+    }
+
+    #[test]
+    fn a_burst_sent_is_read_back_in_order_and_cut_to_capacity() {
+        round_trip("127.0.0.1:0");
+        // IPv6 senders too, where the host has an IPv6 loopback.
+        if UdpSocket::bind("[::1]:0").is_ok() {
+            round_trip("[::1]:0");
+        }
     }
 }
