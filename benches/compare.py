@@ -42,6 +42,11 @@ AGREE_M = 1e-3
 TARGET_FASTEST_PEER = 0.9
 # The earlier per-peer aims on AVX-512 (issue 6): raptr's batch-1 latency over each peer's.
 AIM_RATIOS_AVX512 = {"pytorch": 0.5, "onnxruntime": 0.7, "openvino": 0.9}
+# Issue 34's aims: batch-8 throughput over batch 1's (here this build's own), and streaming
+# frames/s by kernel path (with a p99 bound on AVX2).
+TARGET_BATCH_GAIN = 1.3
+AIM_STREAM_FPS = {"avx2": 20.0, "avx512": 30.0}
+AIM_STREAM_P99_MS_AVX2 = 60.0
 # Environment that caps a peer to AVX2, for the peers (and the sgemm reference) that have such
 # switches.
 AVX2_CAPS = {
@@ -348,11 +353,17 @@ def main() -> None:
     print(f"raptr streaming (PoseStream::push, one window a frame, {r['stream_frames']} frames): "
           f"{r['stream_fps']:.1f} frames/s, p50 {r['stream_p50_ms']:.1f} ms, "
           f"p99 {r['stream_p99_ms']:.1f} ms")
+    throughput = BATCH / (r["latency_ms_batch"] / 1e3)
+    batch_gain = throughput * ours / 1e3
+    batch_gflops = throughput * total_flops / 1e9
+    print(f"raptr at batch {BATCH}: {throughput:.1f} samples/s, {batch_gflops:.0f} GFLOP/s in the "
+          f"direct method's FLOPs ({batch_gflops / sgemm:.0%} of the sgemm rate), "
+          f"{batch_gain:.2f}x its batch-1 throughput")
     print(f"raptr at batch 1 by stage: backbone {r['backbone_ms_b1']:.1f} ms, encoder "
           f"{r['encoder_ms_b1']:.1f} ms, pose decoder {r['pose_decoder_ms_b1']:.1f} ms, joint "
           f"decoder {r['joint_decoder_ms_b1']:.1f} ms (of {r['latency_ms_b1']:.1f} ms)")
     peers = [n for n in RUNNERS if n in results]
-    print(f"\ntargets (issue 11), from this run ({kernels}):")
+    print(f"\ntargets (issues 11 and 34), from this run ({kernels}):")
     checks = []
     if peers:
         fastest = min(peers, key=lambda n: results[n]["latency_ms_b1"])
@@ -363,9 +374,18 @@ def main() -> None:
                    for peer, limit in AIM_RATIOS_AVX512.items() if peer in results]
     checks += [("backbone >= 60% of sgemm", backbone_gflops / sgemm, 0.6),
                ("load <= 100 ms", r["load_ms"], 100.0),
-               ("peak RSS <= 400 MB", r["peak_rss_mib"] * 1.048576, 400.0)]
+               ("peak RSS <= 400 MB", r["peak_rss_mib"] * 1.048576, 400.0),
+               (f"batch {BATCH} >= {TARGET_BATCH_GAIN}x this build's batch-1 throughput",
+                batch_gain, TARGET_BATCH_GAIN)]
+    if kernels in AIM_STREAM_FPS:
+        checks.append((f"aim: streaming >= {AIM_STREAM_FPS[kernels]:.0f} frames/s",
+                       r["stream_fps"], AIM_STREAM_FPS[kernels]))
+    if kernels == "avx2":
+        checks.append((f"aim: streaming p99 <= {AIM_STREAM_P99_MS_AVX2:.0f} ms",
+                       r["stream_p99_ms"], AIM_STREAM_P99_MS_AVX2))
+    at_least = ("backbone", "batch", "aim: streaming >=")
     for what, value, limit in checks:
-        met = value >= limit if what.startswith("backbone") else value <= limit
+        met = value >= limit if what.startswith(at_least) else value <= limit
         print(f"- {what}: {value:.3g} ({'met' if met else 'NOT met'})")
     agree = all(r["max_joint_diff_m"] <= AGREE_M for r in results.values())
     print(f"all runtimes agree within {AGREE_M} m: {'yes' if agree else 'NO'}")
