@@ -10,7 +10,8 @@ use std::net::{SocketAddr, UdpSocket};
 pub const BATCH: usize = 32;
 
 /// Sends every datagram of `datagrams` to `to` from `socket`, in as few calls as the system
-/// allows (blocking while the socket's send buffer is full).
+/// allows (blocking while the socket's send buffer is full). On an error, some of them may
+/// have been sent.
 pub fn send_all(socket: &UdpSocket, to: SocketAddr, datagrams: &[&[u8]]) -> io::Result<()> {
     #[cfg(target_os = "linux")]
     {
@@ -25,9 +26,9 @@ pub fn send_all(socket: &UdpSocket, to: SocketAddr, datagrams: &[&[u8]]) -> io::
     }
 }
 
-/// Datagrams read from a socket a batch at a time and handed out one by one, each cut to the
-/// batch's capacity (as `recv_from` cuts a datagram to its buffer).
-#[derive(Debug)]
+/// Datagrams read from a socket a batch at a time and handed out one by one, each at most the
+/// batch's capacity long (on Linux a longer one is cut to it, as `recv_from` cuts a datagram
+/// to its buffer there).
 pub struct DatagramBatch {
     capacity: usize,
     /// [`BATCH`] buffers of `capacity` bytes, back to back.
@@ -38,9 +39,19 @@ pub struct DatagramBatch {
     next: usize,
 }
 
+impl std::fmt::Debug for DatagramBatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DatagramBatch")
+            .field("capacity", &self.capacity)
+            .field("waiting", &(self.received.len() - self.next))
+            .finish_non_exhaustive()
+    }
+}
+
 impl DatagramBatch {
-    /// A batch of datagrams of at most `capacity` bytes each.
+    /// A batch of datagrams of at most `capacity` bytes each. Panics when `capacity` is 0.
     pub fn new(capacity: usize) -> Self {
+        assert!(capacity > 0, "a datagram batch of no bytes");
         Self {
             capacity,
             buffers: vec![0; capacity * BATCH],
@@ -50,8 +61,8 @@ impl DatagramBatch {
     }
 
     /// The next datagram and its sender: one already read, else those `socket` holds now
-    /// (up to [`BATCH`]). `Ok(None)` when none was left and the non-blocking socket had none
-    /// (or a blocking socket's read timed out or was interrupted).
+    /// (up to [`BATCH`]). `Ok(None)` when none was left and the socket had none: a
+    /// non-blocking one was empty, a blocking one's read timeout passed.
     pub fn next(&mut self, socket: &UdpSocket) -> io::Result<Option<(&[u8], SocketAddr)>> {
         if self.next == self.received.len() {
             self.received.clear();
@@ -97,13 +108,19 @@ impl DatagramBatch {
 #[cfg(target_os = "linux")]
 mod linux {
     use std::io;
-    use std::mem::MaybeUninit;
-    use std::net::{Ipv4Addr, Ipv6Addr, SocketAddr, SocketAddrV4, SocketAddrV6, UdpSocket};
+    use std::net::{SocketAddr, UdpSocket};
     use std::os::fd::AsRawFd;
 
-    use socket2::SockAddr;
+    use socket2::{SockAddr, SockAddrStorage};
 
     use super::BATCH;
+
+    /// An empty message header.
+    fn empty_header() -> libc::mmsghdr {
+        // SAFETY: mmsghdr is plain data (pointers, lengths and flags); all zeros is a valid
+        // header of no name, no buffers and no control data.
+        unsafe { std::mem::zeroed() }
+    }
 
     /// `sendmmsg` of every datagram (each with its own header naming `to`), repeated until
     /// the kernel took them all.
@@ -114,31 +131,27 @@ mod linux {
     ) -> io::Result<()> {
         let to = SockAddr::from(to);
         for burst in datagrams.chunks(BATCH) {
-            let mut iovecs: Vec<libc::iovec> = burst
-                .iter()
-                .map(|d| libc::iovec {
-                    iov_base: d.as_ptr() as *mut libc::c_void,
-                    iov_len: d.len(),
-                })
-                .collect();
-            let mut headers: Vec<libc::mmsghdr> = iovecs
-                .iter_mut()
-                .map(|iov| {
-                    // SAFETY: mmsghdr is plain data; all zeros is a valid empty header.
-                    let mut h: libc::mmsghdr = unsafe { std::mem::zeroed() };
-                    h.msg_hdr.msg_name = to.as_ptr() as *mut libc::c_void;
-                    h.msg_hdr.msg_namelen = to.len();
-                    h.msg_hdr.msg_iov = iov;
-                    h.msg_hdr.msg_iovlen = 1;
-                    h
-                })
-                .collect();
+            let mut iovecs = [libc::iovec {
+                iov_base: std::ptr::null_mut(),
+                iov_len: 0,
+            }; BATCH];
+            let mut headers = [empty_header(); BATCH];
+            for ((datagram, iov), h) in burst.iter().zip(&mut iovecs).zip(&mut headers) {
+                *iov = libc::iovec {
+                    iov_base: datagram.as_ptr() as *mut libc::c_void,
+                    iov_len: datagram.len(),
+                };
+                h.msg_hdr.msg_name = to.as_ptr() as *mut libc::c_void;
+                h.msg_hdr.msg_namelen = to.len();
+                h.msg_hdr.msg_iov = iov;
+                h.msg_hdr.msg_iovlen = 1;
+            }
             let mut sent = 0;
-            while sent < headers.len() {
-                let rest = &mut headers[sent..];
-                // SAFETY: each header points at `to` (alive for the call), one iovec of a
-                // datagram borrowed for the call, and no control data; `rest.len()` headers
-                // are valid and writable (the kernel writes their msg_len).
+            while sent < burst.len() {
+                let rest = &mut headers[sent..burst.len()];
+                // SAFETY: each of the `rest.len()` headers points at `to` and at one iovec of
+                // a datagram of `burst`, all alive for the call, and at no control data; the
+                // kernel only writes their msg_len.
                 let n = unsafe {
                     libc::sendmmsg(socket.as_raw_fd(), rest.as_mut_ptr(), rest.len() as _, 0)
                 };
@@ -155,47 +168,48 @@ mod linux {
         Ok(())
     }
 
-    /// `recvmmsg` of up to [`BATCH`] datagrams into `buffers` (each `capacity` bytes), their
-    /// lengths and senders pushed onto `received`; an error when none was read.
+    /// `recvmmsg` of up to [`BATCH`] datagrams into `buffers` ([`BATCH`] of `capacity` bytes
+    /// each), their lengths and senders pushed onto `received` (a datagram from an address
+    /// that is neither IPv4 nor IPv6 is dropped); an error when none was read.
     pub(super) fn receive(
         socket: &UdpSocket,
         buffers: &mut [u8],
         capacity: usize,
         received: &mut Vec<(usize, SocketAddr)>,
     ) -> io::Result<()> {
-        let mut names = [MaybeUninit::<libc::sockaddr_storage>::zeroed(); BATCH];
-        let mut iovecs: Vec<libc::iovec> = buffers
+        let mut names: [SockAddrStorage; BATCH] =
+            std::array::from_fn(|_| SockAddrStorage::zeroed());
+        let mut iovecs = [libc::iovec {
+            iov_base: std::ptr::null_mut(),
+            iov_len: 0,
+        }; BATCH];
+        let mut headers = [empty_header(); BATCH];
+        for (((buffer, iov), h), name) in buffers
             .chunks_exact_mut(capacity)
-            .take(BATCH)
-            .map(|b| libc::iovec {
-                iov_base: b.as_mut_ptr() as *mut libc::c_void,
-                iov_len: capacity,
-            })
-            .collect();
-        let mut headers: Vec<libc::mmsghdr> = iovecs
-            .iter_mut()
+            .zip(&mut iovecs)
+            .zip(&mut headers)
             .zip(&mut names)
-            .map(|(iov, name)| {
-                // SAFETY: mmsghdr is plain data; all zeros is a valid empty header.
-                let mut h: libc::mmsghdr = unsafe { std::mem::zeroed() };
-                h.msg_hdr.msg_name = name.as_mut_ptr() as *mut libc::c_void;
-                h.msg_hdr.msg_namelen = std::mem::size_of::<libc::sockaddr_storage>() as _;
-                h.msg_hdr.msg_iov = iov;
-                h.msg_hdr.msg_iovlen = 1;
-                h
-            })
-            .collect();
+        {
+            *iov = libc::iovec {
+                iov_base: buffer.as_mut_ptr() as *mut libc::c_void,
+                iov_len: capacity,
+            };
+            h.msg_hdr.msg_name = name as *mut SockAddrStorage as *mut libc::c_void;
+            h.msg_hdr.msg_namelen = name.size_of();
+            h.msg_hdr.msg_iov = iov;
+            h.msg_hdr.msg_iovlen = 1;
+        }
         let n = loop {
-            // SAFETY: each header points at its own sockaddr_storage and one iovec of a
-            // distinct `capacity`-byte buffer, all alive and writable for the call; no control
-            // data; no timeout (the socket's own blocking mode and timeout apply, to the first
-            // datagram only: MSG_WAITFORONE).
+            // SAFETY: each header points at its own address storage (msg_namelen its size) and
+            // at one iovec of a distinct `capacity`-byte buffer, all alive and writable for
+            // the call; no control data. No timeout: the socket's own blocking mode and read
+            // timeout apply, to the first datagram only (MSG_WAITFORONE).
             let n = unsafe {
                 libc::recvmmsg(
                     socket.as_raw_fd(),
                     headers.as_mut_ptr(),
                     headers.len() as _,
-                    libc::MSG_WAITFORONE,
+                    libc::MSG_WAITFORONE as _,
                     std::ptr::null_mut(),
                 )
             };
@@ -207,40 +221,16 @@ mod linux {
                 return Err(e);
             }
         };
-        for (h, name) in headers.iter().zip(&names).take(n) {
-            // SAFETY: the kernel wrote the sender's address into the first msg_namelen bytes
-            // of the zeroed storage.
-            let from = sender(unsafe { name.assume_init_ref() })?;
-            received.push(((h.msg_len as usize).min(capacity), from));
+        for (h, name) in headers.iter().zip(&mut names).take(n) {
+            let storage = std::mem::replace(name, SockAddrStorage::zeroed());
+            // SAFETY: the kernel wrote the sender's address, msg_namelen bytes of it, into the
+            // storage.
+            let from = unsafe { SockAddr::new(storage, h.msg_hdr.msg_namelen) }.as_socket();
+            if let Some(from) = from {
+                received.push(((h.msg_len as usize).min(capacity), from));
+            }
         }
         Ok(())
-    }
-
-    /// The socket address in `storage` (IPv4 or IPv6).
-    fn sender(storage: &libc::sockaddr_storage) -> io::Result<SocketAddr> {
-        match storage.ss_family as libc::c_int {
-            libc::AF_INET => {
-                // SAFETY: an AF_INET address is a sockaddr_in, which the storage outsizes.
-                let a = unsafe { &*(storage as *const _ as *const libc::sockaddr_in) };
-                Ok(SocketAddr::V4(SocketAddrV4::new(
-                    Ipv4Addr::from(u32::from_be(a.sin_addr.s_addr)),
-                    u16::from_be(a.sin_port),
-                )))
-            }
-            libc::AF_INET6 => {
-                // SAFETY: an AF_INET6 address is a sockaddr_in6, which the storage outsizes.
-                let a = unsafe { &*(storage as *const _ as *const libc::sockaddr_in6) };
-                Ok(SocketAddr::V6(SocketAddrV6::new(
-                    Ipv6Addr::from(a.sin6_addr.s6_addr),
-                    u16::from_be(a.sin6_port),
-                    a.sin6_flowinfo,
-                    a.sin6_scope_id,
-                )))
-            }
-            family => Err(io::Error::other(format!(
-                "a datagram from an address of family {family}"
-            ))),
-        }
     }
 }
 
