@@ -253,6 +253,32 @@ fn wrong_input_shapes_are_errors() {
     }
     let ver2 = Tensor::zeros((2, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
     assert!(matches!(model.forward(&good, &ver2), Err(Error::Input(_))));
+    // A batch shared among two workers a sample at a time names the batch's shapes.
+    let shared = Model::load_with(
+        fixture_dir("tiny").join("model.safetensors"),
+        &raptr::LoadOptions {
+            threads: Some(2),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let ver4 = Tensor::zeros((4, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
+    let bad4 = Tensor::zeros((4, 4, 32, 47), DType::F32, &Device::Cpu).unwrap();
+    match shared.forward(&bad4, &ver4) {
+        Err(Error::Input(msg)) => assert!(
+            msg.contains("`hor` has shape [4, 4, 32, 47], expected [B, 4, 32, 48]"),
+            "{msg}"
+        ),
+        other => panic!("{other:?}"),
+    }
+    let ver3 = Tensor::zeros((3, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
+    let good4 = Tensor::zeros((4, 4, 32, 48), DType::F32, &Device::Cpu).unwrap();
+    match shared.forward(&good4, &ver3) {
+        Err(Error::Input(msg)) => {
+            assert!(msg.contains("batch sizes differ: hor 4, ver 3"), "{msg}")
+        }
+        other => panic!("{other:?}"),
+    }
 }
 
 #[test]

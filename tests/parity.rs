@@ -168,10 +168,13 @@ fn each_sample_of_a_batch_matches_it_alone() {
         let (_, together) = model
             .forward_with_stages(&batch(&hor), &batch(&ver))
             .unwrap();
+        // Each input alone, through the path that never shares a batch among workers.
+        let mut alone_outputs = Vec::new();
         for k in 0..BATCH {
-            let (_, alone) = model
+            let (output, alone) = model
                 .forward_with_stages(&sample(&hor, k), &sample(&ver, k))
                 .unwrap();
+            alone_outputs.push(output);
             let mut checked = 0;
             for (key, want) in &alone {
                 let got = &together[key];
@@ -205,8 +208,7 @@ fn each_sample_of_a_batch_matches_it_alone() {
         )
         .unwrap();
         let out = shared.forward(&batch(&hor), &batch(&ver)).unwrap();
-        for k in 0..BATCH {
-            let alone = model.forward(&sample(&hor, k), &sample(&ver, k)).unwrap();
+        for (k, alone) in alone_outputs.iter().enumerate() {
             for (what, got, want) in [
                 ("joints", &out.joints, &alone.joints),
                 ("initial joints", &out.initial_joints, &alone.initial_joints),
