@@ -56,7 +56,9 @@ pub struct ModelOutput {
 /// none (it is immutable and shared), so each stream or worker that keeps a workspace keeps its
 /// buffers from one pass to the next, whatever other passes run at the same time. A fresh
 /// workspace allocates, and faults in, what a pass needs; after a pass it holds that pass's
-/// buffers (for hiber at batch 1 about 17 MiB) until it is dropped.
+/// buffers (for hiber at batch 1 about 17 MiB) until it is dropped: a batch shared among the
+/// workers a sample at a time ([`Model::forward_in`]) leaves one sample's buffers a worker, a
+/// smaller batch (an evaluation's last) the whole batch's besides.
 #[derive(Default)]
 pub struct Workspace {
     /// The backbone's maps.
@@ -379,9 +381,10 @@ impl Model {
     }
 
     /// Runs `work` on the model's own pool, when it has one; else on the calling thread (on
-    /// one of the global pool's, the forward pass's memory would come from glibc's arenas of
-    /// those threads: peak RSS 163 -> 180-240 MiB for hiber, no faster). Work beside the model
-    /// (the radar chain) runs here too, so that both share its threads.
+    /// one of the global pool's, a batch-1 pass's memory would come from glibc's arenas of
+    /// those threads: peak RSS 163 -> 180-240 MiB for hiber, no faster; a batch shared among
+    /// the workers runs its samples there all the same). Work beside the model (the radar
+    /// chain) runs here too, so that both share its threads.
     pub fn in_pool<T: Send>(&self, work: impl FnOnce() -> T + Send) -> T {
         match &self.pool {
             Some(pool) => pool.install(work),
@@ -398,8 +401,8 @@ impl Model {
     /// [`Model::forward`] with the scratch memory of `workspace`, which keeps it for the next
     /// pass. A batch of at least as many samples as the model has workers is shared among them a
     /// sample at a time (each sample's parallel loops left to its worker, and to the others
-    /// once idle), instead of every operation of the whole batch being shared out; a sample's
-    /// results do not depend on the batch it came in.
+    /// once idle), instead of every operation of the whole batch being shared out; either way
+    /// a sample's results match it run alone (within 1e-6, `tests/parity.rs`).
     pub fn forward_in(
         &self,
         hor: &Tensor,
