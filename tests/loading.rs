@@ -240,44 +240,52 @@ fn broken_files_are_errors() {
 
 #[test]
 fn wrong_input_shapes_are_errors() {
-    let model = Model::load(fixture_dir("tiny").join("model.safetensors")).unwrap();
-    let good = Tensor::zeros((1, 4, 32, 48), DType::F32, &Device::Cpu).unwrap();
-    let ver = Tensor::zeros((1, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
-    let bad = Tensor::zeros((1, 3, 32, 48), DType::F32, &Device::Cpu).unwrap();
-    match model.forward(&bad, &ver) {
-        Err(Error::Input(msg)) => assert!(
-            msg.contains("`hor` has shape [1, 3, 32, 48], expected [B, 4, 32, 48]"),
-            "{msg}"
-        ),
-        other => panic!("{other:?}"),
-    }
-    let ver2 = Tensor::zeros((2, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
-    assert!(matches!(model.forward(&good, &ver2), Err(Error::Input(_))));
+    let zeros = |shape: (usize, usize, usize, usize)| {
+        Tensor::zeros(shape, DType::F32, &Device::Cpu).unwrap()
+    };
+    // The forward pass of `hor`, `ver` must be an input error whose message holds `want`.
+    let refused =
+        |model: &Model, hor: &Tensor, ver: &Tensor, want: &str| match model.forward(hor, ver) {
+            Err(Error::Input(msg)) => assert!(msg.contains(want), "{msg}"),
+            other => panic!("{other:?}"),
+        };
+    let path = fixture_dir("tiny").join("model.safetensors");
+    let model = Model::load(&path).unwrap();
+    let ver = zeros((1, 4, 32, 40));
+    refused(
+        &model,
+        &zeros((1, 3, 32, 48)),
+        &ver,
+        "`hor` has shape [1, 3, 32, 48], expected [B, 4, 32, 48]",
+    );
+    refused(
+        &model,
+        &zeros((1, 4, 32, 48)),
+        &zeros((2, 4, 32, 40)),
+        "batch sizes differ",
+    );
     // A batch shared among two workers a sample at a time names the batch's shapes.
     let shared = Model::load_with(
-        fixture_dir("tiny").join("model.safetensors"),
+        &path,
         &raptr::LoadOptions {
             threads: Some(2),
             ..Default::default()
         },
     )
     .unwrap();
-    let ver4 = Tensor::zeros((4, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
-    let bad4 = Tensor::zeros((4, 4, 32, 47), DType::F32, &Device::Cpu).unwrap();
-    match shared.forward(&bad4, &ver4) {
-        Err(Error::Input(msg)) => assert!(
-            msg.contains("`hor` has shape [4, 4, 32, 47], expected [B, 4, 32, 48]"),
-            "{msg}"
+    for (hor, ver, want) in [
+        (
+            (4, 4, 32, 47),
+            (4, 4, 32, 40),
+            "`hor` has shape [4, 4, 32, 47], expected [B, 4, 32, 48]",
         ),
-        other => panic!("{other:?}"),
-    }
-    let ver3 = Tensor::zeros((3, 4, 32, 40), DType::F32, &Device::Cpu).unwrap();
-    let good4 = Tensor::zeros((4, 4, 32, 48), DType::F32, &Device::Cpu).unwrap();
-    match shared.forward(&good4, &ver3) {
-        Err(Error::Input(msg)) => {
-            assert!(msg.contains("batch sizes differ: hor 4, ver 3"), "{msg}")
-        }
-        other => panic!("{other:?}"),
+        (
+            (4, 4, 32, 48),
+            (3, 4, 32, 40),
+            "batch sizes differ: hor 4, ver 3",
+        ),
+    ] {
+        refused(&shared, &zeros(hor), &zeros(ver), want);
     }
 }
 
