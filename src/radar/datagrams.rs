@@ -12,7 +12,11 @@ pub const BATCH: usize = 32;
 /// Sends every datagram of `datagrams` to `to` from `socket`, in as few calls as the system
 /// allows (blocking while the socket's send buffer is full). On an error, some of them may
 /// have been sent.
-pub fn send_all(socket: &UdpSocket, to: SocketAddr, datagrams: &[&[u8]]) -> io::Result<()> {
+pub fn send_all(
+    socket: &UdpSocket,
+    to: SocketAddr,
+    datagrams: &[impl AsRef<[u8]>],
+) -> io::Result<()> {
     #[cfg(target_os = "linux")]
     {
         linux::send_all(socket, to, datagrams)
@@ -20,7 +24,7 @@ pub fn send_all(socket: &UdpSocket, to: SocketAddr, datagrams: &[&[u8]]) -> io::
     #[cfg(not(target_os = "linux"))]
     {
         for datagram in datagrams {
-            socket.send_to(datagram, to)?;
+            socket.send_to(datagram.as_ref(), to)?;
         }
         Ok(())
     }
@@ -127,7 +131,7 @@ mod linux {
     pub(super) fn send_all(
         socket: &UdpSocket,
         to: SocketAddr,
-        datagrams: &[&[u8]],
+        datagrams: &[impl AsRef<[u8]>],
     ) -> io::Result<()> {
         let to = SockAddr::from(to);
         for burst in datagrams.chunks(BATCH) {
@@ -137,6 +141,7 @@ mod linux {
             }; BATCH];
             let mut headers = [empty_header(); BATCH];
             for ((datagram, iov), h) in burst.iter().zip(&mut iovecs).zip(&mut headers) {
+                let datagram = datagram.as_ref();
                 *iov = libc::iovec {
                     iov_base: datagram.as_ptr() as *mut libc::c_void,
                     iov_len: datagram.len(),
@@ -247,8 +252,7 @@ mod tests {
             .unwrap();
         let sender = UdpSocket::bind(local).unwrap();
         let datagrams: Vec<Vec<u8>> = (0..BATCH + 7).map(|i| vec![i as u8; 10 + i]).collect();
-        let views: Vec<&[u8]> = datagrams.iter().map(Vec::as_slice).collect();
-        send_all(&sender, receiver.local_addr().unwrap(), &views).unwrap();
+        send_all(&sender, receiver.local_addr().unwrap(), &datagrams).unwrap();
         let mut batch = DatagramBatch::new(20);
         for d in &datagrams {
             let (got, from) = batch.next(&receiver).unwrap().expect("a datagram");

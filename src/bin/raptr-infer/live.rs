@@ -376,13 +376,9 @@ fn spawn_replay(
                     let at = frame_start + period.mul_f64(0.8 * b as f64 / bursts as f64);
                     std::thread::sleep(at.saturating_duration_since(Instant::now()));
                     for (v, radar_packets) in packets.iter().enumerate() {
-                        let burst: Vec<&[u8]> = radar_packets
-                            .iter()
-                            .skip(b * BURST)
-                            .take(BURST)
-                            .map(Vec::as_slice)
-                            .collect();
-                        send_all(&sockets[v], to[v], &burst).map_err(|e| e.to_string())?;
+                        if let Some(burst) = radar_packets.chunks(BURST).nth(b) {
+                            send_all(&sockets[v], to[v], burst).map_err(|e| e.to_string())?;
+                        }
                     }
                 }
             }
