@@ -16,15 +16,13 @@ fn fixtures_on_every_path() -> Vec<(&'static str, KernelPath)> {
 
 /// A fixture's model, packed for `kernels`.
 fn fixture_model(name: &str, kernels: KernelPath) -> Model {
+    fixture_model_on(name, kernels, None)
+}
+
+/// [`fixture_model`] on a pool of its own of `threads` workers (`None`: the global pool).
+fn fixture_model_on(name: &str, kernels: KernelPath, threads: Option<usize>) -> Model {
     let path = fixture_dir(name).join("model.safetensors");
-    Model::load_with(
-        &path,
-        &LoadOptions {
-            kernels,
-            ..Default::default()
-        },
-    )
-    .unwrap()
+    Model::load_with(&path, &LoadOptions { kernels, threads }).unwrap()
 }
 
 /// Allowed absolute error per stage, relative to the stage's scale when that exceeds 1
@@ -199,14 +197,7 @@ fn each_sample_of_a_batch_matches_it_alone() {
             assert!(checked >= 20, "{name}: only {checked} stages compared");
         }
         // The batch shared among three workers a sample at a time, against each input alone.
-        let shared = Model::load_with(
-            fixture_dir(name).join("model.safetensors"),
-            &LoadOptions {
-                kernels,
-                threads: Some(3),
-            },
-        )
-        .unwrap();
+        let shared = fixture_model_on(name, kernels, Some(3));
         let out = shared.forward(&batch(&hor), &batch(&ver)).unwrap();
         for (k, alone) in alone_outputs.iter().enumerate() {
             for (what, got, want) in [
